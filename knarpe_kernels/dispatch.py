@@ -1,0 +1,154 @@
+"""Which backend runs a call, and why the others cannot.
+
+One place decides, per call, from the device, the dtype (autocast included), the shapes and
+what is installed. Every backend answers ``why_not(call)`` with ``None`` (it can run) or a
+sentence saying why not; ``auto`` takes the first that can in the order triton, native,
+reference. The choice and the refusals are logged at debug level on the ``knarpe_kernels``
+logger (set ``KNARPE_LOG=debug`` to print them) and returned by :func:`explain_backend`.
+Nothing here touches CUDA at import time.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+import logging
+import os
+from typing import Dict, Optional
+
+import torch
+
+logger = logging.getLogger("knarpe_kernels")
+if os.environ.get("KNARPE_LOG"):
+    logger.setLevel(os.environ["KNARPE_LOG"].upper())
+    if not logger.handlers:
+        _handler = logging.StreamHandler()
+        _handler.setFormatter(logging.Formatter("[knarpe] %(message)s"))
+        logger.addHandler(_handler)
+
+BACKENDS = ("triton", "native", "reference")
+TRITON_D_HEADS = (16, 32, 64, 128)
+TRITON_MAX_D_RPE = 512
+TRITON_MAX_K = 1024
+TRITON_DTYPES = (torch.float32, torch.bfloat16, torch.float16)
+
+
+@dataclasses.dataclass(frozen=True)
+class Call:
+    """What the dispatcher needs to know about one call (host metadata only)."""
+
+    device: torch.device
+    dtype: torch.dtype  # the compute dtype: the autocast dtype when autocast is on
+    d_head: int
+    d_rpe: int
+    k: int
+    groups: int = 1
+    needs_grad: bool = False
+
+
+@dataclasses.dataclass
+class BackendChoice:
+    requested: str
+    chosen: str
+    refused: Dict[str, str]  # backend -> why it cannot run this call
+
+    def __str__(self) -> str:
+        lines = [f"backend {self.chosen!r} (requested {self.requested!r})"]
+        lines += [f"  {name}: not used: {why}" for name, why in self.refused.items()]
+        return "\n".join(lines)
+
+
+def compute_dtype(t: torch.Tensor) -> torch.dtype:
+    """The dtype the op computes in: autocast's when it is enabled for the tensor's device."""
+    device_type = t.device.type
+    if t.is_floating_point() and torch.is_autocast_enabled(device_type):
+        return torch.get_autocast_dtype(device_type)
+    return t.dtype
+
+
+def triton_available() -> Optional[str]:
+    if importlib.util.find_spec("triton") is None:
+        return "triton is not installed (pip install triton; on CPU it runs through its interpreter)"
+    return None
+
+
+def interpreter_on() -> bool:
+    return os.environ.get("TRITON_INTERPRET") == "1"
+
+
+def _why_not_triton(call: Call, requested: str) -> Optional[str]:
+    reason = triton_available()
+    if reason:
+        return reason
+    if call.device.type == "cpu":
+        if requested != "triton":
+            return ("CPU tensors: Triton runs on the CPU only through its (slow) interpreter, which "
+                    "'auto' never picks; ask backend='triton' with TRITON_INTERPRET=1")
+        if not interpreter_on():
+            return "CPU tensors need the Triton interpreter: set TRITON_INTERPRET=1 before the call"
+    elif call.device.type != "cuda":
+        return f"device {call.device.type!r} is not supported by the Triton kernels (CUDA only)"
+    if call.dtype not in TRITON_DTYPES:
+        return f"dtype {call.dtype} is not supported (float32, bfloat16, float16)"
+    if call.d_head not in TRITON_D_HEADS:
+        return f"d_head = {call.d_head} is not supported (d_head must be one of {TRITON_D_HEADS})"
+    if call.d_rpe % 8 or call.d_rpe > TRITON_MAX_D_RPE:
+        return f"d_rpe = {call.d_rpe} is not supported (a multiple of 8 up to {TRITON_MAX_D_RPE})"
+    if call.k > TRITON_MAX_K:
+        return f"k = {call.k} is larger than the kernels' {TRITON_MAX_K}"
+    if call.needs_grad and not _triton_backward_built():
+        return "the fused backward is not built yet: gradients need backend='reference'"
+    return None
+
+
+def _triton_backward_built() -> bool:
+    return importlib.util.find_spec("knarpe_kernels.triton.attention_bwd") is not None
+
+
+def _why_not_native(call: Call, requested: str) -> Optional[str]:
+    from . import native
+
+    return native.why_not(call)
+
+
+def _why_not_reference(call: Call, requested: str) -> Optional[str]:
+    return None
+
+
+_WHY_NOT = {"triton": _why_not_triton, "native": _why_not_native, "reference": _why_not_reference}
+
+
+def choose_backend(call: Call, requested: str = "auto") -> BackendChoice:
+    if requested != "auto" and requested not in BACKENDS:
+        raise ValueError(f"backend must be 'auto' or one of {BACKENDS}, got {requested!r}")
+    candidates = BACKENDS if requested == "auto" else (requested,)
+    refused: Dict[str, str] = {}
+    for name in candidates:
+        why = _WHY_NOT[name](call, requested)
+        if why is None:
+            choice = BackendChoice(requested, name, refused)
+            if logger.isEnabledFor(logging.DEBUG):
+                logger.debug("%s for %s", choice, call)
+            return choice
+        refused[name] = why
+    raise RuntimeError(f"backend {requested!r} cannot run this call: {refused[requested]}")
+
+
+def explain_backend(q: torch.Tensor, module=None, *, k: int = 1, d_model: Optional[int] = None,
+                    n_head: Optional[int] = None, d_rpe: Optional[int] = None, backend: Optional[str] = None,
+                    needs_grad: Optional[bool] = None) -> BackendChoice:
+    """Which backend a call with query tensor ``q`` would run on, and why the others would not.
+
+    Give either the ``KnarpeAttention`` module or ``d_model``/``n_head``/``d_rpe``.
+    """
+    if module is not None:
+        d_model, n_head, d_rpe = module.d_model, module.n_head, module.d_rpe
+        backend = backend or module.backend
+        if needs_grad is None:
+            needs_grad = torch.is_grad_enabled() and any(p.requires_grad for p in module.parameters())
+    if d_model is None or n_head is None:
+        raise ValueError("explain_backend needs the module or d_model and n_head")
+    call = Call(device=q.device, dtype=compute_dtype(q), d_head=d_model // n_head, d_rpe=d_rpe or d_model,
+                k=k, groups=q.shape[2] if q.dim() == 4 else 1,
+                needs_grad=bool(needs_grad) if needs_grad is not None else torch.is_grad_enabled() and q.requires_grad)
+    return choose_backend(call, backend or "auto")

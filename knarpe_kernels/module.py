@@ -1,0 +1,99 @@
+"""``KnarpeAttention``: the drop-in module.
+
+Its parameters are named and shaped exactly as the published HPTR ``AttentionRPE`` (with
+``d_rpe > 0`` and ``apply_q_rpe=False``), so a published state dict loads unchanged.
+"""
+
+from __future__ import annotations
+
+from typing import Optional, Tuple, Union
+
+import torch
+from torch import Tensor, nn
+
+from .dispatch import BACKENDS, BackendChoice, explain_backend
+from .encoding import check_d_rpe
+from .functional import knarpe_attention
+
+
+class KnarpeAttention(nn.Module):
+    """K-nearest-neighbour attention with relative pose encoding.
+
+    Args:
+        d_model: feature size D of queries and keys.
+        n_head: number of heads H (D must be divisible by H).
+        d_rpe: size of the relative pose encoding (default D; a multiple of 8).
+        dropout: dropout probability on the attention weights (training only).
+        bias: whether the projections have biases.
+        backend: "auto", "triton", "native" or "reference" (see ``explain_backend``).
+    """
+
+    def __init__(self, d_model: int, n_head: int, d_rpe: Optional[int] = None, dropout: float = 0.0,
+                 bias: bool = True, backend: str = "auto") -> None:
+        super().__init__()
+        for name, value in (("d_model", d_model), ("n_head", n_head)):
+            if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+                raise ValueError(f"{name} must be a positive int, got {value!r}")
+        if d_model % n_head:
+            raise ValueError(f"d_model = {d_model} must be divisible by n_head = {n_head}")
+        d_rpe = d_model if d_rpe is None else d_rpe
+        check_d_rpe(d_rpe)
+        if not 0.0 <= dropout < 1.0:
+            raise ValueError(f"dropout must be in [0, 1), got {dropout}")
+        if backend != "auto" and backend not in BACKENDS:
+            raise ValueError(f"backend must be 'auto' or one of {BACKENDS}, got {backend!r}")
+        self.d_model, self.n_head, self.d_head, self.d_rpe = d_model, n_head, d_model // n_head, d_rpe
+        self.dropout, self.backend = dropout, backend
+        self.in_proj_weight = nn.Parameter(torch.empty(3 * d_model, d_model))
+        self.out_proj_weight = nn.Parameter(torch.empty(d_model, d_model))
+        if bias:
+            self.in_proj_bias = nn.Parameter(torch.empty(3 * d_model))
+            self.out_proj_bias = nn.Parameter(torch.empty(d_model))
+        else:
+            self.register_parameter("in_proj_bias", None)
+            self.register_parameter("out_proj_bias", None)
+        self.mlp_rpe = nn.Linear(d_rpe, 2 * d_model, bias=bias)
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        nn.init.xavier_uniform_(self.in_proj_weight)
+        nn.init.xavier_uniform_(self.out_proj_weight)
+        if self.in_proj_bias is not None:
+            nn.init.zeros_(self.in_proj_bias)
+            nn.init.zeros_(self.out_proj_bias)
+        self.mlp_rpe.reset_parameters()
+
+    def extra_repr(self) -> str:
+        return (f"d_model={self.d_model}, n_head={self.n_head}, d_rpe={self.d_rpe}, dropout={self.dropout}, "
+                f"bias={self.in_proj_bias is not None}, backend={self.backend!r}")
+
+    def forward(self, q: Tensor, kv: Tensor, q_pose: Tensor, kv_pose: Tensor, k: Optional[int] = None, *,
+                kv_invalid: Optional[Tensor] = None, q_invalid: Optional[Tensor] = None,
+                dist_limit: Union[None, float, Tensor] = None, knn: Optional[Tuple[Tensor, Tensor]] = None,
+                return_knn: bool = False):
+        """Attend from each query to its k nearest keys.
+
+        Args:
+            q: [B, M, D], or [B, M, G, D] for G queries sharing one pose and neighbour list.
+            kv: [B, N, D] key/value token features.
+            q_pose, kv_pose: [B, M, 3], [B, N, 3] global poses (x, y, yaw in radians).
+            k: neighbours per query (may be omitted when ``knn`` is given).
+            kv_invalid: [B, N] bool, True marks padding keys.
+            q_invalid: [B, M] bool, True marks padding queries (their output is 0).
+            dist_limit: float or [B, M] tensor; farther neighbours are masked.
+            knn: ``(idx, masked)`` from ``knn_select`` or an earlier ``return_knn``: reuse it.
+            return_knn: also return the selection, for the next layer of a stack.
+        Returns:
+            output of q's shape (exactly 0 for queries with no unmasked neighbour), and the
+            selection when ``return_knn``.
+        """
+        return knarpe_attention(
+            q, kv, q_pose, kv_pose, k, in_proj_weight=self.in_proj_weight, in_proj_bias=self.in_proj_bias,
+            out_proj_weight=self.out_proj_weight, out_proj_bias=self.out_proj_bias,
+            rpe_weight=self.mlp_rpe.weight, rpe_bias=self.mlp_rpe.bias, n_head=self.n_head,
+            kv_invalid=kv_invalid, q_invalid=q_invalid, dist_limit=dist_limit, knn=knn, return_knn=return_knn,
+            dropout_p=self.dropout, training=self.training, backend=self.backend)
+
+    def explain_backend(self, q: Tensor, k: int = 1) -> BackendChoice:
+        """Which backend ``forward`` would run on for queries like ``q``, and why not the others."""
+        return explain_backend(q, self, k=k)

@@ -30,7 +30,7 @@ BACKENDS = ("triton", "native", "reference")
 TRITON_D_HEADS = (16, 32, 64, 128)
 TRITON_MAX_D_RPE = 512
 TRITON_MAX_K = 1024
-TRITON_DTYPES = (torch.float32, torch.bfloat16, torch.float16)
+TRITON_DTYPES = (torch.float32, torch.bfloat16, torch.float16, torch.float64)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -89,7 +89,7 @@ def _why_not_triton(call: Call, requested: str) -> Optional[str]:
     elif call.device.type != "cuda":
         return f"device {call.device.type!r} is not supported by the Triton kernels (CUDA only)"
     if call.dtype not in TRITON_DTYPES:
-        return f"dtype {call.dtype} is not supported (float32, bfloat16, float16)"
+        return f"dtype {call.dtype} is not supported (float32, bfloat16, float16, float64)"
     if call.d_head not in TRITON_D_HEADS:
         return f"d_head = {call.d_head} is not supported (d_head must be one of {TRITON_D_HEADS})"
     if call.d_rpe % 8 or call.d_rpe > TRITON_MAX_D_RPE:

@@ -1,0 +1,208 @@
+"""The building blocks of HPTR: MLPs, PointNet polyline encoders and the pre-LN transformer layer.
+
+Every block reproduces the function of its published counterpart (zhejz/HPTR, ``src/models/
+modules/``) in eval mode; the names here are ours, and ``hptr.published`` maps the published
+state-dict names onto them.
+
+The transformer layer (:class:`TransformerLayer`) is the published ``TransformerCrossAttention``
+with ``norm_first=True``, written as three residual steps::
+
+    x = x + SelfAttn(self_norm(x) -> self_norm(x))              (optional: "knarpe" or "full")
+    x = x + CrossAttn(query_norm(x) -> context_norm(context))   (KNARPE)
+    x = x + FF(ff.norm(x))
+    x = 0 where the query token is padding                      (when ``x_invalid`` is given)
+
+Note the two separate layer norms of the attention step: even when the context is the query set
+itself (the intra-map encoder), queries go through ``query_norm`` and keys/values through
+``context_norm``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Optional, Sequence, Tuple
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from knarpe_kernels import KnarpeAttention
+
+Knn = Tuple[Tensor, Tensor]
+
+SELF_ATTENTION_KINDS = (None, "knarpe", "full")
+
+
+class MLP(nn.Module):
+    """Linear layers with ReLU in between; optionally a ReLU after the last one.
+
+    ``valid`` (bool, broadcastable to the output without its last dim) zeroes padding rows
+    before the final ReLU, as the published ``MLP.forward`` does with its ``valid_mask``.
+    """
+
+    def __init__(self, dims: Sequence[int], final_relu: bool = True) -> None:
+        super().__init__()
+        if len(dims) < 2:
+            raise ValueError(f"an MLP needs at least an input and an output size, got dims={list(dims)}")
+        self.linears = nn.ModuleList(nn.Linear(a, b) for a, b in zip(dims[:-1], dims[1:]))
+        self.final_relu = final_relu
+
+    def forward(self, x: Tensor, valid: Optional[Tensor] = None) -> Tensor:
+        last = len(self.linears) - 1
+        for i, linear in enumerate(self.linears):
+            x = linear(x)
+            if i < last:
+                x = F.relu(x)
+        if valid is not None:
+            x = x.masked_fill(~valid[..., None], 0.0)
+        return F.relu(x) if self.final_relu else x
+
+
+class PointNet(nn.Module):
+    """VectorNet-style polyline encoder: node MLP, then stages of (linear, ReLU, max-pool, concat).
+
+    Input ``x [B, P, L, C]`` (P polylines of L nodes), ``valid [B, P, L]``. Each stage maps the
+    node features to hidden/2 channels, sets padding nodes to 0 and concatenates every node's
+    features with the polyline's max over its nodes. The final pooling takes the max over the
+    valid nodes only. Returns ``(emb [B, P, hidden], token_valid [B, P])`` where a polyline is
+    valid if any of its nodes is, and invalid polylines have an all-zero embedding.
+
+    Intermediate pools include the zeroed padding nodes; all features are >= 0 after ReLU, so
+    that equals the max over the valid nodes whenever there is one.
+    """
+
+    def __init__(self, in_dim: int, hidden_dim: int, n_layer: int = 3) -> None:
+        super().__init__()
+        if n_layer < 2:
+            raise ValueError(f"PointNet needs n_layer >= 2 (node MLP + one pooling stage), got {n_layer}")
+        if hidden_dim % 2:
+            raise ValueError(f"PointNet hidden_dim must be even (stages concat two halves), got {hidden_dim}")
+        self.node_mlp = MLP([in_dim, hidden_dim, hidden_dim])
+        self.pool_linears = nn.ModuleList(nn.Linear(hidden_dim, hidden_dim // 2) for _ in range(n_layer - 1))
+
+    def forward(self, x: Tensor, valid: Tensor) -> Tuple[Tensor, Tensor]:
+        pad = ~valid[..., None]
+        h = self.node_mlp(x, valid)
+        for linear in self.pool_linears:
+            f = F.relu(linear(h)).masked_fill(pad, 0.0)
+            h = torch.cat([f, f.amax(dim=2, keepdim=True).expand_as(f)], dim=-1)
+        emb = h.masked_fill(pad, -math.inf).amax(dim=2)
+        token_valid = valid.any(-1)
+        return emb.masked_fill(~token_valid[..., None], 0.0), token_valid
+
+
+class FullSelfAttention(nn.Module):
+    """Plain multi-head self-attention among the G tokens of a group: ``x [..., G, D]``.
+
+    Used among the anchors of one agent (no pose encoding, no mask). Parameters are named as the
+    published ``AttentionRPE``. ``unused_rpe_dim`` adds a frozen ``mlp_rpe`` Linear that the
+    forward never reads: the published anchor decoder builds its self-attention with an RPE
+    projection it never uses, and carrying it keeps checkpoints round-tripping and the parameter
+    count equal to the published one. It has ``requires_grad=False``.
+    """
+
+    def __init__(self, d_model: int, n_head: int, dropout: float = 0.0, bias: bool = True,
+                 unused_rpe_dim: Optional[int] = None) -> None:
+        super().__init__()
+        if d_model % n_head:
+            raise ValueError(f"d_model = {d_model} must be divisible by n_head = {n_head}")
+        self.d_model, self.n_head, self.dropout = d_model, n_head, dropout
+        self.in_proj_weight = nn.Parameter(torch.empty(3 * d_model, d_model))
+        self.out_proj_weight = nn.Parameter(torch.empty(d_model, d_model))
+        if bias:
+            self.in_proj_bias = nn.Parameter(torch.zeros(3 * d_model))
+            self.out_proj_bias = nn.Parameter(torch.zeros(d_model))
+        else:
+            self.register_parameter("in_proj_bias", None)
+            self.register_parameter("out_proj_bias", None)
+        nn.init.xavier_uniform_(self.in_proj_weight)
+        nn.init.xavier_uniform_(self.out_proj_weight)
+        if unused_rpe_dim is not None:
+            self.mlp_rpe = nn.Linear(unused_rpe_dim, 2 * d_model, bias=bias).requires_grad_(False)
+
+    def forward(self, x: Tensor) -> Tensor:
+        *lead, G, D = x.shape
+        H = self.n_head
+        q, k, v = F.linear(x, self.in_proj_weight, self.in_proj_bias).reshape(*lead, G, 3, H, D // H).unbind(-3)
+        q, k, v = (t.transpose(-2, -3) for t in (q, k, v))  # [..., H, G, dh]
+        p = self.dropout if self.training else 0.0
+        z = F.scaled_dot_product_attention(q, k, v, dropout_p=p)
+        return F.linear(z.transpose(-2, -3).reshape(*lead, G, D), self.out_proj_weight, self.out_proj_bias)
+
+
+class FeedForward(nn.Module):
+    """Pre-LN feed-forward residual: ``x + linear2(dropout(relu(linear1(norm(x)))))``."""
+
+    def __init__(self, d_model: int, d_ff: int, dropout: float) -> None:
+        super().__init__()
+        self.norm = nn.LayerNorm(d_model)
+        self.linear1 = nn.Linear(d_model, d_ff)
+        self.linear2 = nn.Linear(d_ff, d_model)
+        self.dropout_inner = nn.Dropout(dropout)
+        self.dropout_out = nn.Dropout(dropout)
+
+    def forward(self, x: Tensor) -> Tensor:
+        h = self.linear2(self.dropout_inner(F.relu(self.linear1(self.norm(x)))))
+        return x + self.dropout_out(h)
+
+
+class TransformerLayer(nn.Module):
+    """One HPTR transformer layer (see the module docstring for the exact function).
+
+    Args:
+        d_model, n_head, d_ff, dropout: sizes and dropout (dropout acts on the attention weights
+            and on each residual branch, as published; none of it is active in eval mode).
+        self_attention: ``None`` (encoder layer), ``"knarpe"`` (KNARPE self-attention among the
+            query tokens, the enhance-TL/agent layers) or ``"full"`` (plain attention among the G
+            queries of a group, the anchor decoder).
+        d_rpe: size of the relative pose encoding (default d_model).
+        backend: KNARPE backend of every KnarpeAttention in the layer.
+        unused_rpe_dim: see :class:`FullSelfAttention` (only with ``self_attention="full"``).
+    """
+
+    def __init__(self, d_model: int, n_head: int, d_ff: int, dropout: float, *,
+                 self_attention: Optional[str] = None, d_rpe: Optional[int] = None, backend: str = "auto",
+                 unused_rpe_dim: Optional[int] = None) -> None:
+        super().__init__()
+        if self_attention not in SELF_ATTENTION_KINDS:
+            raise ValueError(f"self_attention must be one of {SELF_ATTENTION_KINDS}, got {self_attention!r}")
+        self.self_attention = self_attention
+        if self_attention is not None:
+            self.self_norm = nn.LayerNorm(d_model)
+            if self_attention == "knarpe":
+                self.self_attn = KnarpeAttention(d_model, n_head, d_rpe=d_rpe, dropout=dropout, backend=backend)
+            else:
+                self.self_attn = FullSelfAttention(d_model, n_head, dropout=dropout, unused_rpe_dim=unused_rpe_dim)
+            self.self_dropout = nn.Dropout(dropout)
+        self.query_norm = nn.LayerNorm(d_model)
+        self.context_norm = nn.LayerNorm(d_model)
+        self.cross_attn = KnarpeAttention(d_model, n_head, d_rpe=d_rpe, dropout=dropout, backend=backend)
+        self.cross_dropout = nn.Dropout(dropout)
+        self.ff = FeedForward(d_model, d_ff, dropout)
+
+    def forward(self, x: Tensor, x_pose: Tensor, context_normed: Tensor, context_pose: Tensor, context_knn: Knn,
+                *, self_knn: Optional[Knn] = None, x_invalid: Optional[Tensor] = None) -> Tensor:
+        """
+        Args:
+            x: query tokens [B, M, D], or [B, M, G, D] (G queries sharing one pose; only with
+                ``self_attention`` None or "full").
+            x_pose: [B, M, 3] global poses of the queries.
+            context_normed: [B, N, D] context tokens ALREADY passed through ``self.context_norm``
+                (the caller normalises, so that a static context, the map, is normalised once).
+            context_pose: [B, N, 3].
+            context_knn: (idx, masked) [B, M, k] neighbours of each query in the context.
+            self_knn: (idx, masked) neighbours among the queries (``self_attention="knarpe"``).
+            x_invalid: [B, M] bool; where True the layer's output is set to 0.
+        """
+        if self.self_attention == "knarpe":
+            if self_knn is None:
+                raise ValueError("self_knn is required by a layer with KNARPE self-attention")
+            s = self.self_norm(x)
+            x = x + self.self_dropout(self.self_attn(s, s, x_pose, x_pose, knn=self_knn))
+        elif self.self_attention == "full":
+            x = x + self.self_dropout(self.self_attn(self.self_norm(x)))
+        a = self.cross_attn(self.query_norm(x), context_normed, x_pose, context_pose, knn=context_knn)
+        x = self.ff(x + self.cross_dropout(a))
+        if x_invalid is not None:
+            x = x.masked_fill(x_invalid.reshape(*x_invalid.shape, *([1] * (x.dim() - 2))), 0.0)
+        return x

@@ -1,0 +1,378 @@
+"""Fused KNARPE forward: gather, relative pose, encoding and masked online softmax in one kernel.
+
+One program handles one query token (b, m) with all its G grouped queries and all H heads, so
+each neighbour's features are loaded and its encoding rho_ij is computed once for all G*H
+(query, head) rows. The contract's identities (docs/design.md) remove every per-pair D-wide
+tensor:
+
+    logit[(g,h), j] = q_gh . k_jh + q^_gh . rho_ij         q^_gh = W^k_h^T q_gh (one GEMM before)
+    z[(g,h)]        = sum_j a v_jh                          (accumulated in the kernel)
+    sigma[(g,h)]    = sum_j a rho_ij                        (W^v_h sigma: one GEMM after)
+
+Both logit terms are tensor-core dots over a [GH_PAD, *] tile of rows: q enters as a
+block-diagonal [GH_PAD, D] matrix (row (g,h) holds q_gh in head h's columns), so one dot with
+the gathered [BLOCK_K, D] key tile gives every head's q.k at once.
+
+The encoding is evaluated in an internal channel order (cos and sin of each angle side by side);
+the launcher permutes the columns of mlp_rpe's weight to match, which changes nothing outside.
+
+Without ``knn=`` the program first selects its query's k nearest keys (``knn.knn_topk_packed``),
+writes the selection (which ``return_knn`` hands back) and attends over it in the same launch.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Optional, Tuple
+
+import torch
+import torch.nn.functional as F
+import triton
+import triton.language as tl
+
+from ..dispatch import interpreter_on
+from ..encoding import xy_frequencies
+
+
+def internal_rpe_order(d_rpe: int, device=None) -> torch.Tensor:
+    """Column permutation: internal channel c <- published channel perm[c].
+
+    Internal order: for each angle u (d_rpe/8 of x, d_rpe/8 of y, d_rpe/4 of yaw), cos then sin.
+    Published order: PE(x) = [cos.., sin..], PE(y) likewise, AE(yaw) = [cos.., sin..].
+    """
+    n8, n4 = d_rpe // 8, d_rpe // 4
+    perm = []
+    for u in range(d_rpe // 2):
+        if u < n8:
+            cos_c, sin_c = u, n8 + u
+        elif u < n4:
+            cos_c, sin_c = n4 + (u - n8), n4 + n8 + (u - n8)
+        else:
+            t = u - n4
+            cos_c, sin_c = 2 * n4 + t, 3 * n4 + t
+        perm += [cos_c, sin_c]
+    return torch.tensor(perm, dtype=torch.long, device=device)
+
+
+@triton.jit
+def rpe_tile(rx, ry, ryaw, f_xy_ptr, D_RPE: tl.constexpr, U_PAD: tl.constexpr, BLOCK_K: tl.constexpr,
+             GEO: tl.constexpr):
+    """RPE of BLOCK_K relative poses in the internal channel order -> [BLOCK_K, 2 * U_PAD] (GEO).
+
+    Channels past d_rpe hold finite garbage; callers zero their weights.
+    """
+    N8: tl.constexpr = D_RPE // 8
+    N4: tl.constexpr = D_RPE // 4
+    u = tl.arange(0, U_PAD)
+    f_xy = tl.load(f_xy_ptr + (u % N8), mask=u < N4, other=0.0)
+    freq = tl.where(u < N4, f_xy, (u - N4 + 1).to(GEO))
+    src = tl.where((u < N8)[None, :], rx[:, None], tl.where((u < N4)[None, :], ry[:, None], ryaw[:, None]))
+    angle = src * freq[None, :]
+    return tl.reshape(tl.join(tl.cos(angle), tl.sin(angle)), (BLOCK_K, 2 * U_PAD))
+
+
+@triton.jit
+def mma(a, b, PRECISION: tl.constexpr, UPCAST: tl.constexpr):
+    """tl.dot with fp32 accumulation. UPCAST feeds bf16 operands as fp32: the same products
+    (bf16 values are exact in fp32), used under the interpreter, whose bf16 dot is wrong."""
+    if UPCAST:
+        return tl.dot(a.to(tl.float32), b.to(tl.float32), input_precision="ieee")
+    return tl.dot(a, b, input_precision=PRECISION)
+
+
+def _knarpe_fwd_kernel(
+    q_ptr, qhat_ptr, kv_ptr, q_pose_ptr, kv_pose_ptr, idx_ptr, masked_ptr,
+    kv_invalid_ptr, dist_limit_ptr, f_xy_ptr,
+    z_ptr, sigma_ptr, lse_ptr, asum_ptr,
+    M, N, K, dist_limit_value, dropout_p, seed,
+    G: tl.constexpr, H: tl.constexpr, DH: tl.constexpr, D_PAD: tl.constexpr,
+    D_RPE: tl.constexpr, U_PAD: tl.constexpr, GH_PAD: tl.constexpr, G_PAD: tl.constexpr,
+    BLOCK_K: tl.constexpr, KP: tl.constexpr, BLOCK_N: tl.constexpr,
+    FUSED_KNN: tl.constexpr, HAS_INVALID: tl.constexpr, LIMIT_MODE: tl.constexpr,
+    DROPOUT: tl.constexpr, DOT_PRECISION: tl.constexpr, DOT_UPCAST: tl.constexpr, ACC: tl.constexpr,
+    EXACT_D2: tl.constexpr,
+):
+    D: tl.constexpr = H * DH
+    R_PAD: tl.constexpr = 2 * U_PAD  # padded encoding width
+    pid_m = tl.program_id(0)
+    pid_b = tl.program_id(1).to(tl.int64)
+    row = pid_b * M + pid_m  # (b, m) as one int64 index
+
+    # ---- per-query constants -------------------------------------------------------------
+    r = tl.arange(0, GH_PAD)  # row (g, h) = g * H + h
+    r_g = r // H
+    r_h = r % H
+    r_ok = r < G * H
+    d = tl.arange(0, D_PAD)
+    d_ok = d < D
+    c = tl.arange(0, R_PAD)
+    c_ok = c < D_RPE
+    # block-diagonal queries: row (g, h) holds q_gh in the columns of head h
+    q_bd = tl.load(q_ptr + row * (G * D) + r_g[:, None] * D + d[None, :],
+                   mask=r_ok[:, None] & d_ok[None, :] & ((d[None, :] // DH) == r_h[:, None]), other=0.0)
+    qhat = tl.load(qhat_ptr + row * (G * H * D_RPE) + r[:, None] * D_RPE + c[None, :],
+                   mask=r_ok[:, None] & c_ok[None, :], other=0.0)
+    # geometry in the poses' dtype (fp32, or fp64 for fp64 poses), as the reference does
+    qx = tl.load(q_pose_ptr + row * 3 + 0)
+    qy = tl.load(q_pose_ptr + row * 3 + 1)
+    qyaw = tl.load(q_pose_ptr + row * 3 + 2)
+    cos_q = tl.cos(qyaw)
+    sin_q = tl.sin(qyaw)
+    kv_base = kv_ptr + pid_b * N * (2 * D)
+    kv_pose_base = kv_pose_ptr + pid_b * N * 3
+
+    if FUSED_KNN:
+        # ---- neighbour selection for this query, written where return_knn reads it -------
+        one = tl.arange(0, 1)
+        best = knn_topk_packed(tl.zeros((1,), tl.float32) + qx.to(tl.float32),
+                               tl.zeros((1,), tl.float32) + qy.to(tl.float32),
+                               kv_pose_base, kv_invalid_ptr + pid_b * N, N, 3, 1, 1,
+                               HAS_INVALID, KP, BLOCK_N, EXACT_D2)
+        if LIMIT_MODE == 2:
+            lim = tl.load(dist_limit_ptr + row + one).to(tl.float32)
+        else:
+            lim = tl.zeros((1,), tl.float32) + dist_limit_value
+        sel, empty_slot = knn_decode(best, N, lim * tl.abs(lim), LIMIT_MODE != 0)
+        slot = tl.arange(0, KP)
+        tl.store(idx_ptr + row * K + slot, tl.reshape(sel, (KP,)), mask=slot < K)
+        tl.store(masked_ptr + row * K + slot, tl.reshape(empty_slot, (KP,)).to(tl.int8), mask=slot < K)
+        tl.debug_barrier()  # the attention loop below re-reads the selection chunk by chunk
+
+    # ---- online softmax over the neighbours, BLOCK_K at a time ---------------------------
+    m_i = tl.full((GH_PAD,), -float("inf"), ACC)
+    l_i = tl.zeros((GH_PAD,), ACC)
+    kept = tl.zeros((GH_PAD,), ACC)  # sum of kept (post-dropout) unnormalised weights
+    acc_v = tl.zeros((GH_PAD, D_PAD), ACC)
+    acc_r = tl.zeros((GH_PAD, R_PAD), ACC)
+    for start in range(0, K, BLOCK_K):
+        j = start + tl.arange(0, BLOCK_K)
+        j_ok = j < K
+        nbr = tl.load(idx_ptr + row * K + j, mask=j_ok, other=0).to(tl.int64)
+        valid = j_ok & (tl.load(masked_ptr + row * K + j, mask=j_ok, other=1) == 0)
+        valid = valid & (nbr >= 0) & (nbr < N)  # never read outside kv, whatever idx holds
+        nbr = tl.where(valid, nbr, 0)
+        if HAS_INVALID:
+            valid = valid & (tl.load(kv_invalid_ptr + pid_b * N + nbr, mask=valid, other=1) == 0)
+
+        kx = tl.load(kv_pose_base + nbr * 3 + 0, mask=valid, other=0.0)
+        ky = tl.load(kv_pose_base + nbr * 3 + 1, mask=valid, other=0.0)
+        kyaw = tl.load(kv_pose_base + nbr * 3 + 2, mask=valid, other=0.0)
+        dx = kx - qx
+        dy = ky - qy
+        rx = tl.where(valid, cos_q * dx + sin_q * dy, 0.0)
+        ry = tl.where(valid, cos_q * dy - sin_q * dx, 0.0)
+        ryaw = tl.where(valid, kyaw - qyaw, 0.0)
+        rho = rpe_tile(rx, ry, ryaw, f_xy_ptr, D_RPE, U_PAD, BLOCK_K, qx.dtype)  # [BLOCK_K, R_PAD]
+
+        kv_off = nbr[:, None] * (2 * D) + d[None, :]
+        kv_mask = valid[:, None] & d_ok[None, :]
+        k_tile = tl.load(kv_base + kv_off, mask=kv_mask, other=0.0)
+        v_tile = tl.load(kv_base + kv_off + D, mask=kv_mask, other=0.0)
+        rho_c = rho.to(qhat.dtype)  # the dtype of the dots
+
+        logits = mma(q_bd, tl.trans(k_tile), DOT_PRECISION, DOT_UPCAST)
+        logits += mma(qhat, tl.trans(rho_c), DOT_PRECISION, DOT_UPCAST)  # [GH_PAD, BLOCK_K]
+        logits = tl.where(valid[None, :], logits, -float("inf"))
+
+        m_new = tl.maximum(m_i, tl.max(logits, axis=1))
+        m_safe = tl.where(m_new == -float("inf"), 0.0, m_new)
+        p = tl.exp(logits - m_safe[:, None])
+        scale = tl.exp(m_i - m_safe)
+        l_i = l_i * scale + tl.sum(p, axis=1)
+        if DROPOUT:
+            offs = (row * GH_PAD + r[:, None]) * K + j[None, :]
+            keep = tl.rand(seed, offs.to(tl.int32)) >= dropout_p
+            p = tl.where(keep, p / (1.0 - dropout_p), 0.0)
+        kept = kept * scale + tl.sum(p, axis=1)
+        acc_v = acc_v * scale[:, None] + mma(p.to(v_tile.dtype), v_tile, DOT_PRECISION, DOT_UPCAST)
+        acc_r = acc_r * scale[:, None] + mma(p.to(rho_c.dtype), rho_c, DOT_PRECISION, DOT_UPCAST)
+        m_i = m_new
+
+    # ---- epilogue: normalise, keep each row's own head, store ----------------------------
+    has_nbr = l_i > 0.0
+    inv_l = tl.where(has_nbr, 1.0 / tl.where(has_nbr, l_i, 1.0), 0.0)
+    acc_v = acc_v * inv_l[:, None]
+    acc_r = acc_r * inv_l[:, None]
+    # z[g, d] = acc_v[(g, head(d)), d]: mask other heads' columns, then sum rows of one g by a
+    # 0/1 selection dot (exact in ieee precision)
+    acc_v = tl.where((d[None, :] // DH) == r_h[:, None], acc_v, 0.0)
+    g_out = tl.arange(0, G_PAD)
+    pick = ((r_g[None, :] == g_out[:, None]) & r_ok[None, :]).to(ACC)  # [G_PAD, GH_PAD]
+    z = tl.dot(pick, acc_v, input_precision="ieee")  # [G_PAD, D_PAD]
+    tl.store(z_ptr + row * (G * D) + g_out[:, None] * D + d[None, :], z,
+             mask=(g_out[:, None] < G) & d_ok[None, :])
+    tl.store(sigma_ptr + row * (G * H * D_RPE) + r[:, None] * D_RPE + c[None, :], acc_r,
+             mask=r_ok[:, None] & c_ok[None, :])
+    lse = tl.where(has_nbr, m_i + tl.log(tl.where(has_nbr, l_i, 1.0)), -float("inf"))
+    tl.store(lse_ptr + row * (G * H) + r, lse, mask=r_ok)
+    tl.store(asum_ptr + row * (G * H) + r, kept * inv_l, mask=r_ok)
+
+
+_knarpe_fwd_jit = triton.jit(_knarpe_fwd_kernel)
+# Tuned per (G, H, d_head, d_rpe, k); never per M or N, so a new scene size does not re-tune.
+_knarpe_fwd_tuned = triton.autotune(
+    configs=[triton.Config({"BLOCK_K": bk}, num_warps=w) for bk in (16, 32) for w in (4, 8)],
+    key=["G", "H", "DH", "D_RPE", "KP", "FUSED_KNN"],
+)(_knarpe_fwd_jit)
+INTERPRETER_CONFIG = dict(BLOCK_K=16, num_warps=4)
+
+from .knn import knn_decode, knn_topk_packed  # noqa: E402  (jit functions the fused path inlines)
+
+
+def _next_pow2(x: int) -> int:
+    return 1 << max(0, (x - 1).bit_length())
+
+
+def _dot_precision(dtype: torch.dtype) -> str:
+    if dtype == torch.float64 or (dtype == torch.float32 and not torch.backends.cuda.matmul.allow_tf32):
+        return "ieee"
+    return "tf32"
+
+
+# Tests set this: every kernel output buffer starts as NaN / -1 instead of uninitialised memory,
+# so an element the kernel fails to write shows up.
+POISON_OUTPUTS = False
+
+
+def _out(shape, dtype, device):
+    if not POISON_OUTPUTS:
+        return torch.empty(shape, dtype=dtype, device=device)
+    fill = float("nan") if dtype.is_floating_point else -1
+    return torch.full(shape, fill, dtype=dtype, device=device)
+
+
+_PERM_CACHE = {}
+
+
+def _rpe_perm(d_rpe: int, device) -> torch.Tensor:
+    key = (d_rpe, str(device))
+    if key not in _PERM_CACHE:
+        _PERM_CACHE[key] = internal_rpe_order(d_rpe, device)
+    return _PERM_CACHE[key]
+
+
+def attention_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, k, *, knn=None, kv_invalid=None,
+                           dist_limit=None, q_invalid=None, dropout_p=0.0, seed=0):
+    """Launch the fused kernel on projected inputs.
+
+    q_scaled [B, M, G, D] (q projections times 1/sqrt(d_head)), qhat [B, M, G, H, d_rpe]
+    (W^k_h^T q_scaled in the internal channel order), kv_proj [B, N, 2D] (k then v), all in the
+    compute dtype and contiguous. Without ``knn`` the kernel selects the neighbours itself.
+    Returns (fp32, or fp64 for fp64 inputs) z [B, M, G, D] (sum a v), sigma [B, M, G, H, d_rpe] (sum a rho, internal order),
+    lse and kept [B, M, G, H] (log-sum-exp of the scaled logits, -inf for a query with no
+    neighbour; sum of kept weights, 1 without dropout), and the selection (idx int64, masked bool)
+    with q_invalid folded into masked.
+    """
+    B, M, G, D = q_scaled.shape
+    H, d_rpe = qhat.shape[3], qhat.shape[4]
+    N = kv_proj.shape[1]
+    device = q_scaled.device
+    if knn is not None:
+        idx = knn[0].contiguous()
+        masked = knn[1] if q_invalid is None else knn[1] | q_invalid[:, :, None]
+        masked = masked.contiguous()
+    else:
+        idx = _out((B, M, k), torch.int64, device)
+        masked = _out((B, M, k), torch.int8, device)  # written by the kernel as 0/1
+    acc = torch.float64 if q_scaled.dtype == torch.float64 else torch.float32
+    z = _out((B, M, G, D), acc, device)
+    sigma = _out((B, M, G, H, d_rpe), acc, device)
+    lse = _out((B, M, G, H), acc, device)
+    kept = _out((B, M, G, H), acc, device)
+    if M > 0 and B > 0:
+        geo = torch.float64 if q_pose.dtype == torch.float64 else torch.float32
+        f_xy = xy_frequencies(d_rpe, geo, device)
+        limit_mode, limit_value, limit_ptr = 0, 0.0, f_xy
+        if knn is None and isinstance(dist_limit, torch.Tensor):
+            limit_mode, limit_ptr = 2, dist_limit.to(torch.float32).contiguous()
+        elif knn is None and dist_limit is not None:
+            limit_mode, limit_value = 1, float(dist_limit)
+        has_invalid = knn is None and kv_invalid is not None
+        kvi = kv_invalid.contiguous().view(torch.int8) if has_invalid else f_xy
+        KP = _next_pow2(k)
+        cdtype = q_scaled.dtype
+        kernel, config = (_knarpe_fwd_jit, INTERPRETER_CONFIG) if interpreter_on() else (_knarpe_fwd_tuned, {})
+        kernel[(M, B)](
+            q_scaled, qhat, kv_proj, q_pose.detach().to(geo).contiguous(), kv_pose.detach().to(geo).contiguous(), idx, masked.view(torch.int8), kvi, limit_ptr, f_xy,
+            z, sigma, lse, kept, M, N, k, limit_value, float(dropout_p), int(seed),
+            G=G, H=H, DH=D // H, D_PAD=_next_pow2(D), D_RPE=d_rpe, U_PAD=_next_pow2(d_rpe // 2),
+            GH_PAD=max(16, _next_pow2(G * H)), G_PAD=max(16, _next_pow2(G)), KP=KP,
+            BLOCK_N=max(KP, 16), FUSED_KNN=knn is None, HAS_INVALID=has_invalid, LIMIT_MODE=limit_mode,
+            DROPOUT=dropout_p > 0.0, DOT_PRECISION=_dot_precision(cdtype),
+            DOT_UPCAST=interpreter_on() and cdtype == torch.bfloat16, ACC=tl.float64 if acc == torch.float64 else tl.float32,
+            EXACT_D2=not interpreter_on(),
+            **config,
+        )
+    masked = masked.view(torch.bool)
+    if knn is None and q_invalid is not None:
+        masked = masked | q_invalid[:, :, None]
+    return z, sigma, lse, kept, idx, masked
+
+
+def project_inputs(q, kv, in_proj_weight, in_proj_bias, rpe_weight, n_head):
+    """The per-token GEMMs before the kernel: q_scaled, qhat (internal order), kv_proj, w_rpe."""
+    B, M, G, D = q.shape
+    H = n_head
+    DH = D // H
+    d_rpe = rpe_weight.shape[1]
+    device = q.device
+    cdtype = torch.get_autocast_dtype(device.type) if torch.is_autocast_enabled(device.type) else q.dtype
+    with torch.autocast(device.type, enabled=False):
+        w = in_proj_weight.to(cdtype)
+        b = in_proj_bias.to(cdtype) if in_proj_bias is not None else None
+        q_proj = F.linear(q.to(cdtype), w[:D], b[:D] if b is not None else None)
+        q_scaled = (q_proj * (1.0 / math.sqrt(DH))).contiguous()  # [B, M, G, D]
+        kv_proj = F.linear(kv.to(cdtype), w[D:], b[D:] if b is not None else None).contiguous()  # [B, N, 2D]
+        w_rpe = rpe_weight[:, _rpe_perm(d_rpe, device)].to(cdtype)  # internal channel order
+        # qhat_gh = W^k_h^T q_gh: [H, B*M*G, DH] @ [H, DH, d_rpe]
+        qhat = torch.bmm(q_scaled.view(-1, H, DH).transpose(0, 1), w_rpe[:D].view(H, DH, d_rpe))
+        qhat = qhat.transpose(0, 1).reshape(B, M, G, H, d_rpe).contiguous()
+    return q_scaled, qhat, kv_proj, w_rpe
+
+
+def finish_output(z, sigma, kept, lse, w_rpe, rpe_bias, out_proj_weight, out_proj_bias, q_invalid, n_head):
+    """z + W^v_h sigma + b^v * kept -> out projection -> exact zeros for queries with no neighbour."""
+    B, M, G, D = z.shape
+    H = n_head
+    DH = D // H
+    d_rpe = sigma.shape[-1]
+    cdtype = w_rpe.dtype
+    with torch.autocast(z.device.type, enabled=False):
+        wv = w_rpe[D:].to(sigma.dtype).view(H, DH, d_rpe)
+        z_rpe = torch.bmm(sigma.view(-1, H, d_rpe).transpose(0, 1), wv.transpose(1, 2))  # [H, BMG, DH]
+        z_all = z.view(B, M, G, H, DH) + z_rpe.transpose(0, 1).reshape(B, M, G, H, DH)
+        if rpe_bias is not None:
+            z_all = z_all + rpe_bias[D:].to(sigma.dtype).view(H, DH) * kept[..., None]
+        out = F.linear(z_all.reshape(B, M, G, D).to(cdtype), out_proj_weight.to(cdtype),
+                       out_proj_bias.to(cdtype) if out_proj_bias is not None else None)
+    empty = torch.isinf(lse[:, :, 0, 0])  # no unmasked neighbour (lse = -inf)
+    if q_invalid is not None:
+        empty = empty | q_invalid
+    return out.masked_fill(empty[:, :, None, None], 0.0)
+
+
+def knarpe_attention_triton(q, kv, q_pose, kv_pose, k, in_proj_weight, in_proj_bias, out_proj_weight,
+                            out_proj_bias, rpe_weight, rpe_bias, *, n_head, kv_invalid=None, q_invalid=None,
+                            dist_limit=None, knn=None, dropout_p=0.0, deterministic: Optional[bool] = None):
+    """Fused KNARPE attention; returns (out, (idx, masked)). Arguments are validated upstream.
+
+    Differentiable (w.r.t. q, kv and the weights) through the fused backward of
+    ``attention_bwd.KnarpeCore``; ``deterministic`` picks its bitwise-reproducible scatter
+    (None: follow ``torch.are_deterministic_algorithms_enabled()``).
+    """
+    squeeze = q.dim() == 3
+    q4 = q[:, :, None] if squeeze else q
+    q_scaled, qhat, kv_proj, w_rpe = project_inputs(q4, kv, in_proj_weight, in_proj_bias, rpe_weight, n_head)
+    seed = int(torch.randint(0, 2**31 - 1, (1,)).item()) if dropout_p > 0 else 0
+    if torch.is_grad_enabled() and (q_scaled.requires_grad or qhat.requires_grad or kv_proj.requires_grad):
+        from .attention_bwd import knarpe_core
+
+        z, sigma, lse, kept, idx, masked = knarpe_core(
+            q_scaled, qhat, kv_proj, q_pose, kv_pose, k, knn=knn, kv_invalid=kv_invalid, dist_limit=dist_limit,
+            q_invalid=q_invalid, dropout_p=dropout_p, seed=seed, deterministic=deterministic)
+    else:
+        z, sigma, lse, kept, idx, masked = attention_core_forward(
+            q_scaled, qhat, kv_proj, q_pose, kv_pose, k, knn=knn, kv_invalid=kv_invalid, dist_limit=dist_limit,
+            q_invalid=q_invalid, dropout_p=dropout_p, seed=seed)
+    out = finish_output(z, sigma, kept, lse, w_rpe, rpe_bias, out_proj_weight, out_proj_bias, q_invalid, n_head)
+    return (out[:, :, 0] if squeeze else out), (idx, masked)

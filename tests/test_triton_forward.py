@@ -1,0 +1,187 @@
+"""The fused Triton forward against the float64 reference, through the Triton interpreter.
+
+Every case draws fresh inputs; outputs of the kernel start as NaN (POISON_OUTPUTS) so an element
+it fails to write shows. The reference runs in float64 on the same (dtype-rounded) inputs and
+weights, so the bound measures the kernel's own arithmetic.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+
+os.environ.setdefault("TRITON_INTERPRET", "1")
+
+import pytest
+import torch
+
+pytest.importorskip("triton")
+
+import knarpe_kernels as kk  # noqa: E402
+from knarpe_kernels.triton import attention_fwd  # noqa: E402
+
+from helpers import fresh_seed, load_params, make_params, make_scene, rel_err  # noqa: E402
+
+TOL = {torch.float64: 1e-12, torch.float32: 1e-5, torch.float16: 1e-2, torch.bfloat16: 1e-2}
+DTYPE_ID = {torch.float64: "fp64", torch.float32: "fp32", torch.float16: "fp16", torch.bfloat16: "bf16"}
+
+
+@pytest.fixture(autouse=True)
+def poison_outputs(monkeypatch):
+    monkeypatch.setattr(attention_fwd, "POISON_OUTPUTS", True)
+
+
+def _modules(D, H, d_rpe, bias, dtype, seed):
+    params = make_params(seed, D, d_rpe=d_rpe, bias=bias, dtype=torch.float64)
+    ref = load_params(kk.KnarpeAttention(D, H, d_rpe=d_rpe, bias=bias, backend="reference").double(), params)
+    fast = kk.KnarpeAttention(D, H, d_rpe=d_rpe, bias=bias, backend="triton").to(dtype)
+    fast.load_state_dict(ref.state_dict())
+    # the reference sees exactly the weights the kernel sees (rounded to dtype)
+    ref.load_state_dict({n: t.to(dtype).double() for n, t in fast.state_dict().items()})
+    return ref, fast
+
+
+def _compare(case_id, *, B=2, M=5, N=23, D=32, H=2, G=None, k=7, d_rpe=None, dtype=torch.float32, bias=True,
+             kv_invalid_frac=0.0, q_invalid_frac=0.0, dist_limit=None, fused=True, seed=None):
+    seed = fresh_seed() if seed is None else seed
+    msg = f"[{case_id} seed={seed}]"
+    pose_dtype = torch.float64 if dtype == torch.float64 else torch.float32
+    scene = make_scene(seed, B=B, M=M, N=N, D=D, G=G, dtype=torch.float64, pose_dtype=pose_dtype,
+                       kv_invalid_frac=kv_invalid_frac, q_invalid_frac=q_invalid_frac)
+    ref, fast = _modules(D, H, d_rpe, bias, dtype, seed)
+    q, kv = scene["q"].to(dtype), scene["kv"].to(dtype)
+    if dist_limit == "tensor":
+        dist_limit = torch.rand(B, M, generator=torch.Generator().manual_seed(seed)) * 12.0
+    masks = dict(kv_invalid=scene["kv_invalid"], q_invalid=scene["q_invalid"], dist_limit=dist_limit)
+    knn_ref = kk.knn_select(scene["q_pose"], scene["kv_pose"], k, kv_invalid=scene["kv_invalid"],
+                            dist_limit=dist_limit, backend="reference")
+    with torch.no_grad():
+        expect = ref(q.double(), kv.double(), scene["q_pose"], scene["kv_pose"], knn=knn_ref,
+                     q_invalid=scene["q_invalid"])
+        if fused:
+            out, (idx, masked) = fast(q, kv, scene["q_pose"], scene["kv_pose"], k, return_knn=True, **masks)
+            # the kernel's own selection equals the reference's as sets (inputs are tie-free)
+            n_ok = ~knn_ref[1]
+            assert torch.equal(masked, knn_ref[1] | (scene["q_invalid"][..., None] if scene["q_invalid"] is not None
+                                                   else torch.zeros_like(masked))), msg
+            assert torch.equal(idx[n_ok], knn_ref[0][n_ok]), msg
+            assert int(idx.min()) >= 0 and int(idx.max()) < max(N, 1), msg
+        else:
+            out = fast(q, kv, scene["q_pose"], scene["kv_pose"], knn=knn_ref, q_invalid=scene["q_invalid"])
+    assert out.dtype == dtype and out.shape == q.shape, msg
+    err = rel_err(out, expect)
+    assert err <= TOL[dtype], f"{msg} rel err {err:.2e} > {TOL[dtype]:.0e}"
+    empty = knn_ref[1].all(-1)
+    if scene["q_invalid"] is not None:
+        empty = empty | scene["q_invalid"]
+    assert torch.all(out[empty] == 0), f"{msg} queries with no neighbour must give exactly 0"
+
+
+SWEEP = [
+    # id, kwargs
+    ("base", dict()),
+    ("k1", dict(k=1)),
+    ("k37_odd", dict(N=61, k=37)),
+    ("k_gt_N", dict(N=5, k=9)),
+    ("B1_M1", dict(B=1, M=1)),
+    ("B3_M17", dict(B=3, M=17, N=40)),
+    ("G6", dict(G=6, k=11)),
+    ("G3_H4", dict(G=3, D=64, H=4, k=9)),
+    ("dh16", dict(D=64, H=4)),
+    ("dh32", dict(D=64, H=2)),
+    ("dh64", dict(D=128, H=2)),
+    ("dh128", dict(D=128, H=1, k=5)),
+    ("H3_nonpow2_D", dict(D=48, H=3)),
+    ("drpe16", dict(d_rpe=16)),
+    ("drpe24_nonpow2", dict(d_rpe=24)),
+    ("drpe64", dict(d_rpe=64)),
+    ("nobias", dict(bias=False)),
+    ("kv_invalid", dict(kv_invalid_frac=0.4)),
+    ("q_invalid", dict(q_invalid_frac=0.4)),
+    ("limit_float", dict(dist_limit=6.0)),
+    ("limit_tensor", dict(dist_limit="tensor")),
+    ("limit_tiny_all_empty", dict(dist_limit=1e-3)),
+    ("all_masks_G6", dict(G=6, kv_invalid_frac=0.3, q_invalid_frac=0.2, dist_limit="tensor", k=13)),
+]
+
+
+@pytest.mark.parametrize("fused", [True, False], ids=["fused_knn", "given_knn"])
+@pytest.mark.parametrize("case_id,kwargs", SWEEP, ids=[c[0] for c in SWEEP])
+def test_forward_fp32_sweep(case_id, kwargs, fused):
+    _compare(case_id, fused=fused, **kwargs)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float16, torch.bfloat16], ids=lambda d: DTYPE_ID[d])
+@pytest.mark.parametrize("G", [None, 6], ids=["G1", "G6"])
+def test_forward_dtypes(dtype, G):
+    _compare(f"{DTYPE_ID[dtype]}", dtype=dtype, G=G, k=9, kv_invalid_frac=0.2)
+
+
+def test_autocast_bf16_matches_linear_dtype_behaviour():
+    seed = fresh_seed()
+    scene = make_scene(seed, B=1, M=4, N=12, D=32, dtype=torch.float32, pose_dtype=torch.float32)
+    fast = kk.KnarpeAttention(32, 2, backend="triton")
+    ref = kk.KnarpeAttention(32, 2, backend="reference")
+    ref.load_state_dict(fast.state_dict())
+    args = (scene["q"], scene["kv"], scene["q_pose"], scene["kv_pose"], 5)
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        out = fast(*args)
+        expect = ref(*args)
+        linear = torch.nn.functional.linear(scene["q"], fast.out_proj_weight)
+    assert out.dtype == linear.dtype == torch.bfloat16
+    assert rel_err(out, expect) <= 2e-2, f"seed={seed}"
+
+
+def test_non_contiguous_inputs():
+    seed = fresh_seed()
+    scene = make_scene(seed, B=2, M=6, N=15, D=32, dtype=torch.float32, pose_dtype=torch.float32)
+    ref, fast = _modules(32, 2, None, True, torch.float32, seed)
+    q = scene["q"].transpose(0, 1).contiguous().transpose(0, 1)  # strided view
+    kv = torch.cat([scene["kv"], scene["kv"]], dim=-1)[..., ::2]  # stride 2 in the feature dim
+    qp = torch.cat([scene["q_pose"], scene["q_pose"]], dim=-1)[..., :3]
+    assert not (q.is_contiguous() and kv.is_contiguous() and qp.is_contiguous())
+    with torch.no_grad():
+        out = fast(q, kv, qp, scene["kv_pose"], 4)
+        expect = ref(q.double(), kv.double(), qp, scene["kv_pose"], 4)
+    assert rel_err(out, expect) <= 1e-5, f"seed={seed}"
+
+
+def test_empty_sizes():
+    fast = kk.KnarpeAttention(32, 2, backend="triton")
+    with torch.no_grad():
+        for M, N in [(0, 5), (4, 0), (0, 0)]:
+            out, (idx, masked) = fast(torch.randn(2, M, 32), torch.randn(2, N, 32), torch.randn(2, M, 3),
+                                      torch.randn(2, N, 3), 3, return_knn=True)
+            assert out.shape == (2, M, 32) and idx.shape == (2, M, 3)
+            assert torch.all(out == 0) and bool(masked.all())
+
+
+def test_non_finite_poses_stay_in_range_and_are_masked():
+    seed = fresh_seed()
+    scene = make_scene(seed, B=1, M=5, N=20, D=32, dtype=torch.float32, pose_dtype=torch.float32)
+    kv_pose = scene["kv_pose"].clone()
+    kv_pose[0, 3] = float("nan")
+    kv_pose[0, 7, 0] = float("inf")
+    q_pose = scene["q_pose"].clone()
+    q_pose[0, 2] = float("nan")
+    kv = scene["kv"].clone()
+    kv[0, 3] = float("nan")  # a key that must never be read into the result
+    fast = kk.KnarpeAttention(32, 2, backend="triton")
+    with torch.no_grad():
+        out, (idx, masked) = fast(scene["q"], kv, q_pose, kv_pose, 6, return_knn=True)
+    assert int(idx.min()) >= 0 and int(idx.max()) < 20
+    assert bool(masked[0, 2].all()) and torch.all(out[0, 2] == 0)
+    chosen = idx[~masked]
+    assert not bool(((chosen == 3) | (chosen == 7)).any())
+    assert bool(torch.isfinite(out).all()), f"seed={seed}"
+
+
+def test_out_of_range_reused_indices_never_read_outside():
+    """A user-supplied selection with garbage indices must not read outside kv."""
+    fast = kk.KnarpeAttention(32, 2, backend="triton")
+    q, kv = torch.randn(1, 3, 32), torch.randn(1, 8, 32)
+    idx = torch.tensor([[[0, 100, -5], [7, 7, 7], [2, 3, 4]]])
+    masked = torch.zeros_like(idx, dtype=torch.bool)
+    with torch.no_grad():
+        out = fast(q, kv, torch.randn(1, 3, 3), torch.randn(1, 8, 3), knn=(idx, masked))
+    assert bool(torch.isfinite(out).all())

@@ -58,10 +58,15 @@ class BackendChoice:
         return "\n".join(lines)
 
 
+def autocast_on(device_type: str) -> bool:
+    """torch.is_autocast_enabled, false (not an error) for devices autocast does not know."""
+    return torch.amp.is_autocast_available(device_type) and torch.is_autocast_enabled(device_type)
+
+
 def compute_dtype(t: torch.Tensor) -> torch.dtype:
     """The dtype the op computes in: autocast's when it is enabled for the tensor's device."""
     device_type = t.device.type
-    if t.is_floating_point() and torch.is_autocast_enabled(device_type):
+    if t.is_floating_point() and autocast_on(device_type):
         return torch.get_autocast_dtype(device_type)
     return t.dtype
 

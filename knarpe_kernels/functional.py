@@ -13,7 +13,7 @@ from torch import Tensor
 
 from . import reference
 from .checks import check_attention_args, check_knn_args
-from .dispatch import Call, choose_backend, compute_dtype, interpreter_on, triton_available
+from .dispatch import Call, autocast_on, choose_backend, compute_dtype, interpreter_on, triton_available
 from .encoding import check_d_rpe, gather_tokens, geometry_dtype
 
 Knn = Tuple[Tensor, Tensor]
@@ -108,12 +108,12 @@ def knarpe_attention(
                                             q_invalid=q_invalid, dist_limit=dist_limit, k=k, knn=knn)
     d_rpe = check_weights(d_model, n_head, in_proj_weight, in_proj_bias, out_proj_weight, out_proj_bias,
                           rpe_weight, rpe_bias)
-    dtype = compute_dtype(q)
-    if not torch.is_autocast_enabled(q.device.type) and q.dtype != in_proj_weight.dtype:
-        raise TypeError(f"q/kv dtype {q.dtype} does not match the parameters' {in_proj_weight.dtype}: "
-                        f"cast the module (module.to({q.dtype})) or run under torch.autocast")
     if in_proj_weight.device != q.device:
         raise ValueError(f"q is on {q.device} but the parameters are on {in_proj_weight.device}")
+    dtype = compute_dtype(q)
+    if not autocast_on(q.device.type) and q.dtype != in_proj_weight.dtype:
+        raise TypeError(f"q/kv dtype {q.dtype} does not match the parameters' {in_proj_weight.dtype}: "
+                        f"cast the module (module.to({q.dtype})) or run under torch.autocast")
     if not 0.0 <= dropout_p < 1.0:
         raise ValueError(f"dropout must be in [0, 1), got {dropout_p}")
     weights = (in_proj_weight, in_proj_bias, out_proj_weight, out_proj_bias, rpe_weight, rpe_bias)
@@ -125,6 +125,11 @@ def knarpe_attention(
     p = dropout_p if training else 0.0
     if knn is not None and (kv_invalid is not None or dist_limit is not None):
         knn = restrict_selection(knn, q_pose, kv_pose, kv_invalid, dist_limit)
+    # padding may hold NaN features: zero them so that no 0 * NaN reaches outputs or gradients
+    if kv_invalid is not None:
+        kv = kv.masked_fill(kv_invalid[..., None], 0.0)
+    if q_invalid is not None:
+        q = q.masked_fill(q_invalid.view(*q_invalid.shape, *([1] * (q.dim() - 2))), 0.0)
 
     if choice.chosen == "triton":
         from .triton.attention_fwd import knarpe_attention_triton
@@ -134,7 +139,8 @@ def knarpe_attention(
             dist_limit=dist_limit, knn=knn, dropout_p=p)
     else:
         if knn is None:
-            knn = knn_select(q_pose, kv_pose, k, kv_invalid=kv_invalid, dist_limit=dist_limit)
+            knn = knn_select(q_pose, kv_pose, k, kv_invalid=kv_invalid, dist_limit=dist_limit,
+                             backend="reference" if choice.chosen == "reference" else "auto")
         out = reference.knarpe_attention(q, kv, q_pose, kv_pose, knn[0], knn[1], *weights, n_head=n_head,
                                          q_invalid=q_invalid, dropout_p=p, training=p > 0)
     return (out, knn) if return_knn else out

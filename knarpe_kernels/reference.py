@@ -16,6 +16,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from .dispatch import autocast_on
 from .encoding import gather_tokens, geometry_dtype, pose_encoding, relative_pose
 
 
@@ -104,19 +105,24 @@ def knarpe_attention(
     w_q, w_kv = in_proj_weight.split([D, 2 * D])
     b_q, b_kv = in_proj_bias.split([D, 2 * D]) if in_proj_bias is not None else (None, None)
     q_proj = F.linear(q, w_q, b_q)  # [B, M, G, D]
-    if N == 0:  # nothing to attend to; keep the graph so parameters get (zero) gradients
+    if N == 0:  # nothing to attend to; keep the graph so every parameter gets a (zero) gradient
         out = F.linear(q_proj, out_proj_weight, out_proj_bias)
+        out = out + 0.0 * (rpe_weight.sum() + (rpe_bias.sum() if rpe_bias is not None else 0.0))
         out = out.masked_fill(torch.ones_like(out, dtype=torch.bool), 0.0)
         return out[:, :, 0] if squeeze else out
     kv_proj = F.linear(kv, w_kv, b_kv)  # [B, N, 2D], once per key token
     idx = idx.long().clamp(0, N - 1)
     kv_nbr = gather_tokens(kv_proj, idx)  # [B, M, k, 2D]
+    kv_nbr = kv_nbr.masked_fill(masked[..., None], 0.0)  # masked slots may point at NaN padding
 
     with torch.no_grad():
         rel = relative_pose(q_pose.detach(), kv_pose.detach(), idx)
-        rel = rel.masked_fill(masked[..., None], 0.0)  # masked slots may hold NaN poses
+        # a neighbour with a non-finite relative pose (e.g. a NaN yaw) is masked out
+        masked = masked | ~torch.isfinite(rel).all(-1)
+        rel = rel.masked_fill(masked[..., None], 0.0)
+        empty = masked.all(-1)
         rpe = pose_encoding(rel, d_rpe)
-    if not torch.is_autocast_enabled(q.device.type):  # under autocast F.linear casts it
+    if not autocast_on(q.device.type):  # under autocast F.linear casts it
         rpe = rpe.to(rpe_weight.dtype)
     rpe_kv = F.linear(rpe, rpe_weight, rpe_bias)  # [B, M, k, 2D]
 

@@ -30,7 +30,7 @@ import torch.nn.functional as F
 import triton
 import triton.language as tl
 
-from ..dispatch import interpreter_on
+from ..dispatch import autocast_on, interpreter_on
 from ..encoding import xy_frequencies
 
 
@@ -159,9 +159,14 @@ def _knarpe_fwd_kernel(
         kyaw = tl.load(kv_pose_base + nbr * 3 + 2, mask=valid, other=0.0)
         dx = kx - qx
         dy = ky - qy
-        rx = tl.where(valid, cos_q * dx + sin_q * dy, 0.0)
-        ry = tl.where(valid, cos_q * dy - sin_q * dx, 0.0)
-        ryaw = tl.where(valid, kyaw - qyaw, 0.0)
+        rx = cos_q * dx + sin_q * dy
+        ry = cos_q * dy - sin_q * dx
+        ryaw = kyaw - qyaw
+        # a neighbour whose relative pose is not finite (e.g. a NaN yaw) is masked out
+        valid = valid & (tl.abs(rx) < float("inf")) & (tl.abs(ry) < float("inf")) & (tl.abs(ryaw) < float("inf"))
+        rx = tl.where(valid, rx, 0.0)
+        ry = tl.where(valid, ry, 0.0)
+        ryaw = tl.where(valid, ryaw, 0.0)
         rho = rpe_tile(rx, ry, ryaw, f_xy_ptr, D_RPE, U_PAD, BLOCK_K, qx.dtype)  # [BLOCK_K, R_PAD]
 
         kv_off = nbr[:, None] * (2 * D) + d[None, :]
@@ -316,7 +321,7 @@ def project_inputs(q, kv, in_proj_weight, in_proj_bias, rpe_weight, n_head):
     DH = D // H
     d_rpe = rpe_weight.shape[1]
     device = q.device
-    cdtype = torch.get_autocast_dtype(device.type) if torch.is_autocast_enabled(device.type) else q.dtype
+    cdtype = torch.get_autocast_dtype(device.type) if autocast_on(device.type) else q.dtype
     with torch.autocast(device.type, enabled=False):
         w = in_proj_weight.to(cdtype)
         b = in_proj_bias.to(cdtype) if in_proj_bias is not None else None

@@ -100,9 +100,13 @@ def knarpe_attention(
     out_proj_bias: Optional[Tensor], rpe_weight: Tensor, rpe_bias: Optional[Tensor], n_head: int,
     kv_invalid: Optional[Tensor] = None, q_invalid: Optional[Tensor] = None,
     dist_limit: Union[None, float, Tensor] = None, knn: Optional[Knn] = None, return_knn: bool = False,
-    dropout_p: float = 0.0, training: bool = False, backend: str = "auto",
+    dropout_p: float = 0.0, training: bool = False, backend: str = "auto", deterministic: Optional[bool] = None,
 ):
-    """KNARPE attention (see docs/design.md). Returns ``out`` or ``(out, (idx, masked))``."""
+    """KNARPE attention (see docs/design.md). Returns ``out`` or ``(out, (idx, masked))``.
+
+    ``deterministic`` (triton backend): True makes the backward bitwise reproducible (a
+    key-centric reduction instead of atomics); None follows torch.are_deterministic_algorithms_enabled().
+    """
     d_model = in_proj_weight.shape[1]
     G, k, dist_limit = check_attention_args(q, kv, q_pose, kv_pose, d_model=d_model, kv_invalid=kv_invalid,
                                             q_invalid=q_invalid, dist_limit=dist_limit, k=k, knn=knn)
@@ -136,7 +140,7 @@ def knarpe_attention(
 
         out, knn = knarpe_attention_triton(
             q, kv, q_pose, kv_pose, k, *weights, n_head=n_head, kv_invalid=kv_invalid, q_invalid=q_invalid,
-            dist_limit=dist_limit, knn=knn, dropout_p=p)
+            dist_limit=dist_limit, knn=knn, dropout_p=p, deterministic=deterministic)
     else:
         if knn is None:
             knn = knn_select(q_pose, kv_pose, k, kv_invalid=kv_invalid, dist_limit=dist_limit,

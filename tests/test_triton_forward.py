@@ -105,10 +105,13 @@ SWEEP = [
 ]
 
 
-@pytest.mark.parametrize("fused", [True, False], ids=["fused_knn", "given_knn"])
+@pytest.mark.parametrize("selection", ["one_launch", "two_launches", "given_knn"])
 @pytest.mark.parametrize("case_id,kwargs", SWEEP, ids=[c[0] for c in SWEEP])
-def test_forward_fp32_sweep(case_id, kwargs, fused):
-    _compare(case_id, fused=fused, **kwargs)
+def test_forward_fp32_sweep(case_id, kwargs, selection, monkeypatch):
+    """one_launch: selection inside the attention kernel; two_launches: selection kernel, then
+    attention; given_knn: a reused selection."""
+    monkeypatch.setattr(attention_fwd, "FUSE_SELECTION", selection == "one_launch")
+    _compare(case_id, fused=selection != "given_knn", **kwargs)
 
 
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float16, torch.bfloat16], ids=lambda d: DTYPE_ID[d])

@@ -126,7 +126,7 @@ def _knarpe_fwd_kernel(
         one = tl.arange(0, 1)
         best = knn_topk_packed(tl.zeros((1,), tl.float32) + qx.to(tl.float32),
                                tl.zeros((1,), tl.float32) + qy.to(tl.float32),
-                               kv_pose_base, kv_invalid_ptr + pid_b * N, N, 3, 1, 1,
+                               kv_pose_base, kv_invalid_ptr + pid_b * N, N, K, 3, 1, 1,
                                HAS_INVALID, KP, BLOCK_N, EXACT_D2)
         if LIMIT_MODE == 2:
             lim = tl.load(dist_limit_ptr + row + one).to(tl.float32)
@@ -221,7 +221,7 @@ _knarpe_fwd_tuned = triton.autotune(
 )(_knarpe_fwd_jit)
 INTERPRETER_CONFIG = dict(BLOCK_K=16, num_warps=4)
 
-from .knn import knn_decode, knn_topk_packed  # noqa: E402  (jit functions the fused path inlines)
+from .knn import knn_decode, knn_select_triton, knn_topk_packed  # noqa: E402  (the fused path inlines the jit ones)
 
 
 def _next_pow2(x: int) -> int:
@@ -256,13 +256,22 @@ def _rpe_perm(d_rpe: int, device) -> torch.Tensor:
     return _PERM_CACHE[key]
 
 
+# How a call without ``knn=`` selects its neighbours:
+#   False: the selection kernel (knn.py, many queries per program) runs first, then the attention
+#          kernel reads its [B, M, k] output: two launches.
+#   True:  one launch; each attention program first selects for its own query (one row per
+#          program). Measured slower on an H100 (docs/perf-notes.md, v1), hence not the default.
+FUSE_SELECTION = False
+
+
 def attention_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, k, *, knn=None, kv_invalid=None,
-                           dist_limit=None, q_invalid=None, dropout_p=0.0, seed=0):
+                           dist_limit=None, q_invalid=None, dropout_p=0.0, seed=0, fuse_selection=None):
     """Launch the fused kernel on projected inputs.
 
     q_scaled [B, M, G, D] (q projections times 1/sqrt(d_head)), qhat [B, M, G, H, d_rpe]
     (W^k_h^T q_scaled in the internal channel order), kv_proj [B, N, 2D] (k then v), all in the
-    compute dtype and contiguous. Without ``knn`` the kernel selects the neighbours itself.
+    compute dtype and contiguous. Without ``knn`` the neighbours are selected first, by the
+    selection kernel or (``fuse_selection``, default ``FUSE_SELECTION``) inside this kernel.
     Returns (fp32, or fp64 for fp64 inputs) z [B, M, G, D] (sum a v), sigma [B, M, G, H, d_rpe] (sum a rho, internal order),
     lse and kept [B, M, G, H] (log-sum-exp of the scaled logits, -inf for a query with no
     neighbour; sum of kept weights, 1 without dropout), and the selection (idx int64, masked bool)
@@ -272,6 +281,10 @@ def attention_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, k, *, knn=N
     H, d_rpe = qhat.shape[3], qhat.shape[4]
     N = kv_proj.shape[1]
     device = q_scaled.device
+    fuse_selection = FUSE_SELECTION if fuse_selection is None else fuse_selection
+    if knn is None and not fuse_selection and M > 0 and B > 0:
+        knn = knn_select_triton(q_pose, kv_pose, k, kv_invalid=kv_invalid, dist_limit=dist_limit)
+        kv_invalid = dist_limit = None  # now part of the selection
     if knn is not None:
         idx = knn[0].contiguous()
         masked = knn[1] if q_invalid is None else knn[1] | q_invalid[:, :, None]

@@ -307,7 +307,7 @@ def attention_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, k, *, knn=N
             limit_mode, limit_value = 1, float(dist_limit)
         has_invalid = knn is None and kv_invalid is not None
         kvi = kv_invalid.contiguous().view(torch.int8) if has_invalid else f_xy
-        KP = _next_pow2(k)
+        KP = max(2, _next_pow2(k))  # KP = 1 spills on sm_90 (knn.py)
         cdtype = q_scaled.dtype
         kernel, config = (_knarpe_fwd_jit, INTERPRETER_CONFIG) if interpreter_on() else (_knarpe_fwd_tuned, {})
         kernel[(M, B)](

@@ -95,7 +95,7 @@ __all__ = [
     "MAX_K",
 ]
 
-#: Largest supported k (KP = next_power_of_2(k) keys per row live in registers).
+#: Largest supported k (a sorted list of next_power_of_2(k) keys per row lives in registers).
 MAX_K = 4096
 
 # Bits of +inf as int32: the sort key of invalid / non-finite candidates.
@@ -228,9 +228,9 @@ def knn_tile_keys(qx, qy, kv_pose_ptr, kv_invalid_ptr, n0, N, stride_kn, stride_
     """
     offs = n0 + tl.arange(0, BLOCK_N)
     in_range = offs < N
-    kp = kv_pose_ptr + offs * stride_kn
-    kx = tl.load(kp, mask=in_range, other=0.0).to(tl.float32)
-    ky = tl.load(kp + stride_kc, mask=in_range, other=0.0).to(tl.float32)
+    key_ptr = kv_pose_ptr + offs * stride_kn
+    kx = tl.load(key_ptr, mask=in_range, other=0.0).to(tl.float32)
+    ky = tl.load(key_ptr + stride_kc, mask=in_range, other=0.0).to(tl.float32)
     dx = kx[None, :] - qx[:, None]
     dy = ky[None, :] - qy[:, None]
     if EXACT_D2:
@@ -294,7 +294,8 @@ def knn_topk_packed(qx, qy, kv_pose_ptr, kv_invalid_ptr, N, K, stride_kn, stride
                     any pointer).
     N               number of keys (int32).
     K               number of neighbours wanted, 1 <= K <= KP (runtime int).
-    KP              power of two >= K: the list length kept in registers.
+    KP              power of two >= K: the list length kept in registers
+                    (use >= 2 on GPU: KP == 1 is correct but spills).
     BLOCK_N         key tile, power of two >= KP.
     EXACT_D2        True on CUDA (no FMA in d2, bit-exact vs torch);
                     False under the interpreter (libdevice is unavailable).
@@ -610,7 +611,9 @@ def knn_select_triton(q_pose, kv_pose, k, kv_invalid=None, dist_limit=None):
             raise RuntimeError(
                 "knn_select_triton got CPU tensors: set TRITON_INTERPRET=1 (before importing triton) to run "
                 "the Triton interpreter, or use the torch reference implementation")
-        if not hasattr(_knn_select_kernel, "rewrite"):
+        from triton.runtime.interpreter import InterpretedFunction
+
+        if not isinstance(_knn_select_kernel, InterpretedFunction):
             raise RuntimeError(
                 "TRITON_INTERPRET=1 was set after knarpe_kernels.triton.knn was imported; set it before "
                 "importing triton, or use the torch reference implementation")

@@ -95,6 +95,9 @@ def _why_not_triton(call: Call, requested: str) -> Optional[str]:
         return f"device {call.device.type!r} is not supported by the Triton kernels (CUDA only)"
     if call.dtype not in TRITON_DTYPES:
         return f"dtype {call.dtype} is not supported (float32, bfloat16, float16, float64)"
+    if call.dtype == torch.float64 and call.device.type == "cuda":
+        # Triton 3.6 cannot compile these float64 dots for sm_90 ("fp64 don't support largeK MMA")
+        return "float64 runs only through the interpreter (Triton cannot compile its fp64 dots for the GPU)"
     if call.d_head not in TRITON_D_HEADS:
         return f"d_head = {call.d_head} is not supported (d_head must be one of {TRITON_D_HEADS})"
     if call.d_rpe % 8 or call.d_rpe > TRITON_MAX_D_RPE:

@@ -173,13 +173,12 @@ def test_cuda_unsupported_call_falls_back_with_reason(triton_installed, kw, word
         choose_backend(cuda_call(**kw), "triton")
 
 
-def test_float64_follows_triton_dtypes(triton_installed):
+def test_float64_on_cuda_refuses_triton_with_the_reason(triton_installed):
+    """Triton 3.6 cannot compile the kernels' float64 dots for sm_90: float64 runs on the GPU
+    through the reference, and through the Triton kernels only under the interpreter."""
     choice = choose_backend(cuda_call(dtype=torch.float64))
-    if torch.float64 in dispatch.TRITON_DTYPES:
-        assert choice.chosen == "triton"
-    else:
-        why = choice.refused["triton"]
-        assert "float64" in why and "dtype" in why
+    assert choice.chosen == "reference"
+    assert "float64" in choice.refused["triton"] and "interpreter" in choice.refused["triton"]
 
 
 def test_other_devices_refuse_triton(triton_installed):

@@ -313,7 +313,8 @@ def attention_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, k, *, knn=N
         kernel[(M, B)](
             q_scaled, qhat, kv_proj, q_pose.detach().to(geo).contiguous(), kv_pose.detach().to(geo).contiguous(), idx, masked.view(torch.int8), kvi, limit_ptr, f_xy,
             z, sigma, lse, kept, M, N, k, limit_value, float(dropout_p), int(seed),
-            G=G, H=H, DH=D // H, D_PAD=_next_pow2(D), D_RPE=d_rpe, U_PAD=_next_pow2(d_rpe // 2),
+            # U_PAD >= 8: the encoding is a dot operand, and GPU dots need K >= 16
+            G=G, H=H, DH=D // H, D_PAD=_next_pow2(D), D_RPE=d_rpe, U_PAD=max(8, _next_pow2(d_rpe // 2)),
             GH_PAD=max(16, _next_pow2(G * H)), G_PAD=max(16, _next_pow2(G)), KP=KP,
             BLOCK_N=max(KP, 16), FUSED_KNN=knn is None, HAS_INVALID=has_invalid, LIMIT_MODE=limit_mode,
             DROPOUT=dropout_p > 0.0, DOT_PRECISION=_dot_precision(cdtype),

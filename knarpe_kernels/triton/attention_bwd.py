@@ -1,0 +1,417 @@
+"""Fused KNARPE backward: gradients of the attention core w.r.t. q_scaled, qhat and kv_proj.
+
+The core (``attention_fwd.attention_core_forward``) maps, per query row (b, m) and row
+r = (g, h) of its G*H grouped queries,
+
+    s_j   = q_gh . k_jh + q^_gh . rho_ij            alpha_j  = exp(s_j - lse_gh)
+    a'_j  = alpha_j c_j,  c_j = keep_j / (1 - p)    (dropout; c_j = 1 without)
+    z_gh  = sum_j a'_j v_jh      sigma_gh = sum_j a'_j rho_ij      kept_gh = sum_j a'_j
+
+Given the upstream gradients dz, dsigma, dkept (and dlse, normally zero):
+
+    da'_j  = dz_gh . v_jh + dsigma_gh . rho_ij + dkept_gh
+    Delta  = sum_j alpha_j c_j da'_j = dz_gh . z_gh + dsigma_gh . sigma_gh + dkept_gh kept_gh
+    ds_j   = alpha_j (c_j da'_j - Delta + dlse_gh)           (softmax backward, flash style)
+    dq_gh  = sum_j ds_j k_jh          dq^_gh = sum_j ds_j rho_ij
+    dk_jh += sum_g ds_(gh, j) q_gh    dv_jh += sum_g a'_(gh, j) dz_gh   (over queries that chose j)
+
+Kernels:
+
+* ``_bwd_query_kernel``: one program per query row (grid (M, B)), neighbours in
+  BLOCK_K chunks exactly as the forward (same validity rules, rho recomputed with ``rpe_tile``,
+  dropout mask regenerated from the same Philox offsets). alpha is recomputed from the saved
+  lse, Delta comes from the saved z / sigma / kept, so nothing per pair is saved by the forward.
+  The four per-chunk products are tensor-core dots over the block-diagonal [GH_PAD, D] q and dz
+  tiles (row (g, h) holds q_gh / dz_gh in head h's columns):
+      s   = q_bd @ k^T + qhat @ rho^T            da' = dz_bd @ v^T + dsigma @ rho^T
+      dq  += ds @ k,  dqhat += ds @ rho          dk  = ds^T @ q_bd,  dv = a'^T @ dz_bd
+  dk / dv tiles go to a fp32 (fp64 for fp64) dkv_proj buffer with ``tl.atomic_add``; in the
+  deterministic mode the kernel instead writes the per-pair coefficients ds and a' (2*G*H
+  floats per pair, never D-wide) and
+* ``_bwd_key_kernel`` (grid (N, B)) reduces them per key in a fixed order over the
+  transposed neighbour lists (a CSR built with a stable sort: bitwise reproducible).
+
+For 16-bit compute dtypes dz and dsigma enter the da' dots as hi + lo bf16/fp16 pairs: da' is
+followed by the cancellation da' - Delta, and single-rounded operands doubled the error of dq.
+Everything saved for backward is a forward input or output: q_scaled, qhat, kv_proj, poses, the
+selection, lse, z, sigma, kept (no [B, M, k, *] tensor); the deterministic mode allocates
+2*G*H floats per pair for one backward call, plus the int64 CSR (2 per pair).
+"""
+
+from __future__ import annotations
+
+from typing import Optional
+
+import torch
+import triton
+import triton.language as tl
+from torch.autograd.function import once_differentiable
+
+from ..dispatch import interpreter_on
+from ..encoding import xy_frequencies
+from .attention_fwd import _dot_precision, _next_pow2, attention_core_forward, mma, rpe_tile
+
+# Tests set this: every buffer the backward kernels must fully write starts as NaN, so an
+# element a kernel fails to write shows up (the atomic accumulator always starts at zero).
+POISON_OUTPUTS = False
+
+
+def _out(shape, dtype, device):
+    if not POISON_OUTPUTS:
+        return torch.empty(shape, dtype=dtype, device=device)
+    return torch.full(shape, float("nan"), dtype=dtype, device=device)
+
+
+def _bwd_query_kernel(
+    q_ptr, qhat_ptr, kv_ptr, q_pose_ptr, kv_pose_ptr, idx_ptr, masked_ptr, kv_invalid_ptr, f_xy_ptr,
+    lse_ptr, z_ptr, sigma_ptr, kept_ptr, dz_ptr, dsigma_ptr, dkept_ptr, dlse_ptr,
+    dq_ptr, dqhat_ptr, dkv_ptr, coef_ptr,
+    M, N, K, dropout_p, seed,
+    G: tl.constexpr, H: tl.constexpr, DH: tl.constexpr, D_PAD: tl.constexpr,
+    D_RPE: tl.constexpr, U_PAD: tl.constexpr, GH_PAD: tl.constexpr, G_PAD: tl.constexpr,
+    BLOCK_K: tl.constexpr, KP: tl.constexpr,
+    HAS_INVALID: tl.constexpr, DROPOUT: tl.constexpr, DETERMINISTIC: tl.constexpr, SPLIT_HI_LO: tl.constexpr,
+    DOT_PRECISION: tl.constexpr, DOT_UPCAST: tl.constexpr, ACC: tl.constexpr,
+):
+    D: tl.constexpr = H * DH
+    GH: tl.constexpr = G * H
+    R_PAD: tl.constexpr = 2 * U_PAD
+    pid_m = tl.program_id(0)
+    pid_b = tl.program_id(1).to(tl.int64)
+    row = pid_b * M + pid_m  # (b, m) as one int64 index, as in the forward
+
+    r = tl.arange(0, GH_PAD)  # row (g, h) = g * H + h
+    r_g = r // H
+    r_h = r % H
+    r_ok = r < GH
+    d = tl.arange(0, D_PAD)
+    d_ok = d < D
+    c = tl.arange(0, R_PAD)
+    c_ok = c < D_RPE
+
+    # rows with no neighbour (lse = -inf; q_invalid rows are made so) contribute nothing and
+    # their inputs are never read (they may hold NaN)
+    lse = tl.load(lse_ptr + row * GH + r, mask=r_ok, other=-float("inf")).to(ACC)
+    live = r_ok & (lse > -float("inf"))
+    lse = tl.where(live, lse, 0.0)
+
+    own = live[:, None] & d_ok[None, :] & ((d[None, :] // DH) == r_h[:, None])  # block diagonal
+    bd_off = row * (G * D) + r_g[:, None] * D + d[None, :]
+    q_bd = tl.load(q_ptr + bd_off, mask=own, other=0.0)
+    dz_bd = tl.load(dz_ptr + bd_off, mask=own, other=0.0).to(ACC)
+    z_bd = tl.load(z_ptr + bd_off, mask=own, other=0.0).to(ACC)
+    rc_off = row * (GH * D_RPE) + r[:, None] * D_RPE + c[None, :]
+    rc_mask = live[:, None] & c_ok[None, :]
+    qhat = tl.load(qhat_ptr + rc_off, mask=rc_mask, other=0.0)
+    dsig = tl.load(dsigma_ptr + rc_off, mask=rc_mask, other=0.0).to(ACC)
+    sig = tl.load(sigma_ptr + rc_off, mask=rc_mask, other=0.0).to(ACC)
+    dkept = tl.load(dkept_ptr + row * GH + r, mask=live, other=0.0).to(ACC)
+    kept = tl.load(kept_ptr + row * GH + r, mask=live, other=0.0).to(ACC)
+    dlse = tl.load(dlse_ptr + row * GH + r, mask=live, other=0.0).to(ACC)
+    # Delta = sum_j a'_j da'_j from the forward's outputs; dlse enters with the opposite sign
+    delta = tl.sum(dz_bd * z_bd, axis=1) + tl.sum(dsig * sig, axis=1) + dkept * kept - dlse
+    # dot operands in the compute dtype. da' = dz . v + dsigma . rho is followed by the
+    # cancellation da' - Delta with Delta taken in fp32: for 16-bit dtypes dz and dsigma go in as
+    # hi + lo pairs (two dots each, ~16 mantissa bits), else their rounding dominates the error
+    dz_c = dz_bd.to(q_bd.dtype)
+    dsig_c = dsig.to(qhat.dtype)
+    if SPLIT_HI_LO:
+        dz_lo = (dz_bd - dz_c.to(ACC)).to(q_bd.dtype)
+        dsig_lo = (dsig - dsig_c.to(ACC)).to(qhat.dtype)
+
+    # geometry in the poses' dtype (fp32, or fp64 for fp64 poses), as the forward
+    qx = tl.load(q_pose_ptr + row * 3 + 0)
+    qy = tl.load(q_pose_ptr + row * 3 + 1)
+    qyaw = tl.load(q_pose_ptr + row * 3 + 2)
+    cos_q = tl.cos(qyaw)
+    sin_q = tl.sin(qyaw)
+    kv_base = kv_ptr + pid_b * N * (2 * D)
+    dkv_base = dkv_ptr + pid_b * N * (2 * D)
+    kv_pose_base = kv_pose_ptr + pid_b * N * 3
+
+    dq_acc = tl.zeros((GH_PAD, D_PAD), ACC)
+    dqhat_acc = tl.zeros((GH_PAD, R_PAD), ACC)
+    for start in range(0, K, BLOCK_K):
+        # ---- the forward's chunk, unchanged: selection, validity, rho, k and v tiles ------
+        j = start + tl.arange(0, BLOCK_K)
+        j_ok = j < K
+        nbr = tl.load(idx_ptr + row * K + j, mask=j_ok, other=0).to(tl.int64)
+        valid = j_ok & (tl.load(masked_ptr + row * K + j, mask=j_ok, other=1) == 0)
+        valid = valid & (nbr >= 0) & (nbr < N)
+        nbr = tl.where(valid, nbr, 0)
+        if HAS_INVALID:
+            valid = valid & (tl.load(kv_invalid_ptr + pid_b * N + nbr, mask=valid, other=1) == 0)
+
+        kx = tl.load(kv_pose_base + nbr * 3 + 0, mask=valid, other=0.0)
+        ky = tl.load(kv_pose_base + nbr * 3 + 1, mask=valid, other=0.0)
+        kyaw = tl.load(kv_pose_base + nbr * 3 + 2, mask=valid, other=0.0)
+        dx = kx - qx
+        dy = ky - qy
+        rx = cos_q * dx + sin_q * dy
+        ry = cos_q * dy - sin_q * dx
+        ryaw = kyaw - qyaw
+        valid = valid & (tl.abs(rx) < float("inf")) & (tl.abs(ry) < float("inf")) & (tl.abs(ryaw) < float("inf"))
+        rx = tl.where(valid, rx, 0.0)
+        ry = tl.where(valid, ry, 0.0)
+        ryaw = tl.where(valid, ryaw, 0.0)
+        rho = rpe_tile(rx, ry, ryaw, f_xy_ptr, D_RPE, U_PAD, BLOCK_K, qx.dtype)  # [BLOCK_K, R_PAD]
+        rho_c = rho.to(qhat.dtype)
+
+        kv_off = nbr[:, None] * (2 * D) + d[None, :]
+        kv_mask = valid[:, None] & d_ok[None, :]
+        k_tile = tl.load(kv_base + kv_off, mask=kv_mask, other=0.0)
+        v_tile = tl.load(kv_base + kv_off + D, mask=kv_mask, other=0.0)
+
+        # ---- recompute the normalised weights ---------------------------------------------
+        s = mma(q_bd, tl.trans(k_tile), DOT_PRECISION, DOT_UPCAST)
+        s += mma(qhat, tl.trans(rho_c), DOT_PRECISION, DOT_UPCAST)  # [GH_PAD, BLOCK_K]
+        pair_ok = live[:, None] & valid[None, :]
+        alpha = tl.where(pair_ok, tl.exp(tl.where(pair_ok, s - lse[:, None], 0.0)), 0.0)
+
+        # ---- da'_j = dz . v_j + dsigma . rho_j + dkept ------------------------------------
+        da = mma(dz_c, tl.trans(v_tile), DOT_PRECISION, DOT_UPCAST)
+        da += mma(dsig_c, tl.trans(rho_c), DOT_PRECISION, DOT_UPCAST)
+        if SPLIT_HI_LO:
+            da += mma(dz_lo, tl.trans(v_tile), DOT_PRECISION, DOT_UPCAST)
+            da += mma(dsig_lo, tl.trans(rho_c), DOT_PRECISION, DOT_UPCAST)
+        da += dkept[:, None]
+        if DROPOUT:
+            offs = (row * GH_PAD + r[:, None]) * K + j[None, :]
+            keep = tl.rand(seed, offs.to(tl.int32)) >= dropout_p
+            a_drop = tl.where(keep, alpha / (1.0 - dropout_p), 0.0)  # a'
+            da = tl.where(keep, da / (1.0 - dropout_p), 0.0)          # c_j da'_j
+        else:
+            a_drop = alpha
+        ds = alpha * (da - delta[:, None])  # zero on masked slots and dead rows
+
+        ds_c = ds.to(q_bd.dtype)
+        dq_acc += mma(ds_c, k_tile, DOT_PRECISION, DOT_UPCAST)
+        dqhat_acc += mma(ds.to(rho_c.dtype), rho_c, DOT_PRECISION, DOT_UPCAST)
+
+        if DETERMINISTIC:
+            # per-pair coefficients for the key-centric pass: coef[pair] = [ds (GH), a' (GH)]
+            coef_off = (row * K + j[None, :]) * (2 * GH) + r[:, None]
+            coef_mask = r_ok[:, None] & j_ok[None, :]
+            tl.store(coef_ptr + coef_off, ds, mask=coef_mask)
+            tl.store(coef_ptr + coef_off + GH, a_drop, mask=coef_mask)
+        else:
+            # dk_j = sum_g ds_(gh, j) q_gh: [BLOCK_K, GH_PAD] @ [GH_PAD, D]; dv likewise with dz
+            dk = mma(tl.trans(ds_c), q_bd, DOT_PRECISION, DOT_UPCAST)
+            dv = mma(tl.trans(a_drop.to(dz_c.dtype)), dz_c, DOT_PRECISION, DOT_UPCAST)
+            tl.atomic_add(dkv_base + kv_off, dk, mask=kv_mask, sem="relaxed")
+            tl.atomic_add(dkv_base + kv_off + D, dv, mask=kv_mask, sem="relaxed")
+
+    # ---- dq: keep each row's own head, sum the rows of one g (0/1 selection dot, exact) ----
+    dq_acc = tl.where((d[None, :] // DH) == r_h[:, None], dq_acc, 0.0)
+    g_out = tl.arange(0, G_PAD)
+    pick = ((r_g[None, :] == g_out[:, None]) & r_ok[None, :]).to(ACC)  # [G_PAD, GH_PAD]
+    dq = tl.dot(pick, dq_acc, input_precision="ieee")
+    tl.store(dq_ptr + row * (G * D) + g_out[:, None] * D + d[None, :], dq,
+             mask=(g_out[:, None] < G) & d_ok[None, :])
+    tl.store(dqhat_ptr + rc_off, dqhat_acc, mask=r_ok[:, None] & c_ok[None, :])
+
+
+def _bwd_key_kernel(
+    q_ptr, dz_ptr, coef_ptr, order_ptr, offsets_ptr, dkv_ptr, N, K,
+    G: tl.constexpr, H: tl.constexpr, DH: tl.constexpr, H_PAD: tl.constexpr, BLOCK_P: tl.constexpr,
+    ACC: tl.constexpr,
+):
+    """dk_j, dv_j of one key from the (query, slot) pairs that chose it, in CSR order.
+
+    Tiles are [BLOCK_P, H_PAD, DH] so that a pair's per-head coefficient broadcasts over the
+    head's channels without a per-channel gather.
+    """
+    D: tl.constexpr = H * DH
+    GH: tl.constexpr = G * H
+    pid_n = tl.program_id(0)
+    pid_b = tl.program_id(1).to(tl.int64)
+    key = pid_b * N + pid_n
+    start = tl.load(offsets_ptr + key)
+    end = tl.load(offsets_ptr + key + 1)
+    h = tl.arange(0, H_PAD)
+    e = tl.arange(0, DH)
+    h_ok = h < H
+    hd = h[:, None] * DH + e[None, :]  # [H_PAD, DH] channel index
+    dk = tl.zeros((H_PAD, DH), ACC)
+    dv = tl.zeros((H_PAD, DH), ACC)
+    for p0 in range(start, end, BLOCK_P):
+        p = p0 + tl.arange(0, BLOCK_P)
+        p_ok = p < end
+        pair = tl.load(order_ptr + p, mask=p_ok, other=0)  # flat (b, m, slot) index
+        q_row = pair // K  # b * M + m
+        c_mask = p_ok[:, None] & h_ok[None, :]  # [BLOCK_P, H_PAD]
+        f_mask = c_mask[:, :, None]
+        coef_base = coef_ptr + pair[:, None] * (2 * GH) + h[None, :]
+        feat_base = q_row[:, None, None] * (G * D) + hd[None, :, :]
+        for g in range(G):  # a loop, not unrolled: keeps the live tiles to one group
+            ds = tl.load(coef_base + g * H, mask=c_mask, other=0.0)
+            a = tl.load(coef_base + GH + g * H, mask=c_mask, other=0.0)
+            qg = tl.load(q_ptr + feat_base + g * D, mask=f_mask, other=0.0).to(ACC)
+            dzg = tl.load(dz_ptr + feat_base + g * D, mask=f_mask, other=0.0)
+            dk += tl.sum(ds[:, :, None] * qg, axis=0)
+            dv += tl.sum(a[:, :, None] * dzg, axis=0)
+    out = dkv_ptr + key * (2 * D) + hd
+    tl.store(out, dk, mask=h_ok[:, None])
+    tl.store(out + D, dv, mask=h_ok[:, None])
+
+
+_bwd_query_jit = triton.jit(_bwd_query_kernel)
+_bwd_key_jit = triton.jit(_bwd_key_kernel)
+# Tuned per layer shape, never per M or N. The atomic accumulator is re-zeroed around tuning runs.
+# Configs from sm_90 resource reports (cuobjdump -res-usage, D=256, H=4, d_rpe=256): every
+# variant sits at the register cap; BLOCK_K=16 with 8 warps and 1-2 stages spills least.
+_bwd_query_tuned = triton.autotune(
+    configs=[triton.Config({"BLOCK_K": bk}, num_warps=w, num_stages=st)
+             for bk, w, st in ((16, 8, 1), (16, 8, 2), (16, 4, 1), (16, 16, 1), (32, 8, 1))],
+    key=["G", "H", "DH", "D_RPE", "KP", "DROPOUT", "DETERMINISTIC"],
+    reset_to_zero=["dkv_ptr"],
+)(_bwd_query_jit)
+_bwd_key_tuned = triton.autotune(
+    configs=[triton.Config({"BLOCK_P": bp}, num_warps=w) for bp, w in ((16, 4), (32, 4), (32, 8), (64, 8))],
+    key=["G", "H", "DH"],
+)(_bwd_key_jit)
+INTERPRETER_QUERY_CONFIG = dict(BLOCK_K=16, num_warps=4)
+INTERPRETER_KEY_CONFIG = dict(BLOCK_P=16, num_warps=4)
+
+
+def transposed_neighbours(idx, masked, N):
+    """CSR of the pairs that chose each key: (order, offsets).
+
+    ``order`` lists flat slot indices (b*M + m)*K + slot grouped by key b*N + j, in ascending
+    slot order within a key (stable sort); the pairs of key ``key`` are
+    ``order[offsets[key]:offsets[key + 1]]``. Masked and out-of-range slots are left out.
+    Deterministic: a stable sort and a binary search, no atomics.
+    """
+    B = idx.shape[0]
+    batch = torch.arange(B, device=idx.device, dtype=torch.int64).view(B, 1, 1) * N
+    ok = ~masked & (idx >= 0) & (idx < N)
+    key = torch.where(ok, idx.long() + batch, torch.full_like(idx, B * N, dtype=torch.int64)).flatten()
+    sorted_key, order = torch.sort(key, stable=True)
+    offsets = torch.searchsorted(sorted_key, torch.arange(B * N + 1, device=idx.device, dtype=torch.int64))
+    return order.contiguous(), offsets.contiguous()
+
+
+def attention_core_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, masked, lse, z, sigma, kept,
+                            dz, dsigma, dlse, dkept, *, kv_invalid=None, dropout_p=0.0, seed=0,
+                            deterministic=False):
+    """Gradients (dq_scaled, dqhat, dkv_proj) of the core, in the inputs' dtypes.
+
+    ``masked`` is the selection the forward attended over (bool [B, M, K]); ``kv_invalid`` is
+    given only when the forward applied it itself (the fused-KNN path). Upstream gradients may
+    be None (zero).
+    """
+    B, M, G, D = q_scaled.shape
+    H, d_rpe = qhat.shape[3], qhat.shape[4]
+    N = kv_proj.shape[1]
+    K = idx.shape[2]
+    device = q_scaled.device
+    acc = z.dtype
+    cdtype = q_scaled.dtype
+
+    def _grad(g, like):
+        return torch.zeros_like(like) if g is None else g.to(acc).contiguous()
+
+    dz, dsigma, dlse, dkept = _grad(dz, z), _grad(dsigma, sigma), _grad(dlse, lse), _grad(dkept, kept)
+    dq = _out((B, M, G, D), cdtype, device)
+    dqhat = _out((B, M, G, H, d_rpe), cdtype, device)
+    if deterministic:
+        dkv = _out((B, N, 2 * D), acc, device)
+        coef = _out((B, M, K, 2 * G * H), acc, device)
+    else:
+        dkv = torch.zeros((B, N, 2 * D), dtype=acc, device=device)
+        coef = dkv  # unused
+    if B > 0 and M > 0:
+        geo = torch.float64 if q_pose.dtype == torch.float64 else torch.float32
+        f_xy = xy_frequencies(d_rpe, geo, device)
+        has_invalid = kv_invalid is not None
+        kvi = kv_invalid.contiguous().view(torch.int8) if has_invalid else f_xy
+        kernel, config = ((_bwd_query_jit, INTERPRETER_QUERY_CONFIG) if interpreter_on()
+                          else (_bwd_query_tuned, {}))
+        kernel[(M, B)](
+            q_scaled, qhat, kv_proj, q_pose.detach().to(geo).contiguous(), kv_pose.detach().to(geo).contiguous(),
+            idx, masked.contiguous().view(torch.int8), kvi, f_xy,
+            lse, z, sigma, kept, dz, dsigma, dkept, dlse,
+            dq, dqhat, dkv, coef,
+            M, N, K, float(dropout_p), int(seed),
+            G=G, H=H, DH=D // H, D_PAD=_next_pow2(D), D_RPE=d_rpe,
+            # R_PAD = 2 U_PAD >= 16: the dots over the encoding need K >= 16 on GPUs
+            U_PAD=max(8, _next_pow2(d_rpe // 2)),
+            GH_PAD=max(16, _next_pow2(G * H)), G_PAD=max(16, _next_pow2(G)), KP=_next_pow2(K),
+            HAS_INVALID=has_invalid, DROPOUT=dropout_p > 0.0, DETERMINISTIC=bool(deterministic),
+            SPLIT_HI_LO=cdtype in (torch.bfloat16, torch.float16),
+            DOT_PRECISION=_dot_precision(cdtype), DOT_UPCAST=interpreter_on() and cdtype == torch.bfloat16,
+            ACC=tl.float64 if acc == torch.float64 else tl.float32,
+            **config,
+        )
+    else:
+        dq.zero_()
+        dqhat.zero_()
+    if deterministic:
+        if B > 0 and N > 0:
+            order, offsets = transposed_neighbours(idx, masked, N)
+            kernel, config = ((_bwd_key_jit, INTERPRETER_KEY_CONFIG) if interpreter_on()
+                              else (_bwd_key_tuned, {}))
+            kernel[(N, B)](
+                q_scaled, dz, coef, order, offsets, dkv, N, K,
+                G=G, H=H, DH=D // H, H_PAD=_next_pow2(H), ACC=tl.float64 if acc == torch.float64 else tl.float32,
+                **config,
+            )
+    return dq, dqhat, dkv.to(kv_proj.dtype)
+
+
+class KnarpeCore(torch.autograd.Function):
+    """The attention core with its fused backward.
+
+    forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, k, knn_idx, knn_masked, kv_invalid,
+    dist_limit, q_invalid, dropout_p, seed, deterministic) -> (z, sigma, lse, kept, idx, masked)
+    as ``attention_core_forward``; knn_idx/knn_masked None selects the neighbours in the kernel.
+    Differentiable w.r.t. q_scaled, qhat and kv_proj. Queries marked by q_invalid come out as
+    queries with no neighbour (z = sigma = kept = 0, lse = -inf) on both paths, so the backward
+    never reads their (possibly NaN) inputs. ``deterministic`` None follows
+    ``torch.are_deterministic_algorithms_enabled()`` at backward time. Saves no per-pair
+    D-wide tensor: only the inputs, the forward's outputs and the selection.
+    """
+
+    @staticmethod
+    def forward(ctx, q_scaled, qhat, kv_proj, q_pose, kv_pose, k, knn_idx, knn_masked, kv_invalid, dist_limit,
+                q_invalid, dropout_p, seed, deterministic):
+        knn = None if knn_idx is None else (knn_idx, knn_masked)
+        z, sigma, lse, kept, idx, masked = attention_core_forward(
+            q_scaled, qhat, kv_proj, q_pose, kv_pose, k, knn=knn, kv_invalid=kv_invalid, dist_limit=dist_limit,
+            q_invalid=q_invalid, dropout_p=dropout_p, seed=seed)
+        if knn is None and q_invalid is not None:
+            # the fused kernel attends for invalid queries too (their output is dropped later);
+            # make them empty so forward and backward agree on the effective selection
+            dead = q_invalid[:, :, None, None]
+            z.masked_fill_(dead, 0.0)
+            sigma.masked_fill_(dead[..., None], 0.0)
+            kept.masked_fill_(dead, 0.0)
+            lse.masked_fill_(dead, -float("inf"))
+        ctx.mark_non_differentiable(idx, masked)
+        ctx.set_materialize_grads(False)
+        ctx.save_for_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, masked, lse, z, sigma, kept,
+                              kv_invalid if knn is None else None)
+        ctx.dropout_p, ctx.seed, ctx.deterministic = float(dropout_p), int(seed), deterministic
+        return z, sigma, lse, kept, idx, masked
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, dz, dsigma, dlse, dkept, _didx, _dmasked):
+        q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, masked, lse, z, sigma, kept, kv_invalid = ctx.saved_tensors
+        det = ctx.deterministic
+        if det is None:
+            det = torch.are_deterministic_algorithms_enabled()
+        dq, dqhat, dkv = attention_core_backward(
+            q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, masked, lse, z, sigma, kept, dz, dsigma, dlse, dkept,
+            kv_invalid=kv_invalid, dropout_p=ctx.dropout_p, seed=ctx.seed, deterministic=bool(det))
+        need = ctx.needs_input_grad
+        return (dq if need[0] else None, dqhat if need[1] else None, dkv if need[2] else None,
+                None, None, None, None, None, None, None, None, None, None, None)
+
+
+def knarpe_core(q_scaled, qhat, kv_proj, q_pose, kv_pose, k, *, knn=None, kv_invalid=None, dist_limit=None,
+                q_invalid=None, dropout_p=0.0, seed=0, deterministic: Optional[bool] = None):
+    """``KnarpeCore.apply`` with ``attention_core_forward``'s keyword arguments."""
+    knn_idx, knn_masked = (None, None) if knn is None else knn
+    return KnarpeCore.apply(q_scaled, qhat, kv_proj, q_pose, kv_pose, k, knn_idx, knn_masked, kv_invalid,
+                            dist_limit, q_invalid, dropout_p, seed, deterministic)

@@ -1,0 +1,469 @@
+"""The fused Triton backward (knarpe_kernels/triton/attention_bwd.py), through the interpreter.
+
+* gradcheck (float64, fast mode) of the whole module function w.r.t. q, kv and every weight,
+  and of the attention core with dropout at a fixed seed, atomic and deterministic scatters;
+* gradients of every input and parameter against the reference backend's autograd in float64
+  on the same (dtype-rounded) inputs and weights: masked slots, queries with no neighbour,
+  invalid queries, invalid keys, keys chosen by no query (exactly zero) and by many; G = 1 and 6;
+  the fused-KNN path and the knn= path; fp32 and bf16;
+* dropout: the keep rate, and the core's gradients against a torch computation that rebuilds
+  the kernel's dropout mask from the same Philox offsets;
+* the deterministic scatter against the atomic one (bitwise run-to-run only on CUDA);
+* NaN features of masked / invalid tokens never leak; double backward raises.
+
+Every buffer the kernels must fully write starts as NaN (POISON_OUTPUTS). Seeds are fresh per
+run and printed in failure messages (KNARPE_TEST_SEED replays one).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+
+os.environ.setdefault("TRITON_INTERPRET", "1")
+
+import pytest  # noqa: E402
+import torch  # noqa: E402
+
+triton = pytest.importorskip("triton")
+import triton.language as tl  # noqa: E402
+
+import knarpe_kernels as kk  # noqa: E402
+from knarpe_kernels.encoding import gather_tokens, pose_encoding, relative_pose  # noqa: E402
+from knarpe_kernels.triton import attention_bwd, attention_fwd  # noqa: E402
+from knarpe_kernels.triton.attention_fwd import internal_rpe_order, project_inputs  # noqa: E402
+
+from helpers import fresh_seed, generator, load_params, make_params, make_scene, rel_err  # noqa: E402
+
+TOL = {torch.float32: 1e-4, torch.bfloat16: 2e-2}
+DTYPE_ID = {torch.float64: "fp64", torch.float32: "fp32", torch.bfloat16: "bf16"}
+ON_CPU_INTERPRETER = os.environ.get("TRITON_INTERPRET") == "1"
+if not ON_CPU_INTERPRETER and not torch.cuda.is_available():
+    pytest.skip("needs TRITON_INTERPRET=1 (CPU) or a CUDA device", allow_module_level=True)
+DEVICE = "cpu" if ON_CPU_INTERPRETER else "cuda"
+
+
+@pytest.fixture(autouse=True)
+def poison_outputs(monkeypatch):
+    monkeypatch.setattr(attention_fwd, "POISON_OUTPUTS", True)
+    monkeypatch.setattr(attention_bwd, "POISON_OUTPUTS", True)
+
+
+def _dev(t):
+    return t if t is None or not isinstance(t, torch.Tensor) else t.to(DEVICE)
+
+
+# --------------------------------------------------------------------------------------------
+# a torch version of the core (the kernel's exact function, dropout mask given)
+# --------------------------------------------------------------------------------------------
+@triton.jit
+def _keep_mask_kernel(out_ptr, seed, p, K, GH, GH_PAD: tl.constexpr, KP: tl.constexpr):
+    """keep[row, r, j] exactly as the kernels draw it: rand(seed, (row * GH_PAD + r) * K + j) >= p."""
+    row = tl.program_id(0).to(tl.int64)
+    r = tl.arange(0, GH_PAD)
+    j = tl.arange(0, KP)
+    offs = (row * GH_PAD + r[:, None]) * K + j[None, :]
+    keep = tl.rand(seed, offs.to(tl.int32)) >= p
+    tl.store(out_ptr + (row * GH + r[:, None]) * K + j[None, :], keep.to(tl.int8),
+             mask=(r[:, None] < GH) & (j[None, :] < K))
+
+
+def keep_mask(B, M, G, H, K, p, seed, device):
+    out = torch.zeros(B, M, G * H, K, dtype=torch.int8, device=device)
+    if p > 0:
+        gh_pad = max(16, 1 << max(0, (G * H - 1).bit_length()))
+        _keep_mask_kernel[(B * M,)](out, int(seed), float(p), K, G * H, GH_PAD=gh_pad,
+                                    KP=1 << max(0, (K - 1).bit_length()))
+    else:
+        out.fill_(1)
+    return out.view(B, M, G, H, K).bool()
+
+
+def core_reference(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, masked, p=0.0, keep=None):
+    """z, sigma, lse, kept of the core in plain torch (autograd), same conventions as the kernel:
+    out-of-range indices count as masked, rho in the internal channel order."""
+    B, M, G, D = q_scaled.shape
+    H, d_rpe = qhat.shape[3], qhat.shape[4]
+    N, K = kv_proj.shape[1], idx.shape[2]
+    dh = D // H
+    masked = masked | (idx < 0) | (idx >= N)
+    safe = idx.clamp(0, max(N - 1, 0))
+    acc = torch.float64 if q_scaled.dtype == torch.float64 else torch.float32
+    with torch.no_grad():
+        rel = relative_pose(q_pose, kv_pose, safe)  # in the poses' dtype, as the kernels
+        masked = masked | ~torch.isfinite(rel).all(-1)
+        rel = rel.masked_fill(masked[..., None], 0.0)
+        rho = pose_encoding(rel, d_rpe)[..., internal_rpe_order(d_rpe, q_pose.device)].to(acc)
+    kvn = gather_tokens(kv_proj.to(acc), safe)  # [B, M, K, 2D]
+    kk_, vv = kvn[..., :D].reshape(B, M, K, H, dh), kvn[..., D:].reshape(B, M, K, H, dh)
+    s = torch.einsum("bmghd,bmkhd->bmghk", q_scaled.to(acc).view(B, M, G, H, dh), kk_)
+    s = s + torch.einsum("bmghc,bmkc->bmghk", qhat.to(acc), rho)
+    mk = masked[:, :, None, None, :].expand_as(s)
+    empty = masked.all(-1)[:, :, None, None, None].expand_as(s)
+    s = s.masked_fill(mk, -math.inf).masked_fill(empty, 0.0)
+    lse = torch.logsumexp(s, -1)
+    alpha = torch.softmax(s, -1).masked_fill(mk, 0.0)
+    if keep is not None:
+        alpha = alpha * keep.to(acc) / (1.0 - p)
+    z = torch.einsum("bmghk,bmkhd->bmghd", alpha, vv).reshape(B, M, G, D)
+    sigma = torch.einsum("bmghk,bmkc->bmghc", alpha, rho)
+    kept = alpha.sum(-1)
+    lse = lse.masked_fill(masked.all(-1)[:, :, None, None], -math.inf)
+    return z, sigma, lse, kept
+
+
+def _core_inputs(seed, dtype=torch.float64, B=2, M=5, N=7, D=32, H=2, G=2, k=4, kv_invalid_frac=0.2,
+                 q_invalid_frac=0.2):
+    scene = make_scene(seed, B=B, M=M, N=N, D=D, G=G, dtype=torch.float64,
+                       pose_dtype=torch.float64 if dtype == torch.float64 else torch.float32,
+                       kv_invalid_frac=kv_invalid_frac, q_invalid_frac=q_invalid_frac)
+    params = make_params(seed, D, dtype=torch.float64)
+    with torch.no_grad():
+        qs, qh, kvp, _ = project_inputs(scene["q"], scene["kv"], params["in_proj_weight"], params["in_proj_bias"],
+                                        params["mlp_rpe.weight"], H)
+    leaves = [_dev(t.to(dtype)).detach().clone().requires_grad_() for t in (qs, qh, kvp)]
+    scene = {n: _dev(t) for n, t in scene.items()}
+    return scene, leaves
+
+
+def _weighted_loss(outs, seed):
+    gen = generator(seed)
+    total = 0.0
+    for o in outs:
+        w = torch.randn(o.shape, generator=gen, dtype=torch.float64).to(device=o.device, dtype=o.dtype)
+        total = total + (torch.where(torch.isfinite(o), o, 0.0) * w).sum()
+    return total
+
+
+# --------------------------------------------------------------------------------------------
+# gradcheck
+# --------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("fused", [True, False], ids=["fused_knn", "given_knn"])
+def test_gradcheck_module_fp64(fused):
+    """The whole function (projections, core, output GEMMs) w.r.t. q, kv and all six weights."""
+    seed = fresh_seed()
+    D, H, k = 16, 1, 3
+    scene = make_scene(seed, B=1, M=3, N=5, D=D, G=2, dtype=torch.float64, kv_invalid_frac=0.2)
+    scene = {n: _dev(t) for n, t in scene.items()}
+    params = {n: _dev(t) for n, t in make_params(seed, D, dtype=torch.float64).items()}
+    knn = kk.knn_select(scene["q_pose"], scene["kv_pose"], k, kv_invalid=scene["kv_invalid"], backend="reference")
+    names = ["in_proj_weight", "in_proj_bias", "out_proj_weight", "out_proj_bias", "rpe_weight", "rpe_bias"]
+    weights = [params[n] for n in ("in_proj_weight", "in_proj_bias", "out_proj_weight", "out_proj_bias",
+                                   "mlp_rpe.weight", "mlp_rpe.bias")]
+    leaves = [t.clone().requires_grad_() for t in [scene["q"], scene["kv"]] + weights]
+
+    def f(q, kv, *w):
+        extra = dict(k=k, kv_invalid=scene["kv_invalid"]) if fused else dict(knn=knn)
+        return kk.knarpe_attention(q, kv, scene["q_pose"], scene["kv_pose"], n_head=H, backend="triton",
+                                   **dict(zip(names, w)), **extra)
+
+    assert torch.autograd.gradcheck(f, leaves, fast_mode=True), f"seed={seed}"
+
+
+@pytest.mark.parametrize("deterministic", [False, True], ids=["atomic", "deterministic"])
+def test_gradcheck_core_dropout_fixed_seed(deterministic):
+    """Forward and backward draw the same dropout mask: the core is differentiable at a fixed
+    seed; all four outputs (lse too) are checked."""
+    seed = fresh_seed()
+    scene, leaves = _core_inputs(seed, B=1, M=3, N=8, D=16, H=1, G=2, k=6)
+    idx, masked = kk.knn_select(scene["q_pose"], scene["kv_pose"], 6, kv_invalid=scene["kv_invalid"],
+                                backend="reference")
+
+    def f(qs, qh, kvp):
+        return attention_bwd.knarpe_core(qs, qh, kvp, scene["q_pose"], scene["kv_pose"], 6, knn=(idx, masked),
+                                         q_invalid=scene["q_invalid"], dropout_p=0.4, seed=seed % 2**31,
+                                         deterministic=deterministic)[:4]
+
+    assert torch.autograd.gradcheck(lambda *a: tuple(torch.where(torch.isinf(o), 0.0, o) for o in f(*a)),
+                                    leaves, fast_mode=True), f"seed={seed}"
+
+
+# --------------------------------------------------------------------------------------------
+# against the reference backend's autograd
+# --------------------------------------------------------------------------------------------
+def _modules(D, H, dtype, seed):
+    params = make_params(seed, D, dtype=torch.float64)
+    ref = load_params(kk.KnarpeAttention(D, H, backend="reference").double(), params)
+    fast = kk.KnarpeAttention(D, H, backend="triton").to(dtype)
+    fast.load_state_dict(ref.state_dict())
+    ref.load_state_dict({n: t.to(dtype).double() for n, t in fast.state_dict().items()})
+    return ref.to(DEVICE), fast.to(DEVICE)
+
+
+def _grads(module, q, kv, loss_seed, **kwargs):
+    q = q.detach().clone().requires_grad_()
+    kv = kv.detach().clone().requires_grad_()
+    module.zero_grad(set_to_none=True)
+    out = module(q, kv, **kwargs)
+    selection = None
+    if isinstance(out, tuple):
+        out, selection = out
+    _weighted_loss([out], loss_seed).backward()
+    grads = {"q": q.grad, "kv": kv.grad}
+    grads.update({n: p.grad for n, p in module.named_parameters()})
+    return out, grads, selection
+
+
+@pytest.mark.parametrize("fused", [True, False], ids=["fused_knn", "given_knn"])
+@pytest.mark.parametrize("G", [None, 6], ids=["G1", "G6"])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=lambda d: DTYPE_ID[d])
+def test_grads_match_reference(dtype, G, fused):
+    seed = fresh_seed()
+    msg = f"[{DTYPE_ID[dtype]} G={G} fused={fused} seed={seed}]"
+    B, M, N, D, H, k = 2, 7, 9, 32, 2, 5
+    scene = make_scene(seed, B=B, M=M, N=N, D=D, G=G, dtype=torch.float64, pose_dtype=torch.float32,
+                       kv_invalid_frac=0.2, q_invalid_frac=0.2, spread=4.0)
+    gen = generator(seed + 1)
+    dist_limit = torch.rand(B, M, generator=gen) * 6.0 + 1.0
+    dist_limit[0, 1] = -1.0  # a valid query with no neighbour
+    # many queries near one key: keys chosen by many, and far keys chosen by none
+    scene["q_pose"][1, :, :2] = scene["kv_pose"][1, 2, :2] + 0.1 * torch.randn(M, 2, generator=gen)
+    scene["kv_invalid"][1, 2] = False
+    scene["q_invalid"][1, :4] = False
+    dist_limit[1] = dist_limit[1].clamp(min=2.0)
+    scene["kv_pose"][1, -1, :2] += 100.0
+    scene = {n: _dev(t) for n, t in scene.items()}
+    ref, fast = _modules(D, H, dtype, seed)
+    masks = dict(kv_invalid=scene["kv_invalid"], dist_limit=_dev(dist_limit))
+    q, kv = scene["q"].to(dtype), scene["kv"].to(dtype)
+    poses = dict(q_pose=scene["q_pose"], kv_pose=scene["kv_pose"])
+    if fused:
+        out, got, (idx, masked) = _grads(fast, q, kv, seed, k=k, q_invalid=scene["q_invalid"], return_knn=True,
+                                         **masks, **poses)
+    else:
+        idx, masked = kk.knn_select(scene["q_pose"], scene["kv_pose"], k, backend="reference", **masks)
+        out, got, _ = _grads(fast, q, kv, seed, knn=(idx, masked), q_invalid=scene["q_invalid"], **poses)
+    # the reference attends over the same selection (as sets: the inputs are tie-free)
+    expect_out, expect, _ = _grads(ref, q.double(), kv.double(), seed, knn=(idx, masked),
+                                   q_invalid=scene["q_invalid"], **poses)
+    assert rel_err(out, expect_out) <= TOL[dtype] / 2, msg
+    for name, g in expect.items():
+        assert got[name] is not None and got[name].dtype == dtype, f"{msg} {name}"
+        err = rel_err(got[name], g)
+        assert err <= TOL[dtype], f"{msg} grad {name}: rel err {err:.2e} > {TOL[dtype]:.0e}"
+    # keys chosen by no unmasked slot get exactly zero gradient; the test covers both kinds
+    chosen = torch.zeros(B, N, dtype=torch.bool, device=idx.device)
+    for b in range(B):
+        chosen[b, idx[b][~masked[b]]] = True
+    assert bool((~chosen).any()) and bool(torch.all(got["kv"][~chosen] == 0)), msg
+    counts = torch.stack([torch.bincount(idx[b][~masked[b]], minlength=N) for b in range(B)])
+    assert int(counts.max()) >= 4, msg
+    assert bool(masked.all(-1).any()), f"{msg} no empty query"
+
+
+# --------------------------------------------------------------------------------------------
+# dropout
+# --------------------------------------------------------------------------------------------
+def test_dropout_keep_rate():
+    """Flat logits: kept = (#kept) / (n (1 - p)), so mean(kept) (1 - p) is the keep rate."""
+    p, B, M, G, H, D, N, k = 0.3, 1, 16, 4, 2, 32, 32, 32
+    qs = torch.zeros(B, M, G, D, device=DEVICE)
+    qh = torch.zeros(B, M, G, H, D, device=DEVICE)
+    kvp = torch.randn(B, N, 2 * D, device=DEVICE)
+    q_pose, kv_pose = torch.randn(B, M, 3, device=DEVICE), torch.randn(B, N, 3, device=DEVICE)
+    seed = fresh_seed() % 2**31
+    knn = (torch.arange(k, device=DEVICE).expand(B, M, k).contiguous(),
+           torch.zeros(B, M, k, dtype=torch.bool, device=DEVICE))
+
+    def core(s):
+        return attention_fwd.attention_core_forward(qs, qh, kvp, q_pose, kv_pose, k, knn=knn, dropout_p=p, seed=s)[3]
+
+    kept = core(seed)
+    rate = float(kept.mean()) * (1 - p)
+    n = kept.numel() * k
+    bound = 6 * math.sqrt(p * (1 - p) / n)  # 6 sigma
+    assert abs(rate - (1 - p)) <= bound, f"keep rate {rate:.4f} vs {1 - p} (+-{bound:.4f}), seed={seed}"
+    kept2, kept3 = core(seed), core(seed + 1)
+    assert torch.equal(kept, kept2) and not torch.equal(kept, kept3)
+    # the mask the test rebuilds is the kernel's: same rate per row
+    keep = keep_mask(B, M, G, H, k, p, seed, DEVICE)
+    assert torch.allclose(keep.sum(-1).double() / (k * (1 - p)), kept.double(), rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("deterministic", [False, True], ids=["atomic", "deterministic"])
+def test_dropout_core_matches_masked_reference(deterministic):
+    """Outputs and gradients of the core with dropout against torch with the same mask (fp64);
+    k = 18 > BLOCK_K spans two chunks."""
+    seed = fresh_seed()
+    p, k = 0.35, 18
+    scene, leaves = _core_inputs(seed, B=2, M=4, N=20, D=32, H=2, G=3, k=k)
+    idx, masked = kk.knn_select(scene["q_pose"], scene["kv_pose"], k, kv_invalid=scene["kv_invalid"],
+                                backend="reference")
+    masked = masked | scene["q_invalid"][:, :, None]
+    kseed = seed % 2**31
+    outs = attention_bwd.knarpe_core(*leaves, scene["q_pose"], scene["kv_pose"], k, knn=(idx, masked),
+                                     dropout_p=p, seed=kseed, deterministic=deterministic)[:4]
+    got = torch.autograd.grad(_weighted_loss(outs, seed), leaves)
+    keep = keep_mask(2, 4, 3, 2, k, p, kseed, DEVICE)
+    ref_leaves = [t.detach().clone().requires_grad_() for t in leaves]
+    expect_outs = core_reference(*ref_leaves, scene["q_pose"], scene["kv_pose"], idx, masked, p=p, keep=keep)
+    expect = torch.autograd.grad(_weighted_loss(expect_outs, seed), ref_leaves)
+    for name, a, b in zip(("z", "sigma", "lse", "kept"), outs, expect_outs):
+        assert rel_err(torch.where(torch.isinf(a), 0.0, a), torch.where(torch.isinf(b), 0.0, b)) <= 1e-12, \
+            f"{name} seed={seed}"
+        assert torch.equal(torch.isinf(a), torch.isinf(b)), f"{name} seed={seed}"
+    for name, a, b in zip(("q_scaled", "qhat", "kv_proj"), got, expect):
+        assert rel_err(a, b) <= 1e-12, f"grad {name}: {rel_err(a, b):.2e} seed={seed}"
+
+
+# --------------------------------------------------------------------------------------------
+# the core: NaN never leaks, duplicates, partial requires_grad
+# --------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("fused", [True, False], ids=["fused_knn", "given_knn"])
+@pytest.mark.parametrize("deterministic", [False, True], ids=["atomic", "deterministic"])
+def test_core_nan_features_do_not_leak(fused, deterministic):
+    """NaN in the projected features of invalid keys / invalid queries changes nothing else."""
+    seed = fresh_seed()
+    k = 4
+    scene, leaves = _core_inputs(seed, dtype=torch.float32, B=2, M=6, N=8, G=2, k=k, kv_invalid_frac=0.3,
+                                 q_invalid_frac=0.3)
+    kv_inv, q_inv = scene["kv_invalid"], scene["q_invalid"]
+    idx, masked = kk.knn_select(scene["q_pose"], scene["kv_pose"], k, kv_invalid=kv_inv, backend="reference")
+    poisoned = [t.detach().clone() for t in leaves]
+    poisoned[0][q_inv] = math.nan
+    poisoned[1][q_inv] = math.nan
+    poisoned[2][kv_inv] = math.nan
+    poisoned = [t.requires_grad_() for t in poisoned]
+    knn = None if fused else (idx, masked)
+    outs = attention_bwd.knarpe_core(*poisoned, scene["q_pose"], scene["kv_pose"], k, knn=knn, kv_invalid=kv_inv,
+                                     q_invalid=q_inv, deterministic=deterministic)
+    got = torch.autograd.grad(_weighted_loss(outs[:4], seed), poisoned)
+    eff = masked | q_inv[:, :, None]
+    ref_leaves = [t.detach().clone().requires_grad_() for t in leaves]
+    expect_outs = core_reference(*ref_leaves, scene["q_pose"], scene["kv_pose"], idx, eff)
+    expect = torch.autograd.grad(_weighted_loss(expect_outs, seed), ref_leaves)
+    assert torch.equal(outs[5], eff), f"seed={seed}"
+    for name, a, b in zip(("z", "sigma", "kept"), (outs[0], outs[1], outs[3]),
+                          (expect_outs[0], expect_outs[1], expect_outs[3])):
+        assert rel_err(a, b) <= 1e-5, f"{name} seed={seed}"
+    for name, a, b in zip(("q_scaled", "qhat", "kv_proj"), got, expect):
+        assert bool(torch.isfinite(a).all()), f"grad {name} not finite, seed={seed}"
+        assert rel_err(a, b) <= 1e-4, f"grad {name}: {rel_err(a, b):.2e} seed={seed}"
+    assert bool(torch.all(got[2][kv_inv] == 0)) and bool(torch.all(got[0][q_inv] == 0))
+
+
+def test_core_duplicate_and_out_of_range_indices():
+    """A reused selection may name one key twice in a query's list (both slots count) and hold
+    out-of-range indices (skipped, as the forward does)."""
+    seed = fresh_seed()
+    scene, leaves = _core_inputs(seed, B=1, M=3, N=6, D=16, H=1, G=1, k=5, kv_invalid_frac=0.0,
+                                 q_invalid_frac=0.0)
+    idx = _dev(torch.tensor([[[1, 1, 3, 1, 9], [0, -2, 0, 5, 5], [2, 2, 2, 2, 2]]]))
+    masked = _dev(torch.tensor([[[False, False, False, True, False], [False] * 5, [False, True] * 2 + [False]]]))
+    res = []
+    for det in (False, True):
+        outs = attention_bwd.knarpe_core(*leaves, scene["q_pose"], scene["kv_pose"], 5, knn=(idx, masked),
+                                         deterministic=det)[:4]
+        res.append(torch.autograd.grad(_weighted_loss(outs, seed), leaves))
+    ref_leaves = [t.detach().clone().requires_grad_() for t in leaves]
+    expect = torch.autograd.grad(_weighted_loss(core_reference(*ref_leaves, scene["q_pose"], scene["kv_pose"],
+                                                               idx, masked), seed), ref_leaves)
+    for got in res:
+        for a, b in zip(got, expect):
+            assert rel_err(a, b) <= 1e-12, f"seed={seed}"
+
+
+def test_core_partial_requires_grad_and_unused_outputs():
+    seed = fresh_seed()
+    scene, (qs, qh, kvp) = _core_inputs(seed, B=1, M=3, N=6, D=16, H=1, G=1, k=3)
+    qs, qh = qs.detach(), qh.detach()
+    idx, masked = kk.knn_select(scene["q_pose"], scene["kv_pose"], 3, backend="reference")
+    z = attention_bwd.knarpe_core(qs, qh, kvp, scene["q_pose"], scene["kv_pose"], 3, knn=(idx, masked))[0]
+    (g,) = torch.autograd.grad(z.sum(), [kvp])
+    ref = core_reference(qs, qh, kvp, scene["q_pose"], scene["kv_pose"], idx, masked)[0]
+    (expect,) = torch.autograd.grad(ref.sum(), [kvp])
+    assert rel_err(g, expect) <= 1e-12, f"seed={seed}"
+
+
+def test_double_backward_raises():
+    scene, leaves = _core_inputs(fresh_seed(), B=1, M=2, N=4, D=16, H=1, G=1, k=2)
+    z = attention_bwd.knarpe_core(*leaves, scene["q_pose"], scene["kv_pose"], 2)[0]
+    (g,) = torch.autograd.grad((z * z).sum(), [leaves[0]], create_graph=True)
+    with pytest.raises(RuntimeError, match="once_differentiable|twice"):
+        g.sum().backward()
+
+
+def test_empty_sizes_backward():
+    fast = kk.KnarpeAttention(32, 2, backend="triton").to(DEVICE)
+    for M, N in [(0, 5), (4, 0)]:
+        q = torch.randn(2, M, 32, device=DEVICE, requires_grad=True)
+        kv = torch.randn(2, N, 32, device=DEVICE, requires_grad=True)
+        out = fast(q, kv, torch.randn(2, M, 3, device=DEVICE), torch.randn(2, N, 3, device=DEVICE), 3)
+        out.sum().backward()
+        assert q.grad.shape == q.shape and kv.grad.shape == kv.shape
+        assert bool(torch.all(q.grad == 0)) and bool(torch.all(kv.grad == 0))
+        fast.zero_grad()
+
+
+# --------------------------------------------------------------------------------------------
+# the deterministic scatter
+# --------------------------------------------------------------------------------------------
+def test_transposed_neighbours_csr():
+    idx = _dev(torch.tensor([[[2, 0, 2], [1, 2, 7]], [[0, 0, 1], [1, -1, 3]]]))
+    masked = _dev(torch.tensor([[[False, True, False], [False, False, False]], [[False] * 3, [False, False, True]]]))
+    order, offsets = attention_bwd.transposed_neighbours(idx, masked, 3)
+    pairs = {key: order[offsets[key]:offsets[key + 1]].tolist() for key in range(6)}
+    # flat slot = (b * M + m) * K + slot, in ascending order per key b * N + j
+    assert pairs == {0: [], 1: [3], 2: [0, 2, 4], 3: [6, 7], 4: [8, 9], 5: []}
+
+
+def test_deterministic_matches_atomic():
+    """Both scatters, through the module (fused KNN, G = 6): equal up to fp32 summation order;
+    torch.use_deterministic_algorithms selects the deterministic one."""
+    seed = fresh_seed()
+    D, H, k = 32, 2, 6
+    scene = make_scene(seed, B=2, M=6, N=8, D=D, G=6, dtype=torch.float32, kv_invalid_frac=0.2)
+    scene = {n: _dev(t) for n, t in scene.items()}
+    _, fast = _modules(D, H, torch.float32, seed)
+    args = dict(q_pose=scene["q_pose"], kv_pose=scene["kv_pose"], k=k, kv_invalid=scene["kv_invalid"])
+    calls = []
+    real = attention_bwd.attention_core_backward
+
+    def spy(*a, **kw):
+        calls.append(kw["deterministic"])
+        return real(*a, **kw)
+
+    attention_bwd.attention_core_backward = spy
+    try:
+        _, atomic, _ = _grads(fast, scene["q"], scene["kv"], seed, **args)
+        was = torch.are_deterministic_algorithms_enabled()
+        torch.use_deterministic_algorithms(True)
+        try:
+            _, det, _ = _grads(fast, scene["q"], scene["kv"], seed, **args)
+        finally:
+            torch.use_deterministic_algorithms(was)
+        # the functional API's explicit switch
+        q = scene["q"].clone().requires_grad_()
+        weights = dict(in_proj_weight=fast.in_proj_weight, in_proj_bias=fast.in_proj_bias,
+                       out_proj_weight=fast.out_proj_weight, out_proj_bias=fast.out_proj_bias,
+                       rpe_weight=fast.mlp_rpe.weight, rpe_bias=fast.mlp_rpe.bias)
+        out = kk.knarpe_attention(q, scene["kv"], n_head=H, backend="triton", deterministic=True, **weights, **args)
+        (dq,) = torch.autograd.grad(_weighted_loss([out], seed), [q])
+    finally:
+        attention_bwd.attention_core_backward = real
+    assert calls == [False, True, True]
+    assert rel_err(dq, atomic["q"]) <= 1e-6, f"seed={seed}"
+    for name in atomic:
+        assert rel_err(det[name], atomic[name]) <= 1e-6, f"{name} seed={seed}"
+
+
+@pytest.mark.skipif(not torch.cuda.is_available() or ON_CPU_INTERPRETER,
+                    reason="bitwise run-to-run reproducibility is only meaningful on a GPU")
+def test_deterministic_bitwise_reproducible_cuda():
+    seed = fresh_seed()
+    scene, leaves = _core_inputs(seed, dtype=torch.float32, B=4, M=256, N=300, D=128, H=4, G=6, k=48)
+    grads = []
+    for _ in range(3):
+        outs = attention_bwd.knarpe_core(*leaves, scene["q_pose"], scene["kv_pose"], 48,
+                                         kv_invalid=scene["kv_invalid"], q_invalid=scene["q_invalid"],
+                                         deterministic=True)
+        grads.append(torch.autograd.grad(_weighted_loss(outs[:4], seed), leaves))
+    for g in grads[1:]:
+        for a, b in zip(g, grads[0]):
+            assert torch.equal(a, b), f"seed={seed}"
+
+
+def test_dispatch_allows_triton_with_grad():
+    q = torch.randn(1, 2, 32, device=DEVICE, requires_grad=True)
+    choice = kk.explain_backend(q, d_model=32, n_head=2, backend="triton", needs_grad=True)
+    assert choice.chosen == "triton"

@@ -49,8 +49,9 @@ if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 ROOT = Path(__file__).resolve().parents[1]
-PHASES = ("env", "check", "forward", "knn", "backward")
-WEIGHTS = {"env": 0.05, "check": 0.27, "forward": 0.36, "knn": 0.09, "backward": 0.23}  # shares of the budget
+PHASES = ("env", "gputests", "check", "forward", "knn", "backward", "hptr")
+# shares of the budget
+WEIGHTS = {"env": 0.04, "gputests": 0.10, "check": 0.20, "forward": 0.28, "knn": 0.07, "backward": 0.17, "hptr": 0.14}
 
 
 # --------------------------------------------------------------------------------------------
@@ -718,6 +719,42 @@ def big_index_check(ctx, name: str, B: int, N: int, v) -> List[Dict]:
 
 
 # --------------------------------------------------------------------------------------------
+# the test suite's GPU-only tests (compiled kernels, CUDA graphs, bitwise determinism)
+# --------------------------------------------------------------------------------------------
+GPU_TEST_FILES = ("tests/test_triton_knn.py", "tests/test_triton_backward.py", "tests/test_hptr_graphs.py",
+                  "tests/test_ops.py")
+
+
+def run_gpu_tests(ctx) -> None:
+    """pytest with TRITON_INTERPRET=0 on the files that hold CUDA-only tests; the summary line and
+    the failures go to <slug>-gputests.json."""
+    if not ctx.is_cuda:
+        ctx.log("gputests: CUDA only; skipped")
+        return
+    files = [f for f in GPU_TEST_FILES if (ROOT / f).exists()]
+    left = ctx.deadline - time.time() if math.isfinite(ctx.deadline) else 600
+    cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "--tb=line", "-rfE", *files]
+    env = dict(os.environ, TRITON_INTERPRET="0", PYTHONUNBUFFERED="1")
+    t0 = time.time()
+    try:
+        proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=max(10, left - 5))
+        text, rc = proc.stdout + proc.stderr, proc.returncode
+    except subprocess.TimeoutExpired as exc:
+        text, rc = ((exc.stdout or b"").decode() if isinstance(exc.stdout, bytes) else (exc.stdout or "")), "timeout"
+    lines = text.strip().splitlines()
+    summary = lines[-1] if lines else ""
+    failures = [ln for ln in lines if ln.startswith(("FAILED", "ERROR"))]
+    ctx.log(f"gputests: rc {rc}: {summary}")
+    for ln in failures[:20]:
+        ctx.log("  " + ln[:300])
+    from benchmarks.bench_forward import _atomic_write_json
+
+    _atomic_write_json(ctx.out / f"{ctx.slug}-gputests.json",
+                       {"files": files, "rc": rc, "summary": summary, "failures": failures,
+                        "seconds": round(time.time() - t0, 1), "tail": lines[-60:]})
+
+
+# --------------------------------------------------------------------------------------------
 # one phase in this process
 # --------------------------------------------------------------------------------------------
 def run_phase(args) -> int:
@@ -740,6 +777,13 @@ def run_phase(args) -> int:
             from benchmarks.bench_backward import run_backward
 
             run_backward(ctx)
+        elif args.phase == "gputests":
+            run_gpu_tests(ctx)
+        elif args.phase == "hptr":
+            from benchmarks.bench_hptr import run as run_hptr
+
+            left = ctx.deadline - time.time() if math.isfinite(ctx.deadline) else None
+            run_hptr(ctx.out, quick=ctx.quick, device=args.device, budget_s=left)
         else:
             raise ValueError(f"unknown phase {args.phase}")
     except FatalCudaError as exc:
@@ -881,6 +925,13 @@ def orchestrate(args) -> int:
 # --------------------------------------------------------------------------------------------
 # the final table
 # --------------------------------------------------------------------------------------------
+def _load_raw(path: Path) -> Optional[Dict]:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
 def _load(out: Path, slug: str, kind: str) -> Dict:
     p = out / f"{slug}-{kind}.json"
     if not p.exists():
@@ -1042,6 +1093,20 @@ def render_summary(out: Path, slug: str, phase_time: Dict, total_s: float) -> st
             L.append(f"  {name[:28]:28s} {vname:13s} {_f(e):>9s} {_f(cmp_):>9s} {_f(t):>8s} {_f(td):>8s} "
                      f"{_f(e / t if e and t else None, '{:.1f}x'):>9s}  {_f(g('ref-eager', 'peak_mib'), '{:.0f}'):>5s}/"
                      f"{_f(g('triton', 'peak_mib'), '{:.0f}'):<5s} {note}")
+
+    gt = _load_raw(out / f"{slug}-gputests.json")
+    if gt:
+        L.append("-" * 100)
+        L.append(f"GPU TESTS (TRITON_INTERPRET=0, {len(gt.get('files', []))} files): rc {gt.get('rc')}: {gt.get('summary')}")
+        for ln in gt.get("failures", [])[:8]:
+            L.append("  " + ln[:150])
+    hp = _load_raw(out / f"{slug}-hptr.json")
+    if hp:
+        from benchmarks.bench_hptr import format_table
+
+        L.append("-" * 100)
+        L.append("HPTR MODEL (benchmarks/bench_hptr.py)")
+        L.append(format_table(hp.get("rows", []), hp.get("meta", {})))
 
     # forward, last
     summ = forward_summary(fwd, check)

@@ -71,13 +71,35 @@ def compute_dtype(t: torch.Tensor) -> torch.dtype:
     return t.dtype
 
 
+def _constant_when_traced(fn):
+    """``torch.compiler.assume_constant_result`` without importing torch._dynamo (which imports
+    triton): Dynamo calls ``fn`` once at trace time and bakes the answer into the graph."""
+    fn._dynamo_marked_constant = True
+    return fn
+
+
+# Answers that cannot change while the process runs are looked up once, at the first call (never
+# at import), so that traced code (torch.compile, torch.export) finds a plain constant.
+_FOUND: Dict[str, bool] = {}
+
+
+def _module_found(name: str) -> bool:
+    if name not in _FOUND:
+        _FOUND[name] = importlib.util.find_spec(name) is not None
+    return _FOUND[name]
+
+
+@_constant_when_traced
 def triton_available() -> Optional[str]:
-    if importlib.util.find_spec("triton") is None:
+    if not _module_found("triton"):
         return "triton is not installed (pip install triton; on CPU it runs through its interpreter)"
     return None
 
 
+@_constant_when_traced
 def interpreter_on() -> bool:
+    """TRITON_INTERPRET=1, read at each eager call; a traced call (compile/export) reads it once
+    at trace time and keeps the answer as a constant."""
     return os.environ.get("TRITON_INTERPRET") == "1"
 
 
@@ -109,8 +131,9 @@ def _why_not_triton(call: Call, requested: str) -> Optional[str]:
     return None
 
 
+@_constant_when_traced
 def _triton_backward_built() -> bool:
-    return importlib.util.find_spec("knarpe_kernels.triton.attention_bwd") is not None
+    return _module_found("knarpe_kernels.triton.attention_bwd")
 
 
 def _why_not_native(call: Call, requested: str) -> Optional[str]:
@@ -135,7 +158,7 @@ def choose_backend(call: Call, requested: str = "auto") -> BackendChoice:
         why = _WHY_NOT[name](call, requested)
         if why is None:
             choice = BackendChoice(requested, name, refused)
-            if logger.isEnabledFor(logging.DEBUG):
+            if not torch.compiler.is_compiling() and logger.isEnabledFor(logging.DEBUG):
                 logger.debug("%s for %s", choice, call)
             return choice
         refused[name] = why

@@ -11,7 +11,7 @@ from typing import Optional, Tuple, Union
 import torch
 from torch import Tensor
 
-from . import reference
+from . import ops, reference
 from .checks import check_attention_args, check_knn_args
 from .dispatch import Call, autocast_on, choose_backend, compute_dtype, interpreter_on, triton_available
 from .encoding import check_d_rpe, gather_tokens, geometry_dtype
@@ -45,9 +45,7 @@ def knn_select(q_pose: Tensor, kv_pose: Tensor, k: int, *, kv_invalid: Optional[
     if use_triton:
         if q_pose.device.type == "cpu" and not interpreter_on():
             raise RuntimeError("backend='triton' on CPU tensors needs TRITON_INTERPRET=1")
-        from .triton.knn import knn_select_triton
-
-        return knn_select_triton(q_pose, kv_pose, k, kv_invalid=kv_invalid, dist_limit=dist_limit)
+        return ops.knn_select_op(q_pose, kv_pose, k, kv_invalid=kv_invalid, dist_limit=dist_limit)
     return reference.knn_select(q_pose, kv_pose, k, kv_invalid=kv_invalid, dist_limit=dist_limit)
 
 

@@ -141,3 +141,148 @@ def knarpe_attention(
     out = F.linear(z, out_proj_weight, out_proj_bias)
     out = out.masked_fill(empty[:, :, None, None], 0.0)
     return out[:, :, 0] if squeeze else out
+
+
+# ------------------------------------------------------------------------------------------
+# the attention core (what ``knarpe::attention_core`` computes), gather-based
+# ------------------------------------------------------------------------------------------
+def to_internal_rpe_order(x: Tensor) -> Tensor:
+    """Reorder the last (d_rpe) axis from the published channel order to the kernels' internal
+    one (cos and sin of each angle side by side; see ``triton.attention_fwd.internal_rpe_order``).
+
+    Views and one concatenation only: no index tensor, so it traces, exports and captures as is.
+    """
+    d_rpe = x.shape[-1]
+    n8, n4 = d_rpe // 8, d_rpe // 4
+
+    def interleave(t: Tensor, n: int) -> Tensor:  # [cos_0..cos_n-1, sin_0..sin_n-1] -> pairs
+        return t.unflatten(-1, (2, n)).transpose(-1, -2).flatten(-2)
+
+    return torch.cat([interleave(x[..., :n4], n8), interleave(x[..., n4:2 * n4], n8),
+                      interleave(x[..., 2 * n4:], n4)], dim=-1)
+
+
+def core_dropout_keep(shape, dropout_p: float, seed: Tensor, device) -> Optional[Tensor]:
+    """The reference core's dropout mask (bool, True = kept) of shape [B, M, G, H, K], drawn from a
+    torch generator seeded with ``seed``: forward and backward draw the same mask. (The Triton
+    kernels draw theirs with Philox inside the kernel: the masks differ, the distribution not.)"""
+    if dropout_p <= 0.0:
+        return None
+    gen = torch.Generator(device=device)
+    gen.manual_seed(int(seed.reshape(-1)[0]))
+    return torch.rand(shape, generator=gen, device=device) >= dropout_p
+
+
+def _core_pairs(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, masked):
+    """What forward and backward share: validity, gathered k / v, rho, the logits (acc dtype)."""
+    B, M, G, D = q_scaled.shape
+    H, d_rpe = qhat.shape[3], qhat.shape[4]
+    N, K = kv_proj.shape[1], idx.shape[2]
+    dh = D // H
+    acc = torch.float64 if q_scaled.dtype == torch.float64 else torch.float32
+    idx = idx.long()
+    valid = ~masked & (idx >= 0) & (idx < N)
+    nbr = torch.where(valid, idx, torch.zeros_like(idx))
+    if N == 0:
+        valid = torch.zeros_like(valid)
+        kv_proj = kv_proj.new_zeros(B, 1, 2 * D)
+        kv_pose = kv_pose.new_zeros(B, 1, 3)
+    rel = relative_pose(q_pose.detach(), kv_pose.detach(), nbr)
+    valid = valid & torch.isfinite(rel).all(-1)
+    rel = torch.where(valid[..., None], rel, torch.zeros_like(rel))
+    rho = to_internal_rpe_order(pose_encoding(rel, d_rpe))  # geometry dtype
+    rho = rho.to(qhat.dtype).to(acc)  # the kernels' dot operand is in the compute dtype
+    kvn = gather_tokens(kv_proj.to(acc), nbr)
+    kvn = torch.where(valid[..., None], kvn, torch.zeros_like(kvn))
+    key, value = kvn[..., :D].reshape(B, M, K, H, dh), kvn[..., D:].reshape(B, M, K, H, dh)
+    qh = q_scaled.to(acc).reshape(B, M, G, H, dh)
+    s = torch.einsum("bmghd,bmkhd->bmghk", qh, key) + torch.einsum("bmghc,bmkc->bmghk", qhat.to(acc), rho)
+    pair_ok = valid[:, :, None, None, :]
+    return valid, nbr, rho, key, value, qh, s, pair_ok
+
+
+def attention_core(q_scaled: Tensor, qhat: Tensor, kv_proj: Tensor, q_pose: Tensor, kv_pose: Tensor,
+                   idx: Tensor, masked: Tensor, dropout_p: float = 0.0, seed: Optional[Tensor] = None,
+                   keep: Optional[Tensor] = None):
+    """The fused kernels' core in plain torch: ``(z, sigma, lse, kept)`` from the same inputs.
+
+    q_scaled [B, M, G, D], qhat [B, M, G, H, d_rpe] (internal channel order), kv_proj [B, N, 2D]
+    (one compute dtype), poses, the selection idx/masked [B, M, K]. Outputs in fp32 (fp64 for
+    fp64 inputs): z [B, M, G, D], sigma [B, M, G, H, d_rpe] (internal order), lse and kept
+    [B, M, G, H] (lse = -inf and everything else 0 for a row with no valid neighbour). Slots
+    with an out-of-range index or a non-finite relative pose count as masked, as in the kernels.
+    Differentiable w.r.t. q_scaled, qhat and kv_proj. Dropout: ``keep`` (bool [B, M, G, H, K])
+    if given, else ``core_dropout_keep`` from ``seed``.
+    """
+    B, M, G, D = q_scaled.shape
+    valid, nbr, rho, key, value, qh, s, pair_ok = _core_pairs(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, masked)
+    s = torch.where(pair_ok, s, torch.full_like(s, -math.inf))
+    m = s.amax(-1, keepdim=True).detach()
+    m = torch.where(torch.isfinite(m), m, torch.zeros_like(m))
+    e = torch.where(pair_ok, torch.exp(s - m), torch.zeros_like(s))
+    l_sum = e.sum(-1)
+    has = l_sum > 0
+    l_safe = torch.where(has, l_sum, torch.ones_like(l_sum))
+    lse = torch.where(has, m[..., 0] + torch.log(l_safe), torch.full_like(l_sum, -math.inf))
+    alpha = e / l_safe[..., None]
+    if keep is None and dropout_p > 0.0 and seed is not None:
+        keep = core_dropout_keep(alpha.shape, dropout_p, seed, alpha.device)
+    if keep is not None and dropout_p > 0.0:
+        alpha = torch.where(keep, alpha / (1.0 - dropout_p), torch.zeros_like(alpha))
+    z = torch.einsum("bmghk,bmkhd->bmghd", alpha, value).reshape(B, M, G, D)
+    sigma = torch.einsum("bmghk,bmkc->bmghc", alpha, rho)
+    kept = alpha.sum(-1)
+    return z, sigma, lse, kept
+
+
+def attention_core_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, masked, lse, z, sigma, kept,
+                            dz, dsigma, dlse, dkept, dropout_p: float = 0.0, seed: Optional[Tensor] = None):
+    """Gradients (dq_scaled, dqhat, dkv_proj) of :func:`attention_core`, written out (no autograd:
+    this runs inside the ``knarpe::attention_core_backward`` op, below the autograd dispatch).
+
+    Same formulas as the fused backward (triton/attention_bwd.py): with a' = alpha c,
+    da' = dz . v + dsigma . rho + dkept, Delta = dz . z + dsigma . sigma + dkept kept - dlse,
+    ds = alpha (c da' - Delta); dq = sum ds k, dqhat = sum ds rho, dk, dv scattered per key.
+    """
+    B, M, G, D = q_scaled.shape
+    H = qhat.shape[3]
+    N = kv_proj.shape[1]
+    dh = D // H
+    valid, nbr, rho, key, value, qh, s, pair_ok = _core_pairs(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, masked)
+    acc = s.dtype
+    live = torch.isfinite(lse)
+    lse_safe = torch.where(live, lse.to(acc), torch.zeros_like(lse, dtype=acc))
+    ok = pair_ok & live[..., None]
+    alpha = torch.where(ok, torch.exp(torch.where(ok, s - lse_safe[..., None], torch.zeros_like(s))),
+                        torch.zeros_like(s))
+
+    def _g(g, like):
+        return torch.zeros_like(like, dtype=acc) if g is None else g.to(acc)
+
+    dz, dsigma, dlse, dkept = _g(dz, z), _g(dsigma, sigma), _g(dlse, lse), _g(dkept, kept)
+    dz, dsigma = torch.where(live[..., None].repeat_interleave(dh, -1).reshape(B, M, G, D), dz, 0.0), \
+        torch.where(live[..., None], dsigma, 0.0)
+    dz_h = dz.reshape(B, M, G, H, dh)
+    qh = torch.where(live[..., None], qh, torch.zeros_like(qh))  # dead rows may hold NaN
+    da = (torch.einsum("bmghd,bmkhd->bmghk", dz_h, value) + torch.einsum("bmghc,bmkc->bmghk", dsigma, rho)
+          + dkept[..., None])
+    keep = core_dropout_keep(alpha.shape, dropout_p, seed, alpha.device) if seed is not None else None
+    if keep is not None:
+        a_drop = torch.where(keep, alpha / (1.0 - dropout_p), torch.zeros_like(alpha))
+        da = torch.where(keep, da / (1.0 - dropout_p), torch.zeros_like(da))
+    else:
+        a_drop = alpha
+    zz = torch.where(live[..., None].repeat_interleave(dh, -1).reshape(B, M, G, D), z.to(acc), 0.0)
+    delta = ((dz * zz).reshape(B, M, G, H, dh).sum(-1) + (dsigma * torch.where(live[..., None], sigma.to(acc), 0.0)).sum(-1)
+             + dkept * torch.where(live, kept.to(acc), 0.0) - dlse)
+    ds = alpha * (da - delta[..., None])  # [B, M, G, H, K]
+    dq = torch.einsum("bmghk,bmkhd->bmghd", ds, key).reshape(B, M, G, D)
+    dqhat = torch.einsum("bmghk,bmkc->bmghc", ds, rho)
+    dk = torch.einsum("bmghk,bmghd->bmkhd", ds, qh).reshape(B, M, -1, D)
+    dv = torch.einsum("bmghk,bmghd->bmkhd", a_drop, dz_h).reshape(B, M, -1, D)
+    dkv = torch.zeros(B * max(N, 1), 2 * D, dtype=acc, device=q_scaled.device)
+    flat = (nbr + torch.arange(B, device=nbr.device).view(B, 1, 1) * max(N, 1)).reshape(-1)
+    contrib = torch.cat([dk, dv], -1).reshape(-1, 2 * D) * valid.reshape(-1, 1).to(acc)
+    dkv.index_add_(0, flat, contrib)
+    dkv = dkv.view(B, max(N, 1), 2 * D)[:, :N]
+    return dq.to(q_scaled.dtype), dqhat.to(qhat.dtype), dkv.to(kv_proj.dtype).contiguous()

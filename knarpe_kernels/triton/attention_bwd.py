@@ -49,7 +49,7 @@ from torch.autograd.function import once_differentiable
 
 from ..dispatch import interpreter_on
 from ..encoding import xy_frequencies
-from .attention_fwd import _dot_precision, _next_pow2, attention_core_forward, mma, rpe_tile
+from .attention_fwd import _dot_precision, _next_pow2, attention_core_forward, mma, rpe_tile, seed_tensor
 
 # Tests set this: every buffer the backward kernels must fully write starts as NaN, so an
 # element a kernel fails to write shows up (the atomic accumulator always starts at zero).
@@ -66,7 +66,7 @@ def _bwd_query_kernel(
     q_ptr, qhat_ptr, kv_ptr, q_pose_ptr, kv_pose_ptr, idx_ptr, masked_ptr, kv_invalid_ptr, f_xy_ptr,
     lse_ptr, z_ptr, sigma_ptr, kept_ptr, dz_ptr, dsigma_ptr, dkept_ptr, dlse_ptr,
     dq_ptr, dqhat_ptr, dkv_ptr, coef_ptr,
-    M, N, K, dropout_p, seed,
+    M, N, K, dropout_p, seed_ptr,
     G: tl.constexpr, H: tl.constexpr, DH: tl.constexpr, D_PAD: tl.constexpr,
     D_RPE: tl.constexpr, U_PAD: tl.constexpr, GH_PAD: tl.constexpr, G_PAD: tl.constexpr,
     BLOCK_K: tl.constexpr, KP: tl.constexpr,
@@ -131,6 +131,8 @@ def _bwd_query_kernel(
 
     dq_acc = tl.zeros((GH_PAD, D_PAD), ACC)
     dqhat_acc = tl.zeros((GH_PAD, R_PAD), ACC)
+    if DROPOUT:
+        seed = tl.load(seed_ptr)  # the forward's seed tensor: the same Philox stream
     for start in range(0, K, BLOCK_K):
         # ---- the forward's chunk, unchanged: selection, validity, rho, k and v tiles ------
         j = start + tl.arange(0, BLOCK_K)
@@ -332,7 +334,7 @@ def attention_core_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, maske
             idx, masked.contiguous().view(torch.int8), kvi, f_xy,
             lse, z, sigma, kept, dz, dsigma, dkept, dlse,
             dq, dqhat, dkv, coef,
-            M, N, K, float(dropout_p), int(seed),
+            M, N, K, float(dropout_p), seed_tensor(seed, device),
             G=G, H=H, DH=D // H, D_PAD=_next_pow2(D), D_RPE=d_rpe,
             # R_PAD = 2 U_PAD >= 16: the dots over the encoding need K >= 16 on GPUs
             U_PAD=max(8, _next_pow2(d_rpe // 2)),
@@ -391,7 +393,7 @@ class KnarpeCore(torch.autograd.Function):
         ctx.set_materialize_grads(False)
         ctx.save_for_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, masked, lse, z, sigma, kept,
                               kv_invalid if knn is None else None)
-        ctx.dropout_p, ctx.seed, ctx.deterministic = float(dropout_p), int(seed), deterministic
+        ctx.dropout_p, ctx.seed, ctx.deterministic = float(dropout_p), seed, deterministic  # seed: int or tensor
         return z, sigma, lse, kept, idx, masked
 
     @staticmethod

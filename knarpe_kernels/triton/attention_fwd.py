@@ -30,8 +30,10 @@ import torch.nn.functional as F
 import triton
 import triton.language as tl
 
+from .. import ops
 from ..dispatch import autocast_on, interpreter_on
 from ..encoding import xy_frequencies
+from ..reference import to_internal_rpe_order
 
 
 def internal_rpe_order(d_rpe: int, device=None) -> torch.Tensor:
@@ -84,7 +86,7 @@ def _knarpe_fwd_kernel(
     q_ptr, qhat_ptr, kv_ptr, q_pose_ptr, kv_pose_ptr, idx_ptr, masked_ptr,
     kv_invalid_ptr, dist_limit_ptr, f_xy_ptr,
     z_ptr, sigma_ptr, lse_ptr, asum_ptr,
-    M, N, K, dist_limit_value, dropout_p, seed,
+    M, N, K, dist_limit_value, dropout_p, seed_ptr,
     G: tl.constexpr, H: tl.constexpr, DH: tl.constexpr, D_PAD: tl.constexpr,
     D_RPE: tl.constexpr, U_PAD: tl.constexpr, GH_PAD: tl.constexpr, G_PAD: tl.constexpr,
     BLOCK_K: tl.constexpr, KP: tl.constexpr, BLOCK_N: tl.constexpr,
@@ -144,6 +146,8 @@ def _knarpe_fwd_kernel(
     kept = tl.zeros((GH_PAD,), ACC)  # sum of kept (post-dropout) unnormalised weights
     acc_v = tl.zeros((GH_PAD, D_PAD), ACC)
     acc_r = tl.zeros((GH_PAD, R_PAD), ACC)
+    if DROPOUT:
+        seed = tl.load(seed_ptr)  # a device tensor: no host sync, a new draw per CUDA-graph replay
     for start in range(0, K, BLOCK_K):
         j = start + tl.arange(0, BLOCK_K)
         j_ok = j < K
@@ -246,22 +250,24 @@ def _out(shape, dtype, device):
     return torch.full(shape, fill, dtype=dtype, device=device)
 
 
-_PERM_CACHE = {}
-
-
-def _rpe_perm(d_rpe: int, device) -> torch.Tensor:
-    key = (d_rpe, str(device))
-    if key not in _PERM_CACHE:
-        _PERM_CACHE[key] = internal_rpe_order(d_rpe, device)
-    return _PERM_CACHE[key]
-
-
 # How a call without ``knn=`` selects its neighbours:
 #   False: the selection kernel (knn.py, many queries per program) runs first, then the attention
 #          kernel reads its [B, M, k] output: two launches.
 #   True:  one launch; each attention program first selects for its own query (one row per
 #          program). Measured slower on an H100 (docs/perf-notes.md, v1), hence not the default.
 FUSE_SELECTION = False
+
+
+def seed_tensor(seed, device) -> torch.Tensor:
+    """The dropout seed as the kernels read it: a one-element int64 tensor on ``device``.
+
+    A tensor is used as is (no copy, no sync); a Python int (tests, direct calls) is wrapped.
+    """
+    if isinstance(seed, torch.Tensor):
+        if seed.device != torch.device(device):
+            raise ValueError(f"the dropout seed is on {seed.device}, the inputs on {device}")
+        return seed.reshape(-1)[:1].to(torch.int64)
+    return torch.tensor([int(seed)], dtype=torch.int64, device=device)
 
 
 def attention_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, k, *, knn=None, kv_invalid=None,
@@ -312,7 +318,7 @@ def attention_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, k, *, knn=N
         kernel, config = (_knarpe_fwd_jit, INTERPRETER_CONFIG) if interpreter_on() else (_knarpe_fwd_tuned, {})
         kernel[(M, B)](
             q_scaled, qhat, kv_proj, q_pose.detach().to(geo).contiguous(), kv_pose.detach().to(geo).contiguous(), idx, masked.view(torch.int8), kvi, limit_ptr, f_xy,
-            z, sigma, lse, kept, M, N, k, limit_value, float(dropout_p), int(seed),
+            z, sigma, lse, kept, M, N, k, limit_value, float(dropout_p), seed_tensor(seed, device),
             # U_PAD >= 8: the encoding is a dot operand, and GPU dots need K >= 16
             G=G, H=H, DH=D // H, D_PAD=_next_pow2(D), D_RPE=d_rpe, U_PAD=max(8, _next_pow2(d_rpe // 2)),
             GH_PAD=max(16, _next_pow2(G * H)), G_PAD=max(16, _next_pow2(G)), KP=KP,
@@ -342,7 +348,7 @@ def project_inputs(q, kv, in_proj_weight, in_proj_bias, rpe_weight, n_head):
         q_proj = F.linear(q.to(cdtype), w[:D], b[:D] if b is not None else None)
         q_scaled = (q_proj * (1.0 / math.sqrt(DH))).contiguous()  # [B, M, G, D]
         kv_proj = F.linear(kv.to(cdtype), w[D:], b[D:] if b is not None else None).contiguous()  # [B, N, 2D]
-        w_rpe = rpe_weight[:, _rpe_perm(d_rpe, device)].to(cdtype)  # internal channel order
+        w_rpe = to_internal_rpe_order(rpe_weight).to(cdtype)  # internal channel order (views, no index tensor)
         # qhat_gh = W^k_h^T q_gh: [H, B*M*G, DH] @ [H, DH, d_rpe]
         qhat = torch.bmm(q_scaled.view(-1, H, DH).transpose(0, 1), w_rpe[:D].view(H, DH, d_rpe))
         qhat = qhat.transpose(0, 1).reshape(B, M, G, H, d_rpe).contiguous()
@@ -375,23 +381,31 @@ def knarpe_attention_triton(q, kv, q_pose, kv_pose, k, in_proj_weight, in_proj_b
                             dist_limit=None, knn=None, dropout_p=0.0, deterministic: Optional[bool] = None):
     """Fused KNARPE attention; returns (out, (idx, masked)). Arguments are validated upstream.
 
-    Differentiable (w.r.t. q, kv and the weights) through the fused backward of
-    ``attention_bwd.KnarpeCore``; ``deterministic`` picks its bitwise-reproducible scatter
-    (None: follow ``torch.are_deterministic_algorithms_enabled()``).
+    The selection and the core run as the registered ops ``knarpe::knn_select`` and
+    ``knarpe::attention_core`` (knarpe_kernels/ops.py), everything around them is plain torch, so
+    the call traces under torch.compile / torch.export without a graph break. Differentiable
+    (w.r.t. q, kv and the weights) through ``knarpe::attention_core_backward``; ``deterministic``
+    picks its bitwise-reproducible scatter (None: follow
+    ``torch.are_deterministic_algorithms_enabled()`` at backward time). With ``FUSE_SELECTION``
+    (and no ``knn``) the one-launch path of ``attention_bwd.KnarpeCore`` runs instead (eager only).
     """
     squeeze = q.dim() == 3
     q4 = q[:, :, None] if squeeze else q
     q_scaled, qhat, kv_proj, w_rpe = project_inputs(q4, kv, in_proj_weight, in_proj_bias, rpe_weight, n_head)
-    seed = int(torch.randint(0, 2**31 - 1, (1,)).item()) if dropout_p > 0 else 0
-    if torch.is_grad_enabled() and (q_scaled.requires_grad or qhat.requires_grad or kv_proj.requires_grad):
+    seed = ops.dropout_seed(dropout_p, q.device)
+    if knn is None and FUSE_SELECTION:
         from .attention_bwd import knarpe_core
 
         z, sigma, lse, kept, idx, masked = knarpe_core(
-            q_scaled, qhat, kv_proj, q_pose, kv_pose, k, knn=knn, kv_invalid=kv_invalid, dist_limit=dist_limit,
+            q_scaled, qhat, kv_proj, q_pose, kv_pose, k, knn=None, kv_invalid=kv_invalid, dist_limit=dist_limit,
             q_invalid=q_invalid, dropout_p=dropout_p, seed=seed, deterministic=deterministic)
     else:
-        z, sigma, lse, kept, idx, masked = attention_core_forward(
-            q_scaled, qhat, kv_proj, q_pose, kv_pose, k, knn=knn, kv_invalid=kv_invalid, dist_limit=dist_limit,
-            q_invalid=q_invalid, dropout_p=dropout_p, seed=seed)
+        if knn is None:
+            knn = ops.knn_select_op(q_pose, kv_pose, k, kv_invalid=kv_invalid, dist_limit=dist_limit)
+        idx = knn[0]
+        masked = knn[1] if q_invalid is None else knn[1] | q_invalid[:, :, None]
+        z, sigma, lse, kept = torch.ops.knarpe.attention_core(
+            q_scaled, qhat, kv_proj, q_pose.detach(), kv_pose.detach(), idx, masked, float(dropout_p), seed,
+            deterministic)
     out = finish_output(z, sigma, kept, lse, w_rpe, rpe_bias, out_proj_weight, out_proj_bias, q_invalid, n_head)
     return (out[:, :, 0] if squeeze else out), (idx, masked)

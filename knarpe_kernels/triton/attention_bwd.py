@@ -18,7 +18,7 @@ Given the upstream gradients dz, dsigma, dkept (and dlse, normally zero):
 Kernels:
 
 * ``_bwd_query_kernel``: one program per query row (grid (M, B)), neighbours in
-  BLOCK_K chunks exactly as the forward (same validity rules, rho recomputed with ``rpe_tile``,
+  BLOCK_K chunks exactly as the forward (``neighbour_chunk``: same validity rules and rho,
   dropout mask regenerated from the same Philox offsets). alpha is recomputed from the saved
   lse, Delta comes from the saved z / sigma / kept, so nothing per pair is saved by the forward.
   The four per-chunk products are tensor-core dots over the block-diagonal [GH_PAD, D] q and dz
@@ -49,7 +49,7 @@ from torch.autograd.function import once_differentiable
 
 from ..dispatch import interpreter_on
 from ..encoding import xy_frequencies
-from .attention_fwd import _dot_precision, _next_pow2, attention_core_forward, mma, rpe_tile, seed_tensor
+from .attention_fwd import _dot_precision, _next_pow2, attention_core_forward, mma, neighbour_chunk, seed_tensor
 
 # Tests set this: every buffer the backward kernels must fully write starts as NaN, so an
 # element a kernel fails to write shows up (the atomic accumulator always starts at zero).
@@ -134,35 +134,14 @@ def _bwd_query_kernel(
     if DROPOUT:
         seed = tl.load(seed_ptr)  # the forward's seed tensor: the same Philox stream
     for start in range(0, K, BLOCK_K):
-        # ---- the forward's chunk, unchanged: selection, validity, rho, k and v tiles ------
-        j = start + tl.arange(0, BLOCK_K)
-        j_ok = j < K
-        nbr = tl.load(idx_ptr + row * K + j, mask=j_ok, other=0).to(tl.int64)
-        valid = j_ok & (tl.load(masked_ptr + row * K + j, mask=j_ok, other=1) == 0)
-        valid = valid & (nbr >= 0) & (nbr < N)
-        nbr = tl.where(valid, nbr, 0)
-        if HAS_INVALID:
-            valid = valid & (tl.load(kv_invalid_ptr + pid_b * N + nbr, mask=valid, other=1) == 0)
-
-        kx = tl.load(kv_pose_base + nbr * 3 + 0, mask=valid, other=0.0)
-        ky = tl.load(kv_pose_base + nbr * 3 + 1, mask=valid, other=0.0)
-        kyaw = tl.load(kv_pose_base + nbr * 3 + 2, mask=valid, other=0.0)
-        dx = kx - qx
-        dy = ky - qy
-        rx = cos_q * dx + sin_q * dy
-        ry = cos_q * dy - sin_q * dx
-        ryaw = kyaw - qyaw
-        valid = valid & (tl.abs(rx) < float("inf")) & (tl.abs(ry) < float("inf")) & (tl.abs(ryaw) < float("inf"))
-        rx = tl.where(valid, rx, 0.0)
-        ry = tl.where(valid, ry, 0.0)
-        ryaw = tl.where(valid, ryaw, 0.0)
-        rho = rpe_tile(rx, ry, ryaw, f_xy_ptr, D_RPE, U_PAD, BLOCK_K, qx.dtype)  # [BLOCK_K, R_PAD]
+        # ---- the forward's chunk (the same function): selection, validity, rho, k and v ----
+        j, valid, nbr, rho, k_tile, v_tile = neighbour_chunk(
+            start, row, K, N, pid_b, idx_ptr, masked_ptr, kv_invalid_ptr, kv_base, kv_pose_base, f_xy_ptr,
+            qx, qy, qyaw, cos_q, sin_q, d, d_ok, HAS_INVALID, D, D_RPE, U_PAD, BLOCK_K)
         rho_c = rho.to(qhat.dtype)
-
+        j_ok = j < K
         kv_off = nbr[:, None] * (2 * D) + d[None, :]
         kv_mask = valid[:, None] & d_ok[None, :]
-        k_tile = tl.load(kv_base + kv_off, mask=kv_mask, other=0.0)
-        v_tile = tl.load(kv_base + kv_off + D, mask=kv_mask, other=0.0)
 
         # ---- recompute the normalised weights ---------------------------------------------
         s = mma(q_bd, tl.trans(k_tile), DOT_PRECISION, DOT_UPCAST)

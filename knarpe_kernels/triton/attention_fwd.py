@@ -74,6 +74,49 @@ def rpe_tile(rx, ry, ryaw, f_xy_ptr, D_RPE: tl.constexpr, U_PAD: tl.constexpr, B
 
 
 @triton.jit
+def neighbour_chunk(start, row, K, N, pid_b, idx_ptr, masked_ptr, kv_invalid_ptr, kv_base, kv_pose_base,
+                    f_xy_ptr, qx, qy, qyaw, cos_q, sin_q, d, d_ok, HAS_INVALID: tl.constexpr, D: tl.constexpr,
+                    D_RPE: tl.constexpr, U_PAD: tl.constexpr, BLOCK_K: tl.constexpr):
+    """Slots start .. start + BLOCK_K of one query's selection: the forward and the backward
+    read them through this one function, so both see the same neighbours and encodings.
+
+    Returns (j, valid, nbr, rho [BLOCK_K, R_PAD] in the poses' dtype, k and v tiles
+    [BLOCK_K, D_PAD]). A slot is valid if it is in range, unmasked, points inside kv, its key is
+    not padding (HAS_INVALID) and its relative pose is finite; invalid slots read nothing and
+    hold zeros.
+    """
+    j = start + tl.arange(0, BLOCK_K)
+    j_ok = j < K
+    nbr = tl.load(idx_ptr + row * K + j, mask=j_ok, other=0).to(tl.int64)
+    valid = j_ok & (tl.load(masked_ptr + row * K + j, mask=j_ok, other=1) == 0)
+    valid = valid & (nbr >= 0) & (nbr < N)  # never read outside kv, whatever idx holds
+    nbr = tl.where(valid, nbr, 0)
+    if HAS_INVALID:
+        valid = valid & (tl.load(kv_invalid_ptr + pid_b * N + nbr, mask=valid, other=1) == 0)
+
+    kx = tl.load(kv_pose_base + nbr * 3 + 0, mask=valid, other=0.0)
+    ky = tl.load(kv_pose_base + nbr * 3 + 1, mask=valid, other=0.0)
+    kyaw = tl.load(kv_pose_base + nbr * 3 + 2, mask=valid, other=0.0)
+    dx = kx - qx
+    dy = ky - qy
+    rx = cos_q * dx + sin_q * dy
+    ry = cos_q * dy - sin_q * dx
+    ryaw = kyaw - qyaw
+    # a neighbour whose relative pose is not finite (e.g. a NaN yaw) is masked out
+    valid = valid & (tl.abs(rx) < float("inf")) & (tl.abs(ry) < float("inf")) & (tl.abs(ryaw) < float("inf"))
+    rx = tl.where(valid, rx, 0.0)
+    ry = tl.where(valid, ry, 0.0)
+    ryaw = tl.where(valid, ryaw, 0.0)
+    rho = rpe_tile(rx, ry, ryaw, f_xy_ptr, D_RPE, U_PAD, BLOCK_K, qx.dtype)
+
+    kv_off = nbr[:, None] * (2 * D) + d[None, :]
+    kv_mask = valid[:, None] & d_ok[None, :]
+    k_tile = tl.load(kv_base + kv_off, mask=kv_mask, other=0.0)
+    v_tile = tl.load(kv_base + kv_off + D, mask=kv_mask, other=0.0)
+    return j, valid, nbr, rho, k_tile, v_tile
+
+
+@triton.jit
 def mma(a, b, PRECISION: tl.constexpr, UPCAST: tl.constexpr):
     """tl.dot with fp32 accumulation. UPCAST feeds bf16 operands as fp32: the same products
     (bf16 values are exact in fp32), used under the interpreter, whose bf16 dot is wrong."""
@@ -149,34 +192,9 @@ def _knarpe_fwd_kernel(
     if DROPOUT:
         seed = tl.load(seed_ptr)  # a device tensor: no host sync, a new draw per CUDA-graph replay
     for start in range(0, K, BLOCK_K):
-        j = start + tl.arange(0, BLOCK_K)
-        j_ok = j < K
-        nbr = tl.load(idx_ptr + row * K + j, mask=j_ok, other=0).to(tl.int64)
-        valid = j_ok & (tl.load(masked_ptr + row * K + j, mask=j_ok, other=1) == 0)
-        valid = valid & (nbr >= 0) & (nbr < N)  # never read outside kv, whatever idx holds
-        nbr = tl.where(valid, nbr, 0)
-        if HAS_INVALID:
-            valid = valid & (tl.load(kv_invalid_ptr + pid_b * N + nbr, mask=valid, other=1) == 0)
-
-        kx = tl.load(kv_pose_base + nbr * 3 + 0, mask=valid, other=0.0)
-        ky = tl.load(kv_pose_base + nbr * 3 + 1, mask=valid, other=0.0)
-        kyaw = tl.load(kv_pose_base + nbr * 3 + 2, mask=valid, other=0.0)
-        dx = kx - qx
-        dy = ky - qy
-        rx = cos_q * dx + sin_q * dy
-        ry = cos_q * dy - sin_q * dx
-        ryaw = kyaw - qyaw
-        # a neighbour whose relative pose is not finite (e.g. a NaN yaw) is masked out
-        valid = valid & (tl.abs(rx) < float("inf")) & (tl.abs(ry) < float("inf")) & (tl.abs(ryaw) < float("inf"))
-        rx = tl.where(valid, rx, 0.0)
-        ry = tl.where(valid, ry, 0.0)
-        ryaw = tl.where(valid, ryaw, 0.0)
-        rho = rpe_tile(rx, ry, ryaw, f_xy_ptr, D_RPE, U_PAD, BLOCK_K, qx.dtype)  # [BLOCK_K, R_PAD]
-
-        kv_off = nbr[:, None] * (2 * D) + d[None, :]
-        kv_mask = valid[:, None] & d_ok[None, :]
-        k_tile = tl.load(kv_base + kv_off, mask=kv_mask, other=0.0)
-        v_tile = tl.load(kv_base + kv_off + D, mask=kv_mask, other=0.0)
+        j, valid, nbr, rho, k_tile, v_tile = neighbour_chunk(
+            start, row, K, N, pid_b, idx_ptr, masked_ptr, kv_invalid_ptr, kv_base, kv_pose_base, f_xy_ptr,
+            qx, qy, qyaw, cos_q, sin_q, d, d_ok, HAS_INVALID, D, D_RPE, U_PAD, BLOCK_K)
         rho_c = rho.to(qhat.dtype)  # the dtype of the dots
 
         logits = mma(q_bd, tl.trans(k_tile), DOT_PRECISION, DOT_UPCAST)

@@ -62,6 +62,8 @@ from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from benchmarks.bench_forward import _json_default, slugify  # noqa: E402  (one naming of results files)
+
 ROOT = Path(__file__).resolve().parents[1]
 
 BACKENDS = ("triton", "reference")
@@ -96,21 +98,6 @@ def log(msg: str) -> None:
 def err_str(exc: BaseException, limit: int = 800) -> str:
     text = f"{type(exc).__name__}: {exc}".strip().replace("\n", " | ")
     return text if len(text) <= limit else text[:limit] + " ..."
-
-
-def slugify(name: str) -> str:
-    out = "".join(ch.lower() if ch.isalnum() else "-" for ch in name)
-    while "--" in out:
-        out = out.replace("--", "-")
-    return out.strip("-") or "device"
-
-
-def _json_default(o):
-    if isinstance(o, Path):
-        return str(o)
-    if isinstance(o, float) and not math.isfinite(o):
-        return str(o)
-    return repr(o)
 
 
 def _finite(x):

@@ -14,6 +14,7 @@ Run from the repository root: ``python -m pytest tests/test_hptr_model.py``.
 from __future__ import annotations
 
 import math
+import os
 import re
 from pathlib import Path
 from typing import Dict, Optional, Tuple
@@ -442,6 +443,24 @@ def test_float_agent_type_and_train_mode_run():
     # the carried, unused published parameters are frozen and get no gradient
     frozen = [n for n, p in model.named_parameters() if not p.requires_grad]
     assert frozen and all(re.fullmatch(r"anchor_decoder\.\d+\.self_attn\.mlp_rpe\.(weight|bias)", n) for n in frozen)
+
+
+@pytest.mark.skipif(os.environ.get("TRITON_INTERPRET") != "1" and not torch.cuda.is_available(),
+                    reason="the Triton backend needs a GPU or TRITON_INTERPRET=1 (scripts/test.sh sets it)")
+def test_triton_backend_gives_the_reference_predictions():
+    """The whole model on the Triton kernels (interpreter in CI) predicts what the reference does."""
+    pytest.importorskip("triton")
+    seed = fresh_seed()
+    inputs = make_inputs(seed)
+    ref = hptr.HPTR(**SMALL).eval()
+    fast = hptr.HPTR(**{**SMALL, "backend": "triton"}).eval()
+    fast.load_state_dict(ref.state_dict())
+    with torch.no_grad():
+        valid_r, conf_r, pred_r = ref(**inputs)
+        valid_t, conf_t, pred_t = fast(**inputs)
+    assert torch.equal(valid_t, valid_r)
+    assert rel_err(conf_t, conf_r) <= 1e-4, f"conf rel err {rel_err(conf_t, conf_r):.2e} (seed {seed})"
+    assert rel_err(pred_t, pred_r) <= 1e-4, f"pred rel err {rel_err(pred_t, pred_r):.2e} (seed {seed})"
 
 
 def test_backend_reaches_every_attention():

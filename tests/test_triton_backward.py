@@ -68,10 +68,11 @@ def _keep_mask_kernel(out_ptr, seed, p, K, GH, GH_PAD: tl.constexpr, KP: tl.cons
              mask=(r[:, None] < GH) & (j[None, :] < K))
 
 
-def keep_mask(B, M, G, H, K, p, seed, device):
+def keep_mask(B, M, G, H, K, p, seed, device, dtype=torch.float64):
+    """The kernels' dropout mask for inputs of ``dtype`` (the row padding depends on it)."""
     out = torch.zeros(B, M, G * H, K, dtype=torch.int8, device=device)
     if p > 0:
-        gh_pad = max(16, 1 << max(0, (G * H - 1).bit_length()))
+        gh_pad = attention_fwd.rows_pad(G, H, dtype)
         _keep_mask_kernel[(B * M,)](out, int(seed), float(p), K, G * H, GH_PAD=gh_pad,
                                     KP=1 << max(0, (K - 1).bit_length()))
     else:

@@ -49,7 +49,8 @@ from torch.autograd.function import once_differentiable
 
 from ..dispatch import interpreter_on
 from ..encoding import xy_frequencies
-from .attention_fwd import _dot_precision, _next_pow2, attention_core_forward, mma, neighbour_chunk, seed_tensor
+from .attention_fwd import (_dot_precision, _next_pow2, attention_core_forward, mma, neighbour_chunk, rows_pad,
+                            seed_tensor)
 
 # Tests set this: every buffer the backward kernels must fully write starts as NaN, so an
 # element a kernel fails to write shows up (the atomic accumulator always starts at zero).
@@ -317,7 +318,7 @@ def attention_core_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, maske
             G=G, H=H, DH=D // H, D_PAD=_next_pow2(D), D_RPE=d_rpe,
             # R_PAD = 2 U_PAD >= 16: the dots over the encoding need K >= 16 on GPUs
             U_PAD=max(8, _next_pow2(d_rpe // 2)),
-            GH_PAD=max(16, _next_pow2(G * H)), G_PAD=max(16, _next_pow2(G)), KP=_next_pow2(K),
+            GH_PAD=rows_pad(G, H, cdtype), G_PAD=max(16, _next_pow2(G)), KP=_next_pow2(K),
             HAS_INVALID=has_invalid, DROPOUT=dropout_p > 0.0, DETERMINISTIC=bool(deterministic),
             SPLIT_HI_LO=cdtype in (torch.bfloat16, torch.float16),
             DOT_PRECISION=_dot_precision(cdtype), DOT_UPCAST=interpreter_on() and cdtype == torch.bfloat16,

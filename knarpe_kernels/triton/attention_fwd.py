@@ -250,6 +250,18 @@ def _next_pow2(x: int) -> int:
     return 1 << max(0, (x - 1).bit_length())
 
 
+def rows_pad(G: int, H: int, dtype: torch.dtype) -> int:
+    """GH_PAD, the padded number of (group, head) rows of the kernels' dots (>= 16 for tl.dot).
+
+    16-bit inputs get at least 32 rows: on an H100 the 16-row bf16 variant gave wrong results
+    (G = 1, H = 4; docs/perf-notes.md, v1) while the 32-row one (G = 6) was right; until the
+    16-row failure is understood the kernels use only the verified shape. Forward and backward
+    must agree (the dropout offsets depend on it), so both call this.
+    """
+    floor = 32 if dtype in (torch.bfloat16, torch.float16) else 16
+    return max(floor, _next_pow2(G * H))
+
+
 def _dot_precision(dtype: torch.dtype) -> str:
     if dtype == torch.float64 or (dtype == torch.float32 and not torch.backends.cuda.matmul.allow_tf32):
         return "ieee"
@@ -339,7 +351,7 @@ def attention_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, k, *, knn=N
             z, sigma, lse, kept, M, N, k, limit_value, float(dropout_p), seed_tensor(seed, device),
             # U_PAD >= 8: the encoding is a dot operand, and GPU dots need K >= 16
             G=G, H=H, DH=D // H, D_PAD=_next_pow2(D), D_RPE=d_rpe, U_PAD=max(8, _next_pow2(d_rpe // 2)),
-            GH_PAD=max(16, _next_pow2(G * H)), G_PAD=max(16, _next_pow2(G)), KP=KP,
+            GH_PAD=rows_pad(G, H, q_scaled.dtype), G_PAD=max(16, _next_pow2(G)), KP=KP,
             BLOCK_N=max(KP, 16), FUSED_KNN=knn is None, HAS_INVALID=has_invalid, LIMIT_MODE=limit_mode,
             DROPOUT=dropout_p > 0.0, DOT_PRECISION=_dot_precision(cdtype),
             DOT_UPCAST=interpreter_on() and cdtype == torch.bfloat16, ACC=tl.float64 if acc == torch.float64 else tl.float32,

@@ -49,8 +49,8 @@ from torch.autograd.function import once_differentiable
 
 from ..dispatch import interpreter_on
 from ..encoding import xy_frequencies
-from .attention_fwd import (_dot_precision, _next_pow2, attention_core_forward, mma, neighbour_chunk, rows_pad,
-                            seed_tensor)
+from .attention_fwd import (_dot_precision, _next_pow2, attention_core_forward, mma, neighbour_chunk,
+                            query_frame, rows_pad, seed_tensor)
 
 # Tests set this: every buffer the backward kernels must fully write starts as NaN, so an
 # element a kernel fails to write shows up (the atomic accumulator always starts at zero).
@@ -120,12 +120,7 @@ def _bwd_query_kernel(
         dz_lo = (dz_bd - dz_c.to(ACC)).to(q_bd.dtype)
         dsig_lo = (dsig - dsig_c.to(ACC)).to(qhat.dtype)
 
-    # geometry in the poses' dtype (fp32, or fp64 for fp64 poses), as the forward
-    qx = tl.load(q_pose_ptr + row * 3 + 0)
-    qy = tl.load(q_pose_ptr + row * 3 + 1)
-    qyaw = tl.load(q_pose_ptr + row * 3 + 2)
-    cos_q = tl.cos(qyaw)
-    sin_q = tl.sin(qyaw)
+    qx, qy, qyaw, cos_q, sin_q = query_frame(q_pose_ptr, row)
     kv_base = kv_ptr + pid_b * N * (2 * D)
     dkv_base = dkv_ptr + pid_b * N * (2 * D)
     kv_pose_base = kv_pose_ptr + pid_b * N * 3

@@ -74,6 +74,16 @@ def rpe_tile(rx, ry, ryaw, f_xy_ptr, D_RPE: tl.constexpr, U_PAD: tl.constexpr, B
 
 
 @triton.jit
+def query_frame(q_pose_ptr, row):
+    """Pose of query row ``row`` and its yaw's cos, sin, in the poses' dtype (fp32, or fp64 for
+    fp64 poses, as the reference). Forward and backward both start from it."""
+    qx = tl.load(q_pose_ptr + row * 3 + 0)
+    qy = tl.load(q_pose_ptr + row * 3 + 1)
+    qyaw = tl.load(q_pose_ptr + row * 3 + 2)
+    return qx, qy, qyaw, tl.cos(qyaw), tl.sin(qyaw)
+
+
+@triton.jit
 def neighbour_chunk(start, row, K, N, pid_b, idx_ptr, masked_ptr, kv_invalid_ptr, kv_base, kv_pose_base,
                     f_xy_ptr, qx, qy, qyaw, cos_q, sin_q, d, d_ok, HAS_INVALID: tl.constexpr, D: tl.constexpr,
                     D_RPE: tl.constexpr, U_PAD: tl.constexpr, BLOCK_K: tl.constexpr):
@@ -157,12 +167,7 @@ def _knarpe_fwd_kernel(
                    mask=r_ok[:, None] & d_ok[None, :] & ((d[None, :] // DH) == r_h[:, None]), other=0.0)
     qhat = tl.load(qhat_ptr + row * (G * H * D_RPE) + r[:, None] * D_RPE + c[None, :],
                    mask=r_ok[:, None] & c_ok[None, :], other=0.0)
-    # geometry in the poses' dtype (fp32, or fp64 for fp64 poses), as the reference does
-    qx = tl.load(q_pose_ptr + row * 3 + 0)
-    qy = tl.load(q_pose_ptr + row * 3 + 1)
-    qyaw = tl.load(q_pose_ptr + row * 3 + 2)
-    cos_q = tl.cos(qyaw)
-    sin_q = tl.sin(qyaw)
+    qx, qy, qyaw, cos_q, sin_q = query_frame(q_pose_ptr, row)
     kv_base = kv_ptr + pid_b * N * (2 * D)
     kv_pose_base = kv_pose_ptr + pid_b * N * 3
 

@@ -161,7 +161,15 @@ def dropout_seed(dropout_p: float, device: torch.device) -> Tensor:
     a constant 0 without (the kernels then never read it)."""
     if dropout_p > 0.0:
         return torch.randint(0, 2**31 - 1, (1,), device=device, dtype=torch.int64)
-    return torch.zeros(1, device=device, dtype=torch.int64)
+    device = torch.device(device)
+    if torch.compiler.is_compiling() or (device.type == "cuda" and torch.cuda.is_current_stream_capturing()):
+        return torch.zeros(1, device=device, dtype=torch.int64)
+    if device not in _ZERO_SEEDS:  # never written: one per device saves a launch per call
+        _ZERO_SEEDS[device] = torch.zeros(1, device=device, dtype=torch.int64)
+    return _ZERO_SEEDS[device]
+
+
+_ZERO_SEEDS = {}
 
 
 def knn_select_op(q_pose: Tensor, kv_pose: Tensor, k: int, kv_invalid: Optional[Tensor] = None,

@@ -281,10 +281,13 @@ def test_dropout_keep_rate():
     assert torch.allclose(keep.sum(-1).double() / (k * (1 - p)), kept.double(), rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.parametrize("splits", [1, 2], ids=["whole_lists", "split_lists"])
 @pytest.mark.parametrize("deterministic", [False, True], ids=["atomic", "deterministic"])
-def test_dropout_core_matches_masked_reference(deterministic):
+def test_dropout_core_matches_masked_reference(deterministic, splits, monkeypatch):
     """Outputs and gradients of the core with dropout against torch with the same mask (fp64);
-    k = 18 > BLOCK_K spans two chunks."""
+    k = 18 > BLOCK_K spans two chunks (split_lists: over two programs, merged by log-sum-exp)."""
+    monkeypatch.setattr(attention_fwd, "SPLITS", splits)
+    monkeypatch.setattr(attention_fwd, "SPLIT_ALIGN", 16)
     seed = fresh_seed()
     p, k = 0.35, 18
     scene, leaves = _core_inputs(seed, B=2, M=4, N=20, D=32, H=2, G=3, k=k)

@@ -114,6 +114,39 @@ def test_forward_fp32_sweep(case_id, kwargs, selection, monkeypatch):
     _compare(case_id, fused=selection != "given_knn", **kwargs)
 
 
+SPLIT_SWEEP = [
+    ("k40", dict(N=61, k=40)),
+    ("k33_G6", dict(G=6, N=50, k=33)),
+    ("k_gt_N", dict(N=20, k=45)),
+    ("masks", dict(G=6, N=70, k=37, kv_invalid_frac=0.3, q_invalid_frac=0.2, dist_limit="tensor")),
+    ("limit_tiny_all_empty", dict(N=50, k=40, dist_limit=1e-3)),
+    ("fp64", dict(N=61, k=40, dtype=torch.float64)),
+    ("bf16", dict(N=61, k=40, dtype=torch.bfloat16)),
+]
+
+
+@pytest.mark.parametrize("splits", [2, 3])
+@pytest.mark.parametrize("case_id,kwargs", SPLIT_SWEEP, ids=[c[0] for c in SPLIT_SWEEP])
+def test_forward_split_neighbour_lists(case_id, kwargs, splits, monkeypatch):
+    """Each query's list split over programs (flash-decoding), merged by log-sum-exp: the same
+    function, including splits or whole queries with no neighbour."""
+    monkeypatch.setattr(attention_fwd, "SPLITS", splits)
+    monkeypatch.setattr(attention_fwd, "SPLIT_ALIGN", 16)  # the interpreter's BLOCK_K
+    n, split_len = attention_fwd.split_count(2, 5, kwargs["k"], torch.device("cpu"))
+    assert n == min(splits, -(-kwargs["k"] // 16)) and split_len % 16 == 0 and n * split_len >= kwargs["k"]
+    _compare(case_id, fused=True, **kwargs)
+
+
+def test_split_count_heuristic_fills_the_gpu_without_depending_on_tuning_keys(monkeypatch):
+    monkeypatch.setattr(attention_fwd, "_sm_count", lambda device: 132)
+    dev = torch.device("cuda")
+    assert attention_fwd.split_count(1, 16384, 36, dev) == (1, 64)  # many queries: no split
+    n, split_len = attention_fwd.split_count(1, 64, 360, dev)  # anchor-to-all: 64 programs alone
+    assert n > 1 and split_len % attention_fwd.SPLIT_ALIGN == 0 and n * split_len >= 360
+    assert (n - 1) * split_len < 360  # no empty split
+    assert attention_fwd.split_count(1, 1, 5, dev) == (1, 32)  # one chunk cannot split
+
+
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float16, torch.bfloat16], ids=lambda d: DTYPE_ID[d])
 @pytest.mark.parametrize("G", [None, 6], ids=["G1", "G6"])
 def test_forward_dtypes(dtype, G):

@@ -48,9 +48,8 @@ import triton.language as tl
 from torch.autograd.function import once_differentiable
 
 from ..dispatch import interpreter_on
-from ..encoding import xy_frequencies
-from .attention_fwd import (_dot_precision, _next_pow2, attention_core_forward, mma, neighbour_chunk,
-                            query_frame, rows_pad, seed_tensor)
+from .attention_fwd import (_dot_precision, _next_pow2, attention_core_forward, frequency_table, mma,
+                            neighbour_chunk, query_frame, rows_pad, seed_tensor)
 
 # Tests set this: every buffer the backward kernels must fully write starts as NaN, so an
 # element a kernel fails to write shows up (the atomic accumulator always starts at zero).
@@ -299,7 +298,7 @@ def attention_core_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, maske
         coef = dkv  # unused
     if B > 0 and M > 0:
         geo = torch.float64 if q_pose.dtype == torch.float64 else torch.float32
-        f_xy = xy_frequencies(d_rpe, geo, device)
+        f_xy = frequency_table(d_rpe, geo, device)
         has_invalid = kv_invalid is not None
         kvi = kv_invalid.contiguous().view(torch.int8) if has_invalid else f_xy
         kernel, config = ((_bwd_query_jit, INTERPRETER_QUERY_CONFIG) if interpreter_on()

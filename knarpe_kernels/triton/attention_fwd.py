@@ -139,7 +139,7 @@ def _knarpe_fwd_kernel(
     q_ptr, qhat_ptr, kv_ptr, q_pose_ptr, kv_pose_ptr, idx_ptr, masked_ptr,
     kv_invalid_ptr, dist_limit_ptr, f_xy_ptr,
     z_ptr, sigma_ptr, lse_ptr, asum_ptr,
-    M, N, K, dist_limit_value, dropout_p, seed_ptr,
+    M, N, K, dist_limit_value, dropout_p, seed_ptr, split_len,
     G: tl.constexpr, H: tl.constexpr, DH: tl.constexpr, D_PAD: tl.constexpr,
     D_RPE: tl.constexpr, U_PAD: tl.constexpr, GH_PAD: tl.constexpr, G_PAD: tl.constexpr,
     BLOCK_K: tl.constexpr, KP: tl.constexpr, BLOCK_N: tl.constexpr,
@@ -151,7 +151,9 @@ def _knarpe_fwd_kernel(
     R_PAD: tl.constexpr = 2 * U_PAD  # padded encoding width
     pid_m = tl.program_id(0)
     pid_b = tl.program_id(1).to(tl.int64)
+    pid_s = tl.program_id(2)  # which split of the neighbour list (flash-decoding); 0 without splits
     row = pid_b * M + pid_m  # (b, m) as one int64 index
+    out_row = pid_s.to(tl.int64) * (tl.num_programs(1).to(tl.int64) * M) + row  # row of this split's outputs
 
     # ---- per-query constants -------------------------------------------------------------
     r = tl.arange(0, GH_PAD)  # row (g, h) = g * H + h
@@ -196,7 +198,8 @@ def _knarpe_fwd_kernel(
     acc_r = tl.zeros((GH_PAD, R_PAD), ACC)
     if DROPOUT:
         seed = tl.load(seed_ptr)  # a device tensor: no host sync, a new draw per CUDA-graph replay
-    for start in range(0, K, BLOCK_K):
+    # split_len is a multiple of every BLOCK_K, so no chunk straddles two splits
+    for start in range(pid_s * split_len, tl.minimum(pid_s * split_len + split_len, K), BLOCK_K):
         j, valid, nbr, rho, k_tile, v_tile = neighbour_chunk(
             start, row, K, N, pid_b, idx_ptr, masked_ptr, kv_invalid_ptr, kv_base, kv_pose_base, f_xy_ptr,
             qx, qy, qyaw, cos_q, sin_q, d, d_ok, HAS_INVALID, D, D_RPE, U_PAD, BLOCK_K)
@@ -231,13 +234,13 @@ def _knarpe_fwd_kernel(
     g_out = tl.arange(0, G_PAD)
     pick = ((r_g[None, :] == g_out[:, None]) & r_ok[None, :]).to(ACC)  # [G_PAD, GH_PAD]
     z = tl.dot(pick, acc_v, input_precision="ieee")  # [G_PAD, D_PAD]
-    tl.store(z_ptr + row * (G * D) + g_out[:, None] * D + d[None, :], z,
+    tl.store(z_ptr + out_row * (G * D) + g_out[:, None] * D + d[None, :], z,
              mask=(g_out[:, None] < G) & d_ok[None, :])
-    tl.store(sigma_ptr + row * (G * H * D_RPE) + r[:, None] * D_RPE + c[None, :], acc_r,
+    tl.store(sigma_ptr + out_row * (G * H * D_RPE) + r[:, None] * D_RPE + c[None, :], acc_r,
              mask=r_ok[:, None] & c_ok[None, :])
     lse = tl.where(has_nbr, m_i + tl.log(tl.where(has_nbr, l_i, 1.0)), -float("inf"))
-    tl.store(lse_ptr + row * (G * H) + r, lse, mask=r_ok)
-    tl.store(asum_ptr + row * (G * H) + r, kept * inv_l, mask=r_ok)
+    tl.store(lse_ptr + out_row * (G * H) + r, lse, mask=r_ok)
+    tl.store(asum_ptr + out_row * (G * H) + r, kept * inv_l, mask=r_ok)
 
 
 _knarpe_fwd_jit = triton.jit(_knarpe_fwd_kernel)
@@ -293,6 +296,54 @@ def _out(shape, dtype, device):
 FUSE_SELECTION = False
 
 
+# Splitting each query's neighbour list over several programs (flash-decoding) when B * M
+# programs alone would leave the GPU idle (HPTR: 40 traffic lights, 64 agents' anchors):
+#   None: split_count's heuristic; an int forces that many splits (tests; 1 disables).
+SPLITS: Optional[int] = None
+# the heuristic aims at this many programs per SM (docs/perf-notes.md, v3)
+SPLIT_PROGRAMS_PER_SM = 4
+SPLIT_ALIGN = 32  # split length multiple of every BLOCK_K of the autotune configs
+
+_SM_COUNT = {}
+
+
+def _sm_count(device: torch.device) -> int:
+    if device.type != "cuda":
+        return 1  # the interpreter: splits only when forced
+    key = device.index if device.index is not None else torch.cuda.current_device()
+    if key not in _SM_COUNT:
+        _SM_COUNT[key] = torch.cuda.get_device_properties(key).multi_processor_count
+    return _SM_COUNT[key]
+
+
+def split_count(B: int, M: int, k: int, device: torch.device) -> Tuple[int, int]:
+    """(splits, slots per split) of the neighbour lists. Splits never exceed one aligned chunk
+    each, and depend on B * M only through the number of programs (no autotune key changes)."""
+    chunks = max(1, -(-k // SPLIT_ALIGN))
+    if SPLITS is not None:
+        want = SPLITS
+    else:
+        want = -(-(SPLIT_PROGRAMS_PER_SM * _sm_count(device)) // max(1, B * M))
+    want = max(1, min(int(want), chunks))
+    split_len = -(-chunks // want) * SPLIT_ALIGN
+    return -(-k // split_len), split_len
+
+
+def merge_splits(z, sigma, lse, kept):
+    """Combine per-split softmax states [S, ...] into one (log-sum-exp weighting).
+
+    Each split's z, sigma, kept are normalised by its own sum; a split with no neighbour has
+    lse = -inf and weight 0, a query with none at all keeps lse = -inf and zeros."""
+    S, B, M, G, D = z.shape
+    H = lse.shape[-1]
+    lse_all = torch.logsumexp(lse, dim=0)
+    w = torch.exp(lse - torch.where(torch.isinf(lse_all), torch.zeros_like(lse_all), lse_all))  # [S, B, M, G, H]
+    z = (z.view(S, B, M, G, H, D // H) * w[..., None]).sum(0).view(B, M, G, D)
+    sigma = (sigma * w[..., None]).sum(0)
+    kept = (kept * w).sum(0)
+    return z, sigma, lse_all, kept
+
+
 def seed_tensor(seed, device) -> torch.Tensor:
     """The dropout seed as the kernels read it: a one-element int64 tensor on ``device``.
 
@@ -334,13 +385,16 @@ def attention_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, k, *, knn=N
         idx = _out((B, M, k), torch.int64, device)
         masked = _out((B, M, k), torch.int8, device)  # written by the kernel as 0/1
     acc = torch.float64 if q_scaled.dtype == torch.float64 else torch.float32
-    z = _out((B, M, G, D), acc, device)
-    sigma = _out((B, M, G, H, d_rpe), acc, device)
-    lse = _out((B, M, G, H), acc, device)
-    kept = _out((B, M, G, H), acc, device)
+    # the one-launch selection needs the whole list in one program
+    splits, split_len = split_count(B, M, k, device) if knn is not None else (1, max(k, 1))
+    lead = (splits,) if splits > 1 else ()
+    z = _out(lead + (B, M, G, D), acc, device)
+    sigma = _out(lead + (B, M, G, H, d_rpe), acc, device)
+    lse = _out(lead + (B, M, G, H), acc, device)
+    kept = _out(lead + (B, M, G, H), acc, device)
     if M > 0 and B > 0:
         geo = torch.float64 if q_pose.dtype == torch.float64 else torch.float32
-        f_xy = xy_frequencies(d_rpe, geo, device)
+        f_xy = frequency_table(d_rpe, geo, device)
         limit_mode, limit_value, limit_ptr = 0, 0.0, f_xy
         if knn is None and isinstance(dist_limit, torch.Tensor):
             limit_mode, limit_ptr = 2, dist_limit.to(torch.float32).contiguous()
@@ -351,9 +405,9 @@ def attention_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, k, *, knn=N
         KP = max(2, _next_pow2(k))  # KP = 1 spills on sm_90 (knn.py)
         cdtype = q_scaled.dtype
         kernel, config = (_knarpe_fwd_jit, INTERPRETER_CONFIG) if interpreter_on() else (_knarpe_fwd_tuned, {})
-        kernel[(M, B)](
+        kernel[(M, B, splits)](
             q_scaled, qhat, kv_proj, q_pose.detach().to(geo).contiguous(), kv_pose.detach().to(geo).contiguous(), idx, masked.view(torch.int8), kvi, limit_ptr, f_xy,
-            z, sigma, lse, kept, M, N, k, limit_value, float(dropout_p), seed_tensor(seed, device),
+            z, sigma, lse, kept, M, N, k, limit_value, float(dropout_p), seed_tensor(seed, device), split_len,
             # U_PAD >= 8: the encoding is a dot operand, and GPU dots need K >= 16
             G=G, H=H, DH=D // H, D_PAD=_next_pow2(D), D_RPE=d_rpe, U_PAD=max(8, _next_pow2(d_rpe // 2)),
             GH_PAD=rows_pad(G, H, q_scaled.dtype), G_PAD=max(16, _next_pow2(G)), KP=KP,
@@ -363,10 +417,58 @@ def attention_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, k, *, knn=N
             EXACT_D2=not interpreter_on(),
             **config,
         )
+    if splits > 1:
+        z, sigma, lse, kept = merge_splits(z, sigma, lse, kept)
     masked = masked.view(torch.bool)
     if knn is None and q_invalid is not None:
         masked = masked | q_invalid[:, :, None]
     return z, sigma, lse, kept, idx, masked
+
+
+# Tensors derived from weights (casts, the internal channel order, the folded 1/sqrt(d_head)) and
+# the frequency table, kept between calls while nothing can change them: weights not tracked by
+# autograd, eager mode, no CUDA-graph capture. Saves ~10 small launches per inference call.
+_DERIVED = None
+_FREQ_CACHE = {}
+
+
+def _caching_allowed(*weights) -> bool:
+    if torch.compiler.is_compiling():
+        return False
+    if any(w.device.type == "cuda" for w in weights) and torch.cuda.is_current_stream_capturing():
+        return False  # a graph must read the weights themselves at replay
+    return not (torch.is_grad_enabled() and any(w.requires_grad for w in weights))
+
+
+def derived(weight: torch.Tensor, tag, make):
+    """``make()`` (a tensor computed from ``weight`` alone), cached per (weight, version, tag)."""
+    global _DERIVED
+    if not _caching_allowed(weight):
+        return make()
+    if _DERIVED is None:
+        from torch.utils.weak import WeakIdKeyDictionary
+
+        _DERIVED = WeakIdKeyDictionary()
+    per_weight = _DERIVED.setdefault(weight, {})
+    hit = per_weight.get(tag)
+    if hit is not None and hit[0] == weight._version:
+        return hit[1]
+    out = make()
+    per_weight[tag] = (weight._version, out)
+    return out
+
+
+def frequency_table(d_rpe: int, dtype: torch.dtype, device) -> torch.Tensor:
+    """The d_rpe/8 PE(x)/PE(y) frequencies the kernels read, made once per (d_rpe, dtype, device)."""
+    device = torch.device(device)
+    key = (d_rpe, dtype, device)
+    hit = _FREQ_CACHE.get(key)
+    if hit is not None:
+        return hit
+    table = xy_frequencies(d_rpe, dtype, device)
+    if not (device.type == "cuda" and torch.cuda.is_current_stream_capturing()):
+        _FREQ_CACHE[key] = table
+    return table
 
 
 def project_inputs(q, kv, in_proj_weight, in_proj_bias, rpe_weight, n_head):
@@ -377,13 +479,19 @@ def project_inputs(q, kv, in_proj_weight, in_proj_bias, rpe_weight, n_head):
     d_rpe = rpe_weight.shape[1]
     device = q.device
     cdtype = torch.get_autocast_dtype(device.type) if autocast_on(device.type) else q.dtype
+    scale = 1.0 / math.sqrt(DH)
     with torch.autocast(device.type, enabled=False):
-        w = in_proj_weight.to(cdtype)
-        b = in_proj_bias.to(cdtype) if in_proj_bias is not None else None
-        q_proj = F.linear(q.to(cdtype), w[:D], b[:D] if b is not None else None)
-        q_scaled = (q_proj * (1.0 / math.sqrt(DH))).contiguous()  # [B, M, G, D]
-        kv_proj = F.linear(kv.to(cdtype), w[D:], b[D:] if b is not None else None).contiguous()  # [B, N, 2D]
-        w_rpe = to_internal_rpe_order(rpe_weight).to(cdtype)  # internal channel order (views, no index tensor)
+        # 1/sqrt(d_head) folded into the q rows of the weight: one launch less per call
+        w_q = derived(in_proj_weight, ("q_scaled", cdtype), lambda: (in_proj_weight[:D] * scale).to(cdtype))
+        w_kv = derived(in_proj_weight, ("kv", cdtype), lambda: in_proj_weight[D:].to(cdtype))
+        b_q = b_kv = None
+        if in_proj_bias is not None:
+            b_q = derived(in_proj_bias, ("q_scaled", cdtype), lambda: (in_proj_bias[:D] * scale).to(cdtype))
+            b_kv = derived(in_proj_bias, ("kv", cdtype), lambda: in_proj_bias[D:].to(cdtype))
+        q_scaled = F.linear(q.to(cdtype), w_q, b_q).contiguous()  # [B, M, G, D]
+        kv_proj = F.linear(kv.to(cdtype), w_kv, b_kv).contiguous()  # [B, N, 2D]
+        # internal channel order (views and one cat, no index tensor)
+        w_rpe = derived(rpe_weight, ("internal", cdtype), lambda: to_internal_rpe_order(rpe_weight).to(cdtype))
         # qhat_gh = W^k_h^T q_gh: [H, B*M*G, DH] @ [H, DH, d_rpe]
         qhat = torch.bmm(q_scaled.view(-1, H, DH).transpose(0, 1), w_rpe[:D].view(H, DH, d_rpe))
         qhat = qhat.transpose(0, 1).reshape(B, M, G, H, d_rpe).contiguous()
@@ -399,12 +507,17 @@ def finish_output(z, sigma, kept, lse, w_rpe, rpe_bias, out_proj_weight, out_pro
     cdtype = w_rpe.dtype
     with torch.autocast(z.device.type, enabled=False):
         wv = w_rpe[D:].to(sigma.dtype).view(H, DH, d_rpe)
-        z_rpe = torch.bmm(sigma.view(-1, H, d_rpe).transpose(0, 1), wv.transpose(1, 2))  # [H, BMG, DH]
-        z_all = z.view(B, M, G, H, DH) + z_rpe.transpose(0, 1).reshape(B, M, G, H, DH)
+        # z + W^v_h sigma in one batched GEMM: [H, BMG, DH]
+        z_all = torch.baddbmm(z.view(-1, H, DH).transpose(0, 1), sigma.view(-1, H, d_rpe).transpose(0, 1),
+                              wv.transpose(1, 2))
+        z_all = z_all.transpose(0, 1).reshape(B, M, G, H, DH)
         if rpe_bias is not None:
-            z_all = z_all + rpe_bias[D:].to(sigma.dtype).view(H, DH) * kept[..., None]
-        out = F.linear(z_all.reshape(B, M, G, D).to(cdtype), out_proj_weight.to(cdtype),
-                       out_proj_bias.to(cdtype) if out_proj_bias is not None else None)
+            z_all = torch.addcmul(z_all, rpe_bias[D:].to(sigma.dtype).view(H, DH), kept[..., None])
+        w_out = derived(out_proj_weight, ("cast", cdtype), lambda: out_proj_weight.to(cdtype))
+        b_out = None
+        if out_proj_bias is not None:
+            b_out = derived(out_proj_bias, ("cast", cdtype), lambda: out_proj_bias.to(cdtype))
+        out = F.linear(z_all.reshape(B, M, G, D).to(cdtype), w_out, b_out)
     empty = torch.isinf(lse[:, :, 0, 0])  # no unmasked neighbour (lse = -inf)
     if q_invalid is not None:
         empty = empty | q_invalid

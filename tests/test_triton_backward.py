@@ -139,12 +139,13 @@ def _weighted_loss(outs, seed):
 # --------------------------------------------------------------------------------------------
 # gradcheck
 # --------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("G", [None, 2], ids=["G1_heads_kernel", "G2"])
 @pytest.mark.parametrize("fused", [True, False], ids=["fused_knn", "given_knn"])
-def test_gradcheck_module_fp64(fused):
+def test_gradcheck_module_fp64(fused, G):
     """The whole function (projections, core, output GEMMs) w.r.t. q, kv and all six weights."""
     seed = fresh_seed()
-    D, H, k = 16, 1, 3
-    scene = make_scene(seed, B=1, M=3, N=5, D=D, G=2, dtype=torch.float64, kv_invalid_frac=0.2)
+    D, H, k = 32, 2, 3
+    scene = make_scene(seed, B=1, M=3, N=5, D=D, G=G, dtype=torch.float64, kv_invalid_frac=0.2)
     scene = {n: _dev(t) for n, t in scene.items()}
     params = {n: _dev(t) for n, t in make_params(seed, D, dtype=torch.float64).items()}
     knn = kk.knn_select(scene["q_pose"], scene["kv_pose"], k, kv_invalid=scene["kv_invalid"], backend="reference")
@@ -281,16 +282,18 @@ def test_dropout_keep_rate():
     assert torch.allclose(keep.sum(-1).double() / (k * (1 - p)), kept.double(), rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.parametrize("G", [1, 3], ids=["G1_heads_kernel", "G3"])
 @pytest.mark.parametrize("splits", [1, 2], ids=["whole_lists", "split_lists"])
 @pytest.mark.parametrize("deterministic", [False, True], ids=["atomic", "deterministic"])
-def test_dropout_core_matches_masked_reference(deterministic, splits, monkeypatch):
+def test_dropout_core_matches_masked_reference(deterministic, splits, G, monkeypatch):
     """Outputs and gradients of the core with dropout against torch with the same mask (fp64);
-    k = 18 > BLOCK_K spans two chunks (split_lists: over two programs, merged by log-sum-exp)."""
+    k = 18 > BLOCK_K spans two chunks (split_lists: over two programs, merged by log-sum-exp).
+    G = 1 runs the forward's heads kernel, whose dropout mask the backward must regenerate."""
     monkeypatch.setattr(attention_fwd, "SPLITS", splits)
     monkeypatch.setattr(attention_fwd, "SPLIT_ALIGN", 16)
     seed = fresh_seed()
     p, k = 0.35, 18
-    scene, leaves = _core_inputs(seed, B=2, M=4, N=20, D=32, H=2, G=3, k=k)
+    scene, leaves = _core_inputs(seed, B=2, M=4, N=20, D=32, H=2, G=G, k=k)
     idx, masked = kk.knn_select(scene["q_pose"], scene["kv_pose"], k, kv_invalid=scene["kv_invalid"],
                                 backend="reference")
     masked = masked | scene["q_invalid"][:, :, None]
@@ -298,7 +301,7 @@ def test_dropout_core_matches_masked_reference(deterministic, splits, monkeypatc
     outs = attention_bwd.knarpe_core(*leaves, scene["q_pose"], scene["kv_pose"], k, knn=(idx, masked),
                                      dropout_p=p, seed=kseed, deterministic=deterministic)[:4]
     got = torch.autograd.grad(_weighted_loss(outs, seed), leaves)
-    keep = keep_mask(2, 4, 3, 2, k, p, kseed, DEVICE)
+    keep = keep_mask(2, 4, G, 2, k, p, kseed, DEVICE)
     ref_leaves = [t.detach().clone().requires_grad_() for t in leaves]
     expect_outs = core_reference(*ref_leaves, scene["q_pose"], scene["kv_pose"], idx, masked, p=p, keep=keep)
     expect = torch.autograd.grad(_weighted_loss(expect_outs, seed), ref_leaves)

@@ -140,6 +140,7 @@ def test_forward_split_neighbour_lists(case_id, kwargs, splits, monkeypatch):
 def test_split_count_heuristic_fills_the_gpu_without_depending_on_tuning_keys(monkeypatch):
     monkeypatch.setattr(attention_fwd, "_sm_count", lambda device: 132)
     dev = torch.device("cuda")
+    monkeypatch.setattr(attention_fwd, "SPLITS", None)
     assert attention_fwd.split_count(1, 16384, 36, dev) == (1, 64)  # many queries: no split
     n, split_len = attention_fwd.split_count(1, 64, 360, dev)  # anchor-to-all: 64 programs alone
     assert n > 1 and split_len % attention_fwd.SPLIT_ALIGN == 0 and n * split_len >= 360
@@ -221,3 +222,53 @@ def test_out_of_range_reused_indices_never_read_outside():
     with torch.no_grad():
         out = fast(q, kv, torch.randn(1, 3, 3), torch.randn(1, 8, 3), knn=(idx, masked))
     assert bool(torch.isfinite(out).all())
+
+
+def test_heads_kernel_and_tensor_core_kernel_agree(monkeypatch):
+    """G = 1 runs the heads kernel by default; the tensor-core kernel computes the same core."""
+    seed = fresh_seed()
+    scene = make_scene(seed, B=2, M=9, N=30, D=64, G=None, dtype=torch.float32, kv_invalid_frac=0.2)
+    m = kk.KnarpeAttention(64, 4, backend="triton")
+    knn = kk.knn_select(scene["q_pose"], scene["kv_pose"], 11, kv_invalid=scene["kv_invalid"], backend="reference")
+    with torch.no_grad():
+        heads = m(scene["q"], scene["kv"], scene["q_pose"], scene["kv_pose"], knn=knn)
+        monkeypatch.setattr(attention_fwd, "HEADS_KERNEL", False)
+        dots = m(scene["q"], scene["kv"], scene["q_pose"], scene["kv_pose"], knn=knn)
+    assert rel_err(heads, dots) <= 1e-5, f"seed={seed}"
+
+
+def test_cached_weight_derivatives_follow_weight_changes():
+    """Inference calls reuse casts/permutations of the weights; an in-place update, a dtype change
+    or a new weight tensor must never see a stale copy."""
+    seed = fresh_seed()
+    scene = make_scene(seed, B=1, M=6, N=15, D=32, G=None, dtype=torch.float32)
+    m = kk.KnarpeAttention(32, 2, backend="triton")
+    ref = kk.KnarpeAttention(32, 2, backend="reference")
+    args = (scene["q"], scene["kv"], scene["q_pose"], scene["kv_pose"], 5)
+    with torch.no_grad():
+        m(*args)
+        for step in range(3):
+            for p in m.parameters():
+                p.mul_(0.9).add_(0.05 * step)  # in place: the version counter moves
+            ref.load_state_dict(m.state_dict())
+            assert rel_err(m(*args), ref(*args)) <= 1e-5, f"step {step} seed={seed}"
+        m.load_state_dict(kk.KnarpeAttention(32, 2).state_dict())  # copy_ into the same tensors
+        ref.load_state_dict(m.state_dict())
+        assert rel_err(m(*args), ref(*args)) <= 1e-5, f"seed={seed}"
+        m.double()  # new tensors
+        ref.double()
+        ref.load_state_dict(m.state_dict())
+        a64 = tuple(t.double() if t.is_floating_point() else t for t in args[:4]) + (5,)
+        assert rel_err(m(*a64), ref(*a64)) <= 1e-10, f"seed={seed}"
+
+
+def test_bf16_autotune_never_picks_the_16_wide_variant():
+    """The BLOCK_K = 16 compilations are wrong for bf16/fp16 on the H100 (perf-notes v2)."""
+    import triton
+
+    prune = attention_fwd.drop_16_wide_for_16_bit("q_ptr")
+    configs = [triton.Config({"BLOCK_K": bk}, num_warps=w) for bk in (16, 32) for w in (4, 8)]
+    for dtype in (torch.bfloat16, torch.float16):
+        kept = prune(configs, {"q_ptr": torch.empty(1, dtype=dtype)})
+        assert kept and all(c.kwargs["BLOCK_K"] >= 32 for c in kept)
+    assert prune(configs, {"q_ptr": torch.empty(1)}) == configs

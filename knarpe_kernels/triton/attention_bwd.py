@@ -48,8 +48,9 @@ import triton.language as tl
 from torch.autograd.function import once_differentiable
 
 from ..dispatch import interpreter_on
-from .attention_fwd import (_dot_precision, _next_pow2, attention_core_forward, frequency_table, mma,
-                            neighbour_chunk, query_frame, rows_pad, seed_tensor)
+from . import attention_fwd
+from .attention_fwd import (_dot_precision, _is_pow2, _next_pow2, attention_core_forward, drop_16_wide_for_16_bit,
+                            frequency_table, mma, neighbour_chunk, query_frame, rows_pad, seed_tensor)
 
 # Tests set this: every buffer the backward kernels must fully write starts as NaN, so an
 # element a kernel fails to write shows up (the atomic accumulator always starts at zero).
@@ -187,6 +188,98 @@ def _bwd_query_kernel(
     tl.store(dqhat_ptr + rc_off, dqhat_acc, mask=r_ok[:, None] & c_ok[None, :])
 
 
+def _bwd_heads_kernel(
+    q_ptr, qhat_ptr, kv_ptr, q_pose_ptr, kv_pose_ptr, idx_ptr, masked_ptr, kv_invalid_ptr, f_xy_ptr,
+    lse_ptr, z_ptr, sigma_ptr, kept_ptr, dz_ptr, dsigma_ptr, dkept_ptr, dlse_ptr,
+    dq_ptr, dqhat_ptr, dkv_ptr, coef_ptr,
+    M, N, K, dropout_p, seed_ptr,
+    H: tl.constexpr, DH: tl.constexpr, D_RPE: tl.constexpr, U_PAD: tl.constexpr, GH_PAD: tl.constexpr,
+    BLOCK_K: tl.constexpr, HAS_INVALID: tl.constexpr, DROPOUT: tl.constexpr, DETERMINISTIC: tl.constexpr,
+    ACC: tl.constexpr,
+):
+    """_bwd_query_kernel for G = 1 on the CUDA cores (see the forward's _knarpe_fwd_heads_kernel):
+    rows are the H heads, every product is an fp32 [BLOCK_K, H, DH] or [BLOCK_K, H, d_rpe]
+    reduction, accumulators are exactly [H, DH] and [H, d_rpe]. Same formulas, validity rules,
+    dropout offsets and outputs (atomics into dkv, or the per-pair coefficients)."""
+    D: tl.constexpr = H * DH
+    R_PAD: tl.constexpr = 2 * U_PAD
+    pid_m = tl.program_id(0)
+    pid_b = tl.program_id(1).to(tl.int64)
+    row = pid_b * M + pid_m
+
+    h = tl.arange(0, H)
+    dh = tl.arange(0, DH)
+    d = tl.arange(0, D)
+    d_ok = d < D
+    c = tl.arange(0, R_PAD)
+    c_ok = c < D_RPE
+
+    lse = tl.load(lse_ptr + row * H + h).to(ACC)
+    live = lse > -float("inf")  # heads with no neighbour: nothing is read, nothing flows
+    lse = tl.where(live, lse, 0.0)
+    hd_off = row * D + h[:, None] * DH + dh[None, :]
+    hd_mask = live[:, None]
+    q3 = tl.load(q_ptr + hd_off, mask=hd_mask, other=0.0).to(ACC)
+    dz3 = tl.load(dz_ptr + hd_off, mask=hd_mask, other=0.0).to(ACC)
+    z3 = tl.load(z_ptr + hd_off, mask=hd_mask, other=0.0).to(ACC)
+    rc_off = row * (H * D_RPE) + h[:, None] * D_RPE + c[None, :]
+    rc_mask = live[:, None] & c_ok[None, :]
+    qhat = tl.load(qhat_ptr + rc_off, mask=rc_mask, other=0.0).to(ACC)
+    dsig = tl.load(dsigma_ptr + rc_off, mask=rc_mask, other=0.0).to(ACC)
+    sig = tl.load(sigma_ptr + rc_off, mask=rc_mask, other=0.0).to(ACC)
+    dkept = tl.load(dkept_ptr + row * H + h, mask=live, other=0.0).to(ACC)
+    kept = tl.load(kept_ptr + row * H + h, mask=live, other=0.0).to(ACC)
+    dlse = tl.load(dlse_ptr + row * H + h, mask=live, other=0.0).to(ACC)
+    delta = tl.sum(dz3 * z3, axis=1) + tl.sum(dsig * sig, axis=1) + dkept * kept - dlse  # [H]
+
+    qx, qy, qyaw, cos_q, sin_q = query_frame(q_pose_ptr, row)
+    kv_base = kv_ptr + pid_b * N * (2 * D)
+    dkv_base = dkv_ptr + pid_b * N * (2 * D)
+    kv_pose_base = kv_pose_ptr + pid_b * N * 3
+
+    dq_acc = tl.zeros((H, DH), ACC)
+    dqhat_acc = tl.zeros((H, R_PAD), ACC)
+    if DROPOUT:
+        seed = tl.load(seed_ptr)
+    for start in range(0, K, BLOCK_K):
+        j, valid, nbr, rho, k_tile, v_tile = neighbour_chunk(
+            start, row, K, N, pid_b, idx_ptr, masked_ptr, kv_invalid_ptr, kv_base, kv_pose_base, f_xy_ptr,
+            qx, qy, qyaw, cos_q, sin_q, d, d_ok, HAS_INVALID, D, D_RPE, U_PAD, BLOCK_K)
+        rho_c = rho.to(q_ptr.dtype.element_ty).to(ACC)  # as the forward rounds it
+        k3 = tl.reshape(k_tile, (BLOCK_K, H, DH)).to(ACC)
+        v3 = tl.reshape(v_tile, (BLOCK_K, H, DH)).to(ACC)
+        j_ok = j < K
+
+        s = tl.sum(k3 * q3[None, :, :], axis=2) + tl.sum(rho_c[:, None, :] * qhat[None, :, :], axis=2)
+        pair_ok = valid[:, None] & live[None, :]  # [BLOCK_K, H]
+        alpha = tl.where(pair_ok, tl.exp(tl.where(pair_ok, s - lse[None, :], 0.0)), 0.0)
+        da = tl.sum(v3 * dz3[None, :, :], axis=2) + tl.sum(rho_c[:, None, :] * dsig[None, :, :], axis=2)
+        da += dkept[None, :]
+        if DROPOUT:
+            offs = (row * GH_PAD + h[None, :]) * K + j[:, None]
+            keep = tl.rand(seed, offs.to(tl.int32)) >= dropout_p
+            a_drop = tl.where(keep, alpha / (1.0 - dropout_p), 0.0)
+            da = tl.where(keep, da / (1.0 - dropout_p), 0.0)
+        else:
+            a_drop = alpha
+        ds = alpha * (da - delta[None, :])  # [BLOCK_K, H]; zero on masked slots and dead heads
+
+        dq_acc += tl.sum(ds[:, :, None] * k3, axis=0)
+        dqhat_acc += tl.sum(ds[:, :, None] * rho_c[:, None, :], axis=0)
+        if DETERMINISTIC:
+            coef_off = (row * K + j[:, None]) * (2 * H) + h[None, :]
+            tl.store(coef_ptr + coef_off, ds, mask=j_ok[:, None])
+            tl.store(coef_ptr + coef_off + H, a_drop, mask=j_ok[:, None])
+        else:
+            kv_off = nbr[:, None, None] * (2 * D) + h[None, :, None] * DH + dh[None, None, :]
+            kv_mask = valid[:, None, None]
+            tl.atomic_add(dkv_base + kv_off, ds[:, :, None] * q3[None, :, :], mask=kv_mask, sem="relaxed")
+            tl.atomic_add(dkv_base + kv_off + D, a_drop[:, :, None] * dz3[None, :, :], mask=kv_mask, sem="relaxed")
+
+    tl.store(dq_ptr + row * D + h[:, None] * DH + dh[None, :], dq_acc)
+    tl.store(dqhat_ptr + rc_off, dqhat_acc, mask=c_ok[None, :])
+
+
 def _bwd_key_kernel(
     q_ptr, dz_ptr, coef_ptr, order_ptr, offsets_ptr, dkv_ptr, N, K,
     G: tl.constexpr, H: tl.constexpr, DH: tl.constexpr, H_PAD: tl.constexpr, BLOCK_P: tl.constexpr,
@@ -241,11 +334,19 @@ _bwd_query_tuned = triton.autotune(
              for bk, w, st in ((16, 8, 1), (16, 8, 2), (16, 4, 1), (16, 16, 1), (32, 8, 1))],
     key=["G", "H", "DH", "D_RPE", "KP", "DROPOUT", "DETERMINISTIC"],
     reset_to_zero=["dkv_ptr"],
+    prune_configs_by={"early_config_prune": drop_16_wide_for_16_bit("q_ptr")},
 )(_bwd_query_jit)
 _bwd_key_tuned = triton.autotune(
     configs=[triton.Config({"BLOCK_P": bp}, num_warps=w) for bp, w in ((16, 4), (32, 4), (32, 8), (64, 8))],
     key=["G", "H", "DH"],
 )(_bwd_key_jit)
+_bwd_heads_jit = triton.jit(_bwd_heads_kernel)
+_bwd_heads_tuned = triton.autotune(
+    configs=[triton.Config({"BLOCK_K": bk}, num_warps=w) for bk, w in ((4, 2), (8, 4), (8, 8), (16, 8))],
+    key=["H", "DH", "D_RPE", "DROPOUT", "DETERMINISTIC"],
+    reset_to_zero=["dkv_ptr"],
+)(_bwd_heads_jit)
+INTERPRETER_HEADS_CONFIG = dict(BLOCK_K=8, num_warps=4)
 INTERPRETER_QUERY_CONFIG = dict(BLOCK_K=16, num_warps=4)
 INTERPRETER_KEY_CONFIG = dict(BLOCK_P=16, num_warps=4)
 
@@ -301,24 +402,37 @@ def attention_core_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, maske
         f_xy = frequency_table(d_rpe, geo, device)
         has_invalid = kv_invalid is not None
         kvi = kv_invalid.contiguous().view(torch.int8) if has_invalid else f_xy
-        kernel, config = ((_bwd_query_jit, INTERPRETER_QUERY_CONFIG) if interpreter_on()
-                          else (_bwd_query_tuned, {}))
-        kernel[(M, B)](
-            q_scaled, qhat, kv_proj, q_pose.detach().to(geo).contiguous(), kv_pose.detach().to(geo).contiguous(),
-            idx, masked.contiguous().view(torch.int8), kvi, f_xy,
-            lse, z, sigma, kept, dz, dsigma, dkept, dlse,
-            dq, dqhat, dkv, coef,
-            M, N, K, float(dropout_p), seed_tensor(seed, device),
-            G=G, H=H, DH=D // H, D_PAD=_next_pow2(D), D_RPE=d_rpe,
-            # R_PAD = 2 U_PAD >= 16: the dots over the encoding need K >= 16 on GPUs
-            U_PAD=max(8, _next_pow2(d_rpe // 2)),
-            GH_PAD=rows_pad(G, H, cdtype), G_PAD=max(16, _next_pow2(G)), KP=_next_pow2(K),
-            HAS_INVALID=has_invalid, DROPOUT=dropout_p > 0.0, DETERMINISTIC=bool(deterministic),
-            SPLIT_HI_LO=cdtype in (torch.bfloat16, torch.float16),
-            DOT_PRECISION=_dot_precision(cdtype), DOT_UPCAST=interpreter_on() and cdtype == torch.bfloat16,
-            ACC=tl.float64 if acc == torch.float64 else tl.float32,
-            **config,
-        )
+        if G == 1 and attention_fwd.HEADS_KERNEL and _is_pow2(H) and _is_pow2(D // H):
+            kernel, config = ((_bwd_heads_jit, INTERPRETER_HEADS_CONFIG) if interpreter_on()
+                              else (_bwd_heads_tuned, {}))
+            kernel[(M, B)](
+                q_scaled, qhat, kv_proj, q_pose.detach().to(geo).contiguous(), kv_pose.detach().to(geo).contiguous(),
+                idx, masked.contiguous().view(torch.int8), kvi, f_xy,
+                lse, z, sigma, kept, dz, dsigma, dkept, dlse,
+                dq, dqhat, dkv, coef,
+                M, N, K, float(dropout_p), seed_tensor(seed, device),
+                H=H, DH=D // H, D_RPE=d_rpe, U_PAD=max(8, _next_pow2(d_rpe // 2)), GH_PAD=rows_pad(G, H, cdtype),
+                HAS_INVALID=has_invalid, DROPOUT=dropout_p > 0.0, DETERMINISTIC=bool(deterministic),
+                ACC=tl.float64 if acc == torch.float64 else tl.float32, **config)
+        else:
+            kernel, config = ((_bwd_query_jit, INTERPRETER_QUERY_CONFIG) if interpreter_on()
+                              else (_bwd_query_tuned, {}))
+            kernel[(M, B)](
+                q_scaled, qhat, kv_proj, q_pose.detach().to(geo).contiguous(), kv_pose.detach().to(geo).contiguous(),
+                idx, masked.contiguous().view(torch.int8), kvi, f_xy,
+                lse, z, sigma, kept, dz, dsigma, dkept, dlse,
+                dq, dqhat, dkv, coef,
+                M, N, K, float(dropout_p), seed_tensor(seed, device),
+                G=G, H=H, DH=D // H, D_PAD=_next_pow2(D), D_RPE=d_rpe,
+                # R_PAD = 2 U_PAD >= 16: the dots over the encoding need K >= 16 on GPUs
+                U_PAD=max(8, _next_pow2(d_rpe // 2)),
+                GH_PAD=rows_pad(G, H, cdtype), G_PAD=max(16, _next_pow2(G)), KP=_next_pow2(K),
+                HAS_INVALID=has_invalid, DROPOUT=dropout_p > 0.0, DETERMINISTIC=bool(deterministic),
+                SPLIT_HI_LO=cdtype in (torch.bfloat16, torch.float16),
+                DOT_PRECISION=_dot_precision(cdtype), DOT_UPCAST=interpreter_on() and cdtype == torch.bfloat16,
+                ACC=tl.float64 if acc == torch.float64 else tl.float32,
+                **config,
+            )
     else:
         dq.zero_()
         dqhat.zero_()

@@ -243,11 +243,119 @@ def _knarpe_fwd_kernel(
     tl.store(asum_ptr + out_row * (G * H) + r, kept * inv_l, mask=r_ok)
 
 
+def _knarpe_fwd_heads_kernel(
+    q_ptr, qhat_ptr, kv_ptr, q_pose_ptr, kv_pose_ptr, idx_ptr, masked_ptr, f_xy_ptr,
+    z_ptr, sigma_ptr, lse_ptr, asum_ptr,
+    M, N, K, dropout_p, seed_ptr, split_len,
+    H: tl.constexpr, DH: tl.constexpr, D_RPE: tl.constexpr, U_PAD: tl.constexpr, GH_PAD: tl.constexpr,
+    BLOCK_K: tl.constexpr, DROPOUT: tl.constexpr, ACC: tl.constexpr,
+):
+    """The same core for G = 1 (one query per neighbour list), without tensor-core dots.
+
+    With one query the dots above would have H useful rows out of >= 16 (4 of 16 for HPTR) and
+    block-diagonal accumulators [rows, D] of which 1/H is used: the kernel spends its registers
+    on padding and spills (v2: 0.8 ms for intra-map). Here the rows are the H heads, the
+    products are [BLOCK_K, H, DH] and [BLOCK_K, H, d_rpe] reductions on the CUDA cores in fp32,
+    and the accumulators hold exactly [H, DH] and [H, d_rpe]. H and DH are powers of two.
+    Outputs, split layout and dropout offsets are those of _knarpe_fwd_kernel.
+    """
+    D: tl.constexpr = H * DH
+    R_PAD: tl.constexpr = 2 * U_PAD
+    pid_m = tl.program_id(0)
+    pid_b = tl.program_id(1).to(tl.int64)
+    pid_s = tl.program_id(2)
+    row = pid_b * M + pid_m
+    out_row = pid_s.to(tl.int64) * (tl.num_programs(1).to(tl.int64) * M) + row
+
+    h = tl.arange(0, H)
+    dh = tl.arange(0, DH)
+    d = tl.arange(0, D)
+    d_ok = d < D
+    c = tl.arange(0, R_PAD)
+    c_ok = c < D_RPE
+    q3 = tl.load(q_ptr + row * D + h[:, None] * DH + dh[None, :]).to(ACC)  # [H, DH]
+    qhat = tl.load(qhat_ptr + row * (H * D_RPE) + h[:, None] * D_RPE + c[None, :], mask=c_ok[None, :],
+                   other=0.0).to(ACC)  # [H, R_PAD]
+    qx, qy, qyaw, cos_q, sin_q = query_frame(q_pose_ptr, row)
+    kv_base = kv_ptr + pid_b * N * (2 * D)
+    kv_pose_base = kv_pose_ptr + pid_b * N * 3
+
+    m_i = tl.full((H,), -float("inf"), ACC)
+    l_i = tl.zeros((H,), ACC)
+    kept = tl.zeros((H,), ACC)
+    acc_v = tl.zeros((H, DH), ACC)
+    acc_r = tl.zeros((H, R_PAD), ACC)
+    if DROPOUT:
+        seed = tl.load(seed_ptr)
+    for start in range(pid_s * split_len, tl.minimum(pid_s * split_len + split_len, K), BLOCK_K):
+        j, valid, nbr, rho, k_tile, v_tile = neighbour_chunk(
+            start, row, K, N, pid_b, idx_ptr, masked_ptr, f_xy_ptr, kv_base, kv_pose_base, f_xy_ptr,
+            qx, qy, qyaw, cos_q, sin_q, d, d_ok, False, D, D_RPE, U_PAD, BLOCK_K)
+        # the encoding rounded to the inputs' dtype, as the dots of the other kernel see it
+        rho_c = rho.to(q_ptr.dtype.element_ty).to(ACC)  # [BLOCK_K, R_PAD]
+        k3 = tl.reshape(k_tile, (BLOCK_K, H, DH)).to(ACC)
+        v3 = tl.reshape(v_tile, (BLOCK_K, H, DH)).to(ACC)
+        logits = tl.sum(k3 * q3[None, :, :], axis=2) + tl.sum(rho_c[:, None, :] * qhat[None, :, :], axis=2)
+        logits = tl.where(valid[:, None], logits, -float("inf"))  # [BLOCK_K, H]
+
+        m_new = tl.maximum(m_i, tl.max(logits, axis=0))
+        m_safe = tl.where(m_new == -float("inf"), 0.0, m_new)
+        p = tl.exp(logits - m_safe[None, :])
+        scale = tl.exp(m_i - m_safe)
+        l_i = l_i * scale + tl.sum(p, axis=0)
+        if DROPOUT:
+            offs = (row * GH_PAD + h[None, :]) * K + j[:, None]
+            keep = tl.rand(seed, offs.to(tl.int32)) >= dropout_p
+            p = tl.where(keep, p / (1.0 - dropout_p), 0.0)
+        kept = kept * scale + tl.sum(p, axis=0)
+        acc_v = acc_v * scale[:, None] + tl.sum(p[:, :, None] * v3, axis=0)
+        acc_r = acc_r * scale[:, None] + tl.sum(p[:, :, None] * rho_c[:, None, :], axis=0)
+        m_i = m_new
+
+    has_nbr = l_i > 0.0
+    inv_l = tl.where(has_nbr, 1.0 / tl.where(has_nbr, l_i, 1.0), 0.0)
+    tl.store(z_ptr + out_row * D + h[:, None] * DH + dh[None, :], acc_v * inv_l[:, None])
+    tl.store(sigma_ptr + out_row * (H * D_RPE) + h[:, None] * D_RPE + c[None, :], acc_r * inv_l[:, None],
+             mask=c_ok[None, :])
+    lse = tl.where(has_nbr, m_i + tl.log(tl.where(has_nbr, l_i, 1.0)), -float("inf"))
+    tl.store(lse_ptr + out_row * H + h, lse)
+    tl.store(asum_ptr + out_row * H + h, kept * inv_l)
+
+
+_knarpe_fwd_heads_jit = triton.jit(_knarpe_fwd_heads_kernel)
+_knarpe_fwd_heads_tuned = triton.autotune(
+    configs=[triton.Config({"BLOCK_K": bk}, num_warps=w) for bk, w in ((4, 2), (8, 4), (8, 8), (16, 4), (16, 8))],
+    key=["H", "DH", "D_RPE", "DROPOUT"],
+)(_knarpe_fwd_heads_jit)
+INTERPRETER_HEADS_CONFIG = dict(BLOCK_K=8, num_warps=4)
+
+# Use _knarpe_fwd_heads_kernel for G = 1 (False: the tensor-core kernel for every G; A/B runs).
+HEADS_KERNEL = True
+
+
+def _is_pow2(x: int) -> bool:
+    return x > 0 and x & (x - 1) == 0
+
+
+def drop_16_wide_for_16_bit(first_arg: str):
+    """Autotune pruning: no BLOCK_K = 16 variant for bf16/fp16 inputs. On the H100 (triton 3.6)
+    the BLOCK_K = 16 compilations of these kernels give wrong bf16/fp16 results (rel err ~1, any
+    number of warps or padded rows) while BLOCK_K = 32 is right (docs/perf-notes.md, v2)."""
+
+    def prune(configs, named_args, **kwargs):
+        if named_args[first_arg].dtype not in (torch.bfloat16, torch.float16):
+            return configs
+        return [c for c in configs if c.kwargs["BLOCK_K"] >= 32] or configs[-1:]
+
+    return prune
+
+
 _knarpe_fwd_jit = triton.jit(_knarpe_fwd_kernel)
 # Tuned per (G, H, d_head, d_rpe, k); never per M or N, so a new scene size does not re-tune.
 _knarpe_fwd_tuned = triton.autotune(
     configs=[triton.Config({"BLOCK_K": bk}, num_warps=w) for bk in (16, 32) for w in (4, 8)],
     key=["G", "H", "DH", "D_RPE", "KP", "FUSED_KNN"],
+    prune_configs_by={"early_config_prune": drop_16_wide_for_16_bit("q_ptr")},
 )(_knarpe_fwd_jit)
 INTERPRETER_CONFIG = dict(BLOCK_K=16, num_warps=4)
 
@@ -261,13 +369,11 @@ def _next_pow2(x: int) -> int:
 def rows_pad(G: int, H: int, dtype: torch.dtype) -> int:
     """GH_PAD, the padded number of (group, head) rows of the kernels' dots (>= 16 for tl.dot).
 
-    16-bit inputs get at least 32 rows: on an H100 the 16-row bf16 variant gave wrong results
-    (G = 1, H = 4; docs/perf-notes.md, v1) while the 32-row one (G = 6) was right; until the
-    16-row failure is understood the kernels use only the verified shape. Forward and backward
-    must agree (the dropout offsets depend on it), so both call this.
+    Forward and backward must agree (the dropout offsets depend on it), so both call this. (A
+    floor of 32 rows for 16-bit inputs, tried in v2b, was not the fix of the H100's bf16 error:
+    BLOCK_K = 16 was; see drop_16_wide_for_16_bit.) ``dtype`` is kept for that kind of rule.
     """
-    floor = 32 if dtype in (torch.bfloat16, torch.float16) else 16
-    return max(floor, _next_pow2(G * H))
+    return max(16, _next_pow2(G * H))
 
 
 def _dot_precision(dtype: torch.dtype) -> str:
@@ -299,7 +405,9 @@ FUSE_SELECTION = False
 # Splitting each query's neighbour list over several programs (flash-decoding) when B * M
 # programs alone would leave the GPU idle (HPTR: 40 traffic lights, 64 agents' anchors):
 #   None: split_count's heuristic; an int forces that many splits (tests; 1 disables).
-SPLITS: Optional[int] = None
+# Off by default: on the H100 the eager call is bound by launch overhead at these sizes, and the
+# merge adds launches (v2: enhance-TL 0.83 -> 1.21 ms with 3 splits); gpu_check times both.
+SPLITS: Optional[int] = 1
 # the heuristic aims at this many programs per SM (docs/perf-notes.md, v3)
 SPLIT_PROGRAMS_PER_SM = 4
 SPLIT_ALIGN = 32  # split length multiple of every BLOCK_K of the autotune configs
@@ -404,6 +512,19 @@ def attention_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, k, *, knn=N
         kvi = kv_invalid.contiguous().view(torch.int8) if has_invalid else f_xy
         KP = max(2, _next_pow2(k))  # KP = 1 spills on sm_90 (knn.py)
         cdtype = q_scaled.dtype
+        if knn is not None and G == 1 and HEADS_KERNEL and _is_pow2(H) and _is_pow2(D // H):
+            kernel, config = ((_knarpe_fwd_heads_jit, INTERPRETER_HEADS_CONFIG) if interpreter_on()
+                              else (_knarpe_fwd_heads_tuned, {}))
+            kernel[(M, B, splits)](
+                q_scaled, qhat, kv_proj, q_pose.detach().to(geo).contiguous(), kv_pose.detach().to(geo).contiguous(),
+                idx, masked.view(torch.int8), f_xy, z, sigma, lse, kept, M, N, k, float(dropout_p),
+                seed_tensor(seed, device), split_len,
+                H=H, DH=D // H, D_RPE=d_rpe, U_PAD=max(8, _next_pow2(d_rpe // 2)),
+                GH_PAD=rows_pad(G, H, q_scaled.dtype), DROPOUT=dropout_p > 0.0,
+                ACC=tl.float64 if acc == torch.float64 else tl.float32, **config)
+            if splits > 1:
+                z, sigma, lse, kept = merge_splits(z, sigma, lse, kept)
+            return z, sigma, lse, kept, idx, masked.view(torch.bool)
         kernel, config = (_knarpe_fwd_jit, INTERPRETER_CONFIG) if interpreter_on() else (_knarpe_fwd_tuned, {})
         kernel[(M, B, splits)](
             q_scaled, qhat, kv_proj, q_pose.detach().to(geo).contiguous(), kv_pose.detach().to(geo).contiguous(), idx, masked.view(torch.int8), kvi, limit_ptr, f_xy,
@@ -441,20 +562,24 @@ def _caching_allowed(*weights) -> bool:
 
 
 def derived(weight: torch.Tensor, tag, make):
-    """``make()`` (a tensor computed from ``weight`` alone), cached per (weight, version, tag)."""
+    """``make()`` (a tensor computed from ``weight`` alone), cached on the weight per tag and
+    checked against its version and storage (in-place updates, ``.to()``, copies recompute)."""
     global _DERIVED
     if not _caching_allowed(weight):
         return make()
-    if _DERIVED is None:
+    if _DERIVED is None:  # keyed by identity, dropped with the weight; never pickled with it
         from torch.utils.weak import WeakIdKeyDictionary
 
         _DERIVED = WeakIdKeyDictionary()
-    per_weight = _DERIVED.setdefault(weight, {})
-    hit = per_weight.get(tag)
-    if hit is not None and hit[0] == weight._version:
+    cache = _DERIVED.get(weight)
+    if cache is None:
+        cache = _DERIVED[weight] = {}
+    stamp = (weight._version, weight.data_ptr(), weight.device)
+    hit = cache.get(tag)
+    if hit is not None and hit[0] == stamp:
         return hit[1]
     out = make()
-    per_weight[tag] = (weight._version, out)
+    cache[tag] = (stamp, out)
     return out
 
 
@@ -524,6 +649,16 @@ def finish_output(z, sigma, kept, lse, w_rpe, rpe_bias, out_proj_weight, out_pro
     return out.masked_fill(empty[:, :, None, None], 0.0)
 
 
+def _eager_inference(*tensors) -> bool:
+    """True for plain tensors that need no gradient, outside torch.compile / torch.export tracing
+    (their subclasses, e.g. FakeTensor, are not plain) and on a device that runs the kernels."""
+    if torch.compiler.is_compiling():
+        return False
+    if torch.is_grad_enabled() and any(t.requires_grad for t in tensors):
+        return False
+    return all(type(t) is torch.Tensor for t in tensors) and ops.kernels_run_on(tensors[0])
+
+
 def knarpe_attention_triton(q, kv, q_pose, kv_pose, k, in_proj_weight, in_proj_bias, out_proj_weight,
                             out_proj_bias, rpe_weight, rpe_bias, *, n_head, kv_invalid=None, q_invalid=None,
                             dist_limit=None, knn=None, dropout_p=0.0, deterministic: Optional[bool] = None):
@@ -547,6 +682,15 @@ def knarpe_attention_triton(q, kv, q_pose, kv_pose, k, in_proj_weight, in_proj_b
         z, sigma, lse, kept, idx, masked = knarpe_core(
             q_scaled, qhat, kv_proj, q_pose, kv_pose, k, knn=None, kv_invalid=kv_invalid, dist_limit=dist_limit,
             q_invalid=q_invalid, dropout_p=dropout_p, seed=seed, deterministic=deterministic)
+    elif _eager_inference(q_scaled, qhat, kv_proj):
+        # nothing to differentiate and nothing tracing: the implementations directly, without the
+        # registered ops' dispatch (tens of microseconds per op on the host, the eager bottleneck)
+        if knn is None:
+            knn = knn_select_triton(q_pose, kv_pose, k, kv_invalid=kv_invalid, dist_limit=dist_limit)
+        idx = knn[0]
+        masked = knn[1] if q_invalid is None else knn[1] | q_invalid[:, :, None]
+        z, sigma, lse, kept, _, _ = attention_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx.shape[2],
+                                                           knn=(idx, masked), dropout_p=dropout_p, seed=seed)
     else:
         if knn is None:
             knn = ops.knn_select_op(q_pose, kv_pose, k, kv_invalid=kv_invalid, dist_limit=dist_limit)

@@ -377,8 +377,12 @@ def rows_pad(G: int, H: int, dtype: torch.dtype) -> int:
 
 
 def _dot_precision(dtype: torch.dtype) -> str:
-    if dtype == torch.float64 or (dtype == torch.float32 and not torch.backends.cuda.matmul.allow_tf32):
+    """fp32 dots: tf32 where torch allows it, else 3xTF32 on the GPU (tensor cores at ~fp32
+    accuracy; "ieee" fp32 dots run on the FMA units: 2.5 ms for anchor-to-all in v2)."""
+    if dtype == torch.float64:
         return "ieee"
+    if dtype == torch.float32 and not torch.backends.cuda.matmul.allow_tf32:
+        return "ieee" if interpreter_on() else "tf32x3"
     return "tf32"
 
 

@@ -272,3 +272,36 @@ def test_bf16_autotune_never_picks_the_16_wide_variant():
         kept = prune(configs, {"q_ptr": torch.empty(1, dtype=dtype)})
         assert kept and all(c.kwargs["BLOCK_K"] >= 32 for c in kept)
     assert prune(configs, {"q_ptr": torch.empty(1)}) == configs
+
+
+def test_heads_kernel_compile_failure_falls_back_to_the_tensor_core_kernel(monkeypatch):
+    """A compiler refusal of the heads kernels costs speed, not the call: forward and backward
+    use the tensor-core kernels, the reason is logged and kept, results stay right."""
+    from triton.compiler.errors import CompilationError
+
+    from knarpe_kernels.triton import attention_bwd
+
+    class Refuses:
+        def __getitem__(self, grid):
+            def run(*args, **kwargs):
+                raise CompilationError(None, None, "refused for the test")
+            return run
+
+    monkeypatch.setattr(attention_fwd, "_knarpe_fwd_heads_jit", Refuses())
+    monkeypatch.setattr(attention_bwd, "_bwd_heads_jit", Refuses())
+    monkeypatch.setattr(attention_fwd, "HEADS_KERNEL_FAILED", {})
+    seed = fresh_seed()
+    scene = make_scene(seed, B=1, M=5, N=14, D=32, G=None, dtype=torch.float32)
+    fast = kk.KnarpeAttention(32, 2, backend="triton")
+    ref = kk.KnarpeAttention(32, 2, backend="reference")
+    ref.load_state_dict(fast.state_dict())
+    q = scene["q"].clone().requires_grad_()
+    out = fast(q, scene["kv"], scene["q_pose"], scene["kv_pose"], 4)
+    out.square().sum().backward()
+    q_ref = scene["q"].clone().requires_grad_()
+    expect = ref(q_ref, scene["kv"], scene["q_pose"], scene["kv_pose"], 4)
+    expect.square().sum().backward()
+    assert rel_err(out.detach(), expect.detach()) <= 1e-5 and rel_err(q.grad, q_ref.grad) <= 1e-4, f"seed={seed}"
+    kinds = {kind for kind, _ in attention_fwd.HEADS_KERNEL_FAILED}
+    assert kinds == {"forward", "backward"}
+    assert all("refused for the test" in r for r in attention_fwd.HEADS_KERNEL_FAILED.values())

@@ -27,9 +27,12 @@ Kernels:
       dq  += ds @ k,  dqhat += ds @ rho          dk  = ds^T @ q_bd,  dv = a'^T @ dz_bd
   dk / dv tiles go to a fp32 (fp64 for fp64) dkv_proj buffer with ``tl.atomic_add``; in the
   deterministic mode the kernel instead writes the per-pair coefficients ds and a' (2*G*H
-  floats per pair, never D-wide) and
-* ``_bwd_key_kernel`` (grid (N, B)) reduces them per key in a fixed order over the
+  floats per pair, never D-wide), which
+* ``_bwd_key_kernel`` (grid (N, B)) reduces per key in a fixed order over the
   transposed neighbour lists (a CSR built with a stable sort: bitwise reproducible).
+* ``_bwd_heads_kernel`` replaces ``_bwd_query_kernel`` for G = 1 (H and d_head powers of two):
+  the same formulas without dots (rows = heads, fp32 reductions on the CUDA cores; see the
+  forward's heads kernel), the same atomics or coefficients.
 
 For 16-bit compute dtypes dz and dsigma enter the da' dots as hi + lo bf16/fp16 pairs: da' is
 followed by the cancellation da' - Delta, and single-rounded operands doubled the error of dq.
@@ -402,19 +405,24 @@ def attention_core_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, maske
         f_xy = frequency_table(d_rpe, geo, device)
         has_invalid = kv_invalid is not None
         kvi = kv_invalid.contiguous().view(torch.int8) if has_invalid else f_xy
-        if G == 1 and attention_fwd.HEADS_KERNEL and _is_pow2(H) and _is_pow2(D // H):
+        ran_heads = False
+        if G == 1 and _is_pow2(H) and _is_pow2(D // H):
             kernel, config = ((_bwd_heads_jit, INTERPRETER_HEADS_CONFIG) if interpreter_on()
                               else (_bwd_heads_tuned, {}))
-            kernel[(M, B)](
-                q_scaled, qhat, kv_proj, q_pose.detach().to(geo).contiguous(), kv_pose.detach().to(geo).contiguous(),
-                idx, masked.contiguous().view(torch.int8), kvi, f_xy,
-                lse, z, sigma, kept, dz, dsigma, dkept, dlse,
-                dq, dqhat, dkv, coef,
-                M, N, K, float(dropout_p), seed_tensor(seed, device),
-                H=H, DH=D // H, D_RPE=d_rpe, U_PAD=max(8, _next_pow2(d_rpe // 2)), GH_PAD=rows_pad(G, H, cdtype),
-                HAS_INVALID=has_invalid, DROPOUT=dropout_p > 0.0, DETERMINISTIC=bool(deterministic),
-                ACC=tl.float64 if acc == torch.float64 else tl.float32, **config)
-        else:
+
+            def launch():
+                kernel[(M, B)](
+                    q_scaled, qhat, kv_proj, q_pose.detach().to(geo).contiguous(),
+                    kv_pose.detach().to(geo).contiguous(), idx, masked.contiguous().view(torch.int8), kvi, f_xy,
+                    lse, z, sigma, kept, dz, dsigma, dkept, dlse,
+                    dq, dqhat, dkv, coef,
+                    M, N, K, float(dropout_p), seed_tensor(seed, device),
+                    H=H, DH=D // H, D_RPE=d_rpe, U_PAD=max(8, _next_pow2(d_rpe // 2)), GH_PAD=rows_pad(G, H, cdtype),
+                    HAS_INVALID=has_invalid, DROPOUT=dropout_p > 0.0, DETERMINISTIC=bool(deterministic),
+                    ACC=tl.float64 if acc == torch.float64 else tl.float32, **config)
+
+            ran_heads = attention_fwd.launch_heads_kernel("backward", (H, D // H, d_rpe, cdtype), launch)
+        if not ran_heads:
             kernel, config = ((_bwd_query_jit, INTERPRETER_QUERY_CONFIG) if interpreter_on()
                               else (_bwd_query_tuned, {}))
             kernel[(M, B)](

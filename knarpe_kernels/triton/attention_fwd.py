@@ -16,8 +16,14 @@ the gathered [BLOCK_K, D] key tile gives every head's q.k at once.
 The encoding is evaluated in an internal channel order (cos and sin of each angle side by side);
 the launcher permutes the columns of mlp_rpe's weight to match, which changes nothing outside.
 
-Without ``knn=`` the program first selects its query's k nearest keys (``knn.knn_topk_packed``),
-writes the selection (which ``return_knn`` hands back) and attends over it in the same launch.
+For G = 1 (one query per neighbour list) ``_knarpe_fwd_heads_kernel`` computes the same
+outputs without dots: its rows are the H heads and its products fp32 reductions on the CUDA
+cores, so nothing is padded to the 16 rows a dot needs.
+
+Without ``knn=`` the selection kernel (``knn.py``) runs first (default); with
+``FUSE_SELECTION`` the program instead selects its query's k nearest keys itself
+(``knn.knn_topk_packed``), writes the selection (which ``return_knn`` hands back) and attends
+over it in the same launch.
 """
 
 from __future__ import annotations
@@ -331,6 +337,34 @@ INTERPRETER_HEADS_CONFIG = dict(BLOCK_K=8, num_warps=4)
 
 # Use _knarpe_fwd_heads_kernel for G = 1 (False: the tensor-core kernel for every G; A/B runs).
 HEADS_KERNEL = True
+# (kernel, shape key) -> why the heads kernel did not compile there; such calls use the
+# tensor-core kernel (same function). Until the heads kernels have run on every GPU generation we
+# support, a compiler refusal must cost speed, not the call.
+HEADS_KERNEL_FAILED = {}
+
+
+def launch_heads_kernel(kind: str, key, launch) -> bool:
+    """Run ``launch()`` (a heads-kernel launch); False, with the reason logged and remembered for
+    ``key``, if Triton cannot compile it."""
+    if not HEADS_KERNEL or (kind, key) in HEADS_KERNEL_FAILED:
+        return False
+    from triton.compiler.errors import CompilationError
+
+    try:
+        launch()
+        return True
+    except (CompilationError, RuntimeError) as exc:
+        # RuntimeError: only the MLIR pass manager's ("PassManager::run failed"); others (CUDA
+        # errors) propagate
+        if not isinstance(exc, CompilationError) and "PassManager" not in str(exc):
+            raise
+        reason = (str(exc).strip().splitlines() or [type(exc).__name__])[-1][:300]
+        HEADS_KERNEL_FAILED[(kind, key)] = reason
+        from ..dispatch import logger
+
+        logger.warning("the %s heads kernel does not compile for %s (%s); using the tensor-core kernel",
+                       kind, key, reason)
+        return False
 
 
 def _is_pow2(x: int) -> bool:
@@ -516,19 +550,23 @@ def attention_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, k, *, knn=N
         kvi = kv_invalid.contiguous().view(torch.int8) if has_invalid else f_xy
         KP = max(2, _next_pow2(k))  # KP = 1 spills on sm_90 (knn.py)
         cdtype = q_scaled.dtype
-        if knn is not None and G == 1 and HEADS_KERNEL and _is_pow2(H) and _is_pow2(D // H):
+        if knn is not None and G == 1 and _is_pow2(H) and _is_pow2(D // H):
             kernel, config = ((_knarpe_fwd_heads_jit, INTERPRETER_HEADS_CONFIG) if interpreter_on()
                               else (_knarpe_fwd_heads_tuned, {}))
-            kernel[(M, B, splits)](
-                q_scaled, qhat, kv_proj, q_pose.detach().to(geo).contiguous(), kv_pose.detach().to(geo).contiguous(),
-                idx, masked.view(torch.int8), f_xy, z, sigma, lse, kept, M, N, k, float(dropout_p),
-                seed_tensor(seed, device), split_len,
-                H=H, DH=D // H, D_RPE=d_rpe, U_PAD=max(8, _next_pow2(d_rpe // 2)),
-                GH_PAD=rows_pad(G, H, q_scaled.dtype), DROPOUT=dropout_p > 0.0,
-                ACC=tl.float64 if acc == torch.float64 else tl.float32, **config)
-            if splits > 1:
-                z, sigma, lse, kept = merge_splits(z, sigma, lse, kept)
-            return z, sigma, lse, kept, idx, masked.view(torch.bool)
+
+            def launch():
+                kernel[(M, B, splits)](
+                    q_scaled, qhat, kv_proj, q_pose.detach().to(geo).contiguous(),
+                    kv_pose.detach().to(geo).contiguous(), idx, masked.view(torch.int8), f_xy, z, sigma, lse, kept,
+                    M, N, k, float(dropout_p), seed_tensor(seed, device), split_len,
+                    H=H, DH=D // H, D_RPE=d_rpe, U_PAD=max(8, _next_pow2(d_rpe // 2)),
+                    GH_PAD=rows_pad(G, H, q_scaled.dtype), DROPOUT=dropout_p > 0.0,
+                    ACC=tl.float64 if acc == torch.float64 else tl.float32, **config)
+
+            if launch_heads_kernel("forward", (H, D // H, d_rpe, q_scaled.dtype), launch):
+                if splits > 1:
+                    z, sigma, lse, kept = merge_splits(z, sigma, lse, kept)
+                return z, sigma, lse, kept, idx, masked.view(torch.bool)
         kernel, config = (_knarpe_fwd_jit, INTERPRETER_CONFIG) if interpreter_on() else (_knarpe_fwd_tuned, {})
         kernel[(M, B, splits)](
             q_scaled, qhat, kv_proj, q_pose.detach().to(geo).contiguous(), kv_pose.detach().to(geo).contiguous(), idx, masked.view(torch.int8), kvi, limit_ptr, f_xy,

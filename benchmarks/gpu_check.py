@@ -1,7 +1,7 @@
 """The one-call GPU check of knarpe_kernels: environment and measured ceilings, correctness
 sweep, forward / KNN / backward timings, floors; JSON results, a log, and a table printed last.
 
-    python benchmarks/gpu_check.py --out OUT [--quick] [--only check,forward,knn,backward]
+    python benchmarks/gpu_check.py --out OUT [--quick] [--only check,forward,knn,ab,backward,hptr]
     python benchmarks/gpu_check.py --device cpu --quick --out /tmp/smoke   # CPU smoke test
     TRITON_INTERPRET=1 python benchmarks/gpu_check.py --device cpu --quick --out /tmp/smoke
 
@@ -27,6 +27,8 @@ Phases:
             small shapes (odd M, N, k not a power of two, G 1/6, B > 1, d_head 16..128, masks,
             dist_limit float/tensor, k > N), and two shapes whose offsets pass 2**31 elements
   forward   see bench_forward.py; knn: see bench_forward.run_knn; backward: bench_backward.py
+  ab        kernel variants side by side (heads vs tensor-core kernel, split vs whole lists):
+            bench_ab.py
 """
 
 from __future__ import annotations
@@ -49,9 +51,10 @@ if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 ROOT = Path(__file__).resolve().parents[1]
-PHASES = ("env", "gputests", "check", "forward", "knn", "backward", "hptr")
+PHASES = ("env", "gputests", "check", "forward", "knn", "ab", "backward", "hptr")
 # shares of the budget
-WEIGHTS = {"env": 0.04, "gputests": 0.10, "check": 0.20, "forward": 0.28, "knn": 0.07, "backward": 0.17, "hptr": 0.14}
+WEIGHTS = {"env": 0.04, "gputests": 0.10, "check": 0.18, "forward": 0.25, "knn": 0.06, "ab": 0.08,
+           "backward": 0.16, "hptr": 0.13}
 
 
 # --------------------------------------------------------------------------------------------
@@ -63,8 +66,8 @@ def parse_args(argv=None):
     p.add_argument("--out", default=os.environ.get("OUT", "benchmarks/results/latest"), help="output folder")
     p.add_argument("--device", default=None, help="cuda (default when available) or cpu")
     p.add_argument("--quick", action="store_true", help="fewer variants, shapes and compiled cases")
-    p.add_argument("--only", default=None, help="comma list of phases among check,forward,knn,backward "
-                   "(env always runs)")
+    p.add_argument("--only", default=None, help="comma list of phases among gputests,check,forward,knn,ab,"
+                   "backward,hptr (env always runs)")
     p.add_argument("--cases", default=None, help="comma list of case names to keep (default: all)")
     p.add_argument("--variants", default=None, help="comma list among fp32,bf16-autocast,bf16-cast,fp32-tf32")
     p.add_argument("--budget-s", type=float, default=None, help="wall-clock budget of the whole run "
@@ -773,6 +776,10 @@ def run_phase(args) -> int:
             run_forward(ctx)
         elif args.phase == "knn":
             run_knn(ctx)
+        elif args.phase == "ab":
+            from benchmarks.bench_ab import run_ab
+
+            run_ab(ctx)
         elif args.phase == "backward":
             from benchmarks.bench_backward import run_backward
 
@@ -1093,6 +1100,14 @@ def render_summary(out: Path, slug: str, phase_time: Dict, total_s: float) -> st
             L.append(f"  {name[:28]:28s} {vname:13s} {_f(e):>9s} {_f(cmp_):>9s} {_f(t):>8s} {_f(td):>8s} "
                      f"{_f(e / t if e and t else None, '{:.1f}x'):>9s}  {_f(g('ref-eager', 'peak_mib'), '{:.0f}'):>5s}/"
                      f"{_f(g('triton', 'peak_mib'), '{:.0f}'):<5s} {note}")
+
+    var = _load(out, slug, "ab")["rows"]
+    if var:
+        from benchmarks.bench_ab import format_rows
+
+        L.append("-" * 100)
+        L.append("KERNEL VARIANTS (ms; attn = selection given, call = whole call eager, graph = its CUDA-graph replay)")
+        L.extend(format_rows(var))
 
     gt = _load_raw(out / f"{slug}-gputests.json")
     if gt:

@@ -1,0 +1,112 @@
+"""Kernel variants side by side (the A/B runs of docs/perf-notes.md), a phase of gpu_check.py.
+
+For each headline case and dtype, with the selection given (the attention kernel alone) and
+for the whole call (selection included, eager and as a CUDA-graph replay):
+
+* G = 1 cases: the heads kernel (default) vs the tensor-core kernel (``HEADS_KERNEL = False``);
+* G > 1 cases: whole neighbour lists (default) vs lists split over programs (``SPLITS = None``,
+  the heuristic of ``split_count``).
+
+Every variant is checked against the float64 reference on the same selection (rel err), so a
+fast wrong variant shows. Rows go to ``<slug>-ab.json``.
+"""
+
+from __future__ import annotations
+
+from typing import Dict, List
+
+import torch
+
+from benchmarks import cases as C
+from benchmarks.bench_forward import Ctx, bench, rel_err
+
+VARIANT_KNOBS = {
+    "heads": dict(HEADS_KERNEL=True, SPLITS=1),
+    "dots": dict(HEADS_KERNEL=False, SPLITS=1),
+    "whole": dict(HEADS_KERNEL=True, SPLITS=1),
+    "split": dict(HEADS_KERNEL=True, SPLITS=None),
+}
+
+
+def _graph_ms(ctx: Ctx, fn) -> float:
+    stream = torch.cuda.Stream()
+    stream.wait_stream(torch.cuda.current_stream())
+    with torch.cuda.stream(stream):
+        for _ in range(2):
+            fn()
+    torch.cuda.current_stream().wait_stream(stream)
+    graph = torch.cuda.CUDAGraph()
+    with torch.cuda.graph(graph):
+        fn()
+    return bench(ctx, graph.replay)["ms"]
+
+
+def _set(knobs: Dict) -> Dict:
+    from knarpe_kernels.triton import attention_fwd
+
+    old = {name: getattr(attention_fwd, name) for name in knobs}
+    for name, value in knobs.items():
+        setattr(attention_fwd, name, value)
+    return old
+
+
+def run_ab(ctx: Ctx) -> None:
+    from knarpe_kernels.triton.knn import knn_select_triton
+
+    if not ctx.is_cuda and not ctx.interp:
+        ctx.log("ab: the kernels need CUDA, or TRITON_INTERPRET=1 on the CPU; nothing to do")
+        return
+    picked = [c for c in C.CASES if c.name in ("intra-map B=1", "enhance-TL", "enhance-agent", "anchor-to-all B=1")]
+    if ctx.args.cases:
+        keep = {n.strip() for n in ctx.args.cases.split(",")}
+        picked = [c for c in picked if c.name in keep]
+    if not ctx.is_cuda:  # the interpreter: the same variants on CPU-sized cases (CI runs this)
+        picked = [C.tiny(c) for c in picked]
+    for case in picked:
+        scene = C.make_scene(case, device=ctx.device, seed=ctx.args.seed)
+        module = C.make_module(case, device=ctx.device, seed=ctx.args.seed, backend="triton")
+        ref64 = C.module_copy(module, dtype=torch.float64, backend="reference")
+        with torch.no_grad():
+            knn = knn_select_triton(scene["q_pose"], scene["kv_pose"], case.k, kv_invalid=scene["kv_invalid"])
+            expect = ref64(scene["q"].double(), scene["kv"].double(), scene["q_pose"], scene["kv_pose"], knn=knn)
+        names: List[str] = ["heads", "dots"] if case.G == 1 else ["whole", "split"]
+        for dtype in (None, torch.bfloat16):
+            dname = "bf16-autocast" if dtype else "fp32"
+            for name in names:
+                base = {"case": case.name, "variant": dname, "kernel": name}
+
+                def measure(name=name, dtype=dtype):
+                    old = _set(VARIANT_KNOBS[name])
+                    try:
+                        with torch.no_grad(), torch.autocast(ctx.device.type, dtype=torch.bfloat16, enabled=dtype is not None):
+                            args = (scene["q"], scene["kv"], scene["q_pose"], scene["kv_pose"])
+                            out = module(*args, knn=knn)
+                            row = {"status": "ok", "rel_err": rel_err(out, expect), "dtype": str(out.dtype)}
+                            row["attention_ms"] = bench(ctx, lambda: module(*args, knn=knn))["ms"]
+                            full = lambda: module(*args, case.k, kv_invalid=scene["kv_invalid"])  # noqa: E731
+                            row["call_ms"] = bench(ctx, full)["ms"]
+                            row["graph_ms"] = _graph_ms(ctx, full) if ctx.is_cuda else None
+                    finally:
+                        _set(old)
+                    return row
+
+                row = ctx.item(f"{case.name}|{dname}|{name}", "ab", base, measure, timeout_s=ctx.args.item_timeout)
+                if row:
+                    ctx.log(f"ab {case.name} {dname} {name}: err {row['rel_err']:.1e} attention "
+                            f"{row['attention_ms']:.3f} ms, call {row['call_ms']:.3f}, graph {_ms(row['graph_ms'])}")
+
+
+def _ms(x) -> str:
+    return "-" if x is None else f"{x:7.3f}"
+
+
+def format_rows(rows: List[Dict]) -> List[str]:
+    lines = [f"  {'case':20s} {'dtype':13s} {'kernel':7s} {'attn':>7s} {'call':>7s} {'graph':>7s} {'rel err':>8s}"]
+    for r in rows:
+        if r.get("status") != "ok":
+            lines.append(f"  {r.get('case', '')[:20]:20s} {r.get('variant', ''):13s} {r.get('kernel', ''):7s} "
+                         f"{r.get('status')}: {str(r.get('error', ''))[:60]}")
+            continue
+        lines.append(f"  {r['case'][:20]:20s} {r['variant']:13s} {r['kernel']:7s} {r['attention_ms']:7.3f} "
+                     f"{r['call_ms']:7.3f} {_ms(r['graph_ms']):>7s} {r['rel_err']:8.1e}")
+    return lines

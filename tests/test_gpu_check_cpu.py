@@ -1,0 +1,37 @@
+"""benchmarks/gpu_check.py's kernel A/B phase on the CPU through the Triton interpreter: the
+variants the GPU run compares (heads vs tensor-core kernel, split vs whole lists) must compute
+the reference's function, so the one GPU call of a session never spends its time on a broken
+script."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("triton")
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_ab_phase_runs_and_every_variant_matches_the_reference(tmp_path):
+    env = dict(os.environ, TRITON_INTERPRET="1")
+    cmd = [sys.executable, str(ROOT / "benchmarks" / "gpu_check.py"), "--device", "cpu", "--quick", "--only", "ab",
+           "--out", str(tmp_path), "--budget-s", "400", "--rep-ms", "1", "--warmup-ms", "1",
+           "--cases", "enhance-TL,anchor-to-all B=1"]
+    proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    (path,) = tmp_path.glob("*-ab.json")
+    rows = json.loads(path.read_text())["rows"]
+    kernels = {(r["case"], r["variant"], r["kernel"]) for r in rows}
+    assert len(kernels) == 8, kernels  # 2 cases x 2 dtypes x 2 kernels
+    for r in rows:
+        assert r["status"] == "ok", r
+        bound = 1e-5 if r["variant"] == "fp32" else 1e-2
+        assert r["rel_err"] <= bound, r
+        assert r["dtype"] == ("torch.float32" if r["variant"] == "fp32" else "torch.bfloat16"), r
+    assert "KERNEL VARIANTS" in (tmp_path / "summary.txt").read_text()

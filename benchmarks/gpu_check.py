@@ -737,7 +737,8 @@ def run_gpu_tests(ctx) -> None:
     files = [f for f in GPU_TEST_FILES if (ROOT / f).exists()]
     left = ctx.deadline - time.time() if math.isfinite(ctx.deadline) else 600
     cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "--tb=line", "-rfE", *files]
-    env = dict(os.environ, TRITON_INTERPRET="0", PYTHONUNBUFFERED="1")
+    # one fixed config per kernel shape: autotuning every test's shape would take the phase's time
+    env = dict(os.environ, TRITON_INTERPRET="0", PYTHONUNBUFFERED="1", KNARPE_AUTOTUNE="0")
     t0 = time.time()
     try:
         proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=max(10, left - 5))

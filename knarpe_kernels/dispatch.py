@@ -97,6 +97,13 @@ def triton_available() -> Optional[str]:
 
 
 @_constant_when_traced
+def autotune_on() -> bool:
+    """False when KNARPE_AUTOTUNE=0: the kernels launch one fixed, verified config per shape
+    instead of timing every config at their first call (faster start: GPU test runs, short
+    jobs). Read at each call, like TRITON_INTERPRET."""
+    return os.environ.get("KNARPE_AUTOTUNE", "1") != "0"
+
+
 def interpreter_on() -> bool:
     """TRITON_INTERPRET=1, read at each eager call; a traced call (compile/export) reads it once
     at trace time and keeps the answer as a constant."""

@@ -305,3 +305,18 @@ def test_heads_kernel_compile_failure_falls_back_to_the_tensor_core_kernel(monke
     kinds = {kind for kind, _ in attention_fwd.HEADS_KERNEL_FAILED}
     assert kinds == {"forward", "backward"}
     assert all("refused for the test" in r for r in attention_fwd.HEADS_KERNEL_FAILED.values())
+
+
+def test_autotune_off_launches_one_fixed_verified_config(monkeypatch):
+    """KNARPE_AUTOTUNE=0: the plain jit kernel with a fixed config (never the 16-wide variant for
+    16-bit inputs); the interpreter keeps its own config whatever the variable says."""
+    tuned, jit = object(), object()
+    monkeypatch.setenv("KNARPE_AUTOTUNE", "0")
+    monkeypatch.setenv("TRITON_INTERPRET", "0")
+    assert attention_fwd.pick_kernel(tuned, jit, {"i": 1}, {"f": 1}) == (jit, {"f": 1})
+    monkeypatch.setenv("KNARPE_AUTOTUNE", "1")
+    assert attention_fwd.pick_kernel(tuned, jit, {"i": 1}, {"f": 1}) == (tuned, {})
+    monkeypatch.setenv("TRITON_INTERPRET", "1")
+    assert attention_fwd.pick_kernel(tuned, jit, {"i": 1}, {"f": 1}) == (jit, {"i": 1})
+    for dtype in (torch.bfloat16, torch.float16):
+        assert attention_fwd.fixed_fwd_config(dtype)["BLOCK_K"] >= 32

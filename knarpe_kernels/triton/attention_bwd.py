@@ -53,7 +53,7 @@ from torch.autograd.function import once_differentiable
 from ..dispatch import interpreter_on
 from . import attention_fwd
 from .attention_fwd import (_dot_precision, _is_pow2, _next_pow2, attention_core_forward, drop_16_wide_for_16_bit,
-                            frequency_table, mma, neighbour_chunk, query_frame, rows_pad, seed_tensor)
+                            frequency_table, mma, neighbour_chunk, pick_kernel, query_frame, rows_pad, seed_tensor)
 
 # Tests set this: every buffer the backward kernels must fully write starts as NaN, so an
 # element a kernel fails to write shows up (the atomic accumulator always starts at zero).
@@ -407,8 +407,8 @@ def attention_core_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, maske
         kvi = kv_invalid.contiguous().view(torch.int8) if has_invalid else f_xy
         ran_heads = False
         if G == 1 and _is_pow2(H) and _is_pow2(D // H):
-            kernel, config = ((_bwd_heads_jit, INTERPRETER_HEADS_CONFIG) if interpreter_on()
-                              else (_bwd_heads_tuned, {}))
+            kernel, config = pick_kernel(_bwd_heads_tuned, _bwd_heads_jit, INTERPRETER_HEADS_CONFIG,
+                                         dict(BLOCK_K=8, num_warps=4))
 
             def launch():
                 kernel[(M, B)](
@@ -423,8 +423,9 @@ def attention_core_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, maske
 
             ran_heads = attention_fwd.launch_heads_kernel("backward", (H, D // H, d_rpe, cdtype), launch)
         if not ran_heads:
-            kernel, config = ((_bwd_query_jit, INTERPRETER_QUERY_CONFIG) if interpreter_on()
-                              else (_bwd_query_tuned, {}))
+            sixteen_bit = cdtype in (torch.bfloat16, torch.float16)
+            kernel, config = pick_kernel(_bwd_query_tuned, _bwd_query_jit, INTERPRETER_QUERY_CONFIG,
+                                         dict(BLOCK_K=32 if sixteen_bit else 16, num_warps=8, num_stages=1))
             kernel[(M, B)](
                 q_scaled, qhat, kv_proj, q_pose.detach().to(geo).contiguous(), kv_pose.detach().to(geo).contiguous(),
                 idx, masked.contiguous().view(torch.int8), kvi, f_xy,
@@ -447,8 +448,8 @@ def attention_core_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, maske
     if deterministic:
         if B > 0 and N > 0:
             order, offsets = transposed_neighbours(idx, masked, N)
-            kernel, config = ((_bwd_key_jit, INTERPRETER_KEY_CONFIG) if interpreter_on()
-                              else (_bwd_key_tuned, {}))
+            kernel, config = pick_kernel(_bwd_key_tuned, _bwd_key_jit, INTERPRETER_KEY_CONFIG,
+                                         dict(BLOCK_P=32, num_warps=4))
             kernel[(N, B)](
                 q_scaled, dz, coef, order, offsets, dkv, N, K,
                 G=G, H=H, DH=D // H, H_PAD=_next_pow2(H), ACC=tl.float64 if acc == torch.float64 else tl.float32,

@@ -37,7 +37,7 @@ import triton
 import triton.language as tl
 
 from .. import ops
-from ..dispatch import autocast_on, interpreter_on
+from ..dispatch import autocast_on, autotune_on, interpreter_on
 from ..encoding import xy_frequencies
 from ..reference import to_internal_rpe_order
 
@@ -334,6 +334,17 @@ _knarpe_fwd_heads_tuned = triton.autotune(
     key=["H", "DH", "D_RPE", "DROPOUT"],
 )(_knarpe_fwd_heads_jit)
 INTERPRETER_HEADS_CONFIG = dict(BLOCK_K=8, num_warps=4)
+FIXED_HEADS_CONFIG = dict(BLOCK_K=8, num_warps=4)  # KNARPE_AUTOTUNE=0
+
+
+def pick_kernel(tuned, jit, interpreter_config: dict, fixed_config: dict):
+    """(kernel, launch config): the plain jit function with a given config under the
+    interpreter or with autotuning off, else the autotuned kernel (which picks its own)."""
+    if interpreter_on():
+        return jit, interpreter_config
+    if not autotune_on():
+        return jit, fixed_config
+    return tuned, {}
 
 # Use _knarpe_fwd_heads_kernel for G = 1 (False: the tensor-core kernel for every G; A/B runs).
 HEADS_KERNEL = True
@@ -392,6 +403,12 @@ _knarpe_fwd_tuned = triton.autotune(
     prune_configs_by={"early_config_prune": drop_16_wide_for_16_bit("q_ptr")},
 )(_knarpe_fwd_jit)
 INTERPRETER_CONFIG = dict(BLOCK_K=16, num_warps=4)
+
+
+def fixed_fwd_config(dtype: torch.dtype) -> dict:
+    """The KNARPE_AUTOTUNE=0 config of the tensor-core forward: the fastest correct one of the
+    v2 per-config run (H100): BLOCK_K 16 / 8 warps for fp32, 32 / 8 for bf16/fp16."""
+    return dict(BLOCK_K=32 if dtype in (torch.bfloat16, torch.float16) else 16, num_warps=8)
 
 from .knn import knn_decode, knn_select_triton, knn_topk_packed  # noqa: E402  (the fused path inlines the jit ones)
 
@@ -551,8 +568,8 @@ def attention_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, k, *, knn=N
         KP = max(2, _next_pow2(k))  # KP = 1 spills on sm_90 (knn.py)
         cdtype = q_scaled.dtype
         if knn is not None and G == 1 and _is_pow2(H) and _is_pow2(D // H):
-            kernel, config = ((_knarpe_fwd_heads_jit, INTERPRETER_HEADS_CONFIG) if interpreter_on()
-                              else (_knarpe_fwd_heads_tuned, {}))
+            kernel, config = pick_kernel(_knarpe_fwd_heads_tuned, _knarpe_fwd_heads_jit, INTERPRETER_HEADS_CONFIG,
+                                         FIXED_HEADS_CONFIG)
 
             def launch():
                 kernel[(M, B, splits)](
@@ -567,7 +584,7 @@ def attention_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, k, *, knn=N
                 if splits > 1:
                     z, sigma, lse, kept = merge_splits(z, sigma, lse, kept)
                 return z, sigma, lse, kept, idx, masked.view(torch.bool)
-        kernel, config = (_knarpe_fwd_jit, INTERPRETER_CONFIG) if interpreter_on() else (_knarpe_fwd_tuned, {})
+        kernel, config = pick_kernel(_knarpe_fwd_tuned, _knarpe_fwd_jit, INTERPRETER_CONFIG, fixed_fwd_config(cdtype))
         kernel[(M, B, splits)](
             q_scaled, qhat, kv_proj, q_pose.detach().to(geo).contiguous(), kv_pose.detach().to(geo).contiguous(), idx, masked.view(torch.int8), kvi, limit_ptr, f_xy,
             z, sigma, lse, kept, M, N, k, limit_value, float(dropout_p), seed_tensor(seed, device), split_len,

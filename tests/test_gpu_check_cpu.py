@@ -11,7 +11,9 @@ import subprocess
 import sys
 from pathlib import Path
 
-import pytest
+os.environ.setdefault("TRITON_INTERPRET", "1")  # before triton is first imported in this process
+
+import pytest  # noqa: E402
 
 pytest.importorskip("triton")
 

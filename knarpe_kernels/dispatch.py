@@ -104,6 +104,7 @@ def autotune_on() -> bool:
     return os.environ.get("KNARPE_AUTOTUNE", "1") != "0"
 
 
+@_constant_when_traced
 def interpreter_on() -> bool:
     """TRITON_INTERPRET=1, read at each eager call; a traced call (compile/export) reads it once
     at trace time and keeps the answer as a constant."""

@@ -1,7 +1,7 @@
 """The one-call GPU check of knarpe_kernels: environment and measured ceilings, correctness
 sweep, forward / KNN / backward timings, floors; JSON results, a log, and a table printed last.
 
-    python benchmarks/gpu_check.py --out OUT [--quick] [--only check,forward,knn,ab,backward,hptr]
+    python benchmarks/gpu_check.py --out OUT [--quick] [--only check,sanitize,forward,knn,ab,backward,hptr]
     python benchmarks/gpu_check.py --device cpu --quick --out /tmp/smoke   # CPU smoke test
     TRITON_INTERPRET=1 python benchmarks/gpu_check.py --device cpu --quick --out /tmp/smoke
 
@@ -27,6 +27,8 @@ Phases:
             small shapes (odd M, N, k not a power of two, G 1/6, B > 1, d_head 16..128, masks,
             dist_limit float/tensor, k > N), and two shapes whose offsets pass 2**31 elements
   forward   see bench_forward.py; knn: see bench_forward.run_knn; backward: bench_backward.py
+  sanitize  compute-sanitizer memcheck and racecheck on small calls of every kernel path
+            (benchmarks/sanitize_case.py)
   ab        kernel variants side by side (heads vs tensor-core kernel, split vs whole lists):
             bench_ab.py
 """
@@ -51,10 +53,10 @@ if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 ROOT = Path(__file__).resolve().parents[1]
-PHASES = ("env", "gputests", "check", "forward", "knn", "ab", "backward", "hptr")
+PHASES = ("env", "gputests", "check", "sanitize", "forward", "knn", "ab", "backward", "hptr")
 # shares of the budget
-WEIGHTS = {"env": 0.04, "gputests": 0.10, "check": 0.18, "forward": 0.25, "knn": 0.06, "ab": 0.08,
-           "backward": 0.16, "hptr": 0.13}
+WEIGHTS = {"env": 0.04, "gputests": 0.09, "check": 0.17, "sanitize": 0.06, "forward": 0.23, "knn": 0.06, "ab": 0.08,
+           "backward": 0.15, "hptr": 0.12}
 
 
 # --------------------------------------------------------------------------------------------
@@ -66,8 +68,8 @@ def parse_args(argv=None):
     p.add_argument("--out", default=os.environ.get("OUT", "benchmarks/results/latest"), help="output folder")
     p.add_argument("--device", default=None, help="cuda (default when available) or cpu")
     p.add_argument("--quick", action="store_true", help="fewer variants, shapes and compiled cases")
-    p.add_argument("--only", default=None, help="comma list of phases among gputests,check,forward,knn,ab,"
-                   "backward,hptr (env always runs)")
+    p.add_argument("--only", default=None, help="comma list of phases among gputests,check,sanitize,forward,"
+                   "knn,ab,backward,hptr (env always runs)")
     p.add_argument("--cases", default=None, help="comma list of case names to keep (default: all)")
     p.add_argument("--variants", default=None, help="comma list among fp32,bf16-autocast,bf16-cast,fp32-tf32")
     p.add_argument("--budget-s", type=float, default=None, help="wall-clock budget of the whole run "
@@ -759,6 +761,55 @@ def run_gpu_tests(ctx) -> None:
 
 
 # --------------------------------------------------------------------------------------------
+# compute-sanitizer on small calls of every kernel path
+# --------------------------------------------------------------------------------------------
+SANITIZE_RUNS = (("memcheck", []), ("racecheck", ["--backward-only"]))
+
+
+def run_sanitize(ctx) -> None:
+    """memcheck over benchmarks/sanitize_case.py, racecheck over its backward calls; the error
+    counts go to <slug>-sanitize.json."""
+    import re
+
+    from benchmarks.bench_forward import _atomic_write_json
+
+    if not ctx.is_cuda:
+        ctx.log("sanitize: CUDA only; skipped")
+        return
+    exe = shutil.which("compute-sanitizer")
+    if exe is None and Path("/usr/local/cuda/bin/compute-sanitizer").exists():
+        exe = "/usr/local/cuda/bin/compute-sanitizer"
+    rows = []
+    for tool, extra in SANITIZE_RUNS:
+        row = {"tool": tool}
+        left = ctx.deadline - time.time() if math.isfinite(ctx.deadline) else 300
+        if exe is None:
+            row.update(status="unavailable", error="compute-sanitizer not found")
+        elif left < 20:
+            row.update(status="skipped", error="time budget of the phase used up")
+        else:
+            cmd = [exe, "--tool", tool, "--error-exitcode", "9", sys.executable, "-m", "benchmarks.sanitize_case",
+                   *extra]
+            env = dict(os.environ, KNARPE_AUTOTUNE="0", PYTHONUNBUFFERED="1")
+            t0 = time.time()
+            try:
+                proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True,
+                                      timeout=max(10, left - 5))
+                text, rc = proc.stdout + proc.stderr, proc.returncode
+            except subprocess.TimeoutExpired as exc:
+                out = exc.stdout or b""
+                text, rc = (out.decode() if isinstance(out, bytes) else out), "timeout"
+            found = re.findall(r"ERROR SUMMARY: (\d+) error", text)
+            row.update(status="ok" if rc == 0 else ("timeout" if rc == "timeout" else "errors"), rc=rc,
+                       errors=int(found[-1]) if found else None, completed="sanitize case done" in text,
+                       seconds=round(time.time() - t0, 1), tail=text.strip().splitlines()[-25:])
+        rows.append(row)
+        ctx.log(f"sanitize {tool}: {row.get('status')}, errors {row.get('errors')}, "
+                f"completed {row.get('completed')} ({row.get('seconds')} s) {row.get('error', '')}")
+    _atomic_write_json(ctx.out / f"{ctx.slug}-sanitize.json", {"rows": rows})
+
+
+# --------------------------------------------------------------------------------------------
 # one phase in this process
 # --------------------------------------------------------------------------------------------
 def run_phase(args) -> int:
@@ -777,6 +828,8 @@ def run_phase(args) -> int:
             run_forward(ctx)
         elif args.phase == "knn":
             run_knn(ctx)
+        elif args.phase == "sanitize":
+            run_sanitize(ctx)
         elif args.phase == "ab":
             from benchmarks.bench_ab import run_ab
 
@@ -1109,6 +1162,13 @@ def render_summary(out: Path, slug: str, phase_time: Dict, total_s: float) -> st
         L.append("-" * 100)
         L.append("KERNEL VARIANTS (ms; attn = selection given, call = whole call eager, graph = its CUDA-graph replay)")
         L.extend(format_rows(var))
+
+    san = _load_raw(out / f"{slug}-sanitize.json")
+    if san:
+        L.append("-" * 100)
+        L.append("COMPUTE-SANITIZER (benchmarks/sanitize_case.py): " + " | ".join(
+            f"{r.get('tool')}: {r.get('status')}, {r.get('errors')} errors, completed {r.get('completed')}"
+            for r in san.get("rows", [])))
 
     gt = _load_raw(out / f"{slug}-gputests.json")
     if gt:

@@ -37,3 +37,15 @@ def test_ab_phase_runs_and_every_variant_matches_the_reference(tmp_path):
         assert r["rel_err"] <= bound, r
         assert r["dtype"] == ("torch.float32" if r["variant"] == "fp32" else "torch.bfloat16"), r
     assert "KERNEL VARIANTS" in (tmp_path / "summary.txt").read_text()
+
+
+def test_sanitize_case_runs_every_kernel_path():
+    """The script compute-sanitizer runs on the GPU (memcheck, racecheck) must itself work."""
+    env = dict(os.environ, TRITON_INTERPRET="1")
+    proc = subprocess.run([sys.executable, "-m", "benchmarks.sanitize_case", "--device", "cpu", "--tiny"], cwd=ROOT, env=env,
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    lines = proc.stdout.splitlines()
+    assert lines[-1] == "sanitize case done"
+    assert sum(ln.startswith("forward") for ln in lines) == 4 and sum(ln.startswith("backward") for ln in lines) == 8
+    assert all(ln.endswith("finite True") for ln in lines[:-1]), lines

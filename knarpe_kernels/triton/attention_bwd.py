@@ -53,7 +53,8 @@ from torch.autograd.function import once_differentiable
 from ..dispatch import interpreter_on
 from . import attention_fwd
 from .attention_fwd import (_dot_precision, _is_pow2, _next_pow2, attention_core_forward, drop_16_wide_for_16_bit,
-                            frequency_table, mma, neighbour_chunk, pick_kernel, query_frame, rows_pad, seed_tensor)
+                            dropout_keep, frequency_table, heads_chunk, mma, neighbour_chunk, pick_kernel,
+                            query_frame, rows_pad, seed_tensor)
 
 # Tests set this: every buffer the backward kernels must fully write starts as NaN, so an
 # element a kernel fails to write shows up (the atomic accumulator always starts at zero).
@@ -156,8 +157,7 @@ def _bwd_query_kernel(
             da += mma(dsig_lo, tl.trans(rho_c), DOT_PRECISION, DOT_UPCAST)
         da += dkept[:, None]
         if DROPOUT:
-            offs = (row * GH_PAD + r[:, None]) * K + j[None, :]
-            keep = tl.rand(seed, offs.to(tl.int32)) >= dropout_p
+            keep = dropout_keep(seed, row, r[:, None], j[None, :], K, GH_PAD, dropout_p)
             a_drop = tl.where(keep, alpha / (1.0 - dropout_p), 0.0)  # a'
             da = tl.where(keep, da / (1.0 - dropout_p), 0.0)          # c_j da'_j
         else:
@@ -248,19 +248,15 @@ def _bwd_heads_kernel(
         j, valid, nbr, rho, k_tile, v_tile = neighbour_chunk(
             start, row, K, N, pid_b, idx_ptr, masked_ptr, kv_invalid_ptr, kv_base, kv_pose_base, f_xy_ptr,
             qx, qy, qyaw, cos_q, sin_q, d, d_ok, HAS_INVALID, D, D_RPE, U_PAD, BLOCK_K)
-        rho_c = rho.to(q_ptr.dtype.element_ty).to(ACC)  # as the forward rounds it
-        k3 = tl.reshape(k_tile, (BLOCK_K, H, DH)).to(ACC)
-        v3 = tl.reshape(v_tile, (BLOCK_K, H, DH)).to(ACC)
+        rho_c, k3, v3, s = heads_chunk(rho, k_tile, v_tile, q3, qhat, q_ptr, H, DH, BLOCK_K, ACC)  # the forward's
         j_ok = j < K
 
-        s = tl.sum(k3 * q3[None, :, :], axis=2) + tl.sum(rho_c[:, None, :] * qhat[None, :, :], axis=2)
         pair_ok = valid[:, None] & live[None, :]  # [BLOCK_K, H]
         alpha = tl.where(pair_ok, tl.exp(tl.where(pair_ok, s - lse[None, :], 0.0)), 0.0)
         da = tl.sum(v3 * dz3[None, :, :], axis=2) + tl.sum(rho_c[:, None, :] * dsig[None, :, :], axis=2)
         da += dkept[None, :]
         if DROPOUT:
-            offs = (row * GH_PAD + h[None, :]) * K + j[:, None]
-            keep = tl.rand(seed, offs.to(tl.int32)) >= dropout_p
+            keep = dropout_keep(seed, row, h[None, :], j[:, None], K, GH_PAD, dropout_p)
             a_drop = tl.where(keep, alpha / (1.0 - dropout_p), 0.0)
             da = tl.where(keep, da / (1.0 - dropout_p), 0.0)
         else:

@@ -141,6 +141,28 @@ def mma(a, b, PRECISION: tl.constexpr, UPCAST: tl.constexpr):
     return tl.dot(a, b, input_precision=PRECISION)
 
 
+@triton.jit
+def dropout_keep(seed, row, r, j, K, GH_PAD: tl.constexpr, dropout_p):
+    """Kept pairs of query row ``row``: (group, head) rows ``r`` x slots ``j`` (broadcastable
+    index tensors, either orientation). Every forward and backward kernel draws its mask here,
+    so the backward regenerates exactly the forward's."""
+    offs = (row * GH_PAD + r) * K + j
+    return tl.rand(seed, offs.to(tl.int32)) >= dropout_p
+
+
+@triton.jit
+def heads_chunk(rho, k_tile, v_tile, q3, qhat, q_ptr, H: tl.constexpr, DH: tl.constexpr,
+                BLOCK_K: tl.constexpr, ACC: tl.constexpr):
+    """The heads kernels' (G = 1) view of one neighbour chunk, shared by forward and backward:
+    rho rounded to the inputs' dtype (as the dot kernels see it), k and v as [BLOCK_K, H, DH],
+    and the logits [BLOCK_K, H] = q_h . k_jh + q^_h . rho_j, all in ACC."""
+    rho_c = rho.to(q_ptr.dtype.element_ty).to(ACC)  # [BLOCK_K, R_PAD]
+    k3 = tl.reshape(k_tile, (BLOCK_K, H, DH)).to(ACC)
+    v3 = tl.reshape(v_tile, (BLOCK_K, H, DH)).to(ACC)
+    logits = tl.sum(k3 * q3[None, :, :], axis=2) + tl.sum(rho_c[:, None, :] * qhat[None, :, :], axis=2)
+    return rho_c, k3, v3, logits
+
+
 def _knarpe_fwd_kernel(
     q_ptr, qhat_ptr, kv_ptr, q_pose_ptr, kv_pose_ptr, idx_ptr, masked_ptr,
     kv_invalid_ptr, dist_limit_ptr, f_xy_ptr,
@@ -221,8 +243,7 @@ def _knarpe_fwd_kernel(
         scale = tl.exp(m_i - m_safe)
         l_i = l_i * scale + tl.sum(p, axis=1)
         if DROPOUT:
-            offs = (row * GH_PAD + r[:, None]) * K + j[None, :]
-            keep = tl.rand(seed, offs.to(tl.int32)) >= dropout_p
+            keep = dropout_keep(seed, row, r[:, None], j[None, :], K, GH_PAD, dropout_p)
             p = tl.where(keep, p / (1.0 - dropout_p), 0.0)
         kept = kept * scale + tl.sum(p, axis=1)
         acc_v = acc_v * scale[:, None] + mma(p.to(v_tile.dtype), v_tile, DOT_PRECISION, DOT_UPCAST)
@@ -297,11 +318,7 @@ def _knarpe_fwd_heads_kernel(
         j, valid, nbr, rho, k_tile, v_tile = neighbour_chunk(
             start, row, K, N, pid_b, idx_ptr, masked_ptr, f_xy_ptr, kv_base, kv_pose_base, f_xy_ptr,
             qx, qy, qyaw, cos_q, sin_q, d, d_ok, False, D, D_RPE, U_PAD, BLOCK_K)
-        # the encoding rounded to the inputs' dtype, as the dots of the other kernel see it
-        rho_c = rho.to(q_ptr.dtype.element_ty).to(ACC)  # [BLOCK_K, R_PAD]
-        k3 = tl.reshape(k_tile, (BLOCK_K, H, DH)).to(ACC)
-        v3 = tl.reshape(v_tile, (BLOCK_K, H, DH)).to(ACC)
-        logits = tl.sum(k3 * q3[None, :, :], axis=2) + tl.sum(rho_c[:, None, :] * qhat[None, :, :], axis=2)
+        rho_c, k3, v3, logits = heads_chunk(rho, k_tile, v_tile, q3, qhat, q_ptr, H, DH, BLOCK_K, ACC)
         logits = tl.where(valid[:, None], logits, -float("inf"))  # [BLOCK_K, H]
 
         m_new = tl.maximum(m_i, tl.max(logits, axis=0))
@@ -310,8 +327,7 @@ def _knarpe_fwd_heads_kernel(
         scale = tl.exp(m_i - m_safe)
         l_i = l_i * scale + tl.sum(p, axis=0)
         if DROPOUT:
-            offs = (row * GH_PAD + h[None, :]) * K + j[:, None]
-            keep = tl.rand(seed, offs.to(tl.int32)) >= dropout_p
+            keep = dropout_keep(seed, row, h[None, :], j[:, None], K, GH_PAD, dropout_p)
             p = tl.where(keep, p / (1.0 - dropout_p), 0.0)
         kept = kept * scale + tl.sum(p, axis=0)
         acc_v = acc_v * scale[:, None] + tl.sum(p[:, :, None] * v3, axis=0)

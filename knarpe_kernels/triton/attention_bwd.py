@@ -401,21 +401,22 @@ def attention_core_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, maske
         f_xy = frequency_table(d_rpe, geo, device)
         has_invalid = kv_invalid is not None
         kvi = kv_invalid.contiguous().view(torch.int8) if has_invalid else f_xy
+        # both query kernels take the same pointers and sizes
+        args = (q_scaled, qhat, kv_proj, q_pose.detach().to(geo).contiguous(), kv_pose.detach().to(geo).contiguous(),
+                idx, masked.contiguous().view(torch.int8), kvi, f_xy, lse, z, sigma, kept, dz, dsigma, dkept, dlse,
+                dq, dqhat, dkv, coef, M, N, K, float(dropout_p), seed_tensor(seed, device))
+        acc_tl = tl.float64 if acc == torch.float64 else tl.float32
+        # R_PAD = 2 U_PAD >= 16: the dots over the encoding need K >= 16 on GPUs
+        U_PAD, GH_PAD = max(8, _next_pow2(d_rpe // 2)), rows_pad(G, H, cdtype)
         ran_heads = False
         if G == 1 and _is_pow2(H) and _is_pow2(D // H):
             kernel, config = pick_kernel(_bwd_heads_tuned, _bwd_heads_jit, INTERPRETER_HEADS_CONFIG,
                                          dict(BLOCK_K=8, num_warps=4))
 
             def launch():
-                kernel[(M, B)](
-                    q_scaled, qhat, kv_proj, q_pose.detach().to(geo).contiguous(),
-                    kv_pose.detach().to(geo).contiguous(), idx, masked.contiguous().view(torch.int8), kvi, f_xy,
-                    lse, z, sigma, kept, dz, dsigma, dkept, dlse,
-                    dq, dqhat, dkv, coef,
-                    M, N, K, float(dropout_p), seed_tensor(seed, device),
-                    H=H, DH=D // H, D_RPE=d_rpe, U_PAD=max(8, _next_pow2(d_rpe // 2)), GH_PAD=rows_pad(G, H, cdtype),
-                    HAS_INVALID=has_invalid, DROPOUT=dropout_p > 0.0, DETERMINISTIC=bool(deterministic),
-                    ACC=tl.float64 if acc == torch.float64 else tl.float32, **config)
+                kernel[(M, B)](*args, H=H, DH=D // H, D_RPE=d_rpe, U_PAD=U_PAD, GH_PAD=GH_PAD,
+                               HAS_INVALID=has_invalid, DROPOUT=dropout_p > 0.0, DETERMINISTIC=bool(deterministic),
+                               ACC=acc_tl, **config)
 
             ran_heads = attention_fwd.launch_heads_kernel("backward", (H, D // H, d_rpe, cdtype), launch)
         if not ran_heads:
@@ -423,20 +424,11 @@ def attention_core_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, maske
             kernel, config = pick_kernel(_bwd_query_tuned, _bwd_query_jit, INTERPRETER_QUERY_CONFIG,
                                          dict(BLOCK_K=32 if sixteen_bit else 16, num_warps=8, num_stages=1))
             kernel[(M, B)](
-                q_scaled, qhat, kv_proj, q_pose.detach().to(geo).contiguous(), kv_pose.detach().to(geo).contiguous(),
-                idx, masked.contiguous().view(torch.int8), kvi, f_xy,
-                lse, z, sigma, kept, dz, dsigma, dkept, dlse,
-                dq, dqhat, dkv, coef,
-                M, N, K, float(dropout_p), seed_tensor(seed, device),
-                G=G, H=H, DH=D // H, D_PAD=_next_pow2(D), D_RPE=d_rpe,
-                # R_PAD = 2 U_PAD >= 16: the dots over the encoding need K >= 16 on GPUs
-                U_PAD=max(8, _next_pow2(d_rpe // 2)),
-                GH_PAD=rows_pad(G, H, cdtype), G_PAD=max(16, _next_pow2(G)), KP=_next_pow2(K),
+                *args, G=G, H=H, DH=D // H, D_PAD=_next_pow2(D), D_RPE=d_rpe, U_PAD=U_PAD,
+                GH_PAD=GH_PAD, G_PAD=max(16, _next_pow2(G)), KP=_next_pow2(K),
                 HAS_INVALID=has_invalid, DROPOUT=dropout_p > 0.0, DETERMINISTIC=bool(deterministic),
-                SPLIT_HI_LO=cdtype in (torch.bfloat16, torch.float16),
-                DOT_PRECISION=_dot_precision(cdtype), DOT_UPCAST=interpreter_on() and cdtype == torch.bfloat16,
-                ACC=tl.float64 if acc == torch.float64 else tl.float32,
-                **config,
+                SPLIT_HI_LO=sixteen_bit, DOT_PRECISION=_dot_precision(cdtype),
+                DOT_UPCAST=interpreter_on() and cdtype == torch.bfloat16, ACC=acc_tl, **config,
             )
     else:
         dq.zero_()

@@ -583,36 +583,38 @@ def attention_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, k, *, knn=N
         kvi = kv_invalid.contiguous().view(torch.int8) if has_invalid else f_xy
         KP = max(2, _next_pow2(k))  # KP = 1 spills on sm_90 (knn.py)
         cdtype = q_scaled.dtype
+        q_pose_g, kv_pose_g = q_pose.detach().to(geo).contiguous(), kv_pose.detach().to(geo).contiguous()
+        seed_t = seed_tensor(seed, device)
+        acc_tl = tl.float64 if acc == torch.float64 else tl.float32
+        # U_PAD >= 8: the encoding is a dot operand, and GPU dots need K >= 16
+        U_PAD, GH_PAD = max(8, _next_pow2(d_rpe // 2)), rows_pad(G, H, cdtype)
+        ran_heads = False
         if knn is not None and G == 1 and _is_pow2(H) and _is_pow2(D // H):
             kernel, config = pick_kernel(_knarpe_fwd_heads_tuned, _knarpe_fwd_heads_jit, INTERPRETER_HEADS_CONFIG,
                                          FIXED_HEADS_CONFIG)
 
             def launch():
                 kernel[(M, B, splits)](
-                    q_scaled, qhat, kv_proj, q_pose.detach().to(geo).contiguous(),
-                    kv_pose.detach().to(geo).contiguous(), idx, masked.view(torch.int8), f_xy, z, sigma, lse, kept,
-                    M, N, k, float(dropout_p), seed_tensor(seed, device), split_len,
-                    H=H, DH=D // H, D_RPE=d_rpe, U_PAD=max(8, _next_pow2(d_rpe // 2)),
-                    GH_PAD=rows_pad(G, H, q_scaled.dtype), DROPOUT=dropout_p > 0.0,
-                    ACC=tl.float64 if acc == torch.float64 else tl.float32, **config)
+                    q_scaled, qhat, kv_proj, q_pose_g, kv_pose_g, idx, masked.view(torch.int8), f_xy,
+                    z, sigma, lse, kept, M, N, k, float(dropout_p), seed_t, split_len,
+                    H=H, DH=D // H, D_RPE=d_rpe, U_PAD=U_PAD, GH_PAD=GH_PAD, DROPOUT=dropout_p > 0.0, ACC=acc_tl,
+                    **config)
 
-            if launch_heads_kernel("forward", (H, D // H, d_rpe, q_scaled.dtype), launch):
-                if splits > 1:
-                    z, sigma, lse, kept = merge_splits(z, sigma, lse, kept)
-                return z, sigma, lse, kept, idx, masked.view(torch.bool)
-        kernel, config = pick_kernel(_knarpe_fwd_tuned, _knarpe_fwd_jit, INTERPRETER_CONFIG, fixed_fwd_config(cdtype))
-        kernel[(M, B, splits)](
-            q_scaled, qhat, kv_proj, q_pose.detach().to(geo).contiguous(), kv_pose.detach().to(geo).contiguous(), idx, masked.view(torch.int8), kvi, limit_ptr, f_xy,
-            z, sigma, lse, kept, M, N, k, limit_value, float(dropout_p), seed_tensor(seed, device), split_len,
-            # U_PAD >= 8: the encoding is a dot operand, and GPU dots need K >= 16
-            G=G, H=H, DH=D // H, D_PAD=_next_pow2(D), D_RPE=d_rpe, U_PAD=max(8, _next_pow2(d_rpe // 2)),
-            GH_PAD=rows_pad(G, H, q_scaled.dtype), G_PAD=max(16, _next_pow2(G)), KP=KP,
-            BLOCK_N=max(KP, 16), FUSED_KNN=knn is None, HAS_INVALID=has_invalid, LIMIT_MODE=limit_mode,
-            DROPOUT=dropout_p > 0.0, DOT_PRECISION=_dot_precision(cdtype),
-            DOT_UPCAST=interpreter_on() and cdtype == torch.bfloat16, ACC=tl.float64 if acc == torch.float64 else tl.float32,
-            EXACT_D2=not interpreter_on(),
-            **config,
-        )
+            ran_heads = launch_heads_kernel("forward", (H, D // H, d_rpe, cdtype), launch)
+        if not ran_heads:
+            kernel, config = pick_kernel(_knarpe_fwd_tuned, _knarpe_fwd_jit, INTERPRETER_CONFIG,
+                                         fixed_fwd_config(cdtype))
+            kernel[(M, B, splits)](
+                q_scaled, qhat, kv_proj, q_pose_g, kv_pose_g, idx, masked.view(torch.int8), kvi, limit_ptr, f_xy,
+                z, sigma, lse, kept, M, N, k, limit_value, float(dropout_p), seed_t, split_len,
+                G=G, H=H, DH=D // H, D_PAD=_next_pow2(D), D_RPE=d_rpe, U_PAD=U_PAD,
+                GH_PAD=GH_PAD, G_PAD=max(16, _next_pow2(G)), KP=KP,
+                BLOCK_N=max(KP, 16), FUSED_KNN=knn is None, HAS_INVALID=has_invalid, LIMIT_MODE=limit_mode,
+                DROPOUT=dropout_p > 0.0, DOT_PRECISION=_dot_precision(cdtype),
+                DOT_UPCAST=interpreter_on() and cdtype == torch.bfloat16, ACC=acc_tl,
+                EXACT_D2=not interpreter_on(),
+                **config,
+            )
     if splits > 1:
         z, sigma, lse, kept = merge_splits(z, sigma, lse, kept)
     masked = masked.view(torch.bool)
@@ -757,22 +759,21 @@ def knarpe_attention_triton(q, kv, q_pose, kv_pose, k, in_proj_weight, in_proj_b
         z, sigma, lse, kept, idx, masked = knarpe_core(
             q_scaled, qhat, kv_proj, q_pose, kv_pose, k, knn=None, kv_invalid=kv_invalid, dist_limit=dist_limit,
             q_invalid=q_invalid, dropout_p=dropout_p, seed=seed, deterministic=deterministic)
-    elif _eager_inference(q_scaled, qhat, kv_proj):
-        # nothing to differentiate and nothing tracing: the implementations directly, without the
-        # registered ops' dispatch (tens of microseconds per op on the host, the eager bottleneck)
-        if knn is None:
-            knn = knn_select_triton(q_pose, kv_pose, k, kv_invalid=kv_invalid, dist_limit=dist_limit)
-        idx = knn[0]
-        masked = knn[1] if q_invalid is None else knn[1] | q_invalid[:, :, None]
-        z, sigma, lse, kept, _, _ = attention_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx.shape[2],
-                                                           knn=(idx, masked), dropout_p=dropout_p, seed=seed)
     else:
+        # with nothing to differentiate and nothing tracing, the implementations directly, without
+        # the registered ops' dispatch (tens of microseconds per op on the host, the eager bottleneck)
+        eager = _eager_inference(q_scaled, qhat, kv_proj)
         if knn is None:
-            knn = ops.knn_select_op(q_pose, kv_pose, k, kv_invalid=kv_invalid, dist_limit=dist_limit)
+            select = knn_select_triton if eager else ops.knn_select_op
+            knn = select(q_pose, kv_pose, k, kv_invalid=kv_invalid, dist_limit=dist_limit)
         idx = knn[0]
         masked = knn[1] if q_invalid is None else knn[1] | q_invalid[:, :, None]
-        z, sigma, lse, kept = torch.ops.knarpe.attention_core(
-            q_scaled, qhat, kv_proj, q_pose.detach(), kv_pose.detach(), idx, masked, float(dropout_p), seed,
-            deterministic)
+        if eager:
+            z, sigma, lse, kept, _, _ = attention_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx.shape[2],
+                                                               knn=(idx, masked), dropout_p=dropout_p, seed=seed)
+        else:
+            z, sigma, lse, kept = torch.ops.knarpe.attention_core(
+                q_scaled, qhat, kv_proj, q_pose.detach(), kv_pose.detach(), idx, masked, float(dropout_p), seed,
+                deterministic)
     out = finish_output(z, sigma, kept, lse, w_rpe, rpe_bias, out_proj_weight, out_proj_bias, q_invalid, n_head)
     return (out[:, :, 0] if squeeze else out), (idx, masked)

@@ -96,6 +96,15 @@ def triton_available() -> Optional[str]:
     return None
 
 
+def may_keep_tensors(device) -> bool:
+    """Whether a tensor made now may be kept for later calls: not while torch.compile / export
+    traces (it would be a tracing artefact) nor while a CUDA graph captures (it would live in
+    the graph's pool, and the graph must recompute it at replay)."""
+    if torch.compiler.is_compiling():
+        return False
+    return not (torch.device(device).type == "cuda" and torch.cuda.is_current_stream_capturing())
+
+
 @_constant_when_traced
 def autotune_on() -> bool:
     """False when KNARPE_AUTOTUNE=0: the kernels launch one fixed, verified config per shape

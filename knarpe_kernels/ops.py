@@ -39,7 +39,7 @@ import torch
 from torch import Tensor
 
 from . import reference
-from .dispatch import interpreter_on, triton_available
+from .dispatch import interpreter_on, may_keep_tensors, triton_available
 
 NAMESPACE = "knarpe"
 
@@ -162,7 +162,7 @@ def dropout_seed(dropout_p: float, device: torch.device) -> Tensor:
     if dropout_p > 0.0:
         return torch.randint(0, 2**31 - 1, (1,), device=device, dtype=torch.int64)
     device = torch.device(device)
-    if torch.compiler.is_compiling() or (device.type == "cuda" and torch.cuda.is_current_stream_capturing()):
+    if not may_keep_tensors(device):
         return torch.zeros(1, device=device, dtype=torch.int64)
     if device not in _ZERO_SEEDS:  # never written: one per device saves a launch per call
         _ZERO_SEEDS[device] = torch.zeros(1, device=device, dtype=torch.int64)

@@ -37,7 +37,7 @@ import triton
 import triton.language as tl
 
 from .. import ops
-from ..dispatch import autocast_on, autotune_on, interpreter_on
+from ..dispatch import autocast_on, autotune_on, interpreter_on, may_keep_tensors
 from ..encoding import xy_frequencies
 from ..reference import to_internal_rpe_order
 
@@ -426,7 +426,7 @@ def fixed_fwd_config(dtype: torch.dtype) -> dict:
     v2 per-config run (H100): BLOCK_K 16 / 8 warps for fp32, 32 / 8 for bf16/fp16."""
     return dict(BLOCK_K=32 if dtype in (torch.bfloat16, torch.float16) else 16, num_warps=8)
 
-from .knn import knn_decode, knn_select_triton, knn_topk_packed  # noqa: E402  (the fused path inlines the jit ones)
+from .knn import knn_decode, knn_select_triton, knn_topk_packed, sm_count  # noqa: E402  (the fused path inlines the jit ones)
 
 
 def _next_pow2(x: int) -> int:
@@ -483,16 +483,8 @@ SPLITS: Optional[int] = 1
 SPLIT_PROGRAMS_PER_SM = 4
 SPLIT_ALIGN = 32  # split length multiple of every BLOCK_K of the autotune configs
 
-_SM_COUNT = {}
-
-
 def _sm_count(device: torch.device) -> int:
-    if device.type != "cuda":
-        return 1  # the interpreter: splits only when forced
-    key = device.index if device.index is not None else torch.cuda.current_device()
-    if key not in _SM_COUNT:
-        _SM_COUNT[key] = torch.cuda.get_device_properties(key).multi_processor_count
-    return _SM_COUNT[key]
+    return sm_count(device) if device.type == "cuda" else 1  # the interpreter: splits only when forced
 
 
 def split_count(B: int, M: int, k: int, device: torch.device) -> Tuple[int, int]:
@@ -630,12 +622,10 @@ _DERIVED = None
 _FREQ_CACHE = {}
 
 
-def _caching_allowed(*weights) -> bool:
-    if torch.compiler.is_compiling():
-        return False
-    if any(w.device.type == "cuda" for w in weights) and torch.cuda.is_current_stream_capturing():
-        return False  # a graph must read the weights themselves at replay
-    return not (torch.is_grad_enabled() and any(w.requires_grad for w in weights))
+def _caching_allowed(weight: torch.Tensor) -> bool:
+    # under capture a graph must read the weight itself at replay; under autograd the derived
+    # tensor is part of this call's graph
+    return may_keep_tensors(weight.device) and not (torch.is_grad_enabled() and weight.requires_grad)
 
 
 def derived(weight: torch.Tensor, tag, make):
@@ -668,7 +658,7 @@ def frequency_table(d_rpe: int, dtype: torch.dtype, device) -> torch.Tensor:
     if hit is not None:
         return hit
     table = xy_frequencies(d_rpe, dtype, device)
-    if not (device.type == "cuda" and torch.cuda.is_current_stream_capturing()):
+    if may_keep_tensors(device):
         _FREQ_CACHE[key] = table
     return table
 

@@ -517,15 +517,20 @@ def knn_launch_config(kp: int):
 _SM_COUNT = {}
 
 
+def sm_count(device: torch.device) -> int:
+    """Streaming multiprocessors of a CUDA device, asked once per device (at the first call)."""
+    key = device.index if device.index is not None else torch.cuda.current_device()
+    if key not in _SM_COUNT:
+        _SM_COUNT[key] = torch.cuda.get_device_properties(key).multi_processor_count
+    return _SM_COUNT[key]
+
+
 def _num_programs(device, num_tiles, num_warps):
     """Persistent grid size (bounds the scratch buffer)."""
     if device.type != "cuda":
         return min(num_tiles, 3)  # interpreter: still exercise the tile loop
-    key = device.index if device.index is not None else torch.cuda.current_device()
-    if key not in _SM_COUNT:
-        _SM_COUNT[key] = torch.cuda.get_device_properties(key).multi_processor_count
     per_sm = max(1, 64 // num_warps)  # up to 64 resident warps per SM
-    return min(num_tiles, _SM_COUNT[key] * per_sm)
+    return min(num_tiles, sm_count(device) * per_sm)
 
 
 def _check_knn_inputs(q_pose, kv_pose, k, kv_invalid, dist_limit):

@@ -18,7 +18,7 @@ from typing import Dict, List
 import torch
 
 from benchmarks import cases as C
-from benchmarks.bench_forward import Ctx, bench, rel_err
+from benchmarks.bench_forward import Ctx, bench, capture_graph, rel_err
 
 VARIANT_KNOBS = {
     "heads": dict(HEADS_KERNEL=True, SPLITS=1),
@@ -26,19 +26,6 @@ VARIANT_KNOBS = {
     "whole": dict(HEADS_KERNEL=True, SPLITS=1),
     "split": dict(HEADS_KERNEL=True, SPLITS=None),
 }
-
-
-def _graph_ms(ctx: Ctx, fn) -> float:
-    stream = torch.cuda.Stream()
-    stream.wait_stream(torch.cuda.current_stream())
-    with torch.cuda.stream(stream):
-        for _ in range(2):
-            fn()
-    torch.cuda.current_stream().wait_stream(stream)
-    graph = torch.cuda.CUDAGraph()
-    with torch.cuda.graph(graph):
-        fn()
-    return bench(ctx, graph.replay)["ms"]
 
 
 def _set(knobs: Dict) -> Dict:
@@ -85,7 +72,7 @@ def run_ab(ctx: Ctx) -> None:
                             row["attention_ms"] = bench(ctx, lambda: module(*args, knn=knn))["ms"]
                             full = lambda: module(*args, case.k, kv_invalid=scene["kv_invalid"])  # noqa: E731
                             row["call_ms"] = bench(ctx, full)["ms"]
-                            row["graph_ms"] = _graph_ms(ctx, full) if ctx.is_cuda else None
+                            row["graph_ms"] = bench(ctx, capture_graph(full).replay)["ms"] if ctx.is_cuda else None
                     finally:
                         _set(old)
                     return row

@@ -727,19 +727,25 @@ def _forward_compiled(ctx: Ctx, call: Call) -> Dict:
     return row
 
 
-def _forward_graph(ctx: Ctx, call: Call) -> Dict:
-    fn = call.impl("triton-fused", cache=False)
+def capture_graph(fn: Callable[[], object], warmup: int = 3) -> "torch.cuda.CUDAGraph":
+    """``fn`` captured as a CUDA graph after ``warmup`` calls on a side stream (autotuning and
+    allocations happen there, not in the capture); replayed once before it is returned."""
     stream = torch.cuda.Stream()
     stream.wait_stream(torch.cuda.current_stream())
     with torch.cuda.stream(stream):
-        for _ in range(3):
+        for _ in range(warmup):
             fn()
     torch.cuda.current_stream().wait_stream(stream)
     graph = torch.cuda.CUDAGraph()
     with torch.cuda.graph(graph):
-        static_out = fn()  # noqa: F841  (kept alive by the graph's pool)
+        graph.static_output = fn()  # kept with the graph, whose pool holds its memory
     graph.replay()
     torch.cuda.synchronize()
+    return graph
+
+
+def _forward_graph(ctx: Ctx, call: Call) -> Dict:
+    graph = capture_graph(call.impl("triton-fused", cache=False))
     row = {"status": "ok", "backend": "triton"}
     row.update(bench(ctx, graph.replay))
     return row

@@ -730,6 +730,16 @@ GPU_TEST_FILES = ("tests/test_triton_knn.py", "tests/test_triton_backward.py", "
                   "tests/test_ops.py")
 
 
+def _run_captured(cmd: List[str], env: Dict[str, str], timeout: float):
+    """(stdout + stderr, return code or "timeout") of a command run from the repository root."""
+    try:
+        proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=timeout)
+        return proc.stdout + proc.stderr, proc.returncode
+    except subprocess.TimeoutExpired as exc:
+        out = exc.stdout or b""
+        return (out.decode() if isinstance(out, bytes) else out), "timeout"
+
+
 def run_gpu_tests(ctx) -> None:
     """pytest with TRITON_INTERPRET=0 on the files that hold CUDA-only tests; the summary line and
     the failures go to <slug>-gputests.json."""
@@ -742,11 +752,7 @@ def run_gpu_tests(ctx) -> None:
     # one fixed config per kernel shape: autotuning every test's shape would take the phase's time
     env = dict(os.environ, TRITON_INTERPRET="0", PYTHONUNBUFFERED="1", KNARPE_AUTOTUNE="0")
     t0 = time.time()
-    try:
-        proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=max(10, left - 5))
-        text, rc = proc.stdout + proc.stderr, proc.returncode
-    except subprocess.TimeoutExpired as exc:
-        text, rc = ((exc.stdout or b"").decode() if isinstance(exc.stdout, bytes) else (exc.stdout or "")), "timeout"
+    text, rc = _run_captured(cmd, env, timeout=max(10, left - 5))
     lines = text.strip().splitlines()
     summary = lines[-1] if lines else ""
     failures = [ln for ln in lines if ln.startswith(("FAILED", "ERROR"))]
@@ -792,13 +798,7 @@ def run_sanitize(ctx) -> None:
                    *extra]
             env = dict(os.environ, KNARPE_AUTOTUNE="0", PYTHONUNBUFFERED="1")
             t0 = time.time()
-            try:
-                proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True,
-                                      timeout=max(10, left - 5))
-                text, rc = proc.stdout + proc.stderr, proc.returncode
-            except subprocess.TimeoutExpired as exc:
-                out = exc.stdout or b""
-                text, rc = (out.decode() if isinstance(out, bytes) else out), "timeout"
+            text, rc = _run_captured(cmd, env, timeout=max(10, left - 5))
             found = re.findall(r"ERROR SUMMARY: (\d+) error", text)
             row.update(status="ok" if rc == 0 else ("timeout" if rc == "timeout" else "errors"), rc=rc,
                        errors=int(found[-1]) if found else None, completed="sanitize case done" in text,

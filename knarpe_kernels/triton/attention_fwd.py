@@ -479,9 +479,10 @@ FUSE_SELECTION = False
 # Off by default: on the H100 the eager call is bound by launch overhead at these sizes, and the
 # merge adds launches (v2: enhance-TL 0.83 -> 1.21 ms with 3 splits); gpu_check times both.
 SPLITS: Optional[int] = 1
-# the heuristic aims at this many programs per SM (docs/perf-notes.md, v3)
+# the heuristic aims at this many programs per SM (a guess: not yet timed on a GPU)
 SPLIT_PROGRAMS_PER_SM = 4
 SPLIT_ALIGN = 32  # split length multiple of every BLOCK_K of the autotune configs
+
 
 def _sm_count(device: torch.device) -> int:
     return sm_count(device) if device.type == "cuda" else 1  # the interpreter: splits only when forced

@@ -22,6 +22,9 @@ model, entered inside every timed call):
   stream          session.step(...) (the map encoded once by model.stream), eval, no_grad
   stream_graphed  the same step as a CUDA graph (hptr.graphs.capture_step), inputs copied in
                   every call; for both backends
+  offline_graphed the offline forward of a fixed-size scene as a CUDA graph (hptr.graphs.capture),
+                  inputs copied in every call; for both backends (batches padded to fixed sizes
+                  are how a deployed model sees scenes)
   train           train mode: forward, loss = sum of conf and pred (a stand-in until a real
                   training loss exists), backward, AdamW step (lr 1e-6), zero_grad
   check           (one row per scene x dtype) relative errors of both backends' offline outputs
@@ -68,7 +71,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 BACKENDS = ("triton", "reference")
 DTYPES = ("bf16", "fp32")
-INFER_MEASURES = ("offline", "stream", "stream_graphed")
+INFER_MEASURES = ("offline", "offline_graphed", "stream", "stream_graphed")
 SCENES_FULL = [(64, 1024), (128, 1024), (256, 1024), (512, 1024), (64, 4096), (128, 4096), (256, 4096),
                (512, 4096)]
 SCENES_QUICK = [(64, 1024), (256, 1024)]
@@ -523,7 +526,7 @@ class Worker:
         return None
 
     def _unavailable(self, item) -> Optional[str]:
-        if item["measure"] in ("stream_graphed", "kernels") and not self.is_cuda:
+        if item["measure"] in ("stream_graphed", "offline_graphed", "kernels") and not self.is_cuda:
             return "CUDA graphs / CUDA kernels need a CUDA device"
         if item["backend"] == "triton":
             return self.triton_unavailable(item)
@@ -542,6 +545,31 @@ class Worker:
                 return model(**inputs)
 
         self.measure_fn(fn, row)
+
+    def _m_offline_graphed(self, item, row):
+        from hptr.graphs import capture
+
+        model, inputs = self.model(item["backend"]), self._inputs(item)
+        torch = self.torch
+        alloc0, res0 = self.mem_now()
+        t0 = time.perf_counter()
+        with self.autocast(item["dtype"]):
+            graphed = capture(model, warmup=3, **inputs)
+        self.sync()
+        row["capture_s"] = round(time.perf_counter() - t0, 3)
+        alloc1, res1 = self.mem_now()
+        row["static_mib"] = (alloc1 - alloc0) / 2**20
+        row["static_reserved_mib"] = (res1 - res0) / 2**20
+
+        def fn():
+            return graphed(**inputs)
+
+        self.measure_fn(fn, row)
+        got = [t.clone() for t in graphed(**inputs)]
+        with torch.no_grad(), self.autocast(item["dtype"]):
+            want = model(**inputs)
+        row["graphed_vs_eager_rel_err"] = {n: _finite(rel_err(a, b)) for n, a, b in zip(("conf", "pred"), got[1:],
+                                                                                        want[1:])}
 
     def _session(self, item, model, inputs):
         torch = self.torch
@@ -1019,14 +1047,14 @@ def summarize(rows: List[Dict[str, Any]]) -> Dict[str, Any]:
     speedups = []
     for scene, A, M in scenes:
         for dtype in DTYPES:
-            for measure in ("offline", "stream", "stream_graphed", "train"):
+            for measure in ("offline", "offline_graphed", "stream", "stream_graphed", "train"):
                 t, ref = _ms(idx, scene, dtype, "triton", measure), _ms(idx, scene, dtype, "reference", measure)
                 if t is None and ref is None:
                     continue
                 entry = dict(scene=scene, agents=A, map=M, dtype=dtype, measure=measure, triton_ms=t, reference_ms=ref,
                              speedup=(ref / t) if t and ref else None)
-                if measure == "stream_graphed":
-                    eager_ref = _ms(idx, scene, dtype, "reference", "stream")
+                if measure in ("stream_graphed", "offline_graphed"):
+                    eager_ref = _ms(idx, scene, dtype, "reference", measure.replace("_graphed", ""))
                     entry["speedup_vs_reference_eager"] = (eager_ref / t) if t and eager_ref else None
                 pt, pr = (_ok_value(idx, scene, dtype, b, measure, "peak_mib") for b in ("triton", "reference"))
                 if pt is not None and pr:
@@ -1049,11 +1077,14 @@ def summarize(rows: List[Dict[str, Any]]) -> Dict[str, Any]:
     g = find("stream_graphed", A=A0, M=M0)
     e = find("stream", A=A0, M=M0)
     o = find("offline", A=A0, M=M0)
+    og = find("offline_graphed", A=A0, M=M0)
     tr = find("train", A=A0, M=M0)
     target(f"streaming step, graphed, {A0} agents, bf16 <= 1 ms", g and g["triton_ms"], TARGETS["stream_ms"], "le")
     target(f"streaming step, eager, {A0} agents, bf16 <= 1 ms", e and e["triton_ms"], TARGETS["stream_ms"], "le",
            "for information: the eager step is launch-bound")
     target(f"offline forward, {A0} agents, bf16 <= 3 ms", o and o["triton_ms"], TARGETS["offline_ms"], "le")
+    target(f"offline forward, graphed, {A0} agents, bf16 <= 3 ms", og and og["triton_ms"], TARGETS["offline_ms"],
+           "le", "a fixed-size scene as a CUDA graph")
     target("streaming step >= 10x reference (graphed triton vs eager reference)",
            g and g.get("speedup_vs_reference_eager"), TARGETS["speedup_infer"], "ge")
     target("streaming step >= 10x reference (both graphed)", g and g.get("speedup"), TARGETS["speedup_infer"], "ge")
@@ -1064,7 +1095,7 @@ def summarize(rows: List[Dict[str, Any]]) -> Dict[str, Any]:
     scaling = []
     for backend in BACKENDS:
         for dtype in DTYPES:
-            for measure in ("offline", "stream", "stream_graphed", "train"):
+            for measure in ("offline", "offline_graphed", "stream", "stream_graphed", "train"):
                 for M in sorted({m for _, _, m in scenes}):
                     pts = sorted((A, _ms(idx, s, dtype, backend, measure)) for s, A, m in scenes if m == M)
                     pts = [(A, t) for A, t in pts if t is not None]
@@ -1127,7 +1158,7 @@ def format_table(rows: List[Dict[str, Any]], meta: Dict[str, Any]) -> str:
                          f"({r.get('stream_kernel_us')} us of kernels), offline {r.get('offline_kernels')} "
                          f"({r.get('offline_kernel_us')} us)")
     for sc in s["scaling"]:
-        if sc["dtype"] == "bf16" and sc["measure"] in ("offline", "stream_graphed", "train"):
+        if sc["dtype"] == "bf16" and sc["measure"] in ("offline", "offline_graphed", "stream_graphed", "train"):
             lines.append(f"scaling {sc['backend']} {sc['measure']} bf16 map {sc['map']}: x{sc['time_ratio']:.2f} time "
                          f"for x{sc['agent_ratio']:.0f} agents; marginal us/agent {sc['marginal_us_per_agent']}")
     for t in s["targets"]:

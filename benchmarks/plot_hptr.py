@@ -26,10 +26,11 @@ if __package__ in (None, ""):
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_PNG = ROOT / "docs" / "hptr-latency.png"
 DEFAULT_MD = ROOT / "docs" / "hptr-benchmarks.md"
-PLOTTED = ("offline", "stream", "stream_graphed")
-LABELS = {"offline": "offline forward", "stream": "streaming step (eager)", "stream_graphed": "streaming step (CUDA graph)",
-          "train": "training step"}
-COLORS = {"offline": "tab:blue", "stream": "tab:orange", "stream_graphed": "tab:green", "train": "tab:red"}
+PLOTTED = ("offline", "offline_graphed", "stream", "stream_graphed")
+LABELS = {"offline": "offline forward", "offline_graphed": "offline forward (CUDA graph)",
+          "stream": "streaming step (eager)", "stream_graphed": "streaming step (CUDA graph)", "train": "training step"}
+COLORS = {"offline": "tab:blue", "offline_graphed": "tab:purple", "stream": "tab:orange", "stream_graphed": "tab:green",
+          "train": "tab:red"}
 
 
 def load(path: Path) -> Dict[str, Any]:
@@ -167,7 +168,7 @@ def markdown(doc, png: Optional[Path], md_path: Path) -> str:
         rr = idx.get((e["scene"], e["dtype"], "reference", e["measure"]))
         rt = idx.get((e["scene"], e["dtype"], "triton", e["measure"]))
         sp = e.get("speedup")
-        if e["measure"] == "stream_graphed" and e.get("speedup_vs_reference_eager"):
+        if e["measure"] in ("stream_graphed", "offline_graphed") and e.get("speedup_vs_reference_eager"):
             sp_txt = f"{_f(sp, '.1f')} (vs eager ref {_f(e['speedup_vs_reference_eager'], '.1f')})"
         else:
             sp_txt = _f(sp, ".1f")

@@ -5,7 +5,8 @@ for the whole call (selection included, eager and as a CUDA-graph replay):
 
 * G = 1 cases: the heads kernel (default) vs the tensor-core kernel (``HEADS_KERNEL = False``);
 * G > 1 cases: whole neighbour lists (default) vs lists split over programs (``SPLITS = None``,
-  the heuristic of ``split_count``).
+  the heuristic of ``split_count``), each with block-diagonal (default) or compact
+  (``COMPACT_HEADS = True``: per-head k/v dots, [rows, d_head] v accumulators) heads.
 
 Every variant is checked against the float64 reference on the same selection (rel err), so a
 fast wrong variant shows. Rows go to ``<slug>-ab.json``.
@@ -21,10 +22,12 @@ from benchmarks import cases as C
 from benchmarks.bench_forward import Ctx, bench, capture_graph, rel_err
 
 VARIANT_KNOBS = {
-    "heads": dict(HEADS_KERNEL=True, SPLITS=1),
-    "dots": dict(HEADS_KERNEL=False, SPLITS=1),
-    "whole": dict(HEADS_KERNEL=True, SPLITS=1),
-    "split": dict(HEADS_KERNEL=True, SPLITS=None),
+    "heads": dict(HEADS_KERNEL=True, SPLITS=1, COMPACT_HEADS=False),
+    "dots": dict(HEADS_KERNEL=False, SPLITS=1, COMPACT_HEADS=False),
+    "whole": dict(HEADS_KERNEL=True, SPLITS=1, COMPACT_HEADS=False),
+    "split": dict(HEADS_KERNEL=True, SPLITS=None, COMPACT_HEADS=False),
+    "compact": dict(HEADS_KERNEL=True, SPLITS=1, COMPACT_HEADS=True),
+    "compact+split": dict(HEADS_KERNEL=True, SPLITS=None, COMPACT_HEADS=True),
 }
 
 
@@ -56,7 +59,7 @@ def run_ab(ctx: Ctx) -> None:
         with torch.no_grad():
             knn = knn_select_triton(scene["q_pose"], scene["kv_pose"], case.k, kv_invalid=scene["kv_invalid"])
             expect = ref64(scene["q"].double(), scene["kv"].double(), scene["q_pose"], scene["kv_pose"], knn=knn)
-        names: List[str] = ["heads", "dots"] if case.G == 1 else ["whole", "split"]
+        names: List[str] = ["heads", "dots"] if case.G == 1 else ["whole", "split", "compact", "compact+split"]
         for dtype in (None, torch.bfloat16):
             dname = "bf16-autocast" if dtype else "fp32"
             for name in names:
@@ -88,12 +91,12 @@ def _ms(x) -> str:
 
 
 def format_rows(rows: List[Dict]) -> List[str]:
-    lines = [f"  {'case':20s} {'dtype':13s} {'kernel':7s} {'attn':>7s} {'call':>7s} {'graph':>7s} {'rel err':>8s}"]
+    lines = [f"  {'case':20s} {'dtype':13s} {'kernel':13s} {'attn':>7s} {'call':>7s} {'graph':>7s} {'rel err':>8s}"]
     for r in rows:
         if r.get("status") != "ok":
-            lines.append(f"  {r.get('case', '')[:20]:20s} {r.get('variant', ''):13s} {r.get('kernel', ''):7s} "
+            lines.append(f"  {r.get('case', '')[:20]:20s} {r.get('variant', ''):13s} {r.get('kernel', ''):13s} "
                          f"{r.get('status')}: {str(r.get('error', ''))[:60]}")
             continue
-        lines.append(f"  {r['case'][:20]:20s} {r['variant']:13s} {r['kernel']:7s} {r['attention_ms']:7.3f} "
+        lines.append(f"  {r['case'][:20]:20s} {r['variant']:13s} {r['kernel']:13s} {r['attention_ms']:7.3f} "
                      f"{r['call_ms']:7.3f} {_ms(r['graph_ms']):>7s} {r['rel_err']:8.1e}")
     return lines

@@ -4,7 +4,7 @@
     compute-sanitizer --tool racecheck python -m benchmarks.sanitize_case --backward-only
 
 Selection (k > N, kv_invalid, dist_limit), forward of both attention kernels (G = 1 heads,
-G = 6 tensor cores) in fp32 and bf16, backward with the atomic and the deterministic scatter.
+G = 6 tensor cores, also its compact-heads variant) in fp32 and bf16, backward with the atomic and the deterministic scatter.
 Fixed kernel configs (KNARPE_AUTOTUNE=0): autotuning under the sanitizer would take minutes.
 Prints one line per call and "sanitize case done" at the end.
 """
@@ -30,6 +30,7 @@ def main(argv=None) -> int:
     p.add_argument("--tiny", action="store_true", help="smaller shapes (the CPU interpreter in CI)")
     args = p.parse_args(argv)
     import knarpe_kernels as kk
+    from knarpe_kernels.triton import attention_fwd
 
     dev = torch.device(args.device)
     g = torch.Generator(device="cpu").manual_seed(0)
@@ -51,6 +52,15 @@ def main(argv=None) -> int:
                     with torch.no_grad():
                         out = module(q, kv, qp, kp, k, kv_invalid=kv_invalid, dist_limit=4.0)
                     print(f"forward G={G} k={k} {dtype}: finite {bool(torch.isfinite(out).all())}", flush=True)
+                    if G is not None:  # the tensor-core kernel's compact-heads variant (an option)
+                        attention_fwd.COMPACT_HEADS = True
+                        try:
+                            with torch.no_grad():
+                                out = module(q, kv, qp, kp, k, kv_invalid=kv_invalid, dist_limit=4.0)
+                        finally:
+                            attention_fwd.COMPACT_HEADS = False
+                        print(f"forward compact G={G} k={k} {dtype}: finite {bool(torch.isfinite(out).all())}",
+                              flush=True)
                 for deterministic in (False, True):
                     qg = q.clone().requires_grad_()
                     torch.use_deterministic_algorithms(deterministic, warn_only=True)  # picks the scatter

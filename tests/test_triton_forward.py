@@ -114,6 +114,23 @@ def test_forward_fp32_sweep(case_id, kwargs, selection, monkeypatch):
     _compare(case_id, fused=selection != "given_knn", **kwargs)
 
 
+COMPACT_SWEEP = [c for c in SWEEP if c[0] in ("base", "k37_odd", "G6", "G3_H4", "dh16", "dh128", "H3_nonpow2_D",
+                                                "drpe24_nonpow2", "nobias", "limit_tiny_all_empty", "all_masks_G6")]
+COMPACT_SWEEP += [("G6_bf16", dict(G=6, k=11, dtype=torch.bfloat16)), ("G6_fp64", dict(G=6, k=11, dtype=torch.float64)),
+                  ("G6_fp16_dh32", dict(G=6, D=64, H=2, k=9, dtype=torch.float16))]
+
+
+@pytest.mark.parametrize("selection", ["one_launch", "given_knn"])
+@pytest.mark.parametrize("case_id,kwargs", COMPACT_SWEEP, ids=[c[0] for c in COMPACT_SWEEP])
+def test_forward_compact_heads_variant(case_id, kwargs, selection, monkeypatch):
+    """The tensor-core kernel's COMPACT variant (per-head k/v dots, [rows, d_head] v accumulators)
+    computes the same function; G = 1 cases go through it with the heads kernel off."""
+    monkeypatch.setattr(attention_fwd, "COMPACT_HEADS", True)
+    monkeypatch.setattr(attention_fwd, "HEADS_KERNEL", False)
+    monkeypatch.setattr(attention_fwd, "FUSE_SELECTION", selection == "one_launch")
+    _compare(case_id, fused=selection != "given_knn", **kwargs)
+
+
 SPLIT_SWEEP = [
     ("k40", dict(N=61, k=40)),
     ("k33_G6", dict(G=6, N=50, k=33)),

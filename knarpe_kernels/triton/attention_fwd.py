@@ -90,16 +90,15 @@ def query_frame(q_pose_ptr, row):
 
 
 @triton.jit
-def neighbour_chunk(start, row, K, N, pid_b, idx_ptr, masked_ptr, kv_invalid_ptr, kv_base, kv_pose_base,
-                    f_xy_ptr, qx, qy, qyaw, cos_q, sin_q, d, d_ok, HAS_INVALID: tl.constexpr, D: tl.constexpr,
-                    D_RPE: tl.constexpr, U_PAD: tl.constexpr, BLOCK_K: tl.constexpr):
+def neighbour_rows(start, row, K, N, pid_b, idx_ptr, masked_ptr, kv_invalid_ptr, kv_pose_base,
+                   f_xy_ptr, qx, qy, qyaw, cos_q, sin_q, HAS_INVALID: tl.constexpr,
+                   D_RPE: tl.constexpr, U_PAD: tl.constexpr, BLOCK_K: tl.constexpr):
     """Slots start .. start + BLOCK_K of one query's selection: the forward and the backward
     read them through this one function, so both see the same neighbours and encodings.
 
-    Returns (j, valid, nbr, rho [BLOCK_K, R_PAD] in the poses' dtype, k and v tiles
-    [BLOCK_K, D_PAD]). A slot is valid if it is in range, unmasked, points inside kv, its key is
-    not padding (HAS_INVALID) and its relative pose is finite; invalid slots read nothing and
-    hold zeros.
+    Returns (j, valid, nbr, rho [BLOCK_K, R_PAD] in the poses' dtype). A slot is valid if it is
+    in range, unmasked, points inside kv, its key is not padding (HAS_INVALID) and its relative
+    pose is finite; invalid slots read nothing, point at key 0 and have rho of a zero pose.
     """
     j = start + tl.arange(0, BLOCK_K)
     j_ok = j < K
@@ -124,12 +123,30 @@ def neighbour_chunk(start, row, K, N, pid_b, idx_ptr, masked_ptr, kv_invalid_ptr
     ry = tl.where(valid, ry, 0.0)
     ryaw = tl.where(valid, ryaw, 0.0)
     rho = rpe_tile(rx, ry, ryaw, f_xy_ptr, D_RPE, U_PAD, BLOCK_K, qx.dtype)
+    return j, valid, nbr, rho
 
+
+@triton.jit
+def neighbour_chunk(start, row, K, N, pid_b, idx_ptr, masked_ptr, kv_invalid_ptr, kv_base, kv_pose_base,
+                    f_xy_ptr, qx, qy, qyaw, cos_q, sin_q, d, d_ok, HAS_INVALID: tl.constexpr, D: tl.constexpr,
+                    D_RPE: tl.constexpr, U_PAD: tl.constexpr, BLOCK_K: tl.constexpr):
+    """neighbour_rows plus the neighbours' k and v tiles [BLOCK_K, D_PAD] (zeros for invalid slots):
+    returns (j, valid, nbr, rho, k_tile, v_tile)."""
+    j, valid, nbr, rho = neighbour_rows(start, row, K, N, pid_b, idx_ptr, masked_ptr, kv_invalid_ptr,
+                                        kv_pose_base, f_xy_ptr, qx, qy, qyaw, cos_q, sin_q, HAS_INVALID,
+                                        D_RPE, U_PAD, BLOCK_K)
     kv_off = nbr[:, None] * (2 * D) + d[None, :]
     kv_mask = valid[:, None] & d_ok[None, :]
     k_tile = tl.load(kv_base + kv_off, mask=kv_mask, other=0.0)
     v_tile = tl.load(kv_base + kv_off + D, mask=kv_mask, other=0.0)
     return j, valid, nbr, rho, k_tile, v_tile
+
+
+@triton.jit
+def head_tile(kv_base, nbr, valid, col0, dh, D: tl.constexpr):
+    """Columns col0 + dh of the neighbours' kv_proj rows (row stride 2 D): [BLOCK_K, DH], zeros
+    for invalid slots. One head's k (col0 = h DH) or v (col0 = D + h DH)."""
+    return tl.load(kv_base + nbr[:, None] * (2 * D) + col0 + dh[None, :], mask=valid[:, None], other=0.0)
 
 
 @triton.jit
@@ -173,8 +190,14 @@ def _knarpe_fwd_kernel(
     BLOCK_K: tl.constexpr, KP: tl.constexpr, BLOCK_N: tl.constexpr,
     FUSED_KNN: tl.constexpr, HAS_INVALID: tl.constexpr, LIMIT_MODE: tl.constexpr,
     DROPOUT: tl.constexpr, DOT_PRECISION: tl.constexpr, DOT_UPCAST: tl.constexpr, ACC: tl.constexpr,
-    EXACT_D2: tl.constexpr,
+    EXACT_D2: tl.constexpr, COMPACT: tl.constexpr,
 ):
+    """The core for any G: rows are the (group, head) pairs r = g H + h, the products tensor-core
+    dots. COMPACT (d_head a power of two): row (g, h) holds only its own head's d_head columns of q
+    and of the v accumulator, and the k / v dots run per head on [BLOCK_K, d_head] tiles, instead
+    of block-diagonal [rows, D] operands and accumulators of which 1/H is used (registers: the
+    G = 6 kernel spills with the block-diagonal ones).
+    """
     D: tl.constexpr = H * DH
     R_PAD: tl.constexpr = 2 * U_PAD  # padded encoding width
     pid_m = tl.program_id(0)
@@ -192,9 +215,13 @@ def _knarpe_fwd_kernel(
     d_ok = d < D
     c = tl.arange(0, R_PAD)
     c_ok = c < D_RPE
-    # block-diagonal queries: row (g, h) holds q_gh in the columns of head h
-    q_bd = tl.load(q_ptr + row * (G * D) + r_g[:, None] * D + d[None, :],
-                   mask=r_ok[:, None] & d_ok[None, :] & ((d[None, :] // DH) == r_h[:, None]), other=0.0)
+    if COMPACT:  # row (g, h) holds q_gh: [GH_PAD, DH]
+        dh = tl.arange(0, DH)
+        q_rows = tl.load(q_ptr + row * (G * D) + r_g[:, None] * D + r_h[:, None] * DH + dh[None, :],
+                         mask=r_ok[:, None], other=0.0)
+    else:  # block-diagonal queries: row (g, h) holds q_gh in the columns of head h
+        q_rows = tl.load(q_ptr + row * (G * D) + r_g[:, None] * D + d[None, :],
+                         mask=r_ok[:, None] & d_ok[None, :] & ((d[None, :] // DH) == r_h[:, None]), other=0.0)
     qhat = tl.load(qhat_ptr + row * (G * H * D_RPE) + r[:, None] * D_RPE + c[None, :],
                    mask=r_ok[:, None] & c_ok[None, :], other=0.0)
     qx, qy, qyaw, cos_q, sin_q = query_frame(q_pose_ptr, row)
@@ -222,19 +249,31 @@ def _knarpe_fwd_kernel(
     m_i = tl.full((GH_PAD,), -float("inf"), ACC)
     l_i = tl.zeros((GH_PAD,), ACC)
     kept = tl.zeros((GH_PAD,), ACC)  # sum of kept (post-dropout) unnormalised weights
-    acc_v = tl.zeros((GH_PAD, D_PAD), ACC)
+    if COMPACT:
+        acc_v = tl.zeros((GH_PAD, DH), ACC)
+    else:
+        acc_v = tl.zeros((GH_PAD, D_PAD), ACC)
     acc_r = tl.zeros((GH_PAD, R_PAD), ACC)
     if DROPOUT:
         seed = tl.load(seed_ptr)  # a device tensor: no host sync, a new draw per CUDA-graph replay
     # split_len is a multiple of every BLOCK_K, so no chunk straddles two splits
     for start in range(pid_s * split_len, tl.minimum(pid_s * split_len + split_len, K), BLOCK_K):
-        j, valid, nbr, rho, k_tile, v_tile = neighbour_chunk(
-            start, row, K, N, pid_b, idx_ptr, masked_ptr, kv_invalid_ptr, kv_base, kv_pose_base, f_xy_ptr,
-            qx, qy, qyaw, cos_q, sin_q, d, d_ok, HAS_INVALID, D, D_RPE, U_PAD, BLOCK_K)
-        rho_c = rho.to(qhat.dtype)  # the dtype of the dots
-
-        logits = mma(q_bd, tl.trans(k_tile), DOT_PRECISION, DOT_UPCAST)
-        logits += mma(qhat, tl.trans(rho_c), DOT_PRECISION, DOT_UPCAST)  # [GH_PAD, BLOCK_K]
+        if COMPACT:
+            j, valid, nbr, rho = neighbour_rows(
+                start, row, K, N, pid_b, idx_ptr, masked_ptr, kv_invalid_ptr, kv_pose_base, f_xy_ptr,
+                qx, qy, qyaw, cos_q, sin_q, HAS_INVALID, D_RPE, U_PAD, BLOCK_K)
+            rho_c = rho.to(qhat.dtype)  # the dtype of the dots
+            logits = mma(qhat, tl.trans(rho_c), DOT_PRECISION, DOT_UPCAST)  # [GH_PAD, BLOCK_K]
+            for hh in tl.static_range(H):  # each row keeps the product with its own head's keys
+                k_h = head_tile(kv_base, nbr, valid, hh * DH, dh, D)
+                logits += tl.where((r_h == hh)[:, None], mma(q_rows, tl.trans(k_h), DOT_PRECISION, DOT_UPCAST), 0.0)
+        else:
+            j, valid, nbr, rho, k_tile, v_tile = neighbour_chunk(
+                start, row, K, N, pid_b, idx_ptr, masked_ptr, kv_invalid_ptr, kv_base, kv_pose_base, f_xy_ptr,
+                qx, qy, qyaw, cos_q, sin_q, d, d_ok, HAS_INVALID, D, D_RPE, U_PAD, BLOCK_K)
+            rho_c = rho.to(qhat.dtype)  # the dtype of the dots
+            logits = mma(q_rows, tl.trans(k_tile), DOT_PRECISION, DOT_UPCAST)
+            logits += mma(qhat, tl.trans(rho_c), DOT_PRECISION, DOT_UPCAST)  # [GH_PAD, BLOCK_K]
         logits = tl.where(valid[None, :], logits, -float("inf"))
 
         m_new = tl.maximum(m_i, tl.max(logits, axis=1))
@@ -246,7 +285,14 @@ def _knarpe_fwd_kernel(
             keep = dropout_keep(seed, row, r[:, None], j[None, :], K, GH_PAD, dropout_p)
             p = tl.where(keep, p / (1.0 - dropout_p), 0.0)
         kept = kept * scale + tl.sum(p, axis=1)
-        acc_v = acc_v * scale[:, None] + mma(p.to(v_tile.dtype), v_tile, DOT_PRECISION, DOT_UPCAST)
+        acc_v = acc_v * scale[:, None]
+        if COMPACT:
+            for hh in tl.static_range(H):  # rows of head hh take that head's values
+                v_h = head_tile(kv_base, nbr, valid, D + hh * DH, dh, D)
+                p_h = tl.where((r_h == hh)[:, None], p, 0.0).to(v_h.dtype)
+                acc_v += mma(p_h, v_h, DOT_PRECISION, DOT_UPCAST)
+        else:
+            acc_v += mma(p.to(v_tile.dtype), v_tile, DOT_PRECISION, DOT_UPCAST)
         acc_r = acc_r * scale[:, None] + mma(p.to(rho_c.dtype), rho_c, DOT_PRECISION, DOT_UPCAST)
         m_i = m_new
 
@@ -255,14 +301,18 @@ def _knarpe_fwd_kernel(
     inv_l = tl.where(has_nbr, 1.0 / tl.where(has_nbr, l_i, 1.0), 0.0)
     acc_v = acc_v * inv_l[:, None]
     acc_r = acc_r * inv_l[:, None]
-    # z[g, d] = acc_v[(g, head(d)), d]: mask other heads' columns, then sum rows of one g by a
-    # 0/1 selection dot (exact in ieee precision)
-    acc_v = tl.where((d[None, :] // DH) == r_h[:, None], acc_v, 0.0)
-    g_out = tl.arange(0, G_PAD)
-    pick = ((r_g[None, :] == g_out[:, None]) & r_ok[None, :]).to(ACC)  # [G_PAD, GH_PAD]
-    z = tl.dot(pick, acc_v, input_precision="ieee")  # [G_PAD, D_PAD]
-    tl.store(z_ptr + out_row * (G * D) + g_out[:, None] * D + d[None, :], z,
-             mask=(g_out[:, None] < G) & d_ok[None, :])
+    if COMPACT:  # z[g, h DH + e] = acc_v[(g, h), e]
+        tl.store(z_ptr + out_row * (G * D) + r_g[:, None] * D + r_h[:, None] * DH + dh[None, :], acc_v,
+                 mask=r_ok[:, None])
+    else:
+        # z[g, d] = acc_v[(g, head(d)), d]: mask other heads' columns, then sum rows of one g by a
+        # 0/1 selection dot (exact in ieee precision)
+        acc_v = tl.where((d[None, :] // DH) == r_h[:, None], acc_v, 0.0)
+        g_out = tl.arange(0, G_PAD)
+        pick = ((r_g[None, :] == g_out[:, None]) & r_ok[None, :]).to(ACC)  # [G_PAD, GH_PAD]
+        z = tl.dot(pick, acc_v, input_precision="ieee")  # [G_PAD, D_PAD]
+        tl.store(z_ptr + out_row * (G * D) + g_out[:, None] * D + d[None, :], z,
+                 mask=(g_out[:, None] < G) & d_ok[None, :])
     tl.store(sigma_ptr + out_row * (G * H * D_RPE) + r[:, None] * D_RPE + c[None, :], acc_r,
              mask=r_ok[:, None] & c_ok[None, :])
     lse = tl.where(has_nbr, m_i + tl.log(tl.where(has_nbr, l_i, 1.0)), -float("inf"))
@@ -368,6 +418,9 @@ HEADS_KERNEL = True
 # tensor-core kernel (same function). Until the heads kernels have run on every GPU generation we
 # support, a compiler refusal must cost speed, not the call.
 HEADS_KERNEL_FAILED = {}
+# The tensor-core kernel with per-head k/v dots and [rows, d_head] v accumulators (COMPACT) instead
+# of block-diagonal [rows, D] ones; off until it has been timed against them (bench_ab "compact").
+COMPACT_HEADS = False
 
 
 def launch_heads_kernel(kind: str, key, launch) -> bool:
@@ -415,7 +468,7 @@ _knarpe_fwd_jit = triton.jit(_knarpe_fwd_kernel)
 # Tuned per (G, H, d_head, d_rpe, k); never per M or N, so a new scene size does not re-tune.
 _knarpe_fwd_tuned = triton.autotune(
     configs=[triton.Config({"BLOCK_K": bk}, num_warps=w) for bk in (16, 32) for w in (4, 8)],
-    key=["G", "H", "DH", "D_RPE", "KP", "FUSED_KNN"],
+    key=["G", "H", "DH", "D_RPE", "KP", "FUSED_KNN", "COMPACT"],
     prune_configs_by={"early_config_prune": drop_16_wide_for_16_bit("q_ptr")},
 )(_knarpe_fwd_jit)
 INTERPRETER_CONFIG = dict(BLOCK_K=16, num_warps=4)
@@ -605,7 +658,7 @@ def attention_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, k, *, knn=N
                 BLOCK_N=max(KP, 16), FUSED_KNN=knn is None, HAS_INVALID=has_invalid, LIMIT_MODE=limit_mode,
                 DROPOUT=dropout_p > 0.0, DOT_PRECISION=_dot_precision(cdtype),
                 DOT_UPCAST=interpreter_on() and cdtype == torch.bfloat16, ACC=acc_tl,
-                EXACT_D2=not interpreter_on(),
+                EXACT_D2=not interpreter_on(), COMPACT=COMPACT_HEADS and _is_pow2(D // H) and D // H >= 16,
                 **config,
             )
     if splits > 1:

@@ -60,6 +60,8 @@ def run_ab(ctx: Ctx) -> None:
             knn = knn_select_triton(scene["q_pose"], scene["kv_pose"], case.k, kv_invalid=scene["kv_invalid"])
             expect = ref64(scene["q"].double(), scene["kv"].double(), scene["q_pose"], scene["kv_pose"], knn=knn)
         names: List[str] = ["heads", "dots"] if case.G == 1 else ["whole", "split", "compact", "compact+split"]
+        expect_grad = train_step(ref64, {**scene, "q": scene["q"].double(), "kv": scene["kv"].double()}, knn) \
+            if case.G > 1 else None
         for dtype in (None, torch.bfloat16):
             dname = "bf16-autocast" if dtype else "fp32"
             for name in names:
@@ -76,6 +78,11 @@ def run_ab(ctx: Ctx) -> None:
                             full = lambda: module(*args, case.k, kv_invalid=scene["kv_invalid"])  # noqa: E731
                             row["call_ms"] = bench(ctx, full)["ms"]
                             row["graph_ms"] = bench(ctx, capture_graph(full).replay)["ms"] if ctx.is_cuda else None
+                        if case.G > 1:  # forward + backward (the backward kernel has the same variants)
+                            with torch.autocast(ctx.device.type, dtype=torch.bfloat16, enabled=dtype is not None):
+                                train = lambda: train_step(module, scene, knn)  # noqa: E731
+                                row["grad_rel_err"] = rel_err(train(), expect_grad)
+                                row["fwd_bwd_ms"] = bench(ctx, train)["ms"]
                     finally:
                         _set(old)
                     return row
@@ -83,20 +90,36 @@ def run_ab(ctx: Ctx) -> None:
                 row = ctx.item(f"{case.name}|{dname}|{name}", "ab", base, measure, timeout_s=ctx.args.item_timeout)
                 if row:
                     ctx.log(f"ab {case.name} {dname} {name}: err {row['rel_err']:.1e} attention "
-                            f"{row['attention_ms']:.3f} ms, call {row['call_ms']:.3f}, graph {_ms(row['graph_ms'])}")
+                            f"{row['attention_ms']:.3f} ms, call {row['call_ms']:.3f}, graph {_ms(row['graph_ms'])}, "
+                            f"fwd+bwd {_ms(row.get('fwd_bwd_ms'))} (grad err {row.get('grad_rel_err', '-')})")
+
+
+def train_step(module, scene, knn):
+    """Gradient of q for the loss sum(out * w) with a fixed w (the same for every variant)."""
+    q = scene["q"].detach().clone().requires_grad_()
+    out = module(q, scene["kv"], scene["q_pose"], scene["kv_pose"], knn=knn)
+    w = torch.linspace(-1.0, 1.0, out.numel(), device=out.device, dtype=torch.float32).view_as(out)
+    (out.float() * w).sum().backward()
+    return q.grad
 
 
 def _ms(x) -> str:
     return "-" if x is None else f"{x:7.3f}"
 
 
+def _err(x) -> str:
+    return "-" if x is None else f"{x:8.1e}"
+
+
 def format_rows(rows: List[Dict]) -> List[str]:
-    lines = [f"  {'case':20s} {'dtype':13s} {'kernel':13s} {'attn':>7s} {'call':>7s} {'graph':>7s} {'rel err':>8s}"]
+    lines = [f"  {'case':20s} {'dtype':13s} {'kernel':13s} {'attn':>7s} {'call':>7s} {'graph':>7s} {'rel err':>8s} "
+             f"{'fwd+bwd':>7s} {'grad err':>8s}"]
     for r in rows:
         if r.get("status") != "ok":
             lines.append(f"  {r.get('case', '')[:20]:20s} {r.get('variant', ''):13s} {r.get('kernel', ''):13s} "
                          f"{r.get('status')}: {str(r.get('error', ''))[:60]}")
             continue
         lines.append(f"  {r['case'][:20]:20s} {r['variant']:13s} {r['kernel']:13s} {r['attention_ms']:7.3f} "
-                     f"{r['call_ms']:7.3f} {_ms(r['graph_ms']):>7s} {r['rel_err']:8.1e}")
+                     f"{r['call_ms']:7.3f} {_ms(r['graph_ms']):>7s} {r['rel_err']:8.1e} {_ms(r.get('fwd_bwd_ms')):>7s} "
+                     f"{_err(r.get('grad_rel_err')):>8s}")
     return lines

@@ -36,6 +36,8 @@ def test_ab_phase_runs_and_every_variant_matches_the_reference(tmp_path):
         bound = 1e-5 if r["variant"] == "fp32" else 1e-2
         assert r["rel_err"] <= bound, r
         assert r["dtype"] == ("torch.float32" if r["variant"] == "fp32" else "torch.bfloat16"), r
+        if r["case"].startswith("anchor"):  # G = 6: forward + backward too
+            assert r["grad_rel_err"] <= (1e-4 if r["variant"] == "fp32" else 2e-2), r
     assert "KERNEL VARIANTS" in (tmp_path / "summary.txt").read_text()
 
 

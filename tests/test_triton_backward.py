@@ -49,6 +49,16 @@ def poison_outputs(monkeypatch):
     monkeypatch.setattr(attention_bwd, "POISON_OUTPUTS", True)
 
 
+LAYOUTS = ["default", "compact"]
+
+
+def _use_layout(layout, monkeypatch):
+    """compact: the tensor-core kernels' COMPACT_HEADS variant, for G = 1 too (heads kernels off)."""
+    if layout == "compact":
+        monkeypatch.setattr(attention_fwd, "COMPACT_HEADS", True)
+        monkeypatch.setattr(attention_fwd, "HEADS_KERNEL", False)
+
+
 def _dev(t):
     return t if t is None or not isinstance(t, torch.Tensor) else t.to(DEVICE)
 
@@ -139,10 +149,12 @@ def _weighted_loss(outs, seed):
 # --------------------------------------------------------------------------------------------
 # gradcheck
 # --------------------------------------------------------------------------------------------
-@pytest.mark.parametrize("G", [None, 2], ids=["G1_heads_kernel", "G2"])
+@pytest.mark.parametrize("layout", LAYOUTS)
+@pytest.mark.parametrize("G", [None, 2], ids=["G1", "G2"])
 @pytest.mark.parametrize("fused", [True, False], ids=["fused_knn", "given_knn"])
-def test_gradcheck_module_fp64(fused, G):
+def test_gradcheck_module_fp64(fused, G, layout, monkeypatch):
     """The whole function (projections, core, output GEMMs) w.r.t. q, kv and all six weights."""
+    _use_layout(layout, monkeypatch)
     seed = fresh_seed()
     D, H, k = 32, 2, 3
     scene = make_scene(seed, B=1, M=3, N=5, D=D, G=G, dtype=torch.float64, kv_invalid_frac=0.2)
@@ -206,12 +218,14 @@ def _grads(module, q, kv, loss_seed, **kwargs):
     return out, grads, selection
 
 
+@pytest.mark.parametrize("layout", LAYOUTS)
 @pytest.mark.parametrize("fused", [True, False], ids=["fused_knn", "given_knn"])
 @pytest.mark.parametrize("G", [None, 6], ids=["G1", "G6"])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=lambda d: DTYPE_ID[d])
-def test_grads_match_reference(dtype, G, fused):
+def test_grads_match_reference(dtype, G, fused, layout, monkeypatch):
+    _use_layout(layout, monkeypatch)
     seed = fresh_seed()
-    msg = f"[{DTYPE_ID[dtype]} G={G} fused={fused} seed={seed}]"
+    msg = f"[{DTYPE_ID[dtype]} G={G} fused={fused} {layout} seed={seed}]"
     B, M, N, D, H, k = 2, 7, 9, 32, 2, 5
     scene = make_scene(seed, B=B, M=M, N=N, D=D, G=G, dtype=torch.float64, pose_dtype=torch.float32,
                        kv_invalid_frac=0.2, q_invalid_frac=0.2, spread=4.0)
@@ -282,13 +296,16 @@ def test_dropout_keep_rate():
     assert torch.allclose(keep.sum(-1).double() / (k * (1 - p)), kept.double(), rtol=1e-5, atol=1e-6)
 
 
-@pytest.mark.parametrize("G", [1, 3], ids=["G1_heads_kernel", "G3"])
+@pytest.mark.parametrize("layout", LAYOUTS)
+@pytest.mark.parametrize("G", [1, 3], ids=["G1", "G3"])
 @pytest.mark.parametrize("splits", [1, 2], ids=["whole_lists", "split_lists"])
 @pytest.mark.parametrize("deterministic", [False, True], ids=["atomic", "deterministic"])
-def test_dropout_core_matches_masked_reference(deterministic, splits, G, monkeypatch):
+def test_dropout_core_matches_masked_reference(deterministic, splits, G, layout, monkeypatch):
     """Outputs and gradients of the core with dropout against torch with the same mask (fp64);
     k = 18 > BLOCK_K spans two chunks (split_lists: over two programs, merged by log-sum-exp).
-    G = 1 runs the forward's heads kernel, whose dropout mask the backward must regenerate."""
+    G = 1 runs the forward's heads kernel (default layout), whose dropout mask the backward must
+    regenerate."""
+    _use_layout(layout, monkeypatch)
     monkeypatch.setattr(attention_fwd, "SPLITS", splits)
     monkeypatch.setattr(attention_fwd, "SPLIT_ALIGN", 16)
     seed = fresh_seed()

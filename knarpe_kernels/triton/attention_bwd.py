@@ -53,8 +53,8 @@ from torch.autograd.function import once_differentiable
 from ..dispatch import interpreter_on
 from . import attention_fwd
 from .attention_fwd import (_dot_precision, _is_pow2, _next_pow2, attention_core_forward, drop_16_wide_for_16_bit,
-                            dropout_keep, frequency_table, heads_chunk, mma, neighbour_chunk, pick_kernel,
-                            query_frame, rows_pad, seed_tensor)
+                            dropout_keep, frequency_table, head_tile, heads_chunk, mma, neighbour_chunk,
+                            neighbour_rows, pick_kernel, query_frame, rows_pad, seed_tensor)
 
 # Tests set this: every buffer the backward kernels must fully write starts as NaN, so an
 # element a kernel fails to write shows up (the atomic accumulator always starts at zero).
@@ -76,8 +76,10 @@ def _bwd_query_kernel(
     D_RPE: tl.constexpr, U_PAD: tl.constexpr, GH_PAD: tl.constexpr, G_PAD: tl.constexpr,
     BLOCK_K: tl.constexpr, KP: tl.constexpr,
     HAS_INVALID: tl.constexpr, DROPOUT: tl.constexpr, DETERMINISTIC: tl.constexpr, SPLIT_HI_LO: tl.constexpr,
-    DOT_PRECISION: tl.constexpr, DOT_UPCAST: tl.constexpr, ACC: tl.constexpr,
+    DOT_PRECISION: tl.constexpr, DOT_UPCAST: tl.constexpr, ACC: tl.constexpr, COMPACT: tl.constexpr,
 ):
+    """COMPACT (as the forward's): row (g, h) holds only its own head's d_head columns of q, dz,
+    z and dq, and the k / v products run per head on [BLOCK_K, d_head] tiles."""
     D: tl.constexpr = H * DH
     GH: tl.constexpr = G * H
     R_PAD: tl.constexpr = 2 * U_PAD
@@ -100,8 +102,13 @@ def _bwd_query_kernel(
     live = r_ok & (lse > -float("inf"))
     lse = tl.where(live, lse, 0.0)
 
-    own = live[:, None] & d_ok[None, :] & ((d[None, :] // DH) == r_h[:, None])  # block diagonal
-    bd_off = row * (G * D) + r_g[:, None] * D + d[None, :]
+    if COMPACT:  # row (g, h): the d_head columns of head h
+        dh = tl.arange(0, DH)
+        own = live[:, None]
+        bd_off = row * (G * D) + r_g[:, None] * D + r_h[:, None] * DH + dh[None, :]
+    else:
+        own = live[:, None] & d_ok[None, :] & ((d[None, :] // DH) == r_h[:, None])  # block diagonal
+        bd_off = row * (G * D) + r_g[:, None] * D + d[None, :]
     q_bd = tl.load(q_ptr + bd_off, mask=own, other=0.0)
     dz_bd = tl.load(dz_ptr + bd_off, mask=own, other=0.0).to(ACC)
     z_bd = tl.load(z_ptr + bd_off, mask=own, other=0.0).to(ACC)
@@ -129,32 +136,53 @@ def _bwd_query_kernel(
     dkv_base = dkv_ptr + pid_b * N * (2 * D)
     kv_pose_base = kv_pose_ptr + pid_b * N * 3
 
-    dq_acc = tl.zeros((GH_PAD, D_PAD), ACC)
+    if COMPACT:
+        dq_acc = tl.zeros((GH_PAD, DH), ACC)
+    else:
+        dq_acc = tl.zeros((GH_PAD, D_PAD), ACC)
     dqhat_acc = tl.zeros((GH_PAD, R_PAD), ACC)
     if DROPOUT:
         seed = tl.load(seed_ptr)  # the forward's seed tensor: the same Philox stream
     for start in range(0, K, BLOCK_K):
         # ---- the forward's chunk (the same function): selection, validity, rho, k and v ----
-        j, valid, nbr, rho, k_tile, v_tile = neighbour_chunk(
-            start, row, K, N, pid_b, idx_ptr, masked_ptr, kv_invalid_ptr, kv_base, kv_pose_base, f_xy_ptr,
-            qx, qy, qyaw, cos_q, sin_q, d, d_ok, HAS_INVALID, D, D_RPE, U_PAD, BLOCK_K)
+        if COMPACT:
+            j, valid, nbr, rho = neighbour_rows(
+                start, row, K, N, pid_b, idx_ptr, masked_ptr, kv_invalid_ptr, kv_pose_base, f_xy_ptr,
+                qx, qy, qyaw, cos_q, sin_q, HAS_INVALID, D_RPE, U_PAD, BLOCK_K)
+        else:
+            j, valid, nbr, rho, k_tile, v_tile = neighbour_chunk(
+                start, row, K, N, pid_b, idx_ptr, masked_ptr, kv_invalid_ptr, kv_base, kv_pose_base, f_xy_ptr,
+                qx, qy, qyaw, cos_q, sin_q, d, d_ok, HAS_INVALID, D, D_RPE, U_PAD, BLOCK_K)
+            kv_off = nbr[:, None] * (2 * D) + d[None, :]
+            kv_mask = valid[:, None] & d_ok[None, :]
         rho_c = rho.to(qhat.dtype)
         j_ok = j < K
-        kv_off = nbr[:, None] * (2 * D) + d[None, :]
-        kv_mask = valid[:, None] & d_ok[None, :]
 
-        # ---- recompute the normalised weights ---------------------------------------------
-        s = mma(q_bd, tl.trans(k_tile), DOT_PRECISION, DOT_UPCAST)
-        s += mma(qhat, tl.trans(rho_c), DOT_PRECISION, DOT_UPCAST)  # [GH_PAD, BLOCK_K]
+        # ---- recompute the normalised weights; da'_j = dz . v_j + dsigma . rho_j + dkept ----
+        if COMPACT:
+            s = mma(qhat, tl.trans(rho_c), DOT_PRECISION, DOT_UPCAST)  # [GH_PAD, BLOCK_K]
+            da = mma(dsig_c, tl.trans(rho_c), DOT_PRECISION, DOT_UPCAST)
+            if SPLIT_HI_LO:
+                da += mma(dsig_lo, tl.trans(rho_c), DOT_PRECISION, DOT_UPCAST)
+            for hh in tl.static_range(H):  # each row keeps the products with its own head's k and v
+                own_h = (r_h == hh)[:, None]
+                k_h = head_tile(kv_base, nbr, valid, hh * DH, dh, D)
+                v_h = head_tile(kv_base, nbr, valid, D + hh * DH, dh, D)
+                s += tl.where(own_h, mma(q_bd, tl.trans(k_h), DOT_PRECISION, DOT_UPCAST), 0.0)
+                da_h = mma(dz_c, tl.trans(v_h), DOT_PRECISION, DOT_UPCAST)
+                if SPLIT_HI_LO:
+                    da_h += mma(dz_lo, tl.trans(v_h), DOT_PRECISION, DOT_UPCAST)
+                da += tl.where(own_h, da_h, 0.0)
+        else:
+            s = mma(q_bd, tl.trans(k_tile), DOT_PRECISION, DOT_UPCAST)
+            s += mma(qhat, tl.trans(rho_c), DOT_PRECISION, DOT_UPCAST)  # [GH_PAD, BLOCK_K]
+            da = mma(dz_c, tl.trans(v_tile), DOT_PRECISION, DOT_UPCAST)
+            da += mma(dsig_c, tl.trans(rho_c), DOT_PRECISION, DOT_UPCAST)
+            if SPLIT_HI_LO:
+                da += mma(dz_lo, tl.trans(v_tile), DOT_PRECISION, DOT_UPCAST)
+                da += mma(dsig_lo, tl.trans(rho_c), DOT_PRECISION, DOT_UPCAST)
         pair_ok = live[:, None] & valid[None, :]
         alpha = tl.where(pair_ok, tl.exp(tl.where(pair_ok, s - lse[:, None], 0.0)), 0.0)
-
-        # ---- da'_j = dz . v_j + dsigma . rho_j + dkept ------------------------------------
-        da = mma(dz_c, tl.trans(v_tile), DOT_PRECISION, DOT_UPCAST)
-        da += mma(dsig_c, tl.trans(rho_c), DOT_PRECISION, DOT_UPCAST)
-        if SPLIT_HI_LO:
-            da += mma(dz_lo, tl.trans(v_tile), DOT_PRECISION, DOT_UPCAST)
-            da += mma(dsig_lo, tl.trans(rho_c), DOT_PRECISION, DOT_UPCAST)
         da += dkept[:, None]
         if DROPOUT:
             keep = dropout_keep(seed, row, r[:, None], j[None, :], K, GH_PAD, dropout_p)
@@ -165,7 +193,13 @@ def _bwd_query_kernel(
         ds = alpha * (da - delta[:, None])  # zero on masked slots and dead rows
 
         ds_c = ds.to(q_bd.dtype)
-        dq_acc += mma(ds_c, k_tile, DOT_PRECISION, DOT_UPCAST)
+        if COMPACT:
+            for hh in tl.static_range(H):  # dq rows of head hh from that head's keys
+                k_h = head_tile(kv_base, nbr, valid, hh * DH, dh, D)
+                dq_acc += mma(tl.where((r_h == hh)[:, None], ds_c, 0.0).to(q_bd.dtype), k_h, DOT_PRECISION,
+                              DOT_UPCAST)
+        else:
+            dq_acc += mma(ds_c, k_tile, DOT_PRECISION, DOT_UPCAST)
         dqhat_acc += mma(ds.to(rho_c.dtype), rho_c, DOT_PRECISION, DOT_UPCAST)
 
         if DETERMINISTIC:
@@ -174,6 +208,16 @@ def _bwd_query_kernel(
             coef_mask = r_ok[:, None] & j_ok[None, :]
             tl.store(coef_ptr + coef_off, ds, mask=coef_mask)
             tl.store(coef_ptr + coef_off + GH, a_drop, mask=coef_mask)
+        elif COMPACT:
+            # dk_jh = sum_g ds_(gh, j) q_gh over the rows of head hh only; dv likewise with dz
+            a_c = a_drop.to(dz_c.dtype)
+            for hh in tl.static_range(H):
+                own_h = (r_h == hh)[:, None]
+                dk = mma(tl.trans(tl.where(own_h, ds_c, 0.0).to(q_bd.dtype)), q_bd, DOT_PRECISION, DOT_UPCAST)
+                dv = mma(tl.trans(tl.where(own_h, a_c, 0.0).to(dz_c.dtype)), dz_c, DOT_PRECISION, DOT_UPCAST)
+                h_off = nbr[:, None] * (2 * D) + hh * DH + dh[None, :]
+                tl.atomic_add(dkv_base + h_off, dk, mask=valid[:, None], sem="relaxed")
+                tl.atomic_add(dkv_base + h_off + D, dv, mask=valid[:, None], sem="relaxed")
         else:
             # dk_j = sum_g ds_(gh, j) q_gh: [BLOCK_K, GH_PAD] @ [GH_PAD, D]; dv likewise with dz
             dk = mma(tl.trans(ds_c), q_bd, DOT_PRECISION, DOT_UPCAST)
@@ -181,13 +225,17 @@ def _bwd_query_kernel(
             tl.atomic_add(dkv_base + kv_off, dk, mask=kv_mask, sem="relaxed")
             tl.atomic_add(dkv_base + kv_off + D, dv, mask=kv_mask, sem="relaxed")
 
-    # ---- dq: keep each row's own head, sum the rows of one g (0/1 selection dot, exact) ----
-    dq_acc = tl.where((d[None, :] // DH) == r_h[:, None], dq_acc, 0.0)
-    g_out = tl.arange(0, G_PAD)
-    pick = ((r_g[None, :] == g_out[:, None]) & r_ok[None, :]).to(ACC)  # [G_PAD, GH_PAD]
-    dq = tl.dot(pick, dq_acc, input_precision="ieee")
-    tl.store(dq_ptr + row * (G * D) + g_out[:, None] * D + d[None, :], dq,
-             mask=(g_out[:, None] < G) & d_ok[None, :])
+    if COMPACT:  # dq[g, h DH + e] = dq_acc[(g, h), e]
+        tl.store(dq_ptr + row * (G * D) + r_g[:, None] * D + r_h[:, None] * DH + dh[None, :], dq_acc,
+                 mask=r_ok[:, None])
+    else:
+        # ---- dq: keep each row's own head, sum the rows of one g (0/1 selection dot, exact) ----
+        dq_acc = tl.where((d[None, :] // DH) == r_h[:, None], dq_acc, 0.0)
+        g_out = tl.arange(0, G_PAD)
+        pick = ((r_g[None, :] == g_out[:, None]) & r_ok[None, :]).to(ACC)  # [G_PAD, GH_PAD]
+        dq = tl.dot(pick, dq_acc, input_precision="ieee")
+        tl.store(dq_ptr + row * (G * D) + g_out[:, None] * D + d[None, :], dq,
+                 mask=(g_out[:, None] < G) & d_ok[None, :])
     tl.store(dqhat_ptr + rc_off, dqhat_acc, mask=r_ok[:, None] & c_ok[None, :])
 
 
@@ -331,7 +379,7 @@ _bwd_key_jit = triton.jit(_bwd_key_kernel)
 _bwd_query_tuned = triton.autotune(
     configs=[triton.Config({"BLOCK_K": bk}, num_warps=w, num_stages=st)
              for bk, w, st in ((16, 8, 1), (16, 8, 2), (16, 4, 1), (16, 16, 1), (32, 8, 1))],
-    key=["G", "H", "DH", "D_RPE", "KP", "DROPOUT", "DETERMINISTIC"],
+    key=["G", "H", "DH", "D_RPE", "KP", "DROPOUT", "DETERMINISTIC", "COMPACT"],
     reset_to_zero=["dkv_ptr"],
     prune_configs_by={"early_config_prune": drop_16_wide_for_16_bit("q_ptr")},
 )(_bwd_query_jit)
@@ -428,7 +476,8 @@ def attention_core_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, maske
                 GH_PAD=GH_PAD, G_PAD=max(16, _next_pow2(G)), KP=_next_pow2(K),
                 HAS_INVALID=has_invalid, DROPOUT=dropout_p > 0.0, DETERMINISTIC=bool(deterministic),
                 SPLIT_HI_LO=sixteen_bit, DOT_PRECISION=_dot_precision(cdtype),
-                DOT_UPCAST=interpreter_on() and cdtype == torch.bfloat16, ACC=acc_tl, **config,
+                DOT_UPCAST=interpreter_on() and cdtype == torch.bfloat16, ACC=acc_tl,
+                COMPACT=attention_fwd.COMPACT_HEADS and _is_pow2(D // H) and D // H >= 16, **config,
             )
     else:
         dq.zero_()

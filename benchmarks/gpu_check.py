@@ -70,6 +70,8 @@ def parse_args(argv=None):
     p.add_argument("--quick", action="store_true", help="fewer variants, shapes and compiled cases")
     p.add_argument("--only", default=None, help="comma list of phases among gputests,check,sanitize,forward,"
                    "knn,ab,backward,hptr (env always runs)")
+    p.add_argument("--weights", default=None, help='budget shares per phase, e.g. "ab=0.2,forward=0.15" '
+                   "(the others keep theirs; shares of the phases run are renormalised)")
     p.add_argument("--cases", default=None, help="comma list of case names to keep (default: all)")
     p.add_argument("--variants", default=None, help="comma list among fp32,bf16-autocast,bf16-cast,fp32-tf32")
     p.add_argument("--budget-s", type=float, default=None, help="wall-clock budget of the whole run "
@@ -151,6 +153,23 @@ def _device_name(device: str) -> str:
     import torch
 
     return torch.cuda.get_device_name(torch.device(device))
+
+
+def phase_weights(spec: Optional[str]) -> Dict[str, float]:
+    """WEIGHTS with the overrides of ``--weights "phase=share,..."``."""
+    weights = dict(WEIGHTS)
+    for item in filter(None, (spec or "").split(",")):
+        name, _, value = item.partition("=")
+        name = name.strip()
+        if name not in weights:
+            raise SystemExit(f"--weights: unknown phase {name!r} (phases: {', '.join(PHASES)})")
+        try:
+            weights[name] = float(value)
+        except ValueError:
+            raise SystemExit(f"--weights: {item!r} is not phase=number") from None
+        if not weights[name] > 0:
+            raise SystemExit(f"--weights: the share of {name} must be > 0, got {value}")
+    return weights
 
 
 def _common_argv(args) -> List[str]:
@@ -927,6 +946,7 @@ def orchestrate(args) -> int:
     _say(out, f"knarpe gpu_check: device {args.device} ({args.slug}), phases {phases}, quick={args.quick}, "
               f"budget {args.budget_s:.0f} s, seed {args.seed}, out {out}")
     phase_time = {}
+    weights = phase_weights(args.weights)
     reserve = 8.0  # for the final table
     for i, phase in enumerate(phases):
         now = time.time()
@@ -935,8 +955,8 @@ def orchestrate(args) -> int:
             _say(out, f"phase {phase}: skipped (budget used up)")
             phase_time[phase] = "skipped"
             continue
-        w_left = sum(WEIGHTS[p] for p in phases[i:])
-        share = left * WEIGHTS[phase] / w_left
+        w_left = sum(weights[p] for p in phases[i:])
+        share = left * weights[phase] / w_left
         if phase == "env":
             share = max(share, min(60.0, left))
         deadline = now + share

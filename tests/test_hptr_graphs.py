@@ -356,6 +356,25 @@ def test_cuda_step_replay_equals_eager(backend, precision):
 
 
 @needs_cuda
+@pytest.mark.parametrize("backend", ["reference", "triton"])
+def test_cuda_offline_forward_replay_equals_eager(backend):
+    """The whole model on a fixed-size scene as one graph (bench_hptr's offline_graphed): the map
+    encoding has no host synchronisation either."""
+    seed = fresh_seed()
+    model, inputs, _ = _cuda_session(seed, backend)
+    graphed = graphs.capture(model, **inputs)
+    for i in range(3):
+        new = {k: v.cuda() for k, v in _new_step_inputs({k: v.cpu() for k, v in inputs.items()}, seed + i).items()}
+        new["map_attr"] = new["map_attr"] + 0.1 * i  # a new map too
+        got = graphed(**new, clone=True)
+        with torch.no_grad():
+            want = model(**new)
+        assert torch.equal(got[0], want[0])
+        for a, b in zip(got[1:], want[1:]):
+            assert rel_err(a, b) <= 1e-5, f"{backend} call {i}: {rel_err(a, b):.2e} (seed {seed})"
+
+
+@needs_cuda
 def test_cuda_graph_sees_inplace_weight_updates():
     seed = fresh_seed()
     model, inputs, session = _cuda_session(seed, "triton")

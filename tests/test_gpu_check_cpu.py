@@ -51,3 +51,12 @@ def test_sanitize_case_runs_every_kernel_path():
     assert lines[-1] == "sanitize case done"
     assert sum(ln.startswith("forward") for ln in lines) == 6 and sum(ln.startswith("backward") for ln in lines) == 8
     assert all(ln.endswith("finite True") for ln in lines[:-1]), lines
+
+
+def test_host_time_script_runs():
+    """benchmarks/host_time.py (host cost of eager calls, kernels stubbed) prints a row per call."""
+    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "host_time.py"), "--iters", "2"], cwd=ROOT,
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    rows = [ln for ln in proc.stdout.splitlines() if ln.startswith("  ") and ln.strip()[-1].isdigit()]
+    assert len(rows) == 6, proc.stdout

@@ -53,8 +53,9 @@ from torch.autograd.function import once_differentiable
 from ..dispatch import interpreter_on
 from . import attention_fwd
 from .attention_fwd import (_dot_precision, _is_pow2, _next_pow2, attention_core_forward, drop_16_wide_for_16_bit,
-                            dropout_keep, frequency_table, head_tile, heads_chunk, mma, neighbour_chunk,
-                            neighbour_rows, pick_kernel, query_frame, rows_pad, seed_tensor)
+                            dropout_keep, frequency_table, head_rows, head_tile, heads_chunk, mma,
+                            neighbour_chunk, neighbour_rows, pick_kernel, query_frame, rows_pad, seed_tensor,
+                            store_head_rows)
 
 # Tests set this: every buffer the backward kernels must fully write starts as NaN, so an
 # element a kernel fails to write shows up (the atomic accumulator always starts at zero).
@@ -102,13 +103,10 @@ def _bwd_query_kernel(
     live = r_ok & (lse > -float("inf"))
     lse = tl.where(live, lse, 0.0)
 
-    if COMPACT:  # row (g, h): the d_head columns of head h
-        dh = tl.arange(0, DH)
-        own = live[:, None]
-        bd_off = row * (G * D) + r_g[:, None] * D + r_h[:, None] * DH + dh[None, :]
-    else:
-        own = live[:, None] & d_ok[None, :] & ((d[None, :] // DH) == r_h[:, None])  # block diagonal
-        bd_off = row * (G * D) + r_g[:, None] * D + d[None, :]
+    if COMPACT:
+        dh = tl.arange(0, DH)  # one head's columns (head_tile)
+    bd_off, own = head_rows(r_g, r_h, live, d, d_ok, D, DH, COMPACT)
+    bd_off = row * (G * D) + bd_off
     q_bd = tl.load(q_ptr + bd_off, mask=own, other=0.0)
     dz_bd = tl.load(dz_ptr + bd_off, mask=own, other=0.0).to(ACC)
     z_bd = tl.load(z_ptr + bd_off, mask=own, other=0.0).to(ACC)
@@ -194,7 +192,9 @@ def _bwd_query_kernel(
 
         ds_c = ds.to(q_bd.dtype)
         if COMPACT:
-            for hh in tl.static_range(H):  # dq rows of head hh from that head's keys
+            # dq rows of head hh from that head's keys, loaded again (L1) rather than kept live
+            # since the logits: keeping them is the [BLOCK_K, D] tile the compact layout avoids
+            for hh in tl.static_range(H):
                 k_h = head_tile(kv_base, nbr, valid, hh * DH, dh, D)
                 dq_acc += mma(tl.where((r_h == hh)[:, None], ds_c, 0.0).to(q_bd.dtype), k_h, DOT_PRECISION,
                               DOT_UPCAST)
@@ -225,17 +225,7 @@ def _bwd_query_kernel(
             tl.atomic_add(dkv_base + kv_off, dk, mask=kv_mask, sem="relaxed")
             tl.atomic_add(dkv_base + kv_off + D, dv, mask=kv_mask, sem="relaxed")
 
-    if COMPACT:  # dq[g, h DH + e] = dq_acc[(g, h), e]
-        tl.store(dq_ptr + row * (G * D) + r_g[:, None] * D + r_h[:, None] * DH + dh[None, :], dq_acc,
-                 mask=r_ok[:, None])
-    else:
-        # ---- dq: keep each row's own head, sum the rows of one g (0/1 selection dot, exact) ----
-        dq_acc = tl.where((d[None, :] // DH) == r_h[:, None], dq_acc, 0.0)
-        g_out = tl.arange(0, G_PAD)
-        pick = ((r_g[None, :] == g_out[:, None]) & r_ok[None, :]).to(ACC)  # [G_PAD, GH_PAD]
-        dq = tl.dot(pick, dq_acc, input_precision="ieee")
-        tl.store(dq_ptr + row * (G * D) + g_out[:, None] * D + d[None, :], dq,
-                 mask=(g_out[:, None] < G) & d_ok[None, :])
+    store_head_rows(dq_ptr + row * (G * D), dq_acc, r_g, r_h, r_ok, d, d_ok, G, G_PAD, D, DH, ACC, COMPACT)
     tl.store(dqhat_ptr + rc_off, dqhat_acc, mask=r_ok[:, None] & c_ok[None, :])
 
 
@@ -477,7 +467,7 @@ def attention_core_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, maske
                 HAS_INVALID=has_invalid, DROPOUT=dropout_p > 0.0, DETERMINISTIC=bool(deterministic),
                 SPLIT_HI_LO=sixteen_bit, DOT_PRECISION=_dot_precision(cdtype),
                 DOT_UPCAST=interpreter_on() and cdtype == torch.bfloat16, ACC=acc_tl,
-                COMPACT=attention_fwd.COMPACT_HEADS and _is_pow2(D // H) and D // H >= 16, **config,
+                COMPACT=attention_fwd.compact_heads(D, H), **config,
             )
     else:
         dq.zero_()

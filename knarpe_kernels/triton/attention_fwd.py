@@ -150,6 +150,36 @@ def head_tile(kv_base, nbr, valid, col0, dh, D: tl.constexpr):
 
 
 @triton.jit
+def head_rows(r_g, r_h, ok, d, d_ok, D: tl.constexpr, DH: tl.constexpr, COMPACT: tl.constexpr):
+    """(offsets within one query's [G, D] block, mask) of the (group, head) rows' tiles of a
+    [G, D] tensor (q, z, dz, dq): COMPACT [GH_PAD, DH], row (g, h) = head h's columns of g; else
+    block-diagonal [GH_PAD, D_PAD], row (g, h) = all of g's columns, masked to head h's. Rows
+    where ``ok`` is False are masked."""
+    if COMPACT:
+        dh = tl.arange(0, DH)
+        return r_g[:, None] * D + r_h[:, None] * DH + dh[None, :], ok[:, None]
+    else:
+        return r_g[:, None] * D + d[None, :], ok[:, None] & d_ok[None, :] & ((d[None, :] // DH) == r_h[:, None])
+
+
+@triton.jit
+def store_head_rows(ptr, acc, r_g, r_h, r_ok, d, d_ok, G: tl.constexpr, G_PAD: tl.constexpr, D: tl.constexpr,
+                    DH: tl.constexpr, ACC: tl.constexpr, COMPACT: tl.constexpr):
+    """Store per-row accumulators of a [G, D] output (z, dq) at ``ptr`` (one query's block):
+    COMPACT rows go to their head's columns; block-diagonal rows keep their own head's columns
+    and the rows of one g are summed by a 0/1 selection dot (exact in ieee precision)."""
+    if COMPACT:
+        off, mask = head_rows(r_g, r_h, r_ok, d, d_ok, D, DH, COMPACT)
+        tl.store(ptr + off, acc, mask=mask)
+    else:
+        acc = tl.where((d[None, :] // DH) == r_h[:, None], acc, 0.0)
+        g_out = tl.arange(0, G_PAD)
+        pick = ((r_g[None, :] == g_out[:, None]) & r_ok[None, :]).to(ACC)  # [G_PAD, GH_PAD]
+        out = tl.dot(pick, acc, input_precision="ieee")  # [G_PAD, D_PAD]
+        tl.store(ptr + g_out[:, None] * D + d[None, :], out, mask=(g_out[:, None] < G) & d_ok[None, :])
+
+
+@triton.jit
 def mma(a, b, PRECISION: tl.constexpr, UPCAST: tl.constexpr):
     """tl.dot with fp32 accumulation. UPCAST feeds bf16 operands as fp32: the same products
     (bf16 values are exact in fp32), used under the interpreter, whose bf16 dot is wrong."""
@@ -215,13 +245,10 @@ def _knarpe_fwd_kernel(
     d_ok = d < D
     c = tl.arange(0, R_PAD)
     c_ok = c < D_RPE
-    if COMPACT:  # row (g, h) holds q_gh: [GH_PAD, DH]
-        dh = tl.arange(0, DH)
-        q_rows = tl.load(q_ptr + row * (G * D) + r_g[:, None] * D + r_h[:, None] * DH + dh[None, :],
-                         mask=r_ok[:, None], other=0.0)
-    else:  # block-diagonal queries: row (g, h) holds q_gh in the columns of head h
-        q_rows = tl.load(q_ptr + row * (G * D) + r_g[:, None] * D + d[None, :],
-                         mask=r_ok[:, None] & d_ok[None, :] & ((d[None, :] // DH) == r_h[:, None]), other=0.0)
+    if COMPACT:
+        dh = tl.arange(0, DH)  # one head's columns (head_tile)
+    q_off, q_mask = head_rows(r_g, r_h, r_ok, d, d_ok, D, DH, COMPACT)
+    q_rows = tl.load(q_ptr + row * (G * D) + q_off, mask=q_mask, other=0.0)
     qhat = tl.load(qhat_ptr + row * (G * H * D_RPE) + r[:, None] * D_RPE + c[None, :],
                    mask=r_ok[:, None] & c_ok[None, :], other=0.0)
     qx, qy, qyaw, cos_q, sin_q = query_frame(q_pose_ptr, row)
@@ -301,18 +328,7 @@ def _knarpe_fwd_kernel(
     inv_l = tl.where(has_nbr, 1.0 / tl.where(has_nbr, l_i, 1.0), 0.0)
     acc_v = acc_v * inv_l[:, None]
     acc_r = acc_r * inv_l[:, None]
-    if COMPACT:  # z[g, h DH + e] = acc_v[(g, h), e]
-        tl.store(z_ptr + out_row * (G * D) + r_g[:, None] * D + r_h[:, None] * DH + dh[None, :], acc_v,
-                 mask=r_ok[:, None])
-    else:
-        # z[g, d] = acc_v[(g, head(d)), d]: mask other heads' columns, then sum rows of one g by a
-        # 0/1 selection dot (exact in ieee precision)
-        acc_v = tl.where((d[None, :] // DH) == r_h[:, None], acc_v, 0.0)
-        g_out = tl.arange(0, G_PAD)
-        pick = ((r_g[None, :] == g_out[:, None]) & r_ok[None, :]).to(ACC)  # [G_PAD, GH_PAD]
-        z = tl.dot(pick, acc_v, input_precision="ieee")  # [G_PAD, D_PAD]
-        tl.store(z_ptr + out_row * (G * D) + g_out[:, None] * D + d[None, :], z,
-                 mask=(g_out[:, None] < G) & d_ok[None, :])
+    store_head_rows(z_ptr + out_row * (G * D), acc_v, r_g, r_h, r_ok, d, d_ok, G, G_PAD, D, DH, ACC, COMPACT)
     tl.store(sigma_ptr + out_row * (G * H * D_RPE) + r[:, None] * D_RPE + c[None, :], acc_r,
              mask=r_ok[:, None] & c_ok[None, :])
     lse = tl.where(has_nbr, m_i + tl.log(tl.where(has_nbr, l_i, 1.0)), -float("inf"))
@@ -421,6 +437,12 @@ HEADS_KERNEL_FAILED = {}
 # The tensor-core kernel with per-head k/v dots and [rows, d_head] v accumulators (COMPACT) instead
 # of block-diagonal [rows, D] ones; off until it has been timed against them (bench_ab "compact").
 COMPACT_HEADS = False
+
+
+def compact_heads(D: int, H: int) -> bool:
+    """COMPACT for a launch of the tensor-core kernels (forward and backward agree): the option is
+    on and d_head is a power of two >= 16 (a dot operand dimension)."""
+    return COMPACT_HEADS and _is_pow2(D // H) and D // H >= 16
 
 
 def launch_heads_kernel(kind: str, key, launch) -> bool:
@@ -658,7 +680,7 @@ def attention_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, k, *, knn=N
                 BLOCK_N=max(KP, 16), FUSED_KNN=knn is None, HAS_INVALID=has_invalid, LIMIT_MODE=limit_mode,
                 DROPOUT=dropout_p > 0.0, DOT_PRECISION=_dot_precision(cdtype),
                 DOT_UPCAST=interpreter_on() and cdtype == torch.bfloat16, ACC=acc_tl,
-                EXACT_D2=not interpreter_on(), COMPACT=COMPACT_HEADS and _is_pow2(D // H) and D // H >= 16,
+                EXACT_D2=not interpreter_on(), COMPACT=compact_heads(D, H),
                 **config,
             )
     if splits > 1:

@@ -91,7 +91,7 @@ def run_ab(ctx: Ctx) -> None:
                 if row:
                     ctx.log(f"ab {case.name} {dname} {name}: err {row['rel_err']:.1e} attention "
                             f"{row['attention_ms']:.3f} ms, call {row['call_ms']:.3f}, graph {_ms(row['graph_ms'])}, "
-                            f"fwd+bwd {_ms(row.get('fwd_bwd_ms'))} (grad err {row.get('grad_rel_err', '-')})")
+                            f"fwd+bwd {_ms(row.get('fwd_bwd_ms'))} (grad err {_err(row.get('grad_rel_err')).strip()})")
 
 
 def train_step(module, scene, knn):

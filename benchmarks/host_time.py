@@ -47,19 +47,28 @@ def per_call_us(fn: Callable[[], object], iters: int) -> float:
     return (time.perf_counter() - t0) / iters * 1e6
 
 
-def layer_rows(iters: int) -> List[Dict]:
+def layer_call(name: str, backend: str) -> Callable[[], object]:
+    """One eager inference call of the tiny version of benchmark case ``name``."""
     from benchmarks import cases as C
 
+    case = C.tiny(next(c for c in C.CASES if c.name == name))
+    scene = C.make_scene(case, device="cpu", seed=0)
+    module = C.make_module(case, device="cpu", seed=0, backend=backend)
+
+    def call():
+        with torch.no_grad():
+            return module(scene["q"], scene["kv"], scene["q_pose"], scene["kv_pose"], case.k,
+                          kv_invalid=scene["kv_invalid"])
+
+    return call
+
+
+def layer_rows(iters: int) -> List[Dict]:
     rows = []
     for name in LAYER_CASES:
-        case = C.tiny(next(c for c in C.CASES if c.name == name))
-        scene = C.make_scene(case, device="cpu", seed=0)
         row = {"what": f"KnarpeAttention {name} (tiny)"}
         for backend in ("triton", "reference"):
-            module = C.make_module(case, device="cpu", seed=0, backend=backend)
-            args = (scene["q"], scene["kv"], scene["q_pose"], scene["kv_pose"], case.k)
-            with torch.no_grad():
-                row[backend] = per_call_us(lambda: module(*args, kv_invalid=scene["kv_invalid"]), iters)
+            row[backend] = per_call_us(layer_call(name, backend), iters)
         rows.append(row)
     return rows
 
@@ -101,18 +110,12 @@ def main(argv=None) -> int:
         import cProfile
         import pstats
 
-        from benchmarks import cases as C
-
-        case = C.tiny(next(c for c in C.CASES if c.name == args.profile))
-        scene = C.make_scene(case, device="cpu", seed=0)
-        module = C.make_module(case, device="cpu", seed=0, backend="triton")
+        call = layer_call(args.profile, "triton")
         prof = cProfile.Profile()
-        with torch.no_grad():
-            prof.enable()
-            for _ in range(args.iters):
-                module(scene["q"], scene["kv"], scene["q_pose"], scene["kv_pose"], case.k,
-                       kv_invalid=scene["kv_invalid"])
-            prof.disable()
+        prof.enable()
+        for _ in range(args.iters):
+            call()
+        prof.disable()
         pstats.Stats(prof).sort_stats("cumulative").print_stats(30)
     return 0
 

@@ -47,6 +47,12 @@ def per_call_us(fn: Callable[[], object], iters: int) -> float:
     return (time.perf_counter() - t0) / iters * 1e6
 
 
+def case_names() -> List[str]:
+    from benchmarks import cases as C
+
+    return [c.name for c in C.CASES]
+
+
 def layer_call(name: str, backend: str) -> Callable[[], object]:
     """One eager inference call of the tiny version of benchmark case ``name``."""
     from benchmarks import cases as C
@@ -98,6 +104,8 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     if args.iters < 1:
         p.error(f"--iters must be >= 1, got {args.iters}")
+    if args.profile is not None and args.profile not in case_names():
+        p.error(f"--profile must name a case among {', '.join(case_names())}; got {args.profile!r}")
     torch.set_num_threads(args.threads)
     stub_kernels()
     rows = layer_rows(args.iters) + ([] if args.no_hptr else hptr_rows(args.iters))

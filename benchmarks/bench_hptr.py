@@ -550,11 +550,16 @@ class Worker:
         from hptr.graphs import capture
 
         model, inputs = self.model(item["backend"]), self._inputs(item)
+        self._measure_graph(item, row, lambda: capture(model, warmup=3, **inputs), inputs, model)
+
+    def _measure_graph(self, item, row, make_graph, args, eager):
+        """Capture make_graph() (its time and static memory into row), time replays of
+        graphed(**args), compare one replay with eager(**args); returns (replayed, eager) outputs."""
         torch = self.torch
         alloc0, res0 = self.mem_now()
         t0 = time.perf_counter()
         with self.autocast(item["dtype"]):
-            graphed = capture(model, warmup=3, **inputs)
+            graphed = make_graph()
         self.sync()
         row["capture_s"] = round(time.perf_counter() - t0, 3)
         alloc1, res1 = self.mem_now()
@@ -562,14 +567,15 @@ class Worker:
         row["static_reserved_mib"] = (res1 - res0) / 2**20
 
         def fn():
-            return graphed(**inputs)
+            return graphed(**args)
 
         self.measure_fn(fn, row)
-        got = [t.clone() for t in graphed(**inputs)]
+        got = [t.clone() for t in graphed(**args)]
         with torch.no_grad(), self.autocast(item["dtype"]):
-            want = model(**inputs)
+            want = eager(**args)
         row["graphed_vs_eager_rel_err"] = {n: _finite(rel_err(a, b)) for n, a, b in zip(("conf", "pred"), got[1:],
                                                                                         want[1:])}
+        return got, want
 
     def _session(self, item, model, inputs):
         torch = self.torch
@@ -598,31 +604,13 @@ class Worker:
         from hptr.graphs import capture_step
 
         model, inputs = self.model(item["backend"]), self._inputs(item)
-        torch = self.torch
         session = self._session(item, model, inputs)
         example = {k: inputs[k] for k in STEP_KEYS}
-        alloc0, res0 = self.mem_now()
-        t0 = time.perf_counter()
-        with self.autocast(item["dtype"]):
-            graphed = capture_step(session, example, warmup=3)
-        self.sync()
-        row["capture_s"] = round(time.perf_counter() - t0, 3)
-        alloc1, res1 = self.mem_now()
-        row["static_mib"] = (alloc1 - alloc0) / 2**20
-        row["static_reserved_mib"] = (res1 - res0) / 2**20
         step = next_step_inputs(inputs, 1)
         args = {k: step[k] for k in STEP_KEYS}
-
-        def fn():
-            return graphed(**args)
-
-        self.measure_fn(fn, row)
-        got = [t.clone() for t in graphed(**args)]
-        with torch.no_grad(), self.autocast(item["dtype"]):
-            want = session.step(**args)
-        row["graphed_vs_eager_rel_err"] = {n: _finite(rel_err(a, b)) for n, a, b in zip(("conf", "pred"), got[1:],
-                                                                                        want[1:])}
-        row["graphed_equals_eager"] = all(bool(torch.equal(a, b)) for a, b in zip(got, want))
+        got, want = self._measure_graph(item, row, lambda: capture_step(session, example, warmup=3), args,
+                                        session.step)
+        row["graphed_equals_eager"] = all(bool(self.torch.equal(a, b)) for a, b in zip(got, want))
 
     def _m_train(self, item, row):
         torch = self.torch

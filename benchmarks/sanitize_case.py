@@ -4,7 +4,8 @@
     compute-sanitizer --tool racecheck python -m benchmarks.sanitize_case --backward-only
 
 Selection (k > N, kv_invalid, dist_limit), forward of both attention kernels (G = 1 heads,
-G = 6 tensor cores, also its compact-heads variant) in fp32 and bf16, backward with the atomic and the deterministic scatter.
+G = 6 tensor cores) in fp32 and bf16, backward with the atomic and the deterministic scatter; the
+G = 6 forward and backward also in the compact-heads layout (``COMPACT_HEADS``).
 Fixed kernel configs (KNARPE_AUTOTUNE=0): autotuning under the sanitizer would take minutes.
 Prints one line per call and "sanitize case done" at the end.
 """
@@ -23,6 +24,27 @@ if __package__ in (None, ""):
 import torch  # noqa: E402
 
 
+def run_layout(module, q, kv, qp, kp, k, kv_invalid, G, layout: str, backward_only: bool) -> None:
+    """Forward (fp32, bf16 autocast) unless backward_only, then backward with both scatters."""
+    dev = q.device
+    for dtype in (None, torch.bfloat16):
+        with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=dtype is not None):
+            if not backward_only:
+                with torch.no_grad():
+                    out = module(q, kv, qp, kp, k, kv_invalid=kv_invalid, dist_limit=4.0)
+                print(f"forward {layout}G={G} k={k} {dtype}: finite {bool(torch.isfinite(out).all())}", flush=True)
+            for deterministic in (False, True):
+                qg = q.clone().requires_grad_()
+                torch.use_deterministic_algorithms(deterministic, warn_only=True)  # picks the scatter
+                try:
+                    out = module(qg, kv, qp, kp, k, kv_invalid=kv_invalid)
+                    out.float().square().sum().backward()
+                finally:
+                    torch.use_deterministic_algorithms(False)
+                print(f"backward {layout}G={G} k={k} {dtype} deterministic={deterministic}: "
+                      f"finite {bool(torch.isfinite(qg.grad).all())}", flush=True)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--backward-only", action="store_true", help="only the backward calls (racecheck)")
@@ -30,7 +52,7 @@ def main(argv=None) -> int:
     p.add_argument("--tiny", action="store_true", help="smaller shapes (the CPU interpreter in CI)")
     args = p.parse_args(argv)
     import knarpe_kernels as kk
-    from knarpe_kernels.triton import attention_fwd
+    from benchmarks.bench_ab import _set
 
     dev = torch.device(args.device)
     g = torch.Generator(device="cpu").manual_seed(0)
@@ -46,31 +68,13 @@ def main(argv=None) -> int:
     module = kk.KnarpeAttention(D, H, backend="triton").to(dev)
     for G, k in ks:
         q = torch.randn(*((B, M, D) if G is None else (B, M, G, D)), generator=g).to(dev)
-        for dtype in (None, torch.bfloat16):
-            with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=dtype is not None):
-                if not args.backward_only:
-                    with torch.no_grad():
-                        out = module(q, kv, qp, kp, k, kv_invalid=kv_invalid, dist_limit=4.0)
-                    print(f"forward G={G} k={k} {dtype}: finite {bool(torch.isfinite(out).all())}", flush=True)
-                    if G is not None:  # the tensor-core kernel's compact-heads variant (an option)
-                        attention_fwd.COMPACT_HEADS = True
-                        try:
-                            with torch.no_grad():
-                                out = module(q, kv, qp, kp, k, kv_invalid=kv_invalid, dist_limit=4.0)
-                        finally:
-                            attention_fwd.COMPACT_HEADS = False
-                        print(f"forward compact G={G} k={k} {dtype}: finite {bool(torch.isfinite(out).all())}",
-                              flush=True)
-                for deterministic in (False, True):
-                    qg = q.clone().requires_grad_()
-                    torch.use_deterministic_algorithms(deterministic, warn_only=True)  # picks the scatter
-                    try:
-                        out = module(qg, kv, qp, kp, k, kv_invalid=kv_invalid)
-                        out.float().square().sum().backward()
-                    finally:
-                        torch.use_deterministic_algorithms(False)
-                    print(f"backward G={G} k={k} {dtype} deterministic={deterministic}: "
-                          f"finite {bool(torch.isfinite(qg.grad).all())}", flush=True)
+        # the tensor-core kernels (G = 6) also in their compact-heads layout (an option, own atomics)
+        for compact in (False,) if G is None else (False, True):
+            old = _set({"COMPACT_HEADS": compact})
+            try:
+                run_layout(module, q, kv, qp, kp, k, kv_invalid, G, "compact " if compact else "", args.backward_only)
+            finally:
+                _set(old)
     if dev.type == "cuda":
         torch.cuda.synchronize()
     print("sanitize case done", flush=True)

@@ -31,7 +31,8 @@ VARIANT_KNOBS = {
 }
 
 
-def _set(knobs: Dict) -> Dict:
+def set_kernel_knobs(knobs: Dict) -> Dict:
+    """Set module-level knobs of attention_fwd (COMPACT_HEADS, SPLITS, ...); returns their old values."""
     from knarpe_kernels.triton import attention_fwd
 
     old = {name: getattr(attention_fwd, name) for name in knobs}
@@ -68,7 +69,7 @@ def run_ab(ctx: Ctx) -> None:
                 base = {"case": case.name, "variant": dname, "kernel": name}
 
                 def measure(name=name, dtype=dtype):
-                    old = _set(VARIANT_KNOBS[name])
+                    old = set_kernel_knobs(VARIANT_KNOBS[name])
                     try:
                         with torch.no_grad(), torch.autocast(ctx.device.type, dtype=torch.bfloat16, enabled=dtype is not None):
                             args = (scene["q"], scene["kv"], scene["q_pose"], scene["kv_pose"])
@@ -84,7 +85,7 @@ def run_ab(ctx: Ctx) -> None:
                                 row["grad_rel_err"] = rel_err(train(), expect_grad)
                                 row["fwd_bwd_ms"] = bench(ctx, train)["ms"]
                     finally:
-                        _set(old)
+                        set_kernel_knobs(old)
                     return row
 
                 row = ctx.item(f"{case.name}|{dname}|{name}", "ab", base, measure, timeout_s=ctx.args.item_timeout)

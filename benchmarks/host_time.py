@@ -47,17 +47,11 @@ def per_call_us(fn: Callable[[], object], iters: int) -> float:
     return (time.perf_counter() - t0) / iters * 1e6
 
 
-def case_names() -> List[str]:
-    from benchmarks import cases as C
-
-    return [c.name for c in C.CASES]
-
-
 def layer_call(name: str, backend: str) -> Callable[[], object]:
     """One eager inference call of the tiny version of benchmark case ``name``."""
     from benchmarks import cases as C
 
-    case = C.tiny(next(c for c in C.CASES if c.name == name))
+    case = C.tiny(C.find_case(name))
     scene = C.make_scene(case, device="cpu", seed=0)
     module = C.make_module(case, device="cpu", seed=0, backend=backend)
 
@@ -96,16 +90,17 @@ def hptr_rows(iters: int) -> List[Dict]:
 
 
 def main(argv=None) -> int:
+    from benchmarks import cases as C
+
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--iters", type=int, default=200, help="calls per KNARPE layer timing (HPTR: a tenth)")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads (1: like one launching thread)")
     p.add_argument("--no-hptr", action="store_true", help="only the KNARPE layers")
-    p.add_argument("--profile", default=None, metavar="CASE", help="cProfile one layer case (by name)")
+    p.add_argument("--profile", default=None, metavar="CASE", choices=[c.name for c in C.CASES],
+                   help="cProfile one layer case (by name)")
     args = p.parse_args(argv)
     if args.iters < 1:
         p.error(f"--iters must be >= 1, got {args.iters}")
-    if args.profile is not None and args.profile not in case_names():
-        p.error(f"--profile must name a case among {', '.join(case_names())}; got {args.profile!r}")
     torch.set_num_threads(args.threads)
     stub_kernels()
     rows = layer_rows(args.iters) + ([] if args.no_hptr else hptr_rows(args.iters))

@@ -477,10 +477,10 @@ def test_onnx_export_reference_backend(tmp_path):
     model = onnx.load(str(path))
     onnx.checker.check_model(model)
     assert {n.domain for n in model.graph.node} <= {"", "ai.onnx"}, "a non-standard op in the graph"
-    try:
-        import onnxruntime as ort
-    except ImportError:
-        return  # exported and checked; running it needs onnxruntime
+    # The export and the checker ran; say so in the report rather than pass without running it.
+    ort = pytest.importorskip(
+        "onnxruntime", reason="exported and checked; running the graph needs onnxruntime"
+    )
     sess = ort.InferenceSession(str(path))
     feeds = {i.name: t.numpy() for i, t in zip(sess.get_inputs(), (q, kv, qp, kp))}
     got = torch.from_numpy(sess.run(None, feeds)[0])

@@ -14,7 +14,8 @@ fast wrong variant shows. Rows go to ``<slug>-ab.json``.
 
 from __future__ import annotations
 
-from typing import Dict, List
+import contextlib
+from typing import Dict, Iterator, List
 
 import torch
 
@@ -31,14 +32,20 @@ VARIANT_KNOBS = {
 }
 
 
-def set_kernel_knobs(knobs: Dict) -> Dict:
-    """Set module-level knobs of attention_fwd (COMPACT_HEADS, SPLITS, ...); returns their old values."""
+@contextlib.contextmanager
+def kernel_knobs(knobs: Dict) -> Iterator[None]:
+    """Set module-level knobs of attention_fwd (COMPACT_HEADS, SPLITS, ...) inside the block; the
+    old values come back on exit, also when the block raises."""
     from knarpe_kernels.triton import attention_fwd
 
     old = {name: getattr(attention_fwd, name) for name in knobs}
     for name, value in knobs.items():
         setattr(attention_fwd, name, value)
-    return old
+    try:
+        yield
+    finally:
+        for name, value in old.items():
+            setattr(attention_fwd, name, value)
 
 
 def run_ab(ctx: Ctx) -> None:
@@ -69,8 +76,7 @@ def run_ab(ctx: Ctx) -> None:
                 base = {"case": case.name, "variant": dname, "kernel": name}
 
                 def measure(name=name, dtype=dtype):
-                    old = set_kernel_knobs(VARIANT_KNOBS[name])
-                    try:
+                    with kernel_knobs(VARIANT_KNOBS[name]):
                         with torch.no_grad(), torch.autocast(ctx.device.type, dtype=torch.bfloat16, enabled=dtype is not None):
                             args = (scene["q"], scene["kv"], scene["q_pose"], scene["kv_pose"])
                             out = module(*args, knn=knn)
@@ -84,8 +90,6 @@ def run_ab(ctx: Ctx) -> None:
                                 train = lambda: train_step(module, scene, knn)  # noqa: E731
                                 row["grad_rel_err"] = rel_err(train(), expect_grad)
                                 row["fwd_bwd_ms"] = bench(ctx, train)["ms"]
-                    finally:
-                        set_kernel_knobs(old)
                     return row
 
                 row = ctx.item(f"{case.name}|{dname}|{name}", "ab", base, measure, timeout_s=ctx.args.item_timeout)

@@ -52,7 +52,7 @@ def main(argv=None) -> int:
     p.add_argument("--tiny", action="store_true", help="smaller shapes (the CPU interpreter in CI)")
     args = p.parse_args(argv)
     import knarpe_kernels as kk
-    from benchmarks.bench_ab import set_kernel_knobs
+    from benchmarks.bench_ab import kernel_knobs
 
     dev = torch.device(args.device)
     g = torch.Generator(device="cpu").manual_seed(0)
@@ -70,11 +70,8 @@ def main(argv=None) -> int:
         q = torch.randn(*((B, M, D) if G is None else (B, M, G, D)), generator=g).to(dev)
         # the tensor-core kernels (G = 6) also in their compact-heads layout (an option, own atomics)
         for compact in (False,) if G is None else (False, True):
-            old = set_kernel_knobs({"COMPACT_HEADS": compact})
-            try:
+            with kernel_knobs({"COMPACT_HEADS": compact}):
                 run_layout(module, q, kv, qp, kp, k, kv_invalid, G, "compact " if compact else "", args.backward_only)
-            finally:
-                set_kernel_knobs(old)
     if dev.type == "cuda":
         torch.cuda.synchronize()
     print("sanitize case done", flush=True)

@@ -337,3 +337,52 @@ def test_autotune_off_launches_one_fixed_verified_config(monkeypatch):
     assert attention_fwd.pick_kernel(tuned, jit, {"i": 1}, {"f": 1}) == (jit, {"i": 1})
     for dtype in (torch.bfloat16, torch.float16):
         assert attention_fwd.fixed_fwd_config(dtype)["BLOCK_K"] >= 32
+
+
+def test_gather_offsets_past_int32_range(monkeypatch):
+    """kv_proj [1, N, 2D] with N * 2D > 2**31 elements: a neighbour's row offset nbr * 2D only fits
+    in 64 bits. The interpreter wraps int32 arithmetic as the GPU does, so a 32-bit offset reads the
+    wrong row (or faults). Every row the kernel must not read is NaN, and the outputs must equal,
+    bit for bit, those of the same kernel on the gathered rows alone (indices remapped).
+
+    One test for all kernel paths, sharing one 4.3 GB fp16 buffer: parametrising it would let
+    pytest-xdist's workers each allocate their own.
+    """
+    seed = fresh_seed()
+    gen = torch.Generator().manual_seed(seed)
+    B, M, k, H, DH, d_rpe = 1, 3, 13, 4, 32, 16
+    D = H * DH
+    N = 2**31 // (2 * D) + 4096  # the last 4096 rows start past 2**31 elements
+    dtype = torch.float16
+    far = N - 1 - torch.randperm(4096, generator=gen)[: M * k]  # rows past 2**31 elements
+    idx = far.view(B, M, k).clone()
+    idx[:, :, :2] = torch.randint(0, 1000, (B, M, 2), generator=gen)  # and a few near the start
+    masked = torch.rand(B, M, k, generator=gen) < 0.2
+    uniq, idx_small = torch.unique(idx, return_inverse=True)
+    n_small = uniq.numel()
+    kv_small = torch.randn(B, n_small, 2 * D, generator=gen).to(dtype)
+    pose_small = torch.randn(B, n_small, 3, generator=gen) * 5.0
+    kv_proj = torch.full((B, N, 2 * D), float("nan"), dtype=dtype)
+    kv_proj[:, uniq] = kv_small
+    kv_pose = torch.zeros(B, N, 3)
+    kv_pose[:, uniq] = pose_small
+    q_pose = torch.randn(B, M, 3, generator=gen) * 5.0
+    assert int(idx.max()) * 2 * D > 2**31, "the case must cross 2**31 elements"
+
+    variants = [("heads_G1", 1, {}), ("tensor_core_G1", 1, {"HEADS_KERNEL": False}),
+                ("tensor_core_G6", 6, {}), ("tensor_core_compact_G6", 6, {"COMPACT_HEADS": True})]
+    for name, G, knobs in variants:
+        msg = f"[{name} seed={seed}]"
+        q_scaled = torch.randn(B, M, G, D, generator=gen).to(dtype)
+        qhat = torch.randn(B, M, G, H, d_rpe, generator=gen).to(dtype)
+        with monkeypatch.context() as mp:
+            for knob, value in knobs.items():
+                mp.setattr(attention_fwd, knob, value)
+            big = attention_fwd.attention_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, k,
+                                                       knn=(idx, masked))
+            small = attention_fwd.attention_core_forward(q_scaled, qhat, kv_small, q_pose, pose_small, k,
+                                                         knn=(idx_small.view(B, M, k), masked))
+        for what, a, b in zip(("z", "sigma", "lse", "kept"), big[:4], small[:4]):
+            assert not torch.isnan(a).any(), f"{what}: NaN, a row other than the selected ones was read {msg}"
+            assert torch.equal(a, b), f"{what} differs from the run on the gathered rows {msg}"
+        assert torch.isfinite(big[0]).all(), msg

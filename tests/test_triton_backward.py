@@ -9,7 +9,8 @@
 * dropout: the keep rate, and the core's gradients against a torch computation that rebuilds
   the kernel's dropout mask from the same Philox offsets;
 * the deterministic scatter against the atomic one (bitwise run-to-run only on CUDA);
-* NaN features of masked / invalid tokens never leak; double backward raises.
+* NaN features of masked / invalid tokens never leak; double backward raises;
+* row offsets past 2**31 elements of kv_proj and its gradient (on CUDA; the logic on a small shape).
 
 Every buffer the kernels must fully write starts as NaN (POISON_OUTPUTS). Seeds are fresh per
 run and printed in failure messages (KNARPE_TEST_SEED replays one).
@@ -491,3 +492,69 @@ def test_dispatch_allows_triton_with_grad():
     q = torch.randn(1, 2, 32, device=DEVICE, requires_grad=True)
     choice = kk.explain_backend(q, d_model=32, n_head=2, backend="triton", needs_grad=True)
     assert choice.chosen == "triton"
+
+
+def _check_backward_offsets(N, deterministic_modes, seed):
+    """Backward of the core on kv_proj [1, N, 2D], neighbours among the last rows, against the same
+    kernels on the gathered rows alone (indices remapped): dq and dqhat bit for bit, the gathered
+    rows of dkv_proj bit for bit (deterministic) or to fp32 rounding (atomics), every other row 0."""
+    gen = torch.Generator().manual_seed(seed)
+    M, k, H, DH, d_rpe = 3, 13, 4, 32, 16
+    D = H * DH
+    dtype = torch.float16
+    tail = min(N, 4096)
+    idx = (N - 1 - torch.randperm(tail, generator=gen)[: M * k]).view(1, M, k)
+    idx[:, :, :2] = torch.randint(0, min(N, 1000), (1, M, 2), generator=gen)
+    masked = torch.rand(1, M, k, generator=gen) < 0.2
+    uniq, idx_small = torch.unique(idx, return_inverse=True)
+    idx_small = idx_small.view(1, M, k)
+    kv_small = torch.randn(1, uniq.numel(), 2 * D, generator=gen).to(dtype)
+    pose_small = torch.randn(1, uniq.numel(), 3, generator=gen) * 5.0
+    q_pose = torch.randn(1, M, 3, generator=gen) * 5.0
+    kv_proj = torch.full((1, N, 2 * D), float("nan"), dtype=dtype, device=DEVICE)
+    kv_proj[:, uniq.to(DEVICE)] = kv_small.to(DEVICE)
+    kv_pose = torch.zeros(1, N, 3, device=DEVICE)
+    kv_pose[:, uniq.to(DEVICE)] = pose_small.to(DEVICE)
+    idx, masked, idx_small, q_pose = _dev(idx), _dev(masked), _dev(idx_small), _dev(q_pose)
+    kv_small, pose_small = _dev(kv_small), _dev(pose_small)
+    for name, G, knobs in [("heads_G1", 1, {}), ("tensor_core_G6", 6, {})]:
+        q_scaled = _dev(torch.randn(1, M, G, D, generator=gen).to(dtype))
+        qhat = _dev(torch.randn(1, M, G, H, d_rpe, generator=gen).to(dtype))
+        fwd = attention_fwd.attention_core_forward(q_scaled, qhat, kv_small, q_pose, pose_small, k,
+                                                   knn=(idx_small, masked))
+        z, sigma, lse, kept = fwd[:4]
+        ups = [_dev(torch.randn(t.shape, generator=gen)) for t in (z, sigma, kept)]
+        for deterministic in deterministic_modes:
+            msg = f"[{name} deterministic={deterministic} N={N} seed={seed}]"
+            common = (q_pose, masked, lse, z, sigma, kept, ups[0], ups[1], None, ups[2])
+
+            def run(kv, pose, index):
+                a = (q_scaled, qhat, kv, common[0], pose, index) + common[1:]
+                return attention_bwd.attention_core_backward(*a, deterministic=deterministic)
+
+            dq_b, dqhat_b, dkv_b = run(kv_proj, kv_pose, idx)
+            dq_s, dqhat_s, dkv_s = run(kv_small, pose_small, idx_small)
+            assert torch.equal(dq_b, dq_s) and torch.equal(dqhat_b, dqhat_s), f"dq / dqhat {msg}"
+            rows = dkv_b[:, uniq.to(DEVICE)]
+            if deterministic:
+                assert torch.equal(rows, dkv_s), f"dkv_proj of the gathered rows {msg}"
+            else:
+                assert rel_err(rows, dkv_s) <= 1e-3, f"dkv_proj of the gathered rows {msg}"  # fp16 output
+            dkv_b[:, uniq.to(DEVICE)] = 0
+            assert not dkv_b.any(), f"dkv_proj rows no query chose are not 0 {msg}"
+            del dkv_b, rows
+
+
+def test_backward_offsets_small_shape():
+    """The logic of the 2**31 check below, on a small kv_proj (runs in CI)."""
+    _check_backward_offsets(700, (False, True), fresh_seed())
+
+
+@pytest.mark.skipif(not torch.cuda.is_available() or ON_CPU_INTERPRETER,
+                    reason="kv_proj and its gradient past 2**31 elements take ~17 GB (the forward's offsets are "
+                           "checked on the CPU in test_triton_forward)")
+def test_backward_offsets_past_int32_range_cuda():
+    """kv_proj [1, N, 2D] with N * 2D > 2**31: the gathers and the dkv_proj scatters of the backward
+    (atomic and deterministic) need 64-bit row offsets."""
+    D = 128
+    _check_backward_offsets(2**31 // (2 * D) + 4096, (False, True), fresh_seed())

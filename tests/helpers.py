@@ -159,6 +159,35 @@ def load_params(module, params: Dict[str, Optional[Tensor]]):
     return module
 
 
+def far_rows_case(gen: torch.Generator, N: int, M: int, k: int, width: int, dtype: torch.dtype, device="cpu",
+                  tail: int = 4096) -> Dict[str, Tensor]:
+    """A selection into the far end of a big key buffer, for index-arithmetic checks.
+
+    Each of the M queries of one batch element picks k distinct rows among the last ``tail`` of N
+    (its first two slots among the first 1000 instead), ~20% of slots masked. ``kv_proj`` [1, N,
+    width] (``dtype``) is NaN except on the picked rows, ``kv_pose`` [1, N, 3] zero except there.
+    The same rows alone, in index order, are ``kv_small`` / ``pose_small`` with the selection
+    remapped to ``idx_small``: a correct kernel gives the same result on both. ``uniq`` [n_small]
+    lists the picked rows (on ``device``, as are all tensors).
+    """
+    tail = min(N, tail)
+    idx = (N - 1 - torch.randperm(tail, generator=gen)[: M * k]).view(1, M, k)
+    idx[:, :, :2] = torch.randint(0, min(N, 1000), (1, M, 2), generator=gen)
+    masked = torch.rand(1, M, k, generator=gen) < 0.2
+    uniq, idx_small = torch.unique(idx, return_inverse=True)
+    kv_small = torch.randn(1, uniq.numel(), width, generator=gen).to(dtype)
+    pose_small = torch.randn(1, uniq.numel(), 3, generator=gen) * 5.0
+    q_pose = torch.randn(1, M, 3, generator=gen) * 5.0
+    case = dict(idx=idx, masked=masked, uniq=uniq, idx_small=idx_small.view(1, M, k), kv_small=kv_small,
+                pose_small=pose_small, q_pose=q_pose)
+    case = {name: t.to(device) for name, t in case.items()}
+    case["kv_proj"] = torch.full((1, N, width), float("nan"), dtype=dtype, device=device)
+    case["kv_proj"][:, case["uniq"]] = case["kv_small"]
+    case["kv_pose"] = torch.zeros(1, N, 3, device=device)
+    case["kv_pose"][:, case["uniq"]] = case["pose_small"]
+    return case
+
+
 # --------------------------------------------------------------------------------------------
 # the oracle: plain Python floats, explicit loops
 # --------------------------------------------------------------------------------------------

@@ -34,7 +34,7 @@ from knarpe_kernels.encoding import gather_tokens, pose_encoding, relative_pose 
 from knarpe_kernels.triton import attention_bwd, attention_fwd  # noqa: E402
 from knarpe_kernels.triton.attention_fwd import internal_rpe_order, project_inputs  # noqa: E402
 
-from helpers import fresh_seed, generator, load_params, make_params, make_scene, rel_err  # noqa: E402
+from helpers import far_rows_case, fresh_seed, generator, load_params, make_params, make_scene, rel_err  # noqa: E402
 
 TOL = {torch.float32: 1e-4, torch.bfloat16: 2e-2}
 DTYPE_ID = {torch.float64: "fp64", torch.float32: "fp32", torch.bfloat16: "bf16"}
@@ -497,50 +497,36 @@ def test_dispatch_allows_triton_with_grad():
 def _check_backward_offsets(N, deterministic_modes, seed):
     """Backward of the core on kv_proj [1, N, 2D], neighbours among the last rows, against the same
     kernels on the gathered rows alone (indices remapped): dq and dqhat bit for bit, the gathered
-    rows of dkv_proj bit for bit (deterministic) or to fp32 rounding (atomics), every other row 0."""
+    rows of dkv_proj bit for bit (deterministic) or within 1e-3 (atomics: summation order, fp16
+    output), every other row exactly 0."""
     gen = torch.Generator().manual_seed(seed)
     M, k, H, DH, d_rpe = 3, 13, 4, 32, 16
     D = H * DH
     dtype = torch.float16
-    tail = min(N, 4096)
-    idx = (N - 1 - torch.randperm(tail, generator=gen)[: M * k]).view(1, M, k)
-    idx[:, :, :2] = torch.randint(0, min(N, 1000), (1, M, 2), generator=gen)
-    masked = torch.rand(1, M, k, generator=gen) < 0.2
-    uniq, idx_small = torch.unique(idx, return_inverse=True)
-    idx_small = idx_small.view(1, M, k)
-    kv_small = torch.randn(1, uniq.numel(), 2 * D, generator=gen).to(dtype)
-    pose_small = torch.randn(1, uniq.numel(), 3, generator=gen) * 5.0
-    q_pose = torch.randn(1, M, 3, generator=gen) * 5.0
-    kv_proj = torch.full((1, N, 2 * D), float("nan"), dtype=dtype, device=DEVICE)
-    kv_proj[:, uniq.to(DEVICE)] = kv_small.to(DEVICE)
-    kv_pose = torch.zeros(1, N, 3, device=DEVICE)
-    kv_pose[:, uniq.to(DEVICE)] = pose_small.to(DEVICE)
-    idx, masked, idx_small, q_pose = _dev(idx), _dev(masked), _dev(idx_small), _dev(q_pose)
-    kv_small, pose_small = _dev(kv_small), _dev(pose_small)
-    for name, G, knobs in [("heads_G1", 1, {}), ("tensor_core_G6", 6, {})]:
+    c = far_rows_case(gen, N, M, k, 2 * D, dtype, device=DEVICE)
+    for name, G in [("heads_G1", 1), ("tensor_core_G6", 6)]:
         q_scaled = _dev(torch.randn(1, M, G, D, generator=gen).to(dtype))
         qhat = _dev(torch.randn(1, M, G, H, d_rpe, generator=gen).to(dtype))
-        fwd = attention_fwd.attention_core_forward(q_scaled, qhat, kv_small, q_pose, pose_small, k,
-                                                   knn=(idx_small, masked))
-        z, sigma, lse, kept = fwd[:4]
-        ups = [_dev(torch.randn(t.shape, generator=gen)) for t in (z, sigma, kept)]
+        z, sigma, lse, kept = attention_fwd.attention_core_forward(
+            q_scaled, qhat, c["kv_small"], c["q_pose"], c["pose_small"], k, knn=(c["idx_small"], c["masked"]))[:4]
+        dz, dsigma, dkept = [_dev(torch.randn(t.shape, generator=gen)) for t in (z, sigma, kept)]
         for deterministic in deterministic_modes:
             msg = f"[{name} deterministic={deterministic} N={N} seed={seed}]"
-            common = (q_pose, masked, lse, z, sigma, kept, ups[0], ups[1], None, ups[2])
 
             def run(kv, pose, index):
-                a = (q_scaled, qhat, kv, common[0], pose, index) + common[1:]
-                return attention_bwd.attention_core_backward(*a, deterministic=deterministic)
+                return attention_bwd.attention_core_backward(
+                    q_scaled, qhat, kv, c["q_pose"], pose, index, c["masked"], lse, z, sigma, kept,
+                    dz, dsigma, None, dkept, deterministic=deterministic)
 
-            dq_b, dqhat_b, dkv_b = run(kv_proj, kv_pose, idx)
-            dq_s, dqhat_s, dkv_s = run(kv_small, pose_small, idx_small)
+            dq_b, dqhat_b, dkv_b = run(c["kv_proj"], c["kv_pose"], c["idx"])
+            dq_s, dqhat_s, dkv_s = run(c["kv_small"], c["pose_small"], c["idx_small"])
             assert torch.equal(dq_b, dq_s) and torch.equal(dqhat_b, dqhat_s), f"dq / dqhat {msg}"
-            rows = dkv_b[:, uniq.to(DEVICE)]
+            rows = dkv_b[:, c["uniq"]]
             if deterministic:
                 assert torch.equal(rows, dkv_s), f"dkv_proj of the gathered rows {msg}"
             else:
-                assert rel_err(rows, dkv_s) <= 1e-3, f"dkv_proj of the gathered rows {msg}"  # fp16 output
-            dkv_b[:, uniq.to(DEVICE)] = 0
+                assert rel_err(rows, dkv_s) <= 1e-3, f"dkv_proj of the gathered rows {msg}"
+            dkv_b[:, c["uniq"]] = 0
             assert not dkv_b.any(), f"dkv_proj rows no query chose are not 0 {msg}"
             del dkv_b, rows
 

@@ -20,7 +20,7 @@ pytest.importorskip("triton")
 import knarpe_kernels as kk  # noqa: E402
 from knarpe_kernels.triton import attention_fwd  # noqa: E402
 
-from helpers import fresh_seed, load_params, make_params, make_scene, rel_err  # noqa: E402
+from helpers import far_rows_case, fresh_seed, load_params, make_params, make_scene, rel_err  # noqa: E402
 
 TOL = {torch.float64: 1e-12, torch.float32: 1e-5, torch.float16: 1e-2, torch.bfloat16: 1e-2}
 DTYPE_ID = {torch.float64: "fp64", torch.float32: "fp32", torch.float16: "fp16", torch.bfloat16: "bf16"}
@@ -350,38 +350,26 @@ def test_gather_offsets_past_int32_range(monkeypatch):
     """
     seed = fresh_seed()
     gen = torch.Generator().manual_seed(seed)
-    B, M, k, H, DH, d_rpe = 1, 3, 13, 4, 32, 16
+    M, k, H, DH, d_rpe = 3, 13, 4, 32, 16
     D = H * DH
     N = 2**31 // (2 * D) + 4096  # the last 4096 rows start past 2**31 elements
     dtype = torch.float16
-    far = N - 1 - torch.randperm(4096, generator=gen)[: M * k]  # rows past 2**31 elements
-    idx = far.view(B, M, k).clone()
-    idx[:, :, :2] = torch.randint(0, 1000, (B, M, 2), generator=gen)  # and a few near the start
-    masked = torch.rand(B, M, k, generator=gen) < 0.2
-    uniq, idx_small = torch.unique(idx, return_inverse=True)
-    n_small = uniq.numel()
-    kv_small = torch.randn(B, n_small, 2 * D, generator=gen).to(dtype)
-    pose_small = torch.randn(B, n_small, 3, generator=gen) * 5.0
-    kv_proj = torch.full((B, N, 2 * D), float("nan"), dtype=dtype)
-    kv_proj[:, uniq] = kv_small
-    kv_pose = torch.zeros(B, N, 3)
-    kv_pose[:, uniq] = pose_small
-    q_pose = torch.randn(B, M, 3, generator=gen) * 5.0
-    assert int(idx.max()) * 2 * D > 2**31, "the case must cross 2**31 elements"
+    c = far_rows_case(gen, N, M, k, 2 * D, dtype)
+    assert int(c["idx"].max()) * 2 * D > 2**31, "the case must cross 2**31 elements"
 
     variants = [("heads_G1", 1, {}), ("tensor_core_G1", 1, {"HEADS_KERNEL": False}),
                 ("tensor_core_G6", 6, {}), ("tensor_core_compact_G6", 6, {"COMPACT_HEADS": True})]
     for name, G, knobs in variants:
         msg = f"[{name} seed={seed}]"
-        q_scaled = torch.randn(B, M, G, D, generator=gen).to(dtype)
-        qhat = torch.randn(B, M, G, H, d_rpe, generator=gen).to(dtype)
+        q_scaled = torch.randn(1, M, G, D, generator=gen).to(dtype)
+        qhat = torch.randn(1, M, G, H, d_rpe, generator=gen).to(dtype)
         with monkeypatch.context() as mp:
             for knob, value in knobs.items():
                 mp.setattr(attention_fwd, knob, value)
-            big = attention_fwd.attention_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, k,
-                                                       knn=(idx, masked))
-            small = attention_fwd.attention_core_forward(q_scaled, qhat, kv_small, q_pose, pose_small, k,
-                                                         knn=(idx_small.view(B, M, k), masked))
+            big = attention_fwd.attention_core_forward(q_scaled, qhat, c["kv_proj"], c["q_pose"], c["kv_pose"], k,
+                                                       knn=(c["idx"], c["masked"]))
+            small = attention_fwd.attention_core_forward(q_scaled, qhat, c["kv_small"], c["q_pose"],
+                                                         c["pose_small"], k, knn=(c["idx_small"], c["masked"]))
         for what, a, b in zip(("z", "sigma", "lse", "kept"), big[:4], small[:4]):
             assert not torch.isnan(a).any(), f"{what}: NaN, a row other than the selected ones was read {msg}"
             assert torch.equal(a, b), f"{what} differs from the run on the gathered rows {msg}"

@@ -745,8 +745,20 @@ def big_index_check(ctx, name: str, B: int, N: int, v) -> List[Dict]:
 # --------------------------------------------------------------------------------------------
 # the test suite's GPU-only tests (compiled kernels, CUDA graphs, bitwise determinism)
 # --------------------------------------------------------------------------------------------
-GPU_TEST_FILES = ("tests/test_triton_knn.py", "tests/test_triton_backward.py", "tests/test_hptr_graphs.py",
-                  "tests/test_ops.py")
+# Most GPU-specific first: the phase's share may end the run part-way (what ran is still reported).
+GPU_TEST_FILES = ("tests/test_large_offsets.py", "tests/test_hptr_graphs.py", "tests/test_ops.py",
+                  "tests/test_triton_backward.py", "tests/test_triton_knn.py")
+TEST_OUTCOMES = ("PASSED", "FAILED", "ERROR", "SKIPPED", "XFAIL", "XPASS")
+
+
+def outcomes_of_tests(lines: List[str]) -> Dict[str, List[str]]:
+    """{outcome: [test ids]} from pytest -v lines ("tests/x.py::test[id] PASSED [ 3%]")."""
+    found: Dict[str, List[str]] = {o: [] for o in TEST_OUTCOMES}
+    for ln in lines:
+        parts = ln.split()
+        if len(parts) >= 2 and "::" in parts[0] and parts[1] in found:
+            found[parts[1]].append(parts[0])
+    return found
 
 
 def _run_captured(cmd: List[str], env: Dict[str, str], timeout: float):
@@ -767,7 +779,9 @@ def run_gpu_tests(ctx) -> None:
         return
     files = [f for f in GPU_TEST_FILES if (ROOT / f).exists()]
     left = ctx.deadline - time.time() if math.isfinite(ctx.deadline) else 600
-    cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "--tb=line", "-rfE", *files]
+    # -v: one line per finished test, so a run stopped by the share still says what passed
+    cmd = [sys.executable, "-m", "pytest", "-v", "-p", "no:cacheprovider", "--tb=line", "-rfE", "--durations=10",
+           *files]
     # one fixed config per kernel shape: autotuning every test's shape would take the phase's time
     env = dict(os.environ, TRITON_INTERPRET="0", PYTHONUNBUFFERED="1", KNARPE_AUTOTUNE="0")
     t0 = time.time()
@@ -775,6 +789,11 @@ def run_gpu_tests(ctx) -> None:
     lines = text.strip().splitlines()
     summary = lines[-1] if lines else ""
     failures = [ln for ln in lines if ln.startswith(("FAILED", "ERROR"))]
+    outcomes = outcomes_of_tests(lines)
+    if rc == "timeout":  # no pytest summary line: count what finished
+        summary = "stopped at the phase's share after " + ", ".join(
+            f"{len(ids)} {o.lower()}" for o, ids in outcomes.items() if ids)
+        failures += [f"FAILED {t}" for t in outcomes["FAILED"]] + [f"ERROR {t}" for t in outcomes["ERROR"]]
     ctx.log(f"gputests: rc {rc}: {summary}")
     for ln in failures[:20]:
         ctx.log("  " + ln[:300])
@@ -782,6 +801,7 @@ def run_gpu_tests(ctx) -> None:
 
     _atomic_write_json(ctx.out / f"{ctx.slug}-gputests.json",
                        {"files": files, "rc": rc, "summary": summary, "failures": failures,
+                        "counts": {o: len(ids) for o, ids in outcomes.items()}, "passed": outcomes["PASSED"],
                         "seconds": round(time.time() - t0, 1), "tail": lines[-60:]})
 
 

@@ -160,31 +160,40 @@ def load_params(module, params: Dict[str, Optional[Tensor]]):
 
 
 def far_rows_case(gen: torch.Generator, N: int, M: int, k: int, width: int, dtype: torch.dtype, device="cpu",
-                  tail: int = 4096) -> Dict[str, Tensor]:
+                  tail: int = 4096, batch: int = 1) -> Dict[str, Tensor]:
     """A selection into the far end of a big key buffer, for index-arithmetic checks.
 
-    Each of the M queries of one batch element picks k distinct rows among the last ``tail`` of N
-    (its first two slots among the first 1000 instead), ~20% of slots masked. ``kv_proj`` [1, N,
-    width] (``dtype``) is NaN except on the picked rows, ``kv_pose`` [1, N, 3] zero except there.
-    The same rows alone, in index order, are ``kv_small`` / ``pose_small`` with the selection
-    remapped to ``idx_small``: a correct kernel gives the same result on both. ``uniq`` [n_small]
-    lists the picked rows (on ``device``, as are all tensors).
+    ``batch`` elements of N keys; only the last one has neighbours (so its rows start
+    (batch - 1) * N rows in). Each of its M queries picks k distinct rows among the last ``tail``
+    of N (its first two slots among the first 1000 instead), ~20% of slots masked; every slot of
+    the other elements is masked. ``kv_proj`` [batch, N, width] (``dtype``) is NaN except on the
+    picked rows, ``kv_pose`` [batch, N, 3] zero except there, ``kv_invalid`` [batch, N] True
+    except there (for the one-launch selection, which must find them itself). The last element's
+    picked rows alone, in index order, are ``kv_small`` / ``pose_small`` (batch 1) with the
+    selection remapped to ``idx_small`` and the queries ``q_pose_small`` / ``masked_small``: a
+    correct kernel gives the same result on both. ``uniq`` [n_small] lists the picked rows (on
+    ``device``, as are all tensors).
     """
     tail = min(N, tail)
-    idx = (N - 1 - torch.randperm(tail, generator=gen)[: M * k]).view(1, M, k)
-    idx[:, :, :2] = torch.randint(0, min(N, 1000), (1, M, 2), generator=gen)
-    masked = torch.rand(1, M, k, generator=gen) < 0.2
-    uniq, idx_small = torch.unique(idx, return_inverse=True)
+    idx = torch.zeros(batch, M, k, dtype=torch.int64)
+    idx[-1] = (N - 1 - torch.randperm(tail, generator=gen)[: M * k]).view(M, k)
+    idx[-1, :, :2] = torch.randint(0, min(N, 1000), (M, 2), generator=gen)
+    masked = torch.ones(batch, M, k, dtype=torch.bool)
+    masked[-1] = torch.rand(M, k, generator=gen) < 0.2
+    uniq, idx_small = torch.unique(idx[-1], return_inverse=True)
     kv_small = torch.randn(1, uniq.numel(), width, generator=gen).to(dtype)
     pose_small = torch.randn(1, uniq.numel(), 3, generator=gen) * 5.0
-    q_pose = torch.randn(1, M, 3, generator=gen) * 5.0
+    q_pose = torch.randn(batch, M, 3, generator=gen) * 5.0
     case = dict(idx=idx, masked=masked, uniq=uniq, idx_small=idx_small.view(1, M, k), kv_small=kv_small,
-                pose_small=pose_small, q_pose=q_pose)
+                pose_small=pose_small, q_pose=q_pose, q_pose_small=q_pose[-1:].clone(),
+                masked_small=masked[-1:].clone())
     case = {name: t.to(device) for name, t in case.items()}
-    case["kv_proj"] = torch.full((1, N, width), float("nan"), dtype=dtype, device=device)
-    case["kv_proj"][:, case["uniq"]] = case["kv_small"]
-    case["kv_pose"] = torch.zeros(1, N, 3, device=device)
-    case["kv_pose"][:, case["uniq"]] = case["pose_small"]
+    case["kv_proj"] = torch.full((batch, N, width), float("nan"), dtype=dtype, device=device)
+    case["kv_proj"][-1, case["uniq"]] = case["kv_small"][0]
+    case["kv_pose"] = torch.zeros(batch, N, 3, device=device)
+    case["kv_pose"][-1, case["uniq"]] = case["pose_small"][0]
+    case["kv_invalid"] = torch.ones(batch, N, dtype=torch.bool, device=device)
+    case["kv_invalid"][-1, case["uniq"]] = False
     return case
 
 

@@ -60,3 +60,22 @@ def test_host_time_script_runs():
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     rows = [ln for ln in proc.stdout.splitlines() if ln.startswith("  ") and ln.strip()[-1].isdigit()]
     assert len(rows) == 6, proc.stdout
+
+
+def test_gputests_phase_reads_pytest_verbose_lines():
+    """The gputests phase counts what finished from pytest -v lines, so a run stopped by its time
+    share still reports which tests passed and which failed."""
+    sys.path.insert(0, str(ROOT))
+    from benchmarks.gpu_check import outcomes_of_tests
+
+    lines = ["tests/test_ops.py::test_a[cuda-bf16] PASSED                      [  1%]",
+             "tests/test_x.py::test_b SKIPPED (needs a GPU)                       [  2%]",
+             "tests/test_x.py::test_c FAILED                                      [  3%]",
+             "FAILED tests/test_x.py::test_c - AssertionError: boom",
+             "tests/test_x.py::test_d ERROR                                       [  4%]",
+             "=========== 1 failed, 1 passed in 3.2s ==========="]
+    found = outcomes_of_tests(lines)
+    assert found["PASSED"] == ["tests/test_ops.py::test_a[cuda-bf16]"]
+    assert found["SKIPPED"] == ["tests/test_x.py::test_b"]
+    assert found["FAILED"] == ["tests/test_x.py::test_c"]
+    assert found["ERROR"] == ["tests/test_x.py::test_d"]

@@ -10,7 +10,6 @@
   the kernel's dropout mask from the same Philox offsets;
 * the deterministic scatter against the atomic one (bitwise run-to-run only on CUDA);
 * NaN features of masked / invalid tokens never leak; double backward raises;
-* row offsets past 2**31 elements of kv_proj and its gradient (on CUDA; the logic on a small shape).
 
 Every buffer the kernels must fully write starts as NaN (POISON_OUTPUTS). Seeds are fresh per
 run and printed in failure messages (KNARPE_TEST_SEED replays one).
@@ -34,7 +33,7 @@ from knarpe_kernels.encoding import gather_tokens, pose_encoding, relative_pose 
 from knarpe_kernels.triton import attention_bwd, attention_fwd  # noqa: E402
 from knarpe_kernels.triton.attention_fwd import internal_rpe_order, project_inputs  # noqa: E402
 
-from helpers import far_rows_case, fresh_seed, generator, load_params, make_params, make_scene, rel_err  # noqa: E402
+from helpers import fresh_seed, generator, load_params, make_params, make_scene, rel_err  # noqa: E402
 
 TOL = {torch.float32: 1e-4, torch.bfloat16: 2e-2}
 DTYPE_ID = {torch.float64: "fp64", torch.float32: "fp32", torch.bfloat16: "bf16"}
@@ -492,55 +491,3 @@ def test_dispatch_allows_triton_with_grad():
     q = torch.randn(1, 2, 32, device=DEVICE, requires_grad=True)
     choice = kk.explain_backend(q, d_model=32, n_head=2, backend="triton", needs_grad=True)
     assert choice.chosen == "triton"
-
-
-def _check_backward_offsets(N, deterministic_modes, seed):
-    """Backward of the core on kv_proj [1, N, 2D], neighbours among the last rows, against the same
-    kernels on the gathered rows alone (indices remapped): dq and dqhat bit for bit, the gathered
-    rows of dkv_proj bit for bit (deterministic) or within 1e-3 (atomics: summation order, fp16
-    output), every other row exactly 0."""
-    gen = torch.Generator().manual_seed(seed)
-    M, k, H, DH, d_rpe = 3, 13, 4, 32, 16
-    D = H * DH
-    dtype = torch.float16
-    c = far_rows_case(gen, N, M, k, 2 * D, dtype, device=DEVICE)
-    for name, G in [("heads_G1", 1), ("tensor_core_G6", 6)]:
-        q_scaled = _dev(torch.randn(1, M, G, D, generator=gen).to(dtype))
-        qhat = _dev(torch.randn(1, M, G, H, d_rpe, generator=gen).to(dtype))
-        z, sigma, lse, kept = attention_fwd.attention_core_forward(
-            q_scaled, qhat, c["kv_small"], c["q_pose"], c["pose_small"], k, knn=(c["idx_small"], c["masked"]))[:4]
-        dz, dsigma, dkept = [_dev(torch.randn(t.shape, generator=gen)) for t in (z, sigma, kept)]
-        for deterministic in deterministic_modes:
-            msg = f"[{name} deterministic={deterministic} N={N} seed={seed}]"
-
-            def run(kv, pose, index):
-                return attention_bwd.attention_core_backward(
-                    q_scaled, qhat, kv, c["q_pose"], pose, index, c["masked"], lse, z, sigma, kept,
-                    dz, dsigma, None, dkept, deterministic=deterministic)
-
-            dq_b, dqhat_b, dkv_b = run(c["kv_proj"], c["kv_pose"], c["idx"])
-            dq_s, dqhat_s, dkv_s = run(c["kv_small"], c["pose_small"], c["idx_small"])
-            assert torch.equal(dq_b, dq_s) and torch.equal(dqhat_b, dqhat_s), f"dq / dqhat {msg}"
-            rows = dkv_b[:, c["uniq"]]
-            if deterministic:
-                assert torch.equal(rows, dkv_s), f"dkv_proj of the gathered rows {msg}"
-            else:
-                assert rel_err(rows, dkv_s) <= 1e-3, f"dkv_proj of the gathered rows {msg}"
-            dkv_b[:, c["uniq"]] = 0
-            assert not dkv_b.any(), f"dkv_proj rows no query chose are not 0 {msg}"
-            del dkv_b, rows
-
-
-def test_backward_offsets_small_shape():
-    """The logic of the 2**31 check below, on a small kv_proj (runs in CI)."""
-    _check_backward_offsets(700, (False, True), fresh_seed())
-
-
-@pytest.mark.skipif(not torch.cuda.is_available() or ON_CPU_INTERPRETER,
-                    reason="kv_proj and its gradient past 2**31 elements take ~17 GB (the forward's offsets are "
-                           "checked on the CPU in test_triton_forward)")
-def test_backward_offsets_past_int32_range_cuda():
-    """kv_proj [1, N, 2D] with N * 2D > 2**31: the gathers and the dkv_proj scatters of the backward
-    (atomic and deterministic) need 64-bit row offsets."""
-    D = 128
-    _check_backward_offsets(2**31 // (2 * D) + 4096, (False, True), fresh_seed())

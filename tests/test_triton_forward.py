@@ -20,7 +20,7 @@ pytest.importorskip("triton")
 import knarpe_kernels as kk  # noqa: E402
 from knarpe_kernels.triton import attention_fwd  # noqa: E402
 
-from helpers import far_rows_case, fresh_seed, load_params, make_params, make_scene, rel_err  # noqa: E402
+from helpers import fresh_seed, load_params, make_params, make_scene, rel_err  # noqa: E402
 
 TOL = {torch.float64: 1e-12, torch.float32: 1e-5, torch.float16: 1e-2, torch.bfloat16: 1e-2}
 DTYPE_ID = {torch.float64: "fp64", torch.float32: "fp32", torch.float16: "fp16", torch.bfloat16: "bf16"}
@@ -337,40 +337,3 @@ def test_autotune_off_launches_one_fixed_verified_config(monkeypatch):
     assert attention_fwd.pick_kernel(tuned, jit, {"i": 1}, {"f": 1}) == (jit, {"i": 1})
     for dtype in (torch.bfloat16, torch.float16):
         assert attention_fwd.fixed_fwd_config(dtype)["BLOCK_K"] >= 32
-
-
-def test_gather_offsets_past_int32_range(monkeypatch):
-    """kv_proj [1, N, 2D] with N * 2D > 2**31 elements: a neighbour's row offset nbr * 2D only fits
-    in 64 bits. The interpreter wraps int32 arithmetic as the GPU does, so a 32-bit offset reads the
-    wrong row (or faults). Every row the kernel must not read is NaN, and the outputs must equal,
-    bit for bit, those of the same kernel on the gathered rows alone (indices remapped).
-
-    One test for all kernel paths, sharing one 4.3 GB fp16 buffer: parametrising it would let
-    pytest-xdist's workers each allocate their own.
-    """
-    seed = fresh_seed()
-    gen = torch.Generator().manual_seed(seed)
-    M, k, H, DH, d_rpe = 3, 13, 4, 32, 16
-    D = H * DH
-    N = 2**31 // (2 * D) + 4096  # the last 4096 rows start past 2**31 elements
-    dtype = torch.float16
-    c = far_rows_case(gen, N, M, k, 2 * D, dtype)
-    assert int(c["idx"].max()) * 2 * D > 2**31, "the case must cross 2**31 elements"
-
-    variants = [("heads_G1", 1, {}), ("tensor_core_G1", 1, {"HEADS_KERNEL": False}),
-                ("tensor_core_G6", 6, {}), ("tensor_core_compact_G6", 6, {"COMPACT_HEADS": True})]
-    for name, G, knobs in variants:
-        msg = f"[{name} seed={seed}]"
-        q_scaled = torch.randn(1, M, G, D, generator=gen).to(dtype)
-        qhat = torch.randn(1, M, G, H, d_rpe, generator=gen).to(dtype)
-        with monkeypatch.context() as mp:
-            for knob, value in knobs.items():
-                mp.setattr(attention_fwd, knob, value)
-            big = attention_fwd.attention_core_forward(q_scaled, qhat, c["kv_proj"], c["q_pose"], c["kv_pose"], k,
-                                                       knn=(c["idx"], c["masked"]))
-            small = attention_fwd.attention_core_forward(q_scaled, qhat, c["kv_small"], c["q_pose"],
-                                                         c["pose_small"], k, knn=(c["idx_small"], c["masked"]))
-        for what, a, b in zip(("z", "sigma", "lse", "kept"), big[:4], small[:4]):
-            assert not torch.isnan(a).any(), f"{what}: NaN, a row other than the selected ones was read {msg}"
-            assert torch.equal(a, b), f"{what} differs from the run on the gathered rows {msg}"
-        assert torch.isfinite(big[0]).all(), msg

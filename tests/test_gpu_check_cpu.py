@@ -62,10 +62,10 @@ def test_host_time_script_runs():
     assert len(rows) == 6, proc.stdout
 
 
-def test_gputests_phase_reads_pytest_verbose_lines():
+def test_gputests_phase_reads_pytest_verbose_lines(monkeypatch):
     """The gputests phase counts what finished from pytest -v lines, so a run stopped by its time
     share still reports which tests passed and which failed."""
-    sys.path.insert(0, str(ROOT))
+    monkeypatch.syspath_prepend(str(ROOT))
     from benchmarks.gpu_check import outcomes_of_tests
 
     lines = ["tests/test_ops.py::test_a[cuda-bf16] PASSED                      [  1%]",

@@ -76,26 +76,23 @@ def _check_forward(c, batch, paths, gen, monkeypatch, label):
         msg = f"[{label} {name}]"
         q_scaled = torch.randn(batch, M, G, D, generator=gen).to(DTYPE).to(DEVICE)
         qhat = torch.randn(batch, M, G, H, D_RPE, generator=gen).to(DTYPE).to(DEVICE)
+        if one_launch:  # the kernel selects among the valid keys itself
+            big_sel, small_sel = dict(kv_invalid=c["kv_invalid"], fuse_selection=True), dict(fuse_selection=True)
+        else:
+            big_sel, small_sel = dict(knn=(c["idx"], c["masked"])), dict(knn=(c["idx_small"], c["masked_small"]))
         with monkeypatch.context() as mp:
             for knob, value in knobs.items():
                 mp.setattr(attention_fwd, knob, value)
-            if one_launch:
-                big = attention_fwd.attention_core_forward(q_scaled, qhat, c["kv_proj"], c["q_pose"], c["kv_pose"],
-                                                           K, kv_invalid=c["kv_invalid"], fuse_selection=True)
-                small = attention_fwd.attention_core_forward(q_scaled[-1:], qhat[-1:], c["kv_small"],
-                                                             c["q_pose_small"], c["pose_small"], K,
-                                                             fuse_selection=True)
-            else:
-                big = attention_fwd.attention_core_forward(q_scaled, qhat, c["kv_proj"], c["q_pose"], c["kv_pose"],
-                                                           K, knn=(c["idx"], c["masked"]))
-                small = attention_fwd.attention_core_forward(q_scaled[-1:], qhat[-1:], c["kv_small"],
-                                                             c["q_pose_small"], c["pose_small"], K,
-                                                             knn=(c["idx_small"], c["masked_small"]))
+            big = attention_fwd.attention_core_forward(q_scaled, qhat, c["kv_proj"], c["q_pose"], c["kv_pose"], K,
+                                                       **big_sel)
+            small = attention_fwd.attention_core_forward(q_scaled[-1:], qhat[-1:], c["kv_small"], c["q_pose_small"],
+                                                         c["pose_small"], K, **small_sel)
         z, sigma, lse, kept, idx, masked = big
-        assert not torch.isnan(z).any() and not torch.isnan(sigma).any(), \
-            f"NaN: a row other than the selected ones was read, or an output left unwritten {msg}"
         for what, a, b in zip(("z", "sigma", "lse", "kept"), big[:4], small[:4]):
+            assert not torch.isnan(a).any(), \
+                f"{what}: NaN, a row other than the selected ones was read or an output left unwritten {msg}"
             assert torch.equal(a[-1:], b), f"{what} of the last batch element differs from the run on its rows {msg}"
+        assert torch.isfinite(z).all(), msg
         assert torch.all(z[:-1] == 0) and torch.all(sigma[:-1] == 0), f"elements with no neighbour must give 0 {msg}"
         assert torch.all(lse[:-1] == -float("inf")), msg
         if one_launch:  # the kernel's own selection: the small run's, mapped back to rows of kv_proj
@@ -103,7 +100,6 @@ def _check_forward(c, batch, paths, gen, monkeypatch, label):
             keep = ~small[5]
             assert torch.equal(idx[-1:][keep], c["uniq"][small[4]][keep]), f"selected rows {msg}"
             assert bool(masked[:-1].all()), f"an element with no valid key selected one {msg}"
-        del big, small
 
 
 def test_forward_small_shape(monkeypatch):

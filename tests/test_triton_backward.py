@@ -9,7 +9,7 @@
 * dropout: the keep rate, and the core's gradients against a torch computation that rebuilds
   the kernel's dropout mask from the same Philox offsets;
 * the deterministic scatter against the atomic one (bitwise run-to-run only on CUDA);
-* NaN features of masked / invalid tokens never leak; double backward raises;
+* NaN features of masked / invalid tokens never leak; double backward raises.
 
 Every buffer the kernels must fully write starts as NaN (POISON_OUTPUTS). Seeds are fresh per
 run and printed in failure messages (KNARPE_TEST_SEED replays one).

@@ -324,6 +324,91 @@ def test_heads_kernel_compile_failure_falls_back_to_the_tensor_core_kernel(monke
     assert all("refused for the test" in r for r in attention_fwd.HEADS_KERNEL_FAILED.values())
 
 
+def test_tensor_core_kernel_too_big_for_the_gpu_falls_back_to_smaller_variants(monkeypatch):
+    """A tensor-core variant that needs more shared memory than the GPU has (Triton raises
+    OutOfResources when it loads the kernel) costs speed, not the call: forward and backward move
+    on to the compact layout, remember the refusal per launch key, and stay right (G = 6)."""
+    from triton.runtime.errors import OutOfResources
+
+    from knarpe_kernels.triton import attention_bwd
+
+    launched = []
+
+    class BlockDiagonalTooBig:
+        def __init__(self, kernel, kind):
+            self.kernel, self.kind = kernel, kind
+
+        def __getitem__(self, grid):
+            def run(*args, **kwargs):
+                launched.append((self.kind, kwargs["COMPACT"]))
+                if not kwargs["COMPACT"]:
+                    raise OutOfResources(400 * 1024, 227 * 1024, "shared memory")
+                return self.kernel[grid](*args, **kwargs)
+            return run
+
+    monkeypatch.setattr(attention_fwd, "_knarpe_fwd_jit", BlockDiagonalTooBig(attention_fwd._knarpe_fwd_jit, "forward"))
+    monkeypatch.setattr(attention_bwd, "_bwd_query_jit", BlockDiagonalTooBig(attention_bwd._bwd_query_jit, "backward"))
+    monkeypatch.setattr(attention_fwd, "TENSOR_CORE_TOO_BIG", {})
+    monkeypatch.setattr(attention_fwd, "COMPACT_HEADS", False)
+    seed = fresh_seed()
+    scene = make_scene(seed, B=1, M=4, N=15, D=32, G=6, dtype=torch.float32)
+    fast = kk.KnarpeAttention(32, 2, backend="triton")
+    ref = kk.KnarpeAttention(32, 2, backend="reference")
+    ref.load_state_dict(fast.state_dict())
+    grads = []
+    for module in (fast, ref, fast):  # the second triton call skips the refused variant
+        q = scene["q"].clone().requires_grad_()
+        out = module(q, scene["kv"], scene["q_pose"], scene["kv_pose"], 5)
+        out.square().sum().backward()
+        grads.append((out.detach(), q.grad))
+    for got in (grads[0], grads[2]):
+        assert rel_err(got[0], grads[1][0]) <= 1e-5 and rel_err(got[1], grads[1][1]) <= 1e-4, f"seed={seed}"
+    assert launched == [("forward", False), ("forward", True), ("backward", False), ("backward", True),
+                        ("forward", True), ("backward", True)]
+    assert {key[0] for key in attention_fwd.TENSOR_CORE_TOO_BIG} == {"forward", "backward"}
+    refused = {variant for _, _, variant in attention_fwd.TENSOR_CORE_TOO_BIG}
+    assert refused == {(False, attention_fwd._dot_precision(torch.float32))}
+    assert all("Required: 409600" in why for why in attention_fwd.TENSOR_CORE_TOO_BIG.values())
+
+
+def test_tensor_core_variant_order_and_the_error_when_none_fits(monkeypatch):
+    """3xTF32 fp32 (the GPU's default): block-diagonal, compact, compact with FMA dots; 16-bit:
+    no FMA fallback; d_head that the compact layout cannot take: none. When nothing fits, the
+    error names every variant's need and the way out."""
+    from triton.runtime.errors import OutOfResources
+
+    monkeypatch.setattr(attention_fwd, "interpreter_on", lambda: False)
+    monkeypatch.setattr(attention_fwd, "COMPACT_HEADS", False)
+    tf32 = torch.backends.cuda.matmul.allow_tf32  # a property of torch's cuBLAS module: set and restore
+    try:
+        torch.backends.cuda.matmul.allow_tf32 = False
+        assert attention_fwd.tensor_core_variants(256, 4, torch.float32) == (
+            (False, "tf32x3"), (True, "tf32x3"), (True, "ieee"))
+        assert attention_fwd.tensor_core_variants(256, 4, torch.bfloat16) == ((False, "tf32"), (True, "tf32"))
+        assert attention_fwd.tensor_core_variants(48, 4, torch.float32) == ((False, "tf32x3"), (False, "ieee"))
+        monkeypatch.setattr(attention_fwd, "COMPACT_HEADS", True)
+        assert attention_fwd.tensor_core_variants(256, 4, torch.float32) == ((True, "tf32x3"), (True, "ieee"))
+        torch.backends.cuda.matmul.allow_tf32 = True
+        assert attention_fwd.tensor_core_variants(256, 4, torch.float32) == ((True, "tf32"),)
+    finally:
+        torch.backends.cuda.matmul.allow_tf32 = tf32
+
+    monkeypatch.setattr(attention_fwd, "TENSOR_CORE_TOO_BIG", {})
+    tried = []
+
+    def never_fits(compact, precision):
+        tried.append((compact, precision))
+        raise OutOfResources(300_000 if compact else 400_000, 232_448, "shared memory")
+
+    variants = ((False, "tf32x3"), (True, "tf32x3"))
+    for _ in range(2):
+        with pytest.raises(RuntimeError, match=r"no variant of the backward.*Required: 400000.*Required: 300000.*"
+                                               r"backend='reference'"):
+            attention_fwd.launch_tensor_core("backward", ("key",), variants, never_fits)
+    assert tried == list(variants), "refused variants are not tried again for the same key"
+    assert attention_fwd.launch_tensor_core("backward", ("other",), variants[1:], lambda c, p: None) == variants[1]
+
+
 def test_autotune_off_launches_one_fixed_verified_config(monkeypatch):
     """KNARPE_AUTOTUNE=0: the plain jit kernel with a fixed config (never the 16-wide variant for
     16-bit inputs); the interpreter keeps its own config whatever the variable says."""

@@ -50,9 +50,9 @@ import triton
 import triton.language as tl
 from torch.autograd.function import once_differentiable
 
-from ..dispatch import interpreter_on
+from ..dispatch import autotune_on, interpreter_on
 from . import attention_fwd
-from .attention_fwd import (_dot_precision, _is_pow2, _next_pow2, attention_core_forward, drop_16_wide_for_16_bit,
+from .attention_fwd import (_is_pow2, _next_pow2, attention_core_forward, drop_16_wide_for_16_bit,
                             dropout_keep, frequency_table, head_rows, head_tile, heads_chunk, mma,
                             neighbour_chunk, neighbour_rows, pick_kernel, query_frame, rows_pad, seed_tensor,
                             store_head_rows)
@@ -461,14 +461,21 @@ def attention_core_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, maske
             sixteen_bit = cdtype in (torch.bfloat16, torch.float16)
             kernel, config = pick_kernel(_bwd_query_tuned, _bwd_query_jit, INTERPRETER_QUERY_CONFIG,
                                          dict(BLOCK_K=32 if sixteen_bit else 16, num_warps=8, num_stages=1))
-            kernel[(M, B)](
-                *args, G=G, H=H, DH=D // H, D_PAD=_next_pow2(D), D_RPE=d_rpe, U_PAD=U_PAD,
-                GH_PAD=GH_PAD, G_PAD=max(16, _next_pow2(G)), KP=_next_pow2(K),
-                HAS_INVALID=has_invalid, DROPOUT=dropout_p > 0.0, DETERMINISTIC=bool(deterministic),
-                SPLIT_HI_LO=sixteen_bit, DOT_PRECISION=_dot_precision(cdtype),
-                DOT_UPCAST=interpreter_on() and cdtype == torch.bfloat16, ACC=acc_tl,
-                COMPACT=attention_fwd.compact_heads(D, H), **config,
-            )
+
+            def launch_variant(compact, precision):
+                kernel[(M, B)](
+                    *args, G=G, H=H, DH=D // H, D_PAD=_next_pow2(D), D_RPE=d_rpe, U_PAD=U_PAD,
+                    GH_PAD=GH_PAD, G_PAD=max(16, _next_pow2(G)), KP=_next_pow2(K),
+                    HAS_INVALID=has_invalid, DROPOUT=dropout_p > 0.0, DETERMINISTIC=bool(deterministic),
+                    SPLIT_HI_LO=sixteen_bit, DOT_PRECISION=precision,
+                    DOT_UPCAST=interpreter_on() and cdtype == torch.bfloat16, ACC=acc_tl,
+                    COMPACT=compact, **config,
+                )
+
+            launch_key = (G, H, D // H, d_rpe, _next_pow2(K), cdtype, has_invalid, dropout_p > 0.0,
+                          bool(deterministic), autotune_on(), device)
+            attention_fwd.launch_tensor_core("backward", launch_key,
+                                             attention_fwd.tensor_core_variants(D, H, cdtype), launch_variant)
     else:
         dq.zero_()
         dqhat.zero_()

@@ -440,9 +440,64 @@ COMPACT_HEADS = False
 
 
 def compact_heads(D: int, H: int) -> bool:
-    """COMPACT for a launch of the tensor-core kernels (forward and backward agree): the option is
-    on and d_head is a power of two >= 16 (a dot operand dimension)."""
-    return COMPACT_HEADS and _is_pow2(D // H) and D // H >= 16
+    """COMPACT for a launch of the tensor-core kernels (the first variant tried, forward and
+    backward alike): the option is on and the layout can be used (``compact_possible``)."""
+    return COMPACT_HEADS and compact_possible(D, H)
+
+
+def compact_possible(D: int, H: int) -> bool:
+    """d_head is a power of two >= 16 (a dot operand dimension)."""
+    return _is_pow2(D // H) and D // H >= 16
+
+
+# (kernel kind, launch key, variant) -> why that variant cannot launch on that device (the
+# shared memory it needs and the device's limit); later calls with the key skip it.
+TENSOR_CORE_TOO_BIG = {}
+
+
+def tensor_core_variants(D: int, H: int, dtype: torch.dtype) -> Tuple[Tuple[bool, str], ...]:
+    """(COMPACT, DOT_PRECISION) of the tensor-core kernels in the order a launch tries them: the
+    configured one, then the compact layout, then (fp32 under 3xTF32) FMA dots in it.
+
+    The later ones need less shared memory per program. On sm_90 (benchmarks/compile_report.py)
+    the G = 6 fp32 backward at HPTR's shapes needs 400-417 KiB in the block-diagonal layout with
+    3xTF32 dots (every operand tile kept as tf32 hi and lo parts), over the 227 KiB a program may
+    have; compact needs 200-225 KiB, compact with FMA dots 116-152 KiB (A100: at most 163 KiB).
+    All variants compute the same function (fp32 accuracy); forward and backward may differ.
+    """
+    precision = _dot_precision(dtype)
+    variants = [(compact_heads(D, H), precision)]
+    if compact_possible(D, H):
+        variants.append((True, precision))
+    if precision == "tf32x3":
+        variants.append((compact_possible(D, H), "ieee"))
+    return tuple(dict.fromkeys(variants))
+
+
+def launch_tensor_core(kind: str, key, variants, launch):
+    """``launch(compact, precision)`` for the first variant the device can run; returns it.
+
+    A variant whose compiled kernel needs more shared memory than the device has raises
+    Triton's OutOfResources when it is loaded, before anything runs; it is remembered for
+    ``key`` and the next one is tried. RuntimeError, naming the need, if none fits."""
+    from triton.runtime.errors import OutOfResources
+
+    from ..dispatch import logger
+
+    refused = []
+    for variant in variants:
+        why = TENSOR_CORE_TOO_BIG.get((kind, key, variant))
+        if why is None:
+            try:
+                launch(*variant)
+                return variant
+            except OutOfResources as exc:
+                why = TENSOR_CORE_TOO_BIG[(kind, key, variant)] = str(exc).split(". ")[0]
+                logger.info("the %s tensor-core kernel (compact=%s, %s dots) does not fit for %s (%s); trying "
+                            "the next variant", kind, variant[0], variant[1], key, why)
+        refused.append(f"compact={variant[0]} {variant[1]} dots: {why}")
+    raise RuntimeError(f"no variant of the {kind} tensor-core kernel fits this GPU for {key} ("
+                       + "; ".join(refused) + "); use backend='reference' for this call")
 
 
 def launch_heads_kernel(kind: str, key, launch) -> bool:
@@ -672,17 +727,23 @@ def attention_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, k, *, knn=N
         if not ran_heads:
             kernel, config = pick_kernel(_knarpe_fwd_tuned, _knarpe_fwd_jit, INTERPRETER_CONFIG,
                                          fixed_fwd_config(cdtype))
-            kernel[(M, B, splits)](
-                q_scaled, qhat, kv_proj, q_pose_g, kv_pose_g, idx, masked.view(torch.int8), kvi, limit_ptr, f_xy,
-                z, sigma, lse, kept, M, N, k, limit_value, float(dropout_p), seed_t, split_len,
-                G=G, H=H, DH=D // H, D_PAD=_next_pow2(D), D_RPE=d_rpe, U_PAD=U_PAD,
-                GH_PAD=GH_PAD, G_PAD=max(16, _next_pow2(G)), KP=KP,
-                BLOCK_N=max(KP, 16), FUSED_KNN=knn is None, HAS_INVALID=has_invalid, LIMIT_MODE=limit_mode,
-                DROPOUT=dropout_p > 0.0, DOT_PRECISION=_dot_precision(cdtype),
-                DOT_UPCAST=interpreter_on() and cdtype == torch.bfloat16, ACC=acc_tl,
-                EXACT_D2=not interpreter_on(), COMPACT=compact_heads(D, H),
-                **config,
-            )
+
+            def launch_variant(compact, precision):
+                kernel[(M, B, splits)](
+                    q_scaled, qhat, kv_proj, q_pose_g, kv_pose_g, idx, masked.view(torch.int8), kvi, limit_ptr,
+                    f_xy, z, sigma, lse, kept, M, N, k, limit_value, float(dropout_p), seed_t, split_len,
+                    G=G, H=H, DH=D // H, D_PAD=_next_pow2(D), D_RPE=d_rpe, U_PAD=U_PAD,
+                    GH_PAD=GH_PAD, G_PAD=max(16, _next_pow2(G)), KP=KP,
+                    BLOCK_N=max(KP, 16), FUSED_KNN=knn is None, HAS_INVALID=has_invalid, LIMIT_MODE=limit_mode,
+                    DROPOUT=dropout_p > 0.0, DOT_PRECISION=precision,
+                    DOT_UPCAST=interpreter_on() and cdtype == torch.bfloat16, ACC=acc_tl,
+                    EXACT_D2=not interpreter_on(), COMPACT=compact,
+                    **config,
+                )
+
+            launch_key = (G, H, D // H, d_rpe, KP, cdtype, knn is None, has_invalid, limit_mode, dropout_p > 0.0,
+                          autotune_on(), device)
+            launch_tensor_core("forward", launch_key, tensor_core_variants(D, H, cdtype), launch_variant)
     if splits > 1:
         z, sigma, lse, kept = merge_splits(z, sigma, lse, kept)
     masked = masked.view(torch.bool)

@@ -889,7 +889,21 @@ def run_phase(args) -> int:
     except FatalCudaError as exc:
         ctx.log(f"CUDA context broken ({exc}); this phase process exits and is restarted past the item")
         return 3
+    finally:
+        _log_kernel_fallbacks(ctx)
     return 0
+
+
+def _log_kernel_fallbacks(ctx) -> None:
+    """Kernel variants this phase's calls could not use on this card (a heads kernel the
+    compiler refused, a tensor-core variant over the shared memory limit), with the reasons."""
+    fwd = sys.modules.get("knarpe_kernels.triton.attention_fwd")
+    if fwd is None:
+        return
+    for (kind, key), why in fwd.HEADS_KERNEL_FAILED.items():
+        ctx.log(f"fallback: {kind} heads kernel refused for {key}: {why}")
+    for (kind, key, variant), why in fwd.TENSOR_CORE_TOO_BIG.items():
+        ctx.log(f"fallback: {kind} tensor-core variant compact={variant[0]} {variant[1]} does not fit for {key}: {why}")
 
 
 # --------------------------------------------------------------------------------------------

@@ -20,7 +20,9 @@ a program asks for; and the programs that fit on one SM by registers (65536 per 
 per warp in units of 256), shared memory (per SM, 1 KiB reserved per program) and the per-SM
 limits of warps and programs, with the warps that makes.
 
-Must run without TRITON_INTERPRET=1 (the interpreter never compiles).
+Must run without TRITON_INTERPRET=1 (the interpreter never compiles). It patches Triton
+internals (JITFunction.run, Autotuner.run, the active driver) as they are in the pinned
+triton==3.6.0, inside ``compile_only`` only.
 """
 
 from __future__ import annotations
@@ -145,6 +147,7 @@ def compile_only(target: GPUTarget, records: List[Compiled], variant: Callable[[
     """Within: every JITFunction launch compiles for ``target`` and returns; an autotuned kernel
     compiles each config its pruning keeps. Each compilation (or its error) is appended to
     ``records`` under the label ``variant()``."""
+    import triton.runtime.interpreter as interpreter
     from triton.compiler.errors import CompilationError
     from triton.runtime import driver
     from triton.runtime.errors import OutOfResources
@@ -201,8 +204,6 @@ def compile_only(target: GPUTarget, records: List[Compiled], variant: Callable[[
             raise refused
 
     previous = driver._active  # None without a GPU (reading .active would look for one)
-    import triton.runtime.interpreter as interpreter
-
     interpreted_cls = interpreter.InterpretedFunction
     driver.set_active(CompileOnlyDriver(target))
     JITFunction.run, Autotuner.run = run, tune

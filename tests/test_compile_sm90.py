@@ -1,5 +1,5 @@
-"""Every kernel compiles for the H100 (sm_90) at HPTR's shapes, and every HPTR call finds a
-variant whose shared memory one program may have there.
+"""The tensor-core kernels (HPTR's anchor decoder, G = 6) compile for the H100 (sm_90) at HPTR's
+shapes, and every such call finds a variant whose shared memory one program may have there.
 
 CI has no GPU and its kernel tests run through the interpreter, which never compiles. Triton
 lowers a kernel to a cubin with its bundled ptxas without a GPU; benchmarks/compile_report.py
@@ -22,11 +22,13 @@ pytest.importorskip("triton")
 
 ROOT = Path(__file__).resolve().parents[1]
 
-# (id, --only filter): three processes, so that xdist workers share the ~3 min of compiling
+# (id, --only filter): two processes, so that xdist workers share the compiling. Only the fp32
+# G = 6 paths, whose shared memory is near the limit (129-417 KiB; bf16 needs 62-152 KiB, the knn
+# and G = 1 heads kernels 4-32 KiB): the full report (`python benchmarks/compile_report.py`,
+# every path, dtype and autotune config) takes ~3 min, too long for CI on two cores.
 GROUPS = [
-    ("knn_and_G1_forward", "knn,fwd heads,fwd tensor-core G=1,fwd one-launch G=1"),
-    ("G6_forward", "fwd tensor-core G=6,fwd compact,fwd one-launch compact"),
-    ("backward", "backward"),
+    ("G6_forward", "fwd tensor-core G=6,fwd compact G=6"),
+    ("G6_backward", "bwd tensor-core G=6,bwd compact G=6"),
 ]
 
 
@@ -36,7 +38,7 @@ def test_hptr_calls_compile_and_fit_sm90(group, only, tmp_path):
     env["TRITON_CACHE_DIR"] = str(tmp_path / "triton-cache")  # compile, never reuse another run's cubins
     out = tmp_path / "report.json"
     proc = subprocess.run(
-        [sys.executable, str(ROOT / "benchmarks" / "compile_report.py"), "--arch", "90", "--fixed",
+        [sys.executable, str(ROOT / "benchmarks" / "compile_report.py"), "--arch", "90", "--fixed", "--dtypes", "fp32",
          "--only", only, "--out", str(out)],
         cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-4000:]
@@ -49,7 +51,7 @@ def test_hptr_calls_compile_and_fit_sm90(group, only, tmp_path):
         # each launch's last compiled variant is the one that ran: it must fit
         assert mine[-1]["fits"], f"{label}: {mine[-1]['shared_bytes']} B of shared memory"
         assert all(r["registers"] and r["registers"] <= 255 for r in mine), label
-    if group == "backward":
+    if group == "G6_backward":
         # the block-diagonal fp32 G = 6 backward does not fit; the compact variant runs instead
         g6 = [r for r in records if r["variant"] == "bwd tensor-core G=6 k=360 fp32"]
         assert [(r["constexprs"]["COMPACT"], r["fits"]) for r in g6] == [(False, False), (True, True)]

@@ -50,6 +50,8 @@ from triton.backends.compiler import GPUTarget
 from triton.runtime.autotuner import Autotuner
 from triton.runtime.jit import JITFunction
 
+from benchmarks.bench_ab import kernel_knobs
+
 D, H, D_RPE = 256, 4, 256
 REGISTERS_PER_SM = 65536
 # per compute capability: (shared memory per SM, max warps per SM, max programs per SM, shared
@@ -253,7 +255,7 @@ def _forward(*, fused: bool, heads: bool = True, compact: bool = False, dropout:
 
         q, qhat, kv, q_pose, kv_pose, knn, kv_invalid = _inputs(call.G, call.k, dtype)
         limit = torch.full(q_pose.shape[:2], 1500.0)
-        with _knobs(attention_fwd, HEADS_KERNEL=heads, COMPACT_HEADS=compact):
+        with kernel_knobs(dict(HEADS_KERNEL=heads, COMPACT_HEADS=compact)):
             attention_fwd.attention_core_forward(
                 q, qhat, kv, q_pose, kv_pose, call.k, knn=None if fused else knn,
                 kv_invalid=kv_invalid if fused else None, dist_limit=limit if fused else None,
@@ -264,13 +266,13 @@ def _forward(*, fused: bool, heads: bool = True, compact: bool = False, dropout:
 
 def _backward(*, deterministic: bool, heads: bool = True, compact: bool = False, dropout: float = 0.0):
     def run(call: Call, dtype):
-        from knarpe_kernels.triton import attention_bwd, attention_fwd
+        from knarpe_kernels.triton import attention_bwd
 
         q, qhat, kv, q_pose, kv_pose, (idx, masked), _ = _inputs(call.G, call.k, dtype)
         B, M, G, _ = q.shape
         z, sigma = torch.zeros(B, M, G, D), torch.zeros(B, M, G, H, D_RPE)
         lse, kept = torch.zeros(B, M, G, H), torch.ones(B, M, G, H)
-        with _knobs(attention_fwd, HEADS_KERNEL=heads, COMPACT_HEADS=compact):
+        with kernel_knobs(dict(HEADS_KERNEL=heads, COMPACT_HEADS=compact)):
             attention_bwd.attention_core_backward(
                 q, qhat, kv, q_pose, kv_pose, idx, masked, lse, z, sigma, kept, z, sigma, None, None,
                 dropout_p=dropout, deterministic=deterministic)
@@ -283,18 +285,6 @@ def _knn(call: Call, dtype):
 
     _, _, _, q_pose, kv_pose, _, kv_invalid = _inputs(1, call.k, torch.float32)
     knn_select_triton(q_pose, kv_pose, call.k, kv_invalid=kv_invalid, dist_limit=torch.full(q_pose.shape[:2], 1500.0))
-
-
-@contextlib.contextmanager
-def _knobs(module, **values):
-    old = {name: getattr(module, name) for name in values}
-    for name, value in values.items():
-        setattr(module, name, value)
-    try:
-        yield
-    finally:
-        for name, value in old.items():
-            setattr(module, name, value)
 
 
 CALLS = [

@@ -35,9 +35,11 @@ import torch
 import torch.nn.functional as F
 import triton
 import triton.language as tl
+from triton.compiler.errors import CompilationError
+from triton.runtime.errors import OutOfResources
 
 from .. import ops
-from ..dispatch import autocast_on, autotune_on, interpreter_on, may_keep_tensors
+from ..dispatch import autocast_on, autotune_on, interpreter_on, logger, may_keep_tensors
 from ..encoding import xy_frequencies
 from ..reference import to_internal_rpe_order
 
@@ -480,10 +482,6 @@ def launch_tensor_core(kind: str, key, variants, launch):
     A variant whose compiled kernel needs more shared memory than the device has raises
     Triton's OutOfResources when it is loaded, before anything runs; it is remembered for
     ``key`` and the next one is tried. RuntimeError, naming the need, if none fits."""
-    from triton.runtime.errors import OutOfResources
-
-    from ..dispatch import logger
-
     refused = []
     for variant in variants:
         why = TENSOR_CORE_TOO_BIG.get((kind, key, variant))
@@ -505,8 +503,6 @@ def launch_heads_kernel(kind: str, key, launch) -> bool:
     ``key``, if Triton cannot compile it."""
     if not HEADS_KERNEL or (kind, key) in HEADS_KERNEL_FAILED:
         return False
-    from triton.compiler.errors import CompilationError
-
     try:
         launch()
         return True
@@ -517,8 +513,6 @@ def launch_heads_kernel(kind: str, key, launch) -> bool:
             raise
         reason = (str(exc).strip().splitlines() or [type(exc).__name__])[-1][:300]
         HEADS_KERNEL_FAILED[(kind, key)] = reason
-        from ..dispatch import logger
-
         logger.warning("the %s heads kernel does not compile for %s (%s); using the tensor-core kernel",
                        kind, key, reason)
         return False

@@ -314,10 +314,19 @@ def compile_all(calls: List[Call], dtypes: List[str], arch: int, autotune: bool 
 
     if os.environ.get("TRITON_INTERPRET") == "1":
         raise RuntimeError("compile_report needs the compiler: run it without TRITON_INTERPRET=1")
+    from knarpe_kernels.triton import attention_fwd
+
     records: List[Compiled] = []
     current = {"label": ""}
     saved = os.environ.get("KNARPE_AUTOTUNE")
     os.environ["KNARPE_AUTOTUNE"] = "1" if autotune else "0"
+    warn_torch_core = attention_fwd.warn_torch_core
+
+    def no_torch_fallback(kind, key, exc):
+        # report a call no kernel variant fits instead of running its torch fallback
+        raise exc
+
+    attention_fwd.warn_torch_core = no_torch_fallback
     try:
         with compile_only(GPUTarget("cuda", arch, 32), records, lambda: current["label"]):
             for call in calls:
@@ -327,12 +336,15 @@ def compile_all(calls: List[Call], dtypes: List[str], arch: int, autotune: bool 
                     try:
                         call.run(call, DTYPES[dtype_name])
                     except (RuntimeError, OutOfResources) as exc:  # no variant of the call fits
+                        fallback = isinstance(exc, attention_fwd.NoTensorCoreVariantFits)
+                        why = ("on the GPU this call's core would run the torch reference: " if fallback else "")
                         records.append(Compiled(kernel="(launcher)", variant=current["label"], constexprs={},
                                                 num_warps=0, num_stages=0, seconds=0.0,
-                                                error=str(exc).strip()[:600]))
+                                                error=(why + str(exc).strip())[:600]))
                     for rec in records[first:]:
                         log(format_row(rec))
     finally:
+        attention_fwd.warn_torch_core = warn_torch_core
         if saved is None:
             os.environ.pop("KNARPE_AUTOTUNE", None)
         else:

@@ -896,7 +896,8 @@ def run_phase(args) -> int:
 
 def _log_kernel_fallbacks(ctx) -> None:
     """Kernel variants this phase's calls could not use on this card (a heads kernel the
-    compiler refused, a tensor-core variant over the shared memory limit), with the reasons."""
+    compiler refused, a tensor-core variant over the shared memory limit, a core that had to run
+    through the torch reference), with the reasons."""
     fwd = sys.modules.get("knarpe_kernels.triton.attention_fwd")
     if fwd is None:
         return
@@ -904,6 +905,8 @@ def _log_kernel_fallbacks(ctx) -> None:
         ctx.log(f"fallback: {kind} heads kernel refused for {key}: {why}")
     for (kind, key, variant), why in fwd.TENSOR_CORE_TOO_BIG.items():
         ctx.log(f"fallback: {kind} tensor-core variant compact={variant[0]} {variant[1]} does not fit for {key}: {why}")
+    for (kind, key), why in fwd.TORCH_CORE_FALLBACK.items():
+        ctx.log(f"fallback: the {kind} core ran through the torch reference for {key} (no kernel variant fits)")
 
 
 # --------------------------------------------------------------------------------------------

@@ -236,17 +236,41 @@ def attention_core(q_scaled: Tensor, qhat: Tensor, kv_proj: Tensor, q_pose: Tens
 
 
 def attention_core_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, masked, lse, z, sigma, kept,
-                            dz, dsigma, dlse, dkept, dropout_p: float = 0.0, seed: Optional[Tensor] = None):
+                            dz, dsigma, dlse, dkept, dropout_p: float = 0.0, seed: Optional[Tensor] = None,
+                            keep: Optional[Tensor] = None):
     """Gradients (dq_scaled, dqhat, dkv_proj) of :func:`attention_core`, written out (no autograd:
     this runs inside the ``knarpe::attention_core_backward`` op, below the autograd dispatch).
 
     Same formulas as the fused backward (triton/attention_bwd.py): with a' = alpha c,
     da' = dz . v + dsigma . rho + dkept, Delta = dz . z + dsigma . sigma + dkept kept - dlse,
     ds = alpha (c da' - Delta); dq = sum ds k, dqhat = sum ds rho, dk, dv scattered per key.
+    Dropout: ``keep`` (the forward's mask) if given, else ``core_dropout_keep`` from ``seed``.
     """
+    B, M = q_scaled.shape[:2]
+    N, D = kv_proj.shape[1], q_scaled.shape[3]
+    dq, dqhat, ds, a_drop, qh, dz_h, nbr, valid = core_backward_pairs(
+        q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, masked, lse, z, sigma, kept, dz, dsigma, dlse, dkept,
+        dropout_p=dropout_p, seed=seed, keep=keep)
+    acc = ds.dtype
+    dk = torch.einsum("bmghk,bmghd->bmkhd", ds, qh).reshape(B, M, -1, D)
+    dv = torch.einsum("bmghk,bmghd->bmkhd", a_drop, dz_h).reshape(B, M, -1, D)
+    dkv = torch.zeros(B * max(N, 1), 2 * D, dtype=acc, device=q_scaled.device)
+    flat = (nbr + torch.arange(B, device=nbr.device).view(B, 1, 1) * max(N, 1)).reshape(-1)
+    contrib = torch.cat([dk, dv], -1).reshape(-1, 2 * D) * valid.reshape(-1, 1).to(acc)
+    dkv.index_add_(0, flat, contrib)
+    dkv = dkv.view(B, max(N, 1), 2 * D)[:, :N]
+    return dq, dqhat, dkv.to(kv_proj.dtype).contiguous()
+
+
+def core_backward_pairs(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, masked, lse, z, sigma, kept,
+                        dz, dsigma, dlse, dkept, dropout_p: float = 0.0, seed: Optional[Tensor] = None,
+                        keep: Optional[Tensor] = None):
+    """The query side of :func:`attention_core_backward` and the per-pair coefficients of its key
+    side: (dq_scaled, dqhat, ds, a', qh, dz_h, nbr, valid) with ds and a' [B, M, G, H, K] in the
+    accumulation dtype (dk_j = sum ds qh, dv_j = sum a' dz_h over the pairs that chose j).
+    The Triton backward's torch fallback scatters them with its deterministic key kernel."""
     B, M, G, D = q_scaled.shape
     H = qhat.shape[3]
-    N = kv_proj.shape[1]
     dh = D // H
     valid, nbr, rho, key, value, qh, s, pair_ok = _core_pairs(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, masked)
     acc = s.dtype
@@ -266,8 +290,9 @@ def attention_core_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, maske
     qh = torch.where(live[..., None], qh, torch.zeros_like(qh))  # dead rows may hold NaN
     da = (torch.einsum("bmghd,bmkhd->bmghk", dz_h, value) + torch.einsum("bmghc,bmkc->bmghk", dsigma, rho)
           + dkept[..., None])
-    keep = core_dropout_keep(alpha.shape, dropout_p, seed, alpha.device) if seed is not None else None
-    if keep is not None:
+    if keep is None and seed is not None:
+        keep = core_dropout_keep(alpha.shape, dropout_p, seed, alpha.device)
+    if keep is not None and dropout_p > 0.0:
         a_drop = torch.where(keep, alpha / (1.0 - dropout_p), torch.zeros_like(alpha))
         da = torch.where(keep, da / (1.0 - dropout_p), torch.zeros_like(da))
     else:
@@ -278,11 +303,4 @@ def attention_core_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, maske
     ds = alpha * (da - delta[..., None])  # [B, M, G, H, K]
     dq = torch.einsum("bmghk,bmkhd->bmghd", ds, key).reshape(B, M, G, D)
     dqhat = torch.einsum("bmghk,bmkc->bmghc", ds, rho)
-    dk = torch.einsum("bmghk,bmghd->bmkhd", ds, qh).reshape(B, M, -1, D)
-    dv = torch.einsum("bmghk,bmghd->bmkhd", a_drop, dz_h).reshape(B, M, -1, D)
-    dkv = torch.zeros(B * max(N, 1), 2 * D, dtype=acc, device=q_scaled.device)
-    flat = (nbr + torch.arange(B, device=nbr.device).view(B, 1, 1) * max(N, 1)).reshape(-1)
-    contrib = torch.cat([dk, dv], -1).reshape(-1, 2 * D) * valid.reshape(-1, 1).to(acc)
-    dkv.index_add_(0, flat, contrib)
-    dkv = dkv.view(B, max(N, 1), 2 * D)[:, :N]
-    return dq.to(q_scaled.dtype), dqhat.to(qhat.dtype), dkv.to(kv_proj.dtype).contiguous()
+    return dq.to(q_scaled.dtype), dqhat.to(qhat.dtype), ds, a_drop, qh, dz_h, nbr, valid

@@ -331,6 +331,82 @@ def test_dropout_core_matches_masked_reference(deterministic, splits, G, layout,
 
 
 # --------------------------------------------------------------------------------------------
+# no tensor-core variant fits the GPU: the core runs through the torch reference
+# --------------------------------------------------------------------------------------------
+class _NeverFits:
+    """A jit kernel whose every launch needs more shared memory than the GPU has."""
+
+    def __init__(self, kernel):
+        self.kernel = kernel
+
+    def __getitem__(self, grid):
+        def run(*args, **kwargs):
+            from triton.runtime.errors import OutOfResources
+
+            raise OutOfResources(120 * 1024, 99 * 1024, "shared memory")
+        return run
+
+
+def test_dropout_keep_mask_is_the_kernels_mask():
+    """The library's mask kernel (for the torch fallback) against this file's own rebuild of the
+    kernels' Philox offsets, for both row paddings."""
+    seed = fresh_seed() % 2**31
+    for G, H, dtype in ((6, 2, torch.float32), (1, 4, torch.bfloat16), (3, 1, torch.float32)):
+        got = attention_fwd.dropout_keep_mask(attention_fwd.seed_tensor(seed, DEVICE), 2, 3, G, H, 37, 0.3, dtype,
+                                              DEVICE)
+        assert got.dtype == torch.bool and got.shape == (2, 3, G, H, 37)
+        assert torch.equal(got, keep_mask(2, 3, G, H, 37, 0.3, seed, DEVICE, dtype=dtype)), f"seed={seed} G={G}"
+
+
+@pytest.mark.parametrize("deterministic", [False, True], ids=["atomic", "deterministic"])
+@pytest.mark.parametrize("fused", [True, False], ids=["fused_knn", "given_knn"])
+def test_torch_core_when_no_kernel_variant_fits(fused, deterministic, monkeypatch, caplog):
+    """A launch that no tensor-core variant fits (a GPU with less shared memory than the shape
+    needs, e.g. the fp32 G = 6 backward on sm_89) is computed by the torch reference with the
+    kernels' dropout mask: outputs, selection and gradients equal the kernels' own (fp32), a
+    warning says so once per launch key, and the deterministic key pass stays bitwise repeatable."""
+    import logging
+
+    seed = fresh_seed()
+    p, k = 0.3, 7
+    scene, leaves = _core_inputs(seed, dtype=torch.float32, B=2, M=4, N=11, D=32, H=2, G=6, k=k)
+    if fused:
+        extra = dict(kv_invalid=scene["kv_invalid"], dist_limit=scene["q_pose"].new_full((2, 4), 6.0))
+    else:
+        extra = dict(knn=kk.knn_select(scene["q_pose"], scene["kv_pose"], k, kv_invalid=scene["kv_invalid"],
+                                       backend="reference"))
+
+    def run():
+        outs = attention_bwd.knarpe_core(*leaves, scene["q_pose"], scene["kv_pose"], k, q_invalid=scene["q_invalid"],
+                                         dropout_p=p, seed=seed % 2**31, deterministic=deterministic, **extra)
+        return outs, torch.autograd.grad(_weighted_loss(outs[:4], seed), leaves)
+
+    kernel_outs, kernel_grads = run()
+    monkeypatch.setattr(attention_fwd, "_knarpe_fwd_jit", _NeverFits(attention_fwd._knarpe_fwd_jit))
+    monkeypatch.setattr(attention_bwd, "_bwd_query_jit", _NeverFits(attention_bwd._bwd_query_jit))
+    monkeypatch.setattr(attention_fwd, "TENSOR_CORE_TOO_BIG", {})
+    monkeypatch.setattr(attention_fwd, "TORCH_CORE_FALLBACK", {})
+    with caplog.at_level(logging.WARNING, logger="knarpe_kernels"):
+        torch_outs, torch_grads = run()
+        again_outs, again_grads = run()
+    for name, a, b in zip(("z", "sigma", "lse", "kept"), torch_outs, kernel_outs):
+        assert torch.equal(torch.isinf(a), torch.isinf(b)), f"{name} seed={seed}"
+        assert rel_err(torch.where(torch.isinf(a), 0.0, a), torch.where(torch.isinf(b), 0.0, b)) <= 1e-5, \
+            f"{name} seed={seed}"
+    assert torch.equal(torch_outs[4], kernel_outs[4]) and torch.equal(torch_outs[5], kernel_outs[5]), \
+        f"selection seed={seed}"
+    for name, a, b in zip(("q_scaled", "qhat", "kv_proj"), torch_grads, kernel_grads):
+        assert torch.isfinite(a).all() and rel_err(a, b) <= 1e-5, f"grad {name}: {rel_err(a, b):.2e} seed={seed}"
+    if deterministic:
+        assert all(torch.equal(a, b) for a, b in zip(torch_grads, again_grads)), f"seed={seed}"
+    fallbacks = [r.getMessage() for r in caplog.records if "torch reference instead" in r.getMessage()]
+    assert len(fallbacks) == 2, fallbacks  # forward and backward, once each for the two calls
+    assert "forward tensor-core kernel" in fallbacks[0] and "Required: 122880" in fallbacks[0]
+    assert "backward tensor-core kernel" in fallbacks[1]
+    assert {kind for kind, _ in attention_fwd.TORCH_CORE_FALLBACK} == {"forward", "backward"}
+
+
+# --------------------------------------------------------------------------------------------
 # the core: NaN never leaks, duplicates, partial requires_grad
 # --------------------------------------------------------------------------------------------
 @pytest.mark.parametrize("fused", [True, False], ids=["fused_knn", "given_knn"])

@@ -374,7 +374,7 @@ def test_tensor_core_kernel_too_big_for_the_gpu_falls_back_to_smaller_variants(m
 def test_tensor_core_variant_order_and_the_error_when_none_fits(monkeypatch):
     """3xTF32 fp32 (the GPU's default): block-diagonal, compact, compact with FMA dots; 16-bit:
     no FMA fallback; d_head that the compact layout cannot take: none. When nothing fits, the
-    error names every variant's need and the way out."""
+    error (which the launchers turn into the torch fallback) names every variant's need."""
     from triton.runtime.errors import OutOfResources
 
     monkeypatch.setattr(attention_fwd, "interpreter_on", lambda: False)
@@ -402,8 +402,8 @@ def test_tensor_core_variant_order_and_the_error_when_none_fits(monkeypatch):
 
     variants = ((False, "tf32x3"), (True, "tf32x3"))
     for _ in range(2):
-        with pytest.raises(RuntimeError, match=r"no variant of the backward.*Required: 400000.*Required: 300000.*"
-                                               r"backend='reference'"):
+        with pytest.raises(attention_fwd.NoTensorCoreVariantFits,
+                           match=r"no variant of the backward.*Required: 400000.*Required: 300000"):
             attention_fwd.launch_tensor_core("backward", ("key",), variants, never_fits)
     assert tried == list(variants), "refused variants are not tried again for the same key"
     assert attention_fwd.launch_tensor_core("backward", ("other",), variants[1:], lambda c, p: None) == variants[1]

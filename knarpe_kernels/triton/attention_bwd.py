@@ -50,6 +50,7 @@ import triton
 import triton.language as tl
 from torch.autograd.function import once_differentiable
 
+from .. import reference
 from ..dispatch import autotune_on, interpreter_on
 from . import attention_fwd
 from .attention_fwd import (_is_pow2, _next_pow2, attention_core_forward, drop_16_wide_for_16_bit,
@@ -474,8 +475,14 @@ def attention_core_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, maske
 
             launch_key = (G, H, D // H, d_rpe, _next_pow2(K), cdtype, has_invalid, dropout_p > 0.0,
                           bool(deterministic), autotune_on(), device)
-            attention_fwd.launch_tensor_core("backward", launch_key,
-                                             attention_fwd.tensor_core_variants(D, H, cdtype), launch_variant)
+            try:
+                attention_fwd.launch_tensor_core("backward", launch_key,
+                                                 attention_fwd.tensor_core_variants(D, H, cdtype), launch_variant)
+            except attention_fwd.NoTensorCoreVariantFits as exc:
+                attention_fwd.warn_torch_core("backward", launch_key, exc)
+                return torch_core_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, masked, lse, z, sigma,
+                                           kept, dz, dsigma, dlse, dkept, kv_invalid=kv_invalid, dropout_p=dropout_p,
+                                           seed=seed, deterministic=deterministic)
     else:
         dq.zero_()
         dqhat.zero_()
@@ -489,6 +496,42 @@ def attention_core_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, maske
                 G=G, H=H, DH=D // H, H_PAD=_next_pow2(H), ACC=tl.float64 if acc == torch.float64 else tl.float32,
                 **config,
             )
+    return dq, dqhat, dkv.to(kv_proj.dtype)
+
+
+def torch_core_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, masked, lse, z, sigma, kept, dz, dsigma,
+                        dlse, dkept, *, kv_invalid=None, dropout_p=0.0, seed=0, deterministic=False):
+    """``attention_core_backward`` through the torch reference, for a launch no variant of the
+    query kernel fits: the kernels' dropout mask, and with ``deterministic`` the same key-centric
+    kernel for dk, dv (the reference's index_add_ uses atomics on CUDA)."""
+    B, M, G, D = q_scaled.shape
+    H, N, K = qhat.shape[3], kv_proj.shape[1], idx.shape[2]
+    device = q_scaled.device
+    masked = masked.view(torch.bool)
+    if kv_invalid is not None and N > 0:  # the fused-selection forward applied it in the kernel
+        in_range = (idx >= 0) & (idx < N)
+        chose = torch.gather(kv_invalid, 1, torch.where(in_range, idx, 0).reshape(B, -1)).view_as(idx)
+        masked = masked | (chose & in_range)
+    keep = None
+    if dropout_p > 0.0:
+        keep = attention_fwd.dropout_keep_mask(seed_tensor(seed, device), B, M, G, H, K, dropout_p, q_scaled.dtype,
+                                               device)
+    args = (q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, masked, lse, z, sigma, kept, dz, dsigma, dlse, dkept)
+    if not deterministic:
+        return reference.attention_core_backward(*args, dropout_p=dropout_p, keep=keep)
+    dq, dqhat, ds, a_drop, _, dz_h, _, _ = reference.core_backward_pairs(*args, dropout_p=dropout_p, keep=keep)
+    acc = ds.dtype
+    # coef[pair] = [ds (G H), a' (G H)], as the query kernel writes it in deterministic mode
+    coef = torch.cat([ds.permute(0, 1, 4, 2, 3).reshape(B, M, K, G * H),
+                      a_drop.permute(0, 1, 4, 2, 3).reshape(B, M, K, G * H)], dim=-1).contiguous()
+    dkv = torch.zeros((B, N, 2 * D), dtype=acc, device=device)
+    if B > 0 and N > 0:
+        order, offsets = transposed_neighbours(idx, masked, N)
+        kernel, config = pick_kernel(_bwd_key_tuned, _bwd_key_jit, INTERPRETER_KEY_CONFIG,
+                                     dict(BLOCK_P=32, num_warps=4))
+        kernel[(N, B)](q_scaled.contiguous(), dz_h.reshape(B, M, G, D).contiguous(), coef, order, offsets, dkv, N, K,
+                       G=G, H=H, DH=D // H, H_PAD=_next_pow2(H), ACC=tl.float64 if acc == torch.float64 else tl.float32,
+                       **config)
     return dq, dqhat, dkv.to(kv_proj.dtype)
 
 

@@ -38,7 +38,7 @@ import triton.language as tl
 from triton.compiler.errors import CompilationError
 from triton.runtime.errors import OutOfResources
 
-from .. import ops
+from .. import ops, reference
 from ..dispatch import autocast_on, autotune_on, interpreter_on, logger, may_keep_tensors
 from ..encoding import xy_frequencies
 from ..reference import to_internal_rpe_order
@@ -197,6 +197,30 @@ def dropout_keep(seed, row, r, j, K, GH_PAD: tl.constexpr, dropout_p):
     so the backward regenerates exactly the forward's."""
     offs = (row * GH_PAD + r) * K + j
     return tl.rand(seed, offs.to(tl.int32)) >= dropout_p
+
+
+@triton.jit
+def _dropout_mask_kernel(seed_ptr, keep_ptr, K, dropout_p, GH: tl.constexpr, GH_PAD: tl.constexpr,
+                         BLOCK_K: tl.constexpr):
+    """keep[row, r, j] (int8) for query row ``row`` = b * M + m: the mask the kernels draw."""
+    row = tl.program_id(0).to(tl.int64)
+    seed = tl.load(seed_ptr)
+    r = tl.arange(0, GH_PAD)
+    for start in range(0, K, BLOCK_K):
+        j = start + tl.arange(0, BLOCK_K)
+        keep = dropout_keep(seed, row, r[:, None], j[None, :], K, GH_PAD, dropout_p)
+        tl.store(keep_ptr + (row * GH + r[:, None]) * K + j[None, :], keep.to(tl.int8),
+                 mask=(r[:, None] < GH) & (j[None, :] < K))
+
+
+def dropout_keep_mask(seed_t, B: int, M: int, G: int, H: int, K: int, dropout_p: float, dtype, device):
+    """The kernels' dropout mask of a call, bool [B, M, G, H, K] (True = kept), for the torch
+    fallback of the core: forward and backward then drop exactly the pairs the kernels would."""
+    keep = torch.empty((B, M, G, H, K), dtype=torch.int8, device=device)
+    if keep.numel():
+        _dropout_mask_kernel[(B * M,)](seed_t, keep, K, float(dropout_p), GH=G * H, GH_PAD=rows_pad(G, H, dtype),
+                                       BLOCK_K=32)
+    return keep.view(torch.bool)
 
 
 @triton.jit
@@ -476,12 +500,29 @@ def tensor_core_variants(D: int, H: int, dtype: torch.dtype) -> Tuple[Tuple[bool
     return tuple(dict.fromkeys(variants))
 
 
+class NoTensorCoreVariantFits(RuntimeError):
+    """No variant of a tensor-core kernel fits the GPU's shared memory for a launch key. The
+    launchers catch it and compute that call's core with the torch reference instead
+    (``torch_core_forward``, ``attention_bwd.torch_core_backward``)."""
+
+
+# launch keys whose core already runs through the torch fallback (warned about once each)
+TORCH_CORE_FALLBACK = {}
+
+
+def warn_torch_core(kind: str, key, exc: Exception) -> None:
+    if (kind, key) not in TORCH_CORE_FALLBACK:
+        TORCH_CORE_FALLBACK[(kind, key)] = str(exc)
+        logger.warning("%s; computing the %s of this call's core with the torch reference instead (per-pair "
+                       "tensors: slower and more memory than the kernels; the same function)", exc, kind)
+
+
 def launch_tensor_core(kind: str, key, variants, launch):
     """``launch(compact, precision)`` for the first variant the device can run; returns it.
 
     A variant whose compiled kernel needs more shared memory than the device has raises
     Triton's OutOfResources when it is loaded, before anything runs; it is remembered for
-    ``key`` and the next one is tried. RuntimeError, naming the need, if none fits."""
+    ``key`` and the next one is tried. NoTensorCoreVariantFits, naming the needs, if none fits."""
     refused = []
     for variant in variants:
         why = TENSOR_CORE_TOO_BIG.get((kind, key, variant))
@@ -494,8 +535,8 @@ def launch_tensor_core(kind: str, key, variants, launch):
                 logger.info("the %s tensor-core kernel (compact=%s, %s dots) does not fit for %s (%s); trying "
                             "the next variant", kind, variant[0], variant[1], key, why)
         refused.append(f"compact={variant[0]} {variant[1]} dots: {why}")
-    raise RuntimeError(f"no variant of the {kind} tensor-core kernel fits this GPU for {key} ("
-                       + "; ".join(refused) + "); use backend='reference' for this call")
+    raise NoTensorCoreVariantFits(f"no variant of the {kind} tensor-core kernel fits this GPU's shared memory "
+                                  f"for {key} (" + "; ".join(refused) + ")")
 
 
 def launch_heads_kernel(kind: str, key, launch) -> bool:
@@ -737,12 +778,34 @@ def attention_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, k, *, knn=N
 
             launch_key = (G, H, D // H, d_rpe, KP, cdtype, knn is None, has_invalid, limit_mode, dropout_p > 0.0,
                           autotune_on(), device)
-            launch_tensor_core("forward", launch_key, tensor_core_variants(D, H, cdtype), launch_variant)
+            try:
+                launch_tensor_core("forward", launch_key, tensor_core_variants(D, H, cdtype), launch_variant)
+            except NoTensorCoreVariantFits as exc:
+                warn_torch_core("forward", launch_key, exc)
+                if knn is None:
+                    idx, masked = knn_select_triton(q_pose, kv_pose, k, kv_invalid=kv_invalid, dist_limit=dist_limit)
+                    if q_invalid is not None:
+                        masked = masked | q_invalid[:, :, None]
+                return torch_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, masked.view(torch.bool),
+                                          dropout_p, seed_t)
     if splits > 1:
         z, sigma, lse, kept = merge_splits(z, sigma, lse, kept)
     masked = masked.view(torch.bool)
     if knn is None and q_invalid is not None:
         masked = masked | q_invalid[:, :, None]
+    return z, sigma, lse, kept, idx, masked
+
+
+def torch_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, masked, dropout_p, seed_t):
+    """The core with the torch reference, for a launch no kernel variant fits: the same outputs
+    as ``attention_core_forward`` given the selection, the kernels' dropout mask included."""
+    B, M, G, D = q_scaled.shape
+    keep = None
+    if dropout_p > 0.0:
+        keep = dropout_keep_mask(seed_t, B, M, G, qhat.shape[3], idx.shape[2], dropout_p, q_scaled.dtype,
+                                 q_scaled.device)
+    z, sigma, lse, kept = reference.attention_core(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, masked,
+                                                   dropout_p=dropout_p, keep=keep)
     return z, sigma, lse, kept, idx, masked
 
 

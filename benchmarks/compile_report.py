@@ -380,8 +380,18 @@ def main(argv=None) -> int:
                         help="fp32 dots as tf32 (torch.backends.cuda.matmul.allow_tf32) instead of 3xTF32")
     parser.add_argument("--fp32-dots", choices=("tf32x3", "ieee"), default=None,
                         help="override the fp32 dot precision of the tensor-core kernels (experiments)")
+    parser.add_argument("--shape", default=None, metavar="D,H,D_RPE",
+                        help="layer shape instead of HPTR's 256,4,256 (d_head = D / H)")
     parser.add_argument("--out", type=Path, default=None, help="write the records as JSON")
     args = parser.parse_args(argv)
+    if args.shape:
+        global D, H, D_RPE
+        try:
+            D, H, D_RPE = (int(v) for v in args.shape.split(","))
+        except ValueError:
+            parser.error(f"--shape: expected three integers D,H,D_RPE, got {args.shape!r}")
+        if D % H or D_RPE % 8:
+            parser.error(f"--shape: D must be a multiple of H and D_RPE of 8, got {args.shape!r}")
     wanted = [w.strip() for w in args.only.split(",") if w.strip()]
     calls = [c for c in CALLS if not wanted or c.group in wanted or any(w in c.name for w in wanted)]
     if args.arch not in SM_LIMITS:
@@ -405,7 +415,8 @@ def main(argv=None) -> int:
           f"{len(failed)} failed (compiler error, or no variant of a call fits), {len(too_big)} do not fit "
           f"(the launchers moved on), {len(spilled)} spill registers")
     if args.out:
-        payload = {"arch": args.arch, "triton": triton.__version__, "torch": torch.__version__,
+        payload = {"arch": args.arch, "shape": {"D": D, "H": H, "d_rpe": D_RPE},
+                   "triton": triton.__version__, "torch": torch.__version__,
                    "records": [dataclasses.asdict(r) for r in records]}
         args.out.write_text(json.dumps(payload, indent=1))
     return 1 if failed else 0

@@ -371,6 +371,40 @@ def test_tensor_core_kernel_too_big_for_the_gpu_falls_back_to_smaller_variants(m
     assert all("Required: 409600" in why for why in attention_fwd.TENSOR_CORE_TOO_BIG.values())
 
 
+def test_module_trains_when_no_tensor_core_variant_fits(monkeypatch):
+    """End to end through KnarpeAttention (G = 6, training with autograd): when every tensor-core
+    launch is over the GPU's shared memory, the layer still gives the reference's output and
+    gradients (its core runs through the torch reference)."""
+    from triton.runtime.errors import OutOfResources
+
+    from knarpe_kernels.triton import attention_bwd
+
+    class NeverFits:
+        def __getitem__(self, grid):
+            def run(*args, **kwargs):
+                raise OutOfResources(120 * 1024, 99 * 1024, "shared memory")
+            return run
+
+    monkeypatch.setattr(attention_fwd, "_knarpe_fwd_jit", NeverFits())
+    monkeypatch.setattr(attention_bwd, "_bwd_query_jit", NeverFits())
+    monkeypatch.setattr(attention_fwd, "TENSOR_CORE_TOO_BIG", {})
+    monkeypatch.setattr(attention_fwd, "TORCH_CORE_FALLBACK", {})
+    seed = fresh_seed()
+    scene = make_scene(seed, B=2, M=3, N=13, D=32, G=6, dtype=torch.float32, kv_invalid_frac=0.2)
+    fast = kk.KnarpeAttention(32, 2, backend="triton")
+    ref = kk.KnarpeAttention(32, 2, backend="reference")
+    ref.load_state_dict(fast.state_dict())
+    results = []
+    for module in (fast, ref):
+        q = scene["q"].clone().requires_grad_()
+        out = module(q, scene["kv"], scene["q_pose"], scene["kv_pose"], 5, kv_invalid=scene["kv_invalid"])
+        out.square().sum().backward()
+        results.append((out.detach(), q.grad, module.in_proj_weight.grad))
+    for name, a, b in zip(("out", "q.grad", "in_proj_weight.grad"), *results):
+        assert torch.isfinite(a).all() and rel_err(a, b) <= 1e-5, f"{name}: {rel_err(a, b):.2e} seed={seed}"
+    assert {kind for kind, _ in attention_fwd.TORCH_CORE_FALLBACK} == {"forward", "backward"}
+
+
 def test_tensor_core_variant_order_and_the_error_when_none_fits(monkeypatch):
     """3xTF32 fp32 (the GPU's default): block-diagonal, compact, compact with FMA dots; 16-bit:
     no FMA fallback; d_head that the compact layout cannot take: none. When nothing fits, the

@@ -487,16 +487,24 @@ def attention_core_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, maske
         dq.zero_()
         dqhat.zero_()
     if deterministic:
-        if B > 0 and N > 0:
-            order, offsets = transposed_neighbours(idx, masked, N)
-            kernel, config = pick_kernel(_bwd_key_tuned, _bwd_key_jit, INTERPRETER_KEY_CONFIG,
-                                         dict(BLOCK_P=32, num_warps=4))
-            kernel[(N, B)](
-                q_scaled, dz, coef, order, offsets, dkv, N, K,
-                G=G, H=H, DH=D // H, H_PAD=_next_pow2(H), ACC=tl.float64 if acc == torch.float64 else tl.float32,
-                **config,
-            )
+        scatter_by_key(q_scaled, dz, coef, idx, masked, dkv, H)
     return dq, dqhat, dkv.to(kv_proj.dtype)
+
+
+def scatter_by_key(q_scaled, dz, coef, idx, masked, dkv, H: int) -> None:
+    """dkv [B, N, 2D] (written) from the per-pair coefficients coef [B, M, K, 2GH] = [ds, a'] by the
+    key-centric kernel over the transposed neighbour lists: no atomics, bitwise reproducible."""
+    B, M, G, D = q_scaled.shape
+    N, K = dkv.shape[1], idx.shape[2]
+    if B > 0 and N > 0:
+        order, offsets = transposed_neighbours(idx, masked, N)
+        kernel, config = pick_kernel(_bwd_key_tuned, _bwd_key_jit, INTERPRETER_KEY_CONFIG,
+                                     dict(BLOCK_P=32, num_warps=4))
+        kernel[(N, B)](
+            q_scaled, dz, coef, order, offsets, dkv, N, K,
+            G=G, H=H, DH=D // H, H_PAD=_next_pow2(H), ACC=tl.float64 if dkv.dtype == torch.float64 else tl.float32,
+            **config,
+        )
 
 
 def torch_core_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, masked, lse, z, sigma, kept, dz, dsigma,
@@ -520,18 +528,11 @@ def torch_core_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, masked, l
     if not deterministic:
         return reference.attention_core_backward(*args, dropout_p=dropout_p, keep=keep)
     dq, dqhat, ds, a_drop, _, dz_h, _, _ = reference.core_backward_pairs(*args, dropout_p=dropout_p, keep=keep)
-    acc = ds.dtype
     # coef[pair] = [ds (G H), a' (G H)], as the query kernel writes it in deterministic mode
     coef = torch.cat([ds.permute(0, 1, 4, 2, 3).reshape(B, M, K, G * H),
                       a_drop.permute(0, 1, 4, 2, 3).reshape(B, M, K, G * H)], dim=-1).contiguous()
-    dkv = torch.zeros((B, N, 2 * D), dtype=acc, device=device)
-    if B > 0 and N > 0:
-        order, offsets = transposed_neighbours(idx, masked, N)
-        kernel, config = pick_kernel(_bwd_key_tuned, _bwd_key_jit, INTERPRETER_KEY_CONFIG,
-                                     dict(BLOCK_P=32, num_warps=4))
-        kernel[(N, B)](q_scaled.contiguous(), dz_h.reshape(B, M, G, D).contiguous(), coef, order, offsets, dkv, N, K,
-                       G=G, H=H, DH=D // H, H_PAD=_next_pow2(H), ACC=tl.float64 if acc == torch.float64 else tl.float32,
-                       **config)
+    dkv = torch.zeros((B, N, 2 * D), dtype=ds.dtype, device=device)
+    scatter_by_key(q_scaled.contiguous(), dz_h.reshape(B, M, G, D).contiguous(), coef, idx, masked, dkv, H)
     return dq, dqhat, dkv.to(kv_proj.dtype)
 
 

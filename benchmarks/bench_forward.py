@@ -729,7 +729,12 @@ def _forward_compiled(ctx: Ctx, call: Call) -> Dict:
 
 def capture_graph(fn: Callable[[], object], warmup: int = 3) -> "torch.cuda.CUDAGraph":
     """``fn`` captured as a CUDA graph after ``warmup`` calls on a side stream (autotuning and
-    allocations happen there, not in the capture); replayed once before it is returned."""
+    allocations happen there, not in the capture); replayed once before it is returned.
+
+    As ``hptr.graphs`` captures: the KNARPE weight-derived tensors are pinned, not recomputed in
+    the graph; ``graph.refresh_and_replay`` is the replay a user makes (pins refreshed first)."""
+    from knarpe_kernels.derived import DerivedPins, pinned_for_capture
+
     stream = torch.cuda.Stream()
     stream.wait_stream(torch.cuda.current_stream())
     with torch.cuda.stream(stream):
@@ -737,8 +742,16 @@ def capture_graph(fn: Callable[[], object], warmup: int = 3) -> "torch.cuda.CUDA
             fn()
     torch.cuda.current_stream().wait_stream(stream)
     graph = torch.cuda.CUDAGraph()
-    with torch.cuda.graph(graph):
+    pins = DerivedPins()
+    with pinned_for_capture(pins), torch.cuda.graph(graph):
         graph.static_output = fn()  # kept with the graph, whose pool holds its memory
+    graph.derived_pins = pins
+
+    def refresh_and_replay():
+        pins.refresh()
+        graph.replay()
+
+    graph.refresh_and_replay = refresh_and_replay
     graph.replay()
     torch.cuda.synchronize()
     return graph
@@ -746,8 +759,8 @@ def capture_graph(fn: Callable[[], object], warmup: int = 3) -> "torch.cuda.CUDA
 
 def _forward_graph(ctx: Ctx, call: Call) -> Dict:
     graph = capture_graph(call.impl("triton-fused", cache=False))
-    row = {"status": "ok", "backend": "triton"}
-    row.update(bench(ctx, graph.replay))
+    row = {"status": "ok", "backend": "triton", "derived_pins": len(graph.derived_pins)}
+    row.update(bench(ctx, graph.refresh_and_replay))
     return row
 
 

@@ -570,6 +570,8 @@ class Worker:
             return graphed(**args)
 
         self.measure_fn(fn, row)
+        row["derived_pins"] = len(getattr(graphed, "derived_pins", ()))
+        row.update(self._profile_kernels("graph", fn))
         got = [t.clone() for t in graphed(**args)]
         with torch.no_grad(), self.autocast(item["dtype"]):
             want = eager(**args)
@@ -695,15 +697,39 @@ class Worker:
         for name, call in calls.items():
             with torch.no_grad(), self.autocast(item["dtype"]):
                 call()
+                row.update(self._profile_kernels(name, call))
+
+    def _profile_kernels(self, name: str, call) -> Dict:
+        """The CUDA kernels of one call (profiler): count, summed device time, the top ones by time."""
+        torch = self.torch
+        if not self.is_cuda:
+            return {}
+        from torch.profiler import ProfilerActivity, profile
+
+        try:
+            torch.cuda.synchronize()
+            with profile(activities=[ProfilerActivity.CUDA]) as prof:
+                call()
                 torch.cuda.synchronize()
-                with profile(activities=[ProfilerActivity.CUDA]) as prof:
-                    call()
-                    torch.cuda.synchronize()
             kernels = [e for e in prof.events() if e.device_type == torch.autograd.DeviceType.CUDA
                        and not e.name.startswith(("Memcpy", "Memset", "[memory]"))]
-            row[f"{name}_kernels"] = len(kernels)
-            row[f"{name}_kernel_us"] = round(sum(float(getattr(e, "device_time_total", 0.0) or 0.0)
-                                                 for e in kernels), 1)
+        except Exception as exc:  # noqa: BLE001 - a profiler failure costs this record only
+            return {f"{name}_kernels_error": err_str(exc)}
+        return {f"{name}_kernels": len(kernels), f"{name}_kernel_us": round(sum(_device_us(e) for e in kernels), 1),
+                f"{name}_top_kernels": top_kernels(kernels)}
+
+
+def _device_us(event) -> float:
+    return float(getattr(event, "device_time_total", 0.0) or 0.0)
+
+
+def top_kernels(kernels, n: int = 12) -> List[Dict]:
+    """The kernels that take the most device time, by name: where a step's time goes."""
+    by_name: Dict[str, List[float]] = {}
+    for e in kernels:
+        by_name.setdefault(e.name, []).append(_device_us(e))
+    ranked = sorted(by_name.items(), key=lambda kv: -sum(kv[1]))[:n]
+    return [{"name": name[:120], "calls": len(us), "us": round(sum(us), 1)} for name, us in ranked]
 
 
 def rel_err(a, b) -> float:

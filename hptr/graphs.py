@@ -30,7 +30,11 @@ What is frozen at capture time, and what is not:
   are part of the graph instead, so in-place weight updates are seen;
 * parameters and buffers are read from their storage on every replay: in-place updates
   (``load_state_dict``, ``optimizer.step()``, ``copy_``) are seen; replacing a parameter object
-  or moving the model (``.to()``) is not: capture again;
+  or moving the model (``.to()``) is not: capture again. The KNARPE layers' weight-derived
+  tensors (casts, the folded 1/sqrt(d_head), the internal channel order) are not recomputed in
+  the graph (~70 launches fewer per HPTR step): the graph reads the ones the warm-up made, and
+  each call first recomputes those whose weight changed in place (``knarpe_kernels.derived``),
+  and raises RuntimeError when a weight they come from was replaced or moved;
 * the map of a streaming session: :func:`capture_step` works on a private copy of the session's
   :class:`hptr.model.MapEncoding` (the user's session is never aliased);
   :meth:`GraphedStep.set_map` copies another encoding of the same shapes into it.
@@ -54,6 +58,8 @@ from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple
 import torch
 import torch.utils._pytree as pytree
 from torch import Tensor
+
+from knarpe_kernels.derived import DerivedPins, pinned_for_capture
 
 from .model import MapEncoding
 from .stream import StreamSession
@@ -202,12 +208,15 @@ def _check_capture_device(named_tensors: Sequence[Tuple[str, Tensor]]) -> torch.
 
 
 @contextlib.contextmanager
-def _capture_context(autocast_dtype: Optional[torch.dtype]):
-    """no_grad, and the caller's autocast policy with the weight-cast cache off (see module doc)."""
+def _capture_context(autocast_dtype: Optional[torch.dtype], pins: Optional[DerivedPins] = None):
+    """no_grad, the caller's autocast policy with the weight-cast cache off, and the KNARPE
+    weight-derived tensors read from their cache and pinned (see module doc)."""
     with contextlib.ExitStack() as stack:
         stack.enter_context(torch.no_grad())
         if autocast_dtype is not None:
             stack.enter_context(torch.autocast("cuda", dtype=autocast_dtype, cache_enabled=False))
+        if pins is not None:
+            stack.enter_context(pinned_for_capture(pins))
         yield
 
 
@@ -262,6 +271,7 @@ class GraphedCallable:
             in the order of ``input_names``; writing new values into these tensors and calling
             :meth:`replay` skips the copies and the checks.
         static_outputs: ``fn``'s outputs as captured (the graph's tensors, overwritten by every replay).
+        derived_pins: the KNARPE weight-derived tensors the graph reads (refreshed before each replay).
         autocast_dtype: the autocast dtype frozen into the graph (None: autocast was off).
     """
 
@@ -293,12 +303,13 @@ class GraphedCallable:
                     self.static_inputs.append(leaf)
         self._runner = _new_runner(self.device, warmup, pool)
         s_args, s_kwargs = self._spec.unflatten(self.static_inputs)
+        self.derived_pins = DerivedPins()
 
         def run():
             return fn(*s_args, **s_kwargs)
 
         try:
-            out = self._runner.capture(run, lambda: _capture_context(self.autocast_dtype))
+            out = self._runner.capture(run, lambda: _capture_context(self.autocast_dtype, self.derived_pins))
         except Exception as exc:  # noqa: BLE001 - re-raised with the usual causes
             raise _capture_error(self._what, exc) from exc
         self.static_outputs = out
@@ -313,7 +324,9 @@ class GraphedCallable:
         return list(self._spec.names)
 
     def replay(self):
-        """Replay on the current static inputs; returns the static outputs (no copies, no checks)."""
+        """Replay on the current static inputs; returns the static outputs (no copies, no input
+        checks; derived weights are refreshed as by a call)."""
+        self.derived_pins.refresh()
         self._runner.replay()
         return self.static_outputs
 
@@ -340,6 +353,7 @@ class GraphedCallable:
         The returned tensors are overwritten by the next call unless cloned.
         """
         self._load(self._spec.flatten(args, kwargs))
+        self.derived_pins.refresh()
         self._runner.replay()
         return self._result(clone)
 

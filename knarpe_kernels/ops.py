@@ -162,11 +162,17 @@ def dropout_seed(dropout_p: float, device: torch.device) -> Tensor:
     if dropout_p > 0.0:
         return torch.randint(0, 2**31 - 1, (1,), device=device, dtype=torch.int64)
     device = torch.device(device)
-    if not may_keep_tensors(device):
+    # never written: one per device saves a launch per call; one made before a CUDA-graph
+    # capture may be read by it (it is kept alive here), one made during it may not be kept
+    if torch.compiler.is_compiling():  # before the dict: reading it would guard the trace on it
         return torch.zeros(1, device=device, dtype=torch.int64)
-    if device not in _ZERO_SEEDS:  # never written: one per device saves a launch per call
-        _ZERO_SEEDS[device] = torch.zeros(1, device=device, dtype=torch.int64)
-    return _ZERO_SEEDS[device]
+    seed = _ZERO_SEEDS.get(device)
+    if seed is not None:
+        return seed
+    seed = torch.zeros(1, device=device, dtype=torch.int64)
+    if may_keep_tensors(device):
+        _ZERO_SEEDS[device] = seed
+    return seed
 
 
 _ZERO_SEEDS = {}

@@ -375,19 +375,35 @@ def test_cuda_offline_forward_replay_equals_eager(backend):
 
 
 @needs_cuda
-def test_cuda_graph_sees_inplace_weight_updates():
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_cuda_graph_sees_inplace_weight_updates(precision):
+    """Plain weights are read by the graph; the KNARPE layers' derived tensors (casts, reordered
+    and scaled weights) are pinned and refreshed before the replay. A replaced storage raises."""
     seed = fresh_seed()
     model, inputs, session = _cuda_session(seed, "triton")
     step = {k: inputs[k] for k in STEP_KEYS}
-    graphed = graphs.capture_step(session, step)
+    bound = 1e-5 if precision == "fp32" else 5e-3
+
+    def autocast():
+        return torch.autocast("cuda", dtype=torch.bfloat16, enabled=precision == "bf16")
+
+    with autocast():
+        graphed = graphs.capture_step(session, step)
+    assert len(graphed.derived_pins) > 0
     before = graphed(**step, clone=True)
+    layer = model.anchor_decoder[-1].cross_attn
     with torch.no_grad():
-        for p in model.trajectory_head.parameters():
+        for p in [*model.trajectory_head.parameters(), layer.in_proj_weight, layer.in_proj_bias,
+                  layer.out_proj_weight, *layer.mlp_rpe.parameters()]:
             p.mul_(1.5)
-        want = session.step(**step)
+        with autocast():
+            want = session.step(**step)
     got = graphed(**step)
     assert not torch.equal(before[2], got[2])
-    assert rel_err(got[2], want[2]) <= 1e-5, f"seed {seed}"
+    assert rel_err(got[1], want[1]) <= bound and rel_err(got[2], want[2]) <= bound, f"seed {seed}"
+    layer.in_proj_weight.data = layer.in_proj_weight.data.clone()
+    with pytest.raises(RuntimeError, match="capture again"):
+        graphed(**step)
 
 
 @needs_cuda

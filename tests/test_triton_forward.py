@@ -279,6 +279,76 @@ def test_cached_weight_derivatives_follow_weight_changes():
         assert rel_err(m(*a64), ref(*a64)) <= 1e-10, f"seed={seed}"
 
 
+def _capturing(monkeypatch):
+    """What a CUDA-graph capture changes for the host code: nothing made now may be kept."""
+    from knarpe_kernels import derived, ops
+
+    for module in (derived, ops, attention_fwd):
+        monkeypatch.setattr(module, "may_keep_tensors", lambda device: False)
+
+
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_pinned_derived_tensors_are_read_by_a_capture_and_refreshed_in_place(monkeypatch, precision):
+    """hptr.graphs / bench capture: the weight-derived tensors of the warm-up are read, not
+    recomputed, and refreshed in place (same storage) after an in-place weight update."""
+    from knarpe_kernels.derived import DerivedPins, derived, pinned_for_capture
+
+    seed = fresh_seed()
+    scene = make_scene(seed, B=1, M=6, N=15, D=32, G=None, dtype=torch.float32)
+    m = kk.KnarpeAttention(32, 2, backend="triton")
+    ref = kk.KnarpeAttention(32, 2, backend="reference")
+    args = (scene["q"], scene["kv"], scene["q_pose"], scene["kv_pose"], 5)
+    bound = 1e-5 if precision == "fp32" else 2e-2
+
+    def call(module):
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16"):
+            return module(*args).float()
+
+    pins = DerivedPins()
+    with torch.no_grad():
+        warm = call(m)  # the warm-up: fills the cache
+        with monkeypatch.context() as patch:
+            _capturing(patch)
+            reorders = []
+            real_reorder = attention_fwd.to_internal_rpe_order
+            patch.setattr(attention_fwd, "to_internal_rpe_order", lambda w: reorders.append(1) or real_reorder(w))
+            with pinned_for_capture(pins):
+                captured = call(m)
+            assert not reorders and len(pins) >= 5, "the capture recomputed the derived tensors"
+            assert torch.equal(captured, warm)
+            storages = [e[2].untyped_storage().data_ptr() for e in pins._entries.values()]
+            assert pins.refresh() == 0
+            for step in range(2):
+                for p in m.parameters():
+                    p.mul_(0.9).add_(0.05 * (step + 1))
+                assert pins.refresh() > 0
+                # each pin holds what its weight now gives, in the storage the graph reads
+                for (weight, make, tensor, _), ptr in zip(pins._entries.values(), storages):
+                    assert tensor.untyped_storage().data_ptr() == ptr
+                    assert torch.equal(tensor, make()), f"step {step} seed={seed}"
+            assert pins.refresh() == 0
+            # a replay reads the refreshed pins (the cache's tensors again): the new weights' function
+            reorders.clear()
+            with pinned_for_capture(DerivedPins()) as replay:
+                got = call(m)
+            assert not reorders and len(replay) == len(pins)
+            ref.load_state_dict(m.state_dict())
+            assert rel_err(got, call(ref)) <= bound, f"seed={seed}"
+        m.in_proj_weight.data = m.in_proj_weight.data.clone()  # new storage: no graph can follow
+        with pytest.raises(RuntimeError, match="capture again"):
+            pins.refresh()
+    with pytest.raises(TypeError, match="DerivedPins"):
+        with pinned_for_capture(None):
+            pass
+    # a capture with nothing cached recomputes (the plain-capture behaviour) and pins nothing
+    fresh = DerivedPins()
+    with monkeypatch.context() as patch, torch.no_grad():
+        _capturing(patch)
+        with pinned_for_capture(fresh):
+            derived(torch.ones(3), "never-cached", lambda: torch.zeros(3))
+    assert len(fresh) == 0
+
+
 def test_bf16_autotune_never_picks_the_16_wide_variant():
     """The BLOCK_K = 16 compilations are wrong for bf16/fp16 on the H100 (perf-notes v2)."""
     import triton

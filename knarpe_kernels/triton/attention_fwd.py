@@ -39,6 +39,7 @@ from triton.compiler.errors import CompilationError
 from triton.runtime.errors import OutOfResources
 
 from .. import ops, reference
+from ..derived import derived
 from ..dispatch import autocast_on, autotune_on, interpreter_on, logger, may_keep_tensors
 from ..encoding import xy_frequencies
 from ..reference import to_internal_rpe_order
@@ -809,39 +810,8 @@ def torch_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, masked, dr
     return z, sigma, lse, kept, idx, masked
 
 
-# Tensors derived from weights (casts, the internal channel order, the folded 1/sqrt(d_head)) and
-# the frequency table, kept between calls while nothing can change them: weights not tracked by
-# autograd, eager mode, no CUDA-graph capture. Saves ~10 small launches per inference call.
-_DERIVED = None
+# the frequency table, made once per (d_rpe, dtype, device); weight-derived tensors: derived.py
 _FREQ_CACHE = {}
-
-
-def _caching_allowed(weight: torch.Tensor) -> bool:
-    # under capture a graph must read the weight itself at replay; under autograd the derived
-    # tensor is part of this call's graph
-    return may_keep_tensors(weight.device) and not (torch.is_grad_enabled() and weight.requires_grad)
-
-
-def derived(weight: torch.Tensor, tag, make):
-    """``make()`` (a tensor computed from ``weight`` alone), cached on the weight per tag and
-    checked against its version and storage (in-place updates, ``.to()``, copies recompute)."""
-    global _DERIVED
-    if not _caching_allowed(weight):
-        return make()
-    if _DERIVED is None:  # keyed by identity, dropped with the weight; never pickled with it
-        from torch.utils.weak import WeakIdKeyDictionary
-
-        _DERIVED = WeakIdKeyDictionary()
-    cache = _DERIVED.get(weight)
-    if cache is None:
-        cache = _DERIVED[weight] = {}
-    stamp = (weight._version, weight.data_ptr(), weight.device)
-    hit = cache.get(tag)
-    if hit is not None and hit[0] == stamp:
-        return hit[1]
-    out = make()
-    cache[tag] = (stamp, out)
-    return out
 
 
 def frequency_table(d_rpe: int, dtype: torch.dtype, device) -> torch.Tensor:
@@ -892,7 +862,9 @@ def finish_output(z, sigma, kept, lse, w_rpe, rpe_bias, out_proj_weight, out_pro
     d_rpe = sigma.shape[-1]
     cdtype = w_rpe.dtype
     with torch.autocast(z.device.type, enabled=False):
-        wv = w_rpe[D:].to(sigma.dtype).view(H, DH, d_rpe)
+        wv = w_rpe[D:].view(H, DH, d_rpe)
+        if wv.dtype != sigma.dtype:  # z, sigma accumulate in fp32 whatever the compute dtype
+            wv = derived(w_rpe, ("v", sigma.dtype), lambda: w_rpe[D:].to(sigma.dtype)).view(H, DH, d_rpe)
         # z + W^v_h sigma in one batched GEMM: [H, BMG, DH]
         z_all = torch.baddbmm(z.view(-1, H, DH).transpose(0, 1), sigma.view(-1, H, d_rpe).transpose(0, 1),
                               wv.transpose(1, 2))

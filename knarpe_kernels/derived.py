@@ -1,0 +1,163 @@
+"""Tensors derived from weights (casts, the internal channel order, the folded 1/sqrt(d_head)),
+kept between calls, and their use inside CUDA graphs.
+
+Eager inference: ``derived(weight, tag, make)`` returns ``make()`` cached on the weight, checked
+against the weight's version and storage (in-place updates, ``.to()``, copies recompute). Saves
+~10 small launches per KNARPE call. Nothing is kept while autograd tracks the weight (the derived
+tensor is part of that call's graph), while torch.compile / export traces, or while a CUDA graph
+captures (a tensor made then lives in the graph's pool).
+
+CUDA graphs: a plain capture recomputes every derived tensor inside the graph, so that each
+replay reads the weights themselves: ~7 launches per KNARPE call (~70 per HPTR streaming step).
+Inside :func:`pinned_for_capture` the capture reads the cached tensors instead (made by the
+warm-up runs before the capture) and records them as *pins*; :meth:`DerivedPins.refresh`,
+called before every replay, recomputes a pin in place (same storage, which the graph reads)
+when its weight was updated in place since, so in-place weight updates are still seen, and
+raises when a weight's storage was replaced (a parameter swapped, the model moved or cast),
+which no graph can follow. ``hptr.graphs`` does both for every graph it captures; a raw
+``torch.cuda.graph`` capture can too::
+
+    pins = DerivedPins()
+    with pinned_for_capture(pins), torch.cuda.graph(g):
+        out = attn(q, kv, q_pose, kv_pose, 36)
+    ...
+    pins.refresh(); g.replay()
+"""
+
+from __future__ import annotations
+
+import contextlib
+import threading
+from typing import Callable, Dict, Hashable, Iterator, List, Optional, Tuple
+
+import torch
+
+from .dispatch import may_keep_tensors
+
+_CACHE = None  # WeakIdKeyDictionary: weight -> {tag: (stamp, tensor)}
+_ACTIVE = threading.local()  # .pins: the DerivedPins of this thread's capture, if any
+
+
+def _stamp(weight: torch.Tensor) -> Tuple:
+    return (weight._version, weight.data_ptr(), weight.device)
+
+
+def _tracked(weight: torch.Tensor) -> bool:
+    return torch.is_grad_enabled() and weight.requires_grad
+
+
+def _caching_allowed(weight: torch.Tensor) -> bool:
+    return may_keep_tensors(weight.device) and not _tracked(weight)
+
+
+def _cached(weight: torch.Tensor, tag: Hashable) -> Optional[torch.Tensor]:
+    if _CACHE is None:
+        return None
+    hit = _CACHE.get(weight, {}).get(tag)
+    return hit[1] if hit is not None and hit[0] == _stamp(weight) else None
+
+
+def derived(weight: torch.Tensor, tag: Hashable, make: Callable[[], torch.Tensor]) -> torch.Tensor:
+    """``make()`` (a tensor computed from ``weight`` alone, never written by its users), cached
+    on the weight per tag; under :func:`pinned_for_capture` the cached tensor, pinned."""
+    global _CACHE
+    if not _caching_allowed(weight):
+        # (a trace never reads the pins: it would guard on them)
+        pins = None if torch.compiler.is_compiling() else getattr(_ACTIVE, "pins", None)
+        if pins is not None and not _tracked(weight):
+            hit = _cached(weight, tag)
+            if hit is not None:
+                pins.add(weight, tag, make, hit)
+                return hit
+        return make()
+    if _CACHE is None:  # keyed by identity, dropped with the weight; never pickled with it
+        from torch.utils.weak import WeakIdKeyDictionary
+
+        _CACHE = WeakIdKeyDictionary()
+    per_weight = _CACHE.get(weight)
+    if per_weight is None:
+        per_weight = _CACHE[weight] = {}
+    stamp = _stamp(weight)
+    hit = per_weight.get(tag)
+    if hit is not None and hit[0] == stamp:
+        return hit[1]
+    out = make()
+    per_weight[tag] = (stamp, out)
+    return out
+
+
+def _restamp_cache(weight: torch.Tensor, tag: Hashable, tensor: torch.Tensor, stamp: Tuple) -> None:
+    """A refreshed pin that is also the eager cache's tensor is current again: eager calls reuse it."""
+    per_weight = _CACHE.get(weight) if _CACHE is not None else None
+    if per_weight is not None and tag in per_weight and per_weight[tag][1] is tensor:
+        per_weight[tag] = (stamp, tensor)
+
+
+class DerivedPins:
+    """The weight-derived tensors a captured CUDA graph reads (see the module docstring)."""
+
+    def __init__(self) -> None:
+        # (id(weight), tag) -> [weight, make, tensor, stamp when the tensor was made]
+        self._entries: Dict[Tuple[int, Hashable], List] = {}
+
+    def __len__(self) -> int:
+        return len(self._entries)
+
+    def add(self, weight: torch.Tensor, tag: Hashable, make: Callable[[], torch.Tensor],
+            tensor: torch.Tensor) -> None:
+        key = (id(weight), tag)
+        entry = self._entries.get(key)
+        if entry is not None and entry[2] is not tensor:
+            raise RuntimeError(f"one capture read two different derived tensors for tag {tag!r} of one weight")
+        if entry is None:
+            self._entries[key] = [weight, make, tensor, _stamp(weight)]
+
+    def refresh(self) -> int:
+        """Recompute, in place, the pins whose weight changed in place since; returns how many.
+
+        In the order the capture read them, so that a pin derived from another pin (a cast of
+        the reordered weight) sees it refreshed. Raises RuntimeError when a weight's storage or
+        device changed (the graph reads the old storage: capture again).
+        """
+        refreshed = 0
+        for (_, tag), entry in self._entries.items():
+            weight, make, tensor, stamp = entry
+            now = _stamp(weight)
+            if now == stamp:
+                continue
+            if tensor.untyped_storage().data_ptr() == weight.untyped_storage().data_ptr():
+                entry[3] = now  # a view of the weight itself (a no-op cast): nothing to recompute
+                _restamp_cache(weight, tag, tensor, now)
+                continue
+            if now[1:] != stamp[1:]:
+                raise RuntimeError(
+                    f"a weight of shape {list(weight.shape)} read by this CUDA graph now has another storage "
+                    f"or device than at capture (the parameter was replaced, or the model moved or cast): "
+                    f"the graph would read the old one; capture again")
+            with torch.no_grad(), torch.autocast(tensor.device.type, enabled=False):
+                fresh = make()
+                if fresh.shape != tensor.shape or fresh.dtype != tensor.dtype:
+                    raise RuntimeError(f"a derived tensor of a weight of shape {list(weight.shape)} changed "
+                                       f"shape or dtype since capture: capture again")
+                tensor.copy_(fresh)
+            entry[3] = now
+            refreshed += 1
+            _restamp_cache(weight, tag, tensor, now)
+        return refreshed
+
+
+@contextlib.contextmanager
+def pinned_for_capture(pins: DerivedPins) -> Iterator[DerivedPins]:
+    """Within: derived tensors already cached are read (and pinned in ``pins``), not recomputed,
+    where a CUDA-graph capture would otherwise recompute them."""
+    if not isinstance(pins, DerivedPins):
+        raise TypeError(f"pinned_for_capture needs a DerivedPins, got {type(pins).__name__}")
+    outer = getattr(_ACTIVE, "pins", None)
+    _ACTIVE.pins = pins
+    try:
+        yield pins
+    finally:
+        _ACTIVE.pins = outer
+
+
+__all__ = ["derived", "DerivedPins", "pinned_for_capture"]

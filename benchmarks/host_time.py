@@ -2,6 +2,7 @@
 
     python benchmarks/host_time.py                 # KNARPE layers of the paper's cases + a tiny HPTR model
     python benchmarks/host_time.py --iters 50 --profile enhance-TL
+    python benchmarks/host_time.py --count-launches   # kernel launches of one HPTR streaming step
 
 What it measures: the Python and aten work around the kernels of one eager inference call
 (argument checks, backend choice, projections, launch set-up, epilogue), which bounds how fast an
@@ -89,6 +90,66 @@ def hptr_rows(iters: int) -> List[Dict]:
     return [offline, step]
 
 
+_VIEW_OPS = frozenset((
+    "view", "_unsafe_view", "expand", "transpose", "permute", "t", "slice", "select", "unsqueeze", "squeeze",
+    "as_strided", "alias", "detach", "split", "unbind", "chunk", "empty", "empty_like", "empty_strided", "reshape",
+    "_reshape_alias", "lift_fresh", "split_with_sizes", "unflatten", "flatten", "narrow", "diagonal", "view_as",
+    "expand_as"))
+
+
+def count_step_launches(backend: str, precision: str, capture: bool, agents: int = 16, polylines: int = 64) -> Dict:
+    """Kernel launches of one HPTR streaming step (WOMD configuration), counted on the CPU:
+    every aten op that is not a view or an allocation, plus every Triton launch. ``capture``
+    runs the step as a CUDA-graph capture by hptr.graphs sees it (nothing made may be kept,
+    weight-derived tensors pinned). CPU autocast stands in for CUDA's; counts do not depend on
+    the sizes."""
+    import collections
+    import contextlib
+
+    import triton.runtime.interpreter as interpreter
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    import hptr
+    import knarpe_kernels.derived as kd
+    from benchmarks.bench_hptr import MAP_KEYS, STEP_KEYS, make_scene
+    from knarpe_kernels import ops
+    from knarpe_kernels.triton import attention_fwd
+
+    counts: collections.Counter = collections.Counter()
+
+    class Count(TorchDispatchMode):
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            name = func.__name__.split(".")[0]
+            if name not in _VIEW_OPS:
+                counts["aten"] += 1
+            return func(*args, **(kwargs or {}))
+
+    inputs = make_scene(agents, polylines, n_tl=8, seed=0)
+    model = hptr.HPTR(backend=backend).eval()
+    run = interpreter.InterpretedFunction.run
+    interpreter.InterpretedFunction.run = lambda self, *a, **k: counts.update(["triton"])
+    patched = [(m, m.may_keep_tensors) for m in (kd, ops, attention_fwd)]
+    pins = kd.DerivedPins()
+    try:
+        with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16"):
+            session = model.stream(*(inputs[k] for k in MAP_KEYS))
+            args = {k: inputs[k] for k in STEP_KEYS}
+            session.step(**args)  # the warm-up
+            if capture:
+                for module, _ in patched:
+                    module.may_keep_tensors = lambda device: False
+            counts.clear()
+            with Count(), (kd.pinned_for_capture(pins) if capture else contextlib.nullcontext()):
+                session.step(**args)
+    finally:
+        interpreter.InterpretedFunction.run = run
+        for module, fn in patched:
+            module.may_keep_tensors = fn
+    return {"backend": backend, "precision": precision, "mode": "capture" if capture else "eager",
+            "aten": counts["aten"], "triton": counts["triton"], "launches": counts["aten"] + counts["triton"],
+            "pins": len(pins)}
+
+
 def main(argv=None) -> int:
     from benchmarks import cases as C
 
@@ -96,6 +157,9 @@ def main(argv=None) -> int:
     p.add_argument("--iters", type=int, default=200, help="calls per KNARPE layer timing (HPTR: a tenth)")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads (1: like one launching thread)")
     p.add_argument("--no-hptr", action="store_true", help="only the KNARPE layers")
+    p.add_argument("--count-launches", action="store_true",
+                   help="only count the kernel launches of one HPTR streaming step (both backends, fp32/bf16, "
+                        "eager and as captured)")
     p.add_argument("--profile", default=None, metavar="CASE", choices=[c.name for c in C.CASES],
                    help="cProfile one layer case (by name)")
     args = p.parse_args(argv)
@@ -103,6 +167,17 @@ def main(argv=None) -> int:
         p.error(f"--iters must be >= 1, got {args.iters}")
     torch.set_num_threads(args.threads)
     stub_kernels()
+    if args.count_launches:
+        print("kernel launches of one HPTR streaming step (WOMD configuration; aten ops that are not views + "
+              "Triton launches):")
+        print(f"  {'backend':10s} {'precision':9s} {'mode':8s} {'launches':>8s} {'aten':>6s} {'triton':>6s} {'pins':>5s}")
+        for backend in ("triton", "reference"):
+            for precision in ("fp32", "bf16"):
+                for capture in (False, True):
+                    r = count_step_launches(backend, precision, capture)
+                    print(f"  {backend:10s} {precision:9s} {r['mode']:8s} {r['launches']:8d} {r['aten']:6d} "
+                          f"{r['triton']:6d} {r['pins']:5d}")
+        return 0
     rows = layer_rows(args.iters) + ([] if args.no_hptr else hptr_rows(args.iters))
     print(f"host time per eager inference call, kernels stubbed ({torch.get_num_threads()} thread(s), "
           f"torch {torch.__version__}):")

@@ -50,24 +50,32 @@ def _caching_allowed(weight: torch.Tensor) -> bool:
     return may_keep_tensors(weight.device) and not _tracked(weight)
 
 
-def _cached(weight: torch.Tensor, tag: Hashable) -> Optional[torch.Tensor]:
+def _stamps(weight: torch.Tensor, also: Tuple) -> Tuple:
+    return (_stamp(weight), *(None if t is None else _stamp(t) for t in also))
+
+
+def _cached(weight: torch.Tensor, tag: Hashable, also: Tuple = ()) -> Optional[torch.Tensor]:
     if _CACHE is None:
         return None
     hit = _CACHE.get(weight, {}).get(tag)
-    return hit[1] if hit is not None and hit[0] == _stamp(weight) else None
+    return hit[1] if hit is not None and hit[0] == _stamps(weight, also) else None
 
 
-def derived(weight: torch.Tensor, tag: Hashable, make: Callable[[], torch.Tensor]) -> torch.Tensor:
-    """``make()`` (a tensor computed from ``weight`` alone, never written by its users), cached
-    on the weight per tag; under :func:`pinned_for_capture` the cached tensor, pinned."""
+def derived(weight: torch.Tensor, tag: Hashable, make: Callable[[], torch.Tensor],
+            also: Tuple[Optional[torch.Tensor], ...] = ()) -> torch.Tensor:
+    """``make()`` (a tensor computed from ``weight`` and the tensors ``also`` alone, never written
+    by its users), cached on the weight per tag; under :func:`pinned_for_capture` the cached
+    tensor, pinned. A tensor of ``also`` (None allowed) updated in place recomputes it too."""
     global _CACHE
-    if not _caching_allowed(weight):
+    if also:  # the others' identities are part of the key (their versions are in the stamp)
+        tag = (tag, *(None if t is None else id(t) for t in also))
+    if not (_caching_allowed(weight) and all(t is None or _caching_allowed(t) for t in also)):
         # (a trace never reads the pins: it would guard on them)
         pins = None if torch.compiler.is_compiling() else getattr(_ACTIVE, "pins", None)
-        if pins is not None and not _tracked(weight):
-            hit = _cached(weight, tag)
+        if pins is not None and not any(t is not None and _tracked(t) for t in (weight, *also)):
+            hit = _cached(weight, tag, also)
             if hit is not None:
-                pins.add(weight, tag, make, hit)
+                pins.add(weight, tag, make, hit, also)
                 return hit
         return make()
     if _CACHE is None:  # keyed by identity, dropped with the weight; never pickled with it
@@ -77,7 +85,7 @@ def derived(weight: torch.Tensor, tag: Hashable, make: Callable[[], torch.Tensor
     per_weight = _CACHE.get(weight)
     if per_weight is None:
         per_weight = _CACHE[weight] = {}
-    stamp = _stamp(weight)
+    stamp = _stamps(weight, also)
     hit = per_weight.get(tag)
     if hit is not None and hit[0] == stamp:
         return hit[1]
@@ -97,23 +105,27 @@ class DerivedPins:
     """The weight-derived tensors a captured CUDA graph reads (see the module docstring)."""
 
     def __init__(self) -> None:
-        # (id(weight), tag) -> [weight, make, tensor, stamp when the tensor was made]
+        # (id(weight), tag) -> [weight, also, make, tensor, stamps when the tensor was made]
         self._entries: Dict[Tuple[int, Hashable], List] = {}
 
     def __len__(self) -> int:
         return len(self._entries)
 
+    def tensors(self) -> List[Tuple[torch.Tensor, Callable[[], torch.Tensor]]]:
+        """(pinned tensor, its make) pairs, in the order the capture read them."""
+        return [(e[3], e[2]) for e in self._entries.values()]
+
     def add(self, weight: torch.Tensor, tag: Hashable, make: Callable[[], torch.Tensor],
-            tensor: torch.Tensor) -> None:
+            tensor: torch.Tensor, also: Tuple = ()) -> None:
         key = (id(weight), tag)
         entry = self._entries.get(key)
-        if entry is not None and entry[2] is not tensor:
+        if entry is not None and entry[3] is not tensor:
             raise RuntimeError(f"one capture read two different derived tensors for tag {tag!r} of one weight")
         if entry is None:
-            self._entries[key] = [weight, make, tensor, _stamp(weight)]
+            self._entries[key] = [weight, tuple(also), make, tensor, _stamps(weight, also)]
 
     def refresh(self) -> int:
-        """Recompute, in place, the pins whose weight changed in place since; returns how many.
+        """Recompute, in place, the pins whose weights changed in place since; returns how many.
 
         In the order the capture read them, so that a pin derived from another pin (a cast of
         the reordered weight) sees it refreshed. Raises RuntimeError when a weight's storage or
@@ -121,26 +133,27 @@ class DerivedPins:
         """
         refreshed = 0
         for (_, tag), entry in self._entries.items():
-            weight, make, tensor, stamp = entry
-            now = _stamp(weight)
-            if now == stamp:
+            weight, also, make, tensor, stamps = entry
+            now = _stamps(weight, also)
+            if now == stamps:
                 continue
-            if tensor.untyped_storage().data_ptr() == weight.untyped_storage().data_ptr():
-                entry[3] = now  # a view of the weight itself (a no-op cast): nothing to recompute
+            for w, before, after in zip((weight, *also), stamps, now):
+                if before is not None and after[1:] != before[1:]:
+                    raise RuntimeError(
+                        f"a weight of shape {list(w.shape)} read by this CUDA graph now has another storage "
+                        f"or device than at capture (the parameter was replaced, or the model moved or cast): "
+                        f"the graph would read the old one; capture again")
+            if not also and tensor.untyped_storage().data_ptr() == weight.untyped_storage().data_ptr():
+                entry[4] = now  # a view of the weight itself (a no-op cast): nothing to recompute
                 _restamp_cache(weight, tag, tensor, now)
                 continue
-            if now[1:] != stamp[1:]:
-                raise RuntimeError(
-                    f"a weight of shape {list(weight.shape)} read by this CUDA graph now has another storage "
-                    f"or device than at capture (the parameter was replaced, or the model moved or cast): "
-                    f"the graph would read the old one; capture again")
             with torch.no_grad(), torch.autocast(tensor.device.type, enabled=False):
                 fresh = make()
                 if fresh.shape != tensor.shape or fresh.dtype != tensor.dtype:
                     raise RuntimeError(f"a derived tensor of a weight of shape {list(weight.shape)} changed "
                                        f"shape or dtype since capture: capture again")
                 tensor.copy_(fresh)
-            entry[3] = now
+            entry[4] = now
             refreshed += 1
             _restamp_cache(weight, tag, tensor, now)
         return refreshed

@@ -10,6 +10,8 @@ call. Run from the repository root: ``python -m pytest tests/test_hptr_graphs.py
 
 from __future__ import annotations
 
+import os
+
 import pytest
 import torch
 import torch.utils._pytree as pytree
@@ -315,6 +317,20 @@ def test_training_module_with_dropout_warns(eager_graphs):
     q, pose = torch.randn(1, 5, 32), torch.randn(1, 5, 3)
     with pytest.warns(UserWarning, match="training mode"):
         eager_graphs.capture(attn, q, q, pose, pose, 3)
+
+
+@pytest.mark.skipif(os.environ.get("TRITON_INTERPRET") != "1", reason="counts through the Triton interpreter")
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_a_capture_recomputes_no_weight_derived_tensor(precision):
+    """Under capture (as hptr.graphs runs it) a streaming step launches what an eager step does:
+    the KNARPE layers' casts and reordered weights are read from their pins, not recomputed."""
+    pytest.importorskip("triton")
+    from benchmarks.host_time import count_step_launches
+
+    eager = count_step_launches("triton", precision, capture=False)
+    captured = count_step_launches("triton", precision, capture=True)
+    assert captured["pins"] >= 7 * 10, captured  # ~7 per KNARPE call, 10 calls per step
+    assert captured["launches"] == eager["launches"], (eager, captured)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -316,14 +316,14 @@ def test_pinned_derived_tensors_are_read_by_a_capture_and_refreshed_in_place(mon
                 captured = call(m)
             assert not reorders and len(pins) >= 5, "the capture recomputed the derived tensors"
             assert torch.equal(captured, warm)
-            storages = [e[2].untyped_storage().data_ptr() for e in pins._entries.values()]
+            storages = [t.untyped_storage().data_ptr() for t, _ in pins.tensors()]
             assert pins.refresh() == 0
             for step in range(2):
                 for p in m.parameters():
                     p.mul_(0.9).add_(0.05 * (step + 1))
                 assert pins.refresh() > 0
                 # each pin holds what its weight now gives, in the storage the graph reads
-                for (weight, make, tensor, _), ptr in zip(pins._entries.values(), storages):
+                for (tensor, make), ptr in zip(pins.tensors(), storages):
                     assert tensor.untyped_storage().data_ptr() == ptr
                     assert torch.equal(tensor, make()), f"step {step} seed={seed}"
             assert pins.refresh() == 0

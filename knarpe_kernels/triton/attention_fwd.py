@@ -854,32 +854,71 @@ def project_inputs(q, kv, in_proj_weight, in_proj_bias, rpe_weight, n_head):
     return q_scaled, qhat, kv_proj, w_rpe
 
 
-def finish_output(z, sigma, kept, lse, w_rpe, rpe_bias, out_proj_weight, out_proj_bias, q_invalid, n_head):
-    """z + W^v_h sigma + b^v * kept -> out projection -> exact zeros for queries with no neighbour."""
+def finish_output(z, sigma, kept, lse, w_rpe, rpe_bias, out_proj_weight, out_proj_bias, q_invalid, n_head,
+                  dropout_p: float = 0.0):
+    """z + W^v_h sigma + b^v * kept -> out projection -> exact zeros for queries with no neighbour.
+
+    Without dropout and without autograd, ``kept`` is 1 (to rounding) for a query with a
+    neighbour and exactly 0 for one without, so both biases ride on it in one small GEMM,
+    ``out = z_all W_out^T + kept [W_out,h b^v_h + b_out / H]_h^T``, and a query with no neighbour
+    (z = sigma = kept = 0) gets exactly 0 with no mask: 4 launches instead of 6 (5 and 7 in bf16).
+    """
     B, M, G, D = z.shape
     H = n_head
     DH = D // H
     d_rpe = sigma.shape[-1]
     cdtype = w_rpe.dtype
+    weights = (rpe_bias, out_proj_weight, out_proj_bias)
+    exact_kept = dropout_p == 0.0 and not (torch.is_grad_enabled() and any(
+        t is not None and t.requires_grad for t in (z, sigma, kept, *weights)))
     with torch.autocast(z.device.type, enabled=False):
         wv = w_rpe[D:].view(H, DH, d_rpe)
         if wv.dtype != sigma.dtype:  # z, sigma accumulate in fp32 whatever the compute dtype
             wv = derived(w_rpe, ("v", sigma.dtype), lambda: w_rpe[D:].to(sigma.dtype)).view(H, DH, d_rpe)
         # z + W^v_h sigma in one batched GEMM: [H, BMG, DH]
         z_all = torch.baddbmm(z.view(-1, H, DH).transpose(0, 1), sigma.view(-1, H, d_rpe).transpose(0, 1),
-                              wv.transpose(1, 2))
-        z_all = z_all.transpose(0, 1).reshape(B, M, G, H, DH)
-        if rpe_bias is not None:
-            z_all = torch.addcmul(z_all, rpe_bias[D:].to(sigma.dtype).view(H, DH), kept[..., None])
+                              wv.transpose(1, 2)).transpose(0, 1)  # [BMG, H, DH], not contiguous
         w_out = derived(out_proj_weight, ("cast", cdtype), lambda: out_proj_weight.to(cdtype))
+        if exact_kept:
+            # the transposition and the cast in one copy
+            z_all = _contiguous_as(z_all, cdtype).view(-1, D)
+            if rpe_bias is None and out_proj_bias is None:
+                out = F.linear(z_all, w_out)
+            else:
+                w_kept = derived(out_proj_weight, ("kept-bias", cdtype),
+                                 lambda: _kept_bias_weight(rpe_bias, out_proj_weight, out_proj_bias, H, cdtype),
+                                 also=(rpe_bias, out_proj_bias))
+                out = torch.addmm(F.linear(kept.view(-1, H).to(cdtype), w_kept), z_all, w_out.t())
+            return out.view(B, M, G, D)
+        if rpe_bias is not None:
+            z_all = torch.addcmul(z_all, rpe_bias[D:].to(sigma.dtype).view(H, DH), kept.view(-1, H, 1))
         b_out = None
         if out_proj_bias is not None:
             b_out = derived(out_proj_bias, ("cast", cdtype), lambda: out_proj_bias.to(cdtype))
-        out = F.linear(z_all.reshape(B, M, G, D).to(cdtype), w_out, b_out)
+        out = F.linear(_contiguous_as(z_all, cdtype).view(B, M, G, D), w_out, b_out)
     empty = torch.isinf(lse[:, :, 0, 0])  # no unmasked neighbour (lse = -inf)
     if q_invalid is not None:
         empty = empty | q_invalid
     return out.masked_fill(empty[:, :, None, None], 0.0)
+
+
+def _contiguous_as(t: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    """A contiguous copy in ``dtype``, cast and transposition in one launch. (``.to`` with
+    contiguous_format returns a same-dtype 3-D tensor as is, however it is strided.)"""
+    return t.contiguous() if t.dtype == dtype else t.to(dtype, memory_format=torch.contiguous_format)
+
+
+def _kept_bias_weight(rpe_bias, out_proj_weight, out_proj_bias, n_head, dtype):
+    """[D, H]: column h is W_out[:, head h] b^v_h + b_out / H (either bias may be None)."""
+    D = out_proj_weight.shape[0]
+    acc = torch.float64 if out_proj_weight.dtype == torch.float64 else torch.float32
+    w = torch.zeros(D, n_head, dtype=acc, device=out_proj_weight.device)
+    if rpe_bias is not None:
+        b_v = rpe_bias[D:].to(acc).view(1, n_head, D // n_head)
+        w += (out_proj_weight.to(acc).view(D, n_head, D // n_head) * b_v).sum(-1)
+    if out_proj_bias is not None:
+        w += out_proj_bias.to(acc)[:, None] / n_head
+    return w.to(dtype)
 
 
 def _eager_inference(*tensors) -> bool:
@@ -931,5 +970,6 @@ def knarpe_attention_triton(q, kv, q_pose, kv_pose, k, in_proj_weight, in_proj_b
             z, sigma, lse, kept = torch.ops.knarpe.attention_core(
                 q_scaled, qhat, kv_proj, q_pose.detach(), kv_pose.detach(), idx, masked, float(dropout_p), seed,
                 deterministic)
-    out = finish_output(z, sigma, kept, lse, w_rpe, rpe_bias, out_proj_weight, out_proj_bias, q_invalid, n_head)
+    out = finish_output(z, sigma, kept, lse, w_rpe, rpe_bias, out_proj_weight, out_proj_bias, q_invalid, n_head,
+                        dropout_p)
     return (out[:, :, 0] if squeeze else out), (idx, masked)

@@ -208,6 +208,16 @@ def markdown(doc, png: Optional[Path], md_path: Path) -> str:
             out.append(f"| {r['scene']} | {r['dtype']} | {r['backend']} | {r.get('stream_kernels')} | "
                        f"{r.get('stream_kernel_us')} | {r.get('offline_kernels')} | {r.get('offline_kernel_us')} |")
         out.append("")
+    graphed = [r for r in rows if r["measure"] == "stream_graphed" and r.get("graph_top_kernels")]
+    if graphed:
+        out += ["Where a graphed streaming step's device time goes (profiler, one replay; the kernels taking "
+                "the most time, by name):", "", "| scene | dtype | backend | kernels | kernel us | top kernels "
+                "(calls, us) |", "|---|---|---|---|---|---|"]
+        for r in graphed:
+            top = "; ".join(f"{k['name'][:60]} ({k['calls']}, {k['us']})" for k in r["graph_top_kernels"][:5])
+            out.append(f"| {r['scene']} | {r['dtype']} | {r['backend']} | {r.get('graph_kernels')} | "
+                       f"{r.get('graph_kernel_us')} | {top} |")
+        out.append("")
     if summary.get("targets"):
         out += ["Targets (H100, bf16):", ""]
         for t in summary["targets"]:

@@ -107,6 +107,8 @@ class DerivedPins:
     def __init__(self) -> None:
         # (id(weight), tag) -> [weight, also, make, tensor, stamps when the tensor was made]
         self._entries: Dict[Tuple[int, Hashable], List] = {}
+        # id -> [tensor, version, data_ptr] of every distinct weight: the cheap check of a call
+        self._watch: Dict[int, List] = {}
 
     def __len__(self) -> int:
         return len(self._entries)
@@ -123,6 +125,12 @@ class DerivedPins:
             raise RuntimeError(f"one capture read two different derived tensors for tag {tag!r} of one weight")
         if entry is None:
             self._entries[key] = [weight, tuple(also), make, tensor, _stamps(weight, also)]
+            for t in (weight, *also):
+                if t is not None and id(t) not in self._watch:
+                    self._watch[id(t)] = [t, t._version, t.data_ptr()]
+
+    def _unchanged(self) -> bool:
+        return all(t._version == version and t.data_ptr() == ptr for t, version, ptr in self._watch.values())
 
     def refresh(self) -> int:
         """Recompute, in place, the pins whose weights changed in place since; returns how many.
@@ -131,6 +139,8 @@ class DerivedPins:
         the reordered weight) sees it refreshed. Raises RuntimeError when a weight's storage or
         device changed (the graph reads the old storage: capture again).
         """
+        if self._unchanged():  # the usual call: ~0.2 us per weight on the host
+            return 0
         refreshed = 0
         for (_, tag), entry in self._entries.items():
             weight, also, make, tensor, stamps = entry
@@ -156,6 +166,8 @@ class DerivedPins:
             entry[4] = now
             refreshed += 1
             _restamp_cache(weight, tag, tensor, now)
+        for watched in self._watch.values():
+            watched[1:] = [watched[0]._version, watched[0].data_ptr()]
         return refreshed
 
 

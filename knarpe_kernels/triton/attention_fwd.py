@@ -844,14 +844,51 @@ def project_inputs(q, kv, in_proj_weight, in_proj_bias, rpe_weight, n_head):
         if in_proj_bias is not None:
             b_q = derived(in_proj_bias, ("q_scaled", cdtype), lambda: (in_proj_bias[:D] * scale).to(cdtype))
             b_kv = derived(in_proj_bias, ("kv", cdtype), lambda: in_proj_bias[D:].to(cdtype))
-        q_scaled = F.linear(q.to(cdtype), w_q, b_q).contiguous()  # [B, M, G, D]
+        q_c = q.to(cdtype)
+        q_scaled = F.linear(q_c, w_q, b_q).contiguous()  # [B, M, G, D]
         kv_proj = F.linear(kv.to(cdtype), w_kv, b_kv).contiguous()  # [B, N, 2D]
         # internal channel order (views and one cat, no index tensor)
         w_rpe = derived(rpe_weight, ("internal", cdtype), lambda: to_internal_rpe_order(rpe_weight).to(cdtype))
-        # qhat_gh = W^k_h^T q_gh: [H, B*M*G, DH] @ [H, DH, d_rpe]
-        qhat = torch.bmm(q_scaled.view(-1, H, DH).transpose(0, 1), w_rpe[:D].view(H, DH, d_rpe))
-        qhat = qhat.transpose(0, 1).reshape(B, M, G, H, d_rpe).contiguous()
+        weights = (in_proj_weight, in_proj_bias, rpe_weight)
+        if cdtype in (torch.bfloat16, torch.float16) and not (torch.is_grad_enabled() and any(
+                t is not None and t.requires_grad for t in (q, *weights))):
+            # inference in 16 bits: qhat straight from q with the folded weight W^k_h^T W^q_h / sqrt(d_head),
+            # one GEMM writing [B*M*G, H*d_rpe] in place of a batched GEMM and a transposing copy (its
+            # 4x FLOPs cost nothing on tensor cores; in fp32 they would, for large batches)
+            w_hat = derived(in_proj_weight, ("qhat", cdtype), lambda: _qhat_weight(in_proj_weight, rpe_weight, H, scale)
+                            .to(cdtype), also=(rpe_weight,))
+            b_hat = None
+            if in_proj_bias is not None:
+                b_hat = derived(in_proj_bias, ("qhat", cdtype), lambda: _qhat_bias(in_proj_bias, rpe_weight, H, scale)
+                                .to(cdtype), also=(rpe_weight,))
+            qhat = F.linear(q_c, w_hat, b_hat).view(B, M, G, H, d_rpe)
+        else:
+            # qhat_gh = W^k_h^T q_gh: [H, B*M*G, DH] @ [H, DH, d_rpe]
+            qhat = torch.bmm(q_scaled.view(-1, H, DH).transpose(0, 1), w_rpe[:D].view(H, DH, d_rpe))
+            qhat = qhat.transpose(0, 1).reshape(B, M, G, H, d_rpe).contiguous()
     return q_scaled, qhat, kv_proj, w_rpe
+
+
+def _rpe_key_weight(rpe_weight, n_head, acc):
+    """[H, d_head, d_rpe]: W^k_h in the internal channel order, in the accumulation dtype."""
+    D = rpe_weight.shape[0] // 2
+    return to_internal_rpe_order(rpe_weight[:D].to(acc)).view(n_head, D // n_head, rpe_weight.shape[1])
+
+
+def _qhat_weight(in_proj_weight, rpe_weight, n_head, scale):
+    """[H * d_rpe, D]: rows (h, c) of W^k_h^T W^q_h / sqrt(d_head), so that qhat = x W^T + b."""
+    D = in_proj_weight.shape[1]
+    acc = torch.float64 if in_proj_weight.dtype == torch.float64 else torch.float32
+    w_q = (in_proj_weight[:D].to(acc) * scale).view(n_head, D // n_head, D)  # [H, DH, D]
+    return torch.bmm(_rpe_key_weight(rpe_weight, n_head, acc).transpose(1, 2), w_q).reshape(-1, D)
+
+
+def _qhat_bias(in_proj_bias, rpe_weight, n_head, scale):
+    """[H * d_rpe]: W^k_h^T b^q_h / sqrt(d_head)."""
+    D = in_proj_bias.shape[0] // 3
+    acc = torch.float64 if in_proj_bias.dtype == torch.float64 else torch.float32
+    b_q = (in_proj_bias[:D].to(acc) * scale).view(n_head, 1, D // n_head)  # [H, 1, DH]
+    return torch.bmm(b_q, _rpe_key_weight(rpe_weight, n_head, acc)).reshape(-1)
 
 
 def finish_output(z, sigma, kept, lse, w_rpe, rpe_bias, out_proj_weight, out_proj_bias, q_invalid, n_head,

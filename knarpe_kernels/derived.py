@@ -28,13 +28,14 @@ from __future__ import annotations
 
 import contextlib
 import threading
+import weakref
 from typing import Callable, Dict, Hashable, Iterator, List, Optional, Tuple
 
 import torch
 
 from .dispatch import may_keep_tensors
 
-_CACHE = None  # WeakIdKeyDictionary: weight -> {tag: (stamp, tensor)}
+_CACHE = None  # WeakIdKeyDictionary: weight -> {tag: (stamps, tensor, weakrefs of the also tensors)}
 _ACTIVE = threading.local()  # .pins: the DerivedPins of this thread's capture, if any
 
 
@@ -54,11 +55,22 @@ def _stamps(weight: torch.Tensor, also: Tuple) -> Tuple:
     return (_stamp(weight), *(None if t is None else _stamp(t) for t in also))
 
 
+def _refs(also: Tuple) -> Tuple:
+    return tuple(None if t is None else weakref.ref(t) for t in also)
+
+
+def _valid(hit, weight: torch.Tensor, also: Tuple) -> bool:
+    """A cache entry (stamps, tensor, refs) made from these very tensors at their current versions
+    (the refs rule out a new tensor that reuses a freed one's id and memory)."""
+    return (hit is not None and hit[0] == _stamps(weight, also)
+            and all((r is None) == (t is None) and (r is None or r() is t) for r, t in zip(hit[2], also)))
+
+
 def _cached(weight: torch.Tensor, tag: Hashable, also: Tuple = ()) -> Optional[torch.Tensor]:
     if _CACHE is None:
         return None
     hit = _CACHE.get(weight, {}).get(tag)
-    return hit[1] if hit is not None and hit[0] == _stamps(weight, also) else None
+    return hit[1] if _valid(hit, weight, also) else None
 
 
 def derived(weight: torch.Tensor, tag: Hashable, make: Callable[[], torch.Tensor],
@@ -85,12 +97,11 @@ def derived(weight: torch.Tensor, tag: Hashable, make: Callable[[], torch.Tensor
     per_weight = _CACHE.get(weight)
     if per_weight is None:
         per_weight = _CACHE[weight] = {}
-    stamp = _stamps(weight, also)
     hit = per_weight.get(tag)
-    if hit is not None and hit[0] == stamp:
+    if _valid(hit, weight, also):
         return hit[1]
     out = make()
-    per_weight[tag] = (stamp, out)
+    per_weight[tag] = (_stamps(weight, also), out, _refs(also))
     return out
 
 
@@ -98,7 +109,7 @@ def _restamp_cache(weight: torch.Tensor, tag: Hashable, tensor: torch.Tensor, st
     """A refreshed pin that is also the eager cache's tensor is current again: eager calls reuse it."""
     per_weight = _CACHE.get(weight) if _CACHE is not None else None
     if per_weight is not None and tag in per_weight and per_weight[tag][1] is tensor:
-        per_weight[tag] = (stamp, tensor)
+        per_weight[tag] = (stamp, tensor, per_weight[tag][2])
 
 
 class DerivedPins:

@@ -272,6 +272,16 @@ def test_cached_weight_derivatives_follow_weight_changes():
         m.load_state_dict(kk.KnarpeAttention(32, 2).state_dict())  # copy_ into the same tensors
         ref.load_state_dict(m.state_dict())
         assert rel_err(m(*args), ref(*args)) <= 1e-5, f"seed={seed}"
+        # new bias objects beside the same weights (the epilogue's bias columns depend on both)
+        m.out_proj_bias = torch.nn.Parameter(torch.randn_like(m.out_proj_bias))
+        m.mlp_rpe.bias = torch.nn.Parameter(torch.randn_like(m.mlp_rpe.bias))
+        ref.load_state_dict(m.state_dict())
+        assert rel_err(m(*args), ref(*args)) <= 1e-5, f"seed={seed}"
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            m(*args)
+            m.in_proj_bias = torch.nn.Parameter(torch.randn_like(m.in_proj_bias))  # qhat's folded bias
+            ref.load_state_dict(m.state_dict())
+            assert rel_err(m(*args).float(), ref(*args).float()) <= 2e-2, f"seed={seed}"
         m.double()  # new tensors
         ref.double()
         ref.load_state_dict(m.state_dict())

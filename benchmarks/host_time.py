@@ -17,6 +17,7 @@ is faster or slower, and a CUDA launch costs a few microseconds more than a smal
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import sys
 import time
@@ -97,6 +98,24 @@ _VIEW_OPS = frozenset((
     "expand_as"))
 
 
+@contextlib.contextmanager
+def simulated_capture():
+    """What a CUDA-graph capture changes for the host code, on the CPU: nothing made now may be
+    kept (``may_keep_tensors`` is False in every module that reads it)."""
+    import knarpe_kernels.derived as kd
+    from knarpe_kernels import ops
+    from knarpe_kernels.triton import attention_fwd
+
+    patched = [(m, m.may_keep_tensors) for m in (kd, ops, attention_fwd)]
+    for module, _ in patched:
+        module.may_keep_tensors = lambda device: False
+    try:
+        yield
+    finally:
+        for module, fn in patched:
+            module.may_keep_tensors = fn
+
+
 def count_step_launches(backend: str, precision: str, capture: bool, agents: int = 16, polylines: int = 64) -> Dict:
     """Kernel launches of one HPTR streaming step (WOMD configuration), counted on the CPU:
     every aten op that is not a view or an allocation, plus every Triton launch. ``capture``
@@ -104,7 +123,6 @@ def count_step_launches(backend: str, precision: str, capture: bool, agents: int
     weight-derived tensors pinned). CPU autocast stands in for CUDA's; counts do not depend on
     the sizes."""
     import collections
-    import contextlib
 
     import triton.runtime.interpreter as interpreter
     from torch.utils._python_dispatch import TorchDispatchMode
@@ -112,8 +130,6 @@ def count_step_launches(backend: str, precision: str, capture: bool, agents: int
     import hptr
     import knarpe_kernels.derived as kd
     from benchmarks.bench_hptr import MAP_KEYS, STEP_KEYS, make_scene
-    from knarpe_kernels import ops
-    from knarpe_kernels.triton import attention_fwd
 
     counts: collections.Counter = collections.Counter()
 
@@ -128,23 +144,21 @@ def count_step_launches(backend: str, precision: str, capture: bool, agents: int
     model = hptr.HPTR(backend=backend).eval()
     run = interpreter.InterpretedFunction.run
     interpreter.InterpretedFunction.run = lambda self, *a, **k: counts.update(["triton"])
-    patched = [(m, m.may_keep_tensors) for m in (kd, ops, attention_fwd)]
     pins = kd.DerivedPins()
     try:
         with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16"):
             session = model.stream(*(inputs[k] for k in MAP_KEYS))
             args = {k: inputs[k] for k in STEP_KEYS}
             session.step(**args)  # the warm-up
-            if capture:
-                for module, _ in patched:
-                    module.may_keep_tensors = lambda device: False
             counts.clear()
-            with Count(), (kd.pinned_for_capture(pins) if capture else contextlib.nullcontext()):
+            with contextlib.ExitStack() as stack:
+                if capture:
+                    stack.enter_context(simulated_capture())
+                    stack.enter_context(kd.pinned_for_capture(pins))
+                stack.enter_context(Count())
                 session.step(**args)
     finally:
         interpreter.InterpretedFunction.run = run
-        for module, fn in patched:
-            module.may_keep_tensors = fn
     return {"backend": backend, "precision": precision, "mode": "capture" if capture else "eager",
             "aten": counts["aten"], "triton": counts["triton"], "launches": counts["aten"] + counts["triton"],
             "pins": len(pins)}

@@ -43,12 +43,13 @@ def _stamp(weight: torch.Tensor) -> Tuple:
     return (weight._version, weight.data_ptr(), weight.device)
 
 
-def _tracked(weight: torch.Tensor) -> bool:
-    return torch.is_grad_enabled() and weight.requires_grad
+def tracked(*tensors: Optional[torch.Tensor]) -> bool:
+    """Whether autograd records this call for any of ``tensors`` (None entries are skipped)."""
+    return torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in tensors)
 
 
 def _caching_allowed(weight: torch.Tensor) -> bool:
-    return may_keep_tensors(weight.device) and not _tracked(weight)
+    return may_keep_tensors(weight.device) and not tracked(weight)
 
 
 def _stamps(weight: torch.Tensor, also: Tuple) -> Tuple:
@@ -84,7 +85,7 @@ def derived(weight: torch.Tensor, tag: Hashable, make: Callable[[], torch.Tensor
     if not (_caching_allowed(weight) and all(t is None or _caching_allowed(t) for t in also)):
         # (a trace never reads the pins: it would guard on them)
         pins = None if torch.compiler.is_compiling() else getattr(_ACTIVE, "pins", None)
-        if pins is not None and not any(t is not None and _tracked(t) for t in (weight, *also)):
+        if pins is not None and not tracked(weight, *also):
             hit = _cached(weight, tag, also)
             if hit is not None:
                 pins.add(weight, tag, make, hit, also)
@@ -196,4 +197,4 @@ def pinned_for_capture(pins: DerivedPins) -> Iterator[DerivedPins]:
         _ACTIVE.pins = outer
 
 
-__all__ = ["derived", "DerivedPins", "pinned_for_capture"]
+__all__ = ["derived", "tracked", "DerivedPins", "pinned_for_capture"]

@@ -289,18 +289,11 @@ def test_cached_weight_derivatives_follow_weight_changes():
         assert rel_err(m(*a64), ref(*a64)) <= 1e-10, f"seed={seed}"
 
 
-def _capturing(monkeypatch):
-    """What a CUDA-graph capture changes for the host code: nothing made now may be kept."""
-    from knarpe_kernels import derived, ops
-
-    for module in (derived, ops, attention_fwd):
-        monkeypatch.setattr(module, "may_keep_tensors", lambda device: False)
-
-
 @pytest.mark.parametrize("precision", ["fp32", "bf16"])
 def test_pinned_derived_tensors_are_read_by_a_capture_and_refreshed_in_place(monkeypatch, precision):
     """hptr.graphs / bench capture: the weight-derived tensors of the warm-up are read, not
     recomputed, and refreshed in place (same storage) after an in-place weight update."""
+    from benchmarks.host_time import simulated_capture
     from knarpe_kernels.derived import DerivedPins, derived, pinned_for_capture
 
     seed = fresh_seed()
@@ -317,8 +310,7 @@ def test_pinned_derived_tensors_are_read_by_a_capture_and_refreshed_in_place(mon
     pins = DerivedPins()
     with torch.no_grad():
         warm = call(m)  # the warm-up: fills the cache
-        with monkeypatch.context() as patch:
-            _capturing(patch)
+        with monkeypatch.context() as patch, simulated_capture():
             reorders = []
             real_reorder = attention_fwd.to_internal_rpe_order
             patch.setattr(attention_fwd, "to_internal_rpe_order", lambda w: reorders.append(1) or real_reorder(w))
@@ -352,8 +344,7 @@ def test_pinned_derived_tensors_are_read_by_a_capture_and_refreshed_in_place(mon
             pass
     # a capture with nothing cached recomputes (the plain-capture behaviour) and pins nothing
     fresh = DerivedPins()
-    with monkeypatch.context() as patch, torch.no_grad():
-        _capturing(patch)
+    with simulated_capture(), torch.no_grad():
         with pinned_for_capture(fresh):
             derived(torch.ones(3), "never-cached", lambda: torch.zeros(3))
     assert len(fresh) == 0

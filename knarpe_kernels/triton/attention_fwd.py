@@ -39,7 +39,7 @@ from triton.compiler.errors import CompilationError
 from triton.runtime.errors import OutOfResources
 
 from .. import ops, reference
-from ..derived import derived
+from ..derived import derived, tracked
 from ..dispatch import autocast_on, autotune_on, interpreter_on, logger, may_keep_tensors
 from ..encoding import xy_frequencies
 from ..reference import to_internal_rpe_order
@@ -850,8 +850,7 @@ def project_inputs(q, kv, in_proj_weight, in_proj_bias, rpe_weight, n_head):
         # internal channel order (views and one cat, no index tensor)
         w_rpe = derived(rpe_weight, ("internal", cdtype), lambda: to_internal_rpe_order(rpe_weight).to(cdtype))
         weights = (in_proj_weight, in_proj_bias, rpe_weight)
-        if cdtype in (torch.bfloat16, torch.float16) and not (torch.is_grad_enabled() and any(
-                t is not None and t.requires_grad for t in (q, *weights))):
+        if cdtype in (torch.bfloat16, torch.float16) and not tracked(q, *weights):
             # inference in 16 bits: qhat straight from q with the folded weight W^k_h^T W^q_h / sqrt(d_head),
             # one GEMM writing [B*M*G, H*d_rpe] in place of a batched GEMM and a transposing copy (its
             # 4x FLOPs cost nothing on tensor cores; in fp32 they would, for large batches)
@@ -906,8 +905,7 @@ def finish_output(z, sigma, kept, lse, w_rpe, rpe_bias, out_proj_weight, out_pro
     d_rpe = sigma.shape[-1]
     cdtype = w_rpe.dtype
     weights = (rpe_bias, out_proj_weight, out_proj_bias)
-    exact_kept = dropout_p == 0.0 and not (torch.is_grad_enabled() and any(
-        t is not None and t.requires_grad for t in (z, sigma, kept, *weights)))
+    exact_kept = dropout_p == 0.0 and not tracked(z, sigma, kept, *weights)
     with torch.autocast(z.device.type, enabled=False):
         wv = w_rpe[D:].view(H, DH, d_rpe)
         if wv.dtype != sigma.dtype:  # z, sigma accumulate in fp32 whatever the compute dtype
@@ -963,7 +961,7 @@ def _eager_inference(*tensors) -> bool:
     (their subclasses, e.g. FakeTensor, are not plain) and on a device that runs the kernels."""
     if torch.compiler.is_compiling():
         return False
-    if torch.is_grad_enabled() and any(t.requires_grad for t in tensors):
+    if tracked(*tensors):
         return False
     return all(type(t) is torch.Tensor for t in tensors) and ops.kernels_run_on(tensors[0])
 

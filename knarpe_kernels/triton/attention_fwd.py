@@ -863,8 +863,14 @@ def project_inputs(q, kv, in_proj_weight, in_proj_bias, rpe_weight, n_head):
             qhat = F.linear(q_c, w_hat, b_hat).view(B, M, G, H, d_rpe)
         else:
             # qhat_gh = W^k_h^T q_gh: [H, B*M*G, DH] @ [H, DH, d_rpe]
-            qhat = torch.bmm(q_scaled.view(-1, H, DH).transpose(0, 1), w_rpe[:D].view(H, DH, d_rpe))
-            qhat = qhat.transpose(0, 1).reshape(B, M, G, H, d_rpe).contiguous()
+            q_heads, w_k = q_scaled.view(-1, H, DH).transpose(0, 1), w_rpe[:D].view(H, DH, d_rpe)
+            if tracked(q, *weights) or torch.compiler.is_compiling():
+                qhat = torch.bmm(q_heads, w_k).transpose(0, 1).reshape(B, M, G, H, d_rpe).contiguous()
+            else:
+                # the batched GEMM writes the kernels' [B*M*G, H, d_rpe] layout through strides: no copy
+                qhat = torch.empty(B * M * G, H, d_rpe, dtype=q_scaled.dtype, device=device)
+                torch.bmm(q_heads, w_k, out=qhat.transpose(0, 1))
+                qhat = qhat.view(B, M, G, H, d_rpe)
     return q_scaled, qhat, kv_proj, w_rpe
 
 
@@ -897,7 +903,8 @@ def finish_output(z, sigma, kept, lse, w_rpe, rpe_bias, out_proj_weight, out_pro
     Without dropout and without autograd, ``kept`` is 1 (to rounding) for a query with a
     neighbour and exactly 0 for one without, so both biases ride on it in one small GEMM,
     ``out = z_all W_out^T + kept [W_out,h b^v_h + b_out / H]_h^T``, and a query with no neighbour
-    (z = sigma = kept = 0) gets exactly 0 with no mask: 4 launches instead of 6 (5 and 7 in bf16).
+    (z = sigma = kept = 0) gets exactly 0 with no mask; ``W^v_h sigma`` is added into z in place:
+    3 launches instead of 6 (5 instead of 7 in bf16).
     """
     B, M, G, D = z.shape
     H = n_head
@@ -910,13 +917,15 @@ def finish_output(z, sigma, kept, lse, w_rpe, rpe_bias, out_proj_weight, out_pro
         wv = w_rpe[D:].view(H, DH, d_rpe)
         if wv.dtype != sigma.dtype:  # z, sigma accumulate in fp32 whatever the compute dtype
             wv = derived(w_rpe, ("v", sigma.dtype), lambda: w_rpe[D:].to(sigma.dtype)).view(H, DH, d_rpe)
-        # z + W^v_h sigma in one batched GEMM: [H, BMG, DH]
-        z_all = torch.baddbmm(z.view(-1, H, DH).transpose(0, 1), sigma.view(-1, H, d_rpe).transpose(0, 1),
-                              wv.transpose(1, 2)).transpose(0, 1)  # [BMG, H, DH], not contiguous
         w_out = derived(out_proj_weight, ("cast", cdtype), lambda: out_proj_weight.to(cdtype))
+        z_heads = z.view(-1, H, DH).transpose(0, 1)  # [H, BMG, DH]
+        sigma_heads = sigma.view(-1, H, d_rpe).transpose(0, 1)
         if exact_kept:
-            # the transposition and the cast in one copy
-            z_all = _contiguous_as(z_all, cdtype).view(-1, D)
+            # z += W^v_h sigma in place (z is this call's own untracked buffer): the GEMM writes
+            # z's [BMG, D] layout through strides, so fp32 needs no transposing copy, 16-bit one cast
+            z_heads.baddbmm_(sigma_heads, wv.transpose(1, 2))
+            z_all = z.view(-1, D)
+            z_all = z_all if z_all.dtype == cdtype else z_all.to(cdtype)
             if rpe_bias is None and out_proj_bias is None:
                 out = F.linear(z_all, w_out)
             else:
@@ -925,6 +934,8 @@ def finish_output(z, sigma, kept, lse, w_rpe, rpe_bias, out_proj_weight, out_pro
                                  also=(rpe_bias, out_proj_bias))
                 out = torch.addmm(F.linear(kept.view(-1, H).to(cdtype), w_kept), z_all, w_out.t())
             return out.view(B, M, G, D)
+        # z + W^v_h sigma in one batched GEMM
+        z_all = torch.baddbmm(z_heads, sigma_heads, wv.transpose(1, 2)).transpose(0, 1)  # [BMG, H, DH], strided
         if rpe_bias is not None:
             z_all = torch.addcmul(z_all, rpe_bias[D:].to(sigma.dtype).view(H, DH), kept.view(-1, H, 1))
         b_out = None

@@ -135,8 +135,9 @@ def count_step_launches(backend: str, precision: str, capture: bool, agents: int
 
     class Count(TorchDispatchMode):
         def __torch_dispatch__(self, func, types, args=(), kwargs=None):
-            name = func.__name__.split(".")[0]
-            if name not in _VIEW_OPS:
+            # a knarpe custom op is no launch itself: its Triton launches are counted below, and
+            # its implementation runs outside this mode
+            if func.namespace == "aten" and func.__name__.split(".")[0] not in _VIEW_OPS:
                 counts["aten"] += 1
             return func(*args, **(kwargs or {}))
 

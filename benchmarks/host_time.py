@@ -120,8 +120,10 @@ def count_step_launches(backend: str, precision: str, capture: bool, agents: int
     """Kernel launches of one HPTR streaming step (WOMD configuration), counted on the CPU:
     every aten op that is not a view or an allocation, plus every Triton launch. ``capture``
     runs the step as a CUDA-graph capture by hptr.graphs sees it (nothing made may be kept,
-    weight-derived tensors pinned). CPU autocast stands in for CUDA's; counts do not depend on
-    the sizes."""
+    weight-derived tensors pinned, autocast's cast cache off); an eager step runs in its own
+    autocast context, as ``with torch.autocast(...): session.step(...)`` does (autocast's cache
+    then holds nothing from earlier steps). ``weight_casts`` counts the copies made of the model's
+    parameters. CPU autocast stands in for CUDA's; counts do not depend on the sizes."""
     import collections
 
     import triton.runtime.interpreter as interpreter
@@ -137,32 +139,43 @@ def count_step_launches(backend: str, precision: str, capture: bool, agents: int
         def __torch_dispatch__(self, func, types, args=(), kwargs=None):
             # a knarpe custom op is no launch itself: its Triton launches are counted below, and
             # its implementation runs outside this mode
-            if func.namespace == "aten" and func.__name__.split(".")[0] not in _VIEW_OPS:
+            name = func.__name__.split(".")[0]
+            if func.namespace == "aten" and name not in _VIEW_OPS:
                 counts["aten"] += 1
+                if name == "_to_copy" and args and any(args[0] is p for p in params):
+                    counts["weight_casts"] += 1
             return func(*args, **(kwargs or {}))
 
     inputs = make_scene(agents, polylines, n_tl=8, seed=0)
     model = hptr.HPTR(backend=backend).eval()
+    params = list(model.parameters())
+
+    def autocast():
+        return torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16", cache_enabled=not capture)
+
     run = interpreter.InterpretedFunction.run
     interpreter.InterpretedFunction.run = lambda self, *a, **k: counts.update(["triton"])
     pins = kd.DerivedPins()
     try:
-        with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16"):
-            session = model.stream(*(inputs[k] for k in MAP_KEYS))
+        with torch.no_grad():
+            with autocast():
+                session = model.stream(*(inputs[k] for k in MAP_KEYS))
             args = {k: inputs[k] for k in STEP_KEYS}
-            session.step(**args)  # the warm-up
+            with autocast():
+                session.step(**args)  # the warm-up
             counts.clear()
             with contextlib.ExitStack() as stack:
                 if capture:
                     stack.enter_context(simulated_capture())
                     stack.enter_context(kd.pinned_for_capture(pins))
+                stack.enter_context(autocast())
                 stack.enter_context(Count())
                 session.step(**args)
     finally:
         interpreter.InterpretedFunction.run = run
     return {"backend": backend, "precision": precision, "mode": "capture" if capture else "eager",
             "aten": counts["aten"], "triton": counts["triton"], "launches": counts["aten"] + counts["triton"],
-            "pins": len(pins)}
+            "weight_casts": counts["weight_casts"], "pins": len(pins)}
 
 
 def main(argv=None) -> int:
@@ -185,13 +198,14 @@ def main(argv=None) -> int:
     if args.count_launches:
         print("kernel launches of one HPTR streaming step (WOMD configuration; aten ops that are not views + "
               "Triton launches):")
-        print(f"  {'backend':10s} {'precision':9s} {'mode':8s} {'launches':>8s} {'aten':>6s} {'triton':>6s} {'pins':>5s}")
+        print(f"  {'backend':10s} {'precision':9s} {'mode':8s} {'launches':>8s} {'aten':>6s} {'triton':>6s} "
+              f"{'weight casts':>12s} {'pins':>5s}")
         for backend in ("triton", "reference"):
             for precision in ("fp32", "bf16"):
                 for capture in (False, True):
                     r = count_step_launches(backend, precision, capture)
                     print(f"  {backend:10s} {precision:9s} {r['mode']:8s} {r['launches']:8d} {r['aten']:6d} "
-                          f"{r['triton']:6d} {r['pins']:5d}")
+                          f"{r['triton']:6d} {r['weight_casts']:12d} {r['pins']:5d}")
         return 0
     rows = layer_rows(args.iters) + ([] if args.no_hptr else hptr_rows(args.iters))
     print(f"host time per eager inference call, kernels stubbed ({torch.get_num_threads()} thread(s), "

@@ -27,10 +27,39 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from knarpe_kernels import KnarpeAttention
+from knarpe_kernels.derived import derived, tracked
 
 Knn = Tuple[Tensor, Tensor]
 
 SELF_ATTENTION_KINDS = (None, "knarpe", "full")
+
+
+def linear(x: Tensor, weight: Tensor, bias: Optional[Tensor] = None) -> Tensor:
+    """``F.linear``; under autocast, in inference, with the weight and bias cast once.
+
+    Autocast casts an fp32 weight to its dtype on every call unless its cast cache holds it, and
+    that cache lives only as long as the outermost autocast context and is off in a CUDA-graph
+    capture (``hptr.graphs``: cached casts would be freed under the graph). Here the cast copies
+    are weight-derived tensors (:mod:`knarpe_kernels.derived`): kept while the weight is
+    unchanged, recomputed after an in-place update, pinned and refreshed in a capture. Same
+    values as autocast's casts, so the same outputs; ~60 launches fewer per bf16 streaming step.
+    Training (autograd tracks the weight) and tracing keep autocast's own casts.
+    """
+    device = x.device.type
+    if (torch.is_autocast_enabled(device) and weight.dtype == torch.float32 and not tracked(weight, bias)
+            and not torch.compiler.is_compiling()):
+        dtype = torch.get_autocast_dtype(device)
+        weight = derived(weight, ("autocast", dtype), lambda: weight.to(dtype))
+        if bias is not None:
+            bias = derived(bias, ("autocast", dtype), lambda: bias.to(dtype))
+    return F.linear(x, weight, bias)
+
+
+class Linear(nn.Linear):
+    """``nn.Linear`` (same parameters and state-dict names) whose forward is :func:`linear`."""
+
+    def forward(self, x: Tensor) -> Tensor:
+        return linear(x, self.weight, self.bias)
 
 
 class MLP(nn.Module):
@@ -44,7 +73,7 @@ class MLP(nn.Module):
         super().__init__()
         if len(dims) < 2:
             raise ValueError(f"an MLP needs at least an input and an output size, got dims={list(dims)}")
-        self.linears = nn.ModuleList(nn.Linear(a, b) for a, b in zip(dims[:-1], dims[1:]))
+        self.linears = nn.ModuleList(Linear(a, b) for a, b in zip(dims[:-1], dims[1:]))
         self.final_relu = final_relu
 
     def forward(self, x: Tensor, valid: Optional[Tensor] = None) -> Tensor:
@@ -78,7 +107,7 @@ class PointNet(nn.Module):
         if hidden_dim % 2:
             raise ValueError(f"PointNet hidden_dim must be even (stages concat two halves), got {hidden_dim}")
         self.node_mlp = MLP([in_dim, hidden_dim, hidden_dim])
-        self.pool_linears = nn.ModuleList(nn.Linear(hidden_dim, hidden_dim // 2) for _ in range(n_layer - 1))
+        self.pool_linears = nn.ModuleList(Linear(hidden_dim, hidden_dim // 2) for _ in range(n_layer - 1))
 
     def forward(self, x: Tensor, valid: Tensor) -> Tuple[Tensor, Tensor]:
         pad = ~valid[..., None]
@@ -123,11 +152,11 @@ class FullSelfAttention(nn.Module):
     def forward(self, x: Tensor) -> Tensor:
         *lead, G, D = x.shape
         H = self.n_head
-        q, k, v = F.linear(x, self.in_proj_weight, self.in_proj_bias).reshape(*lead, G, 3, H, D // H).unbind(-3)
+        q, k, v = linear(x, self.in_proj_weight, self.in_proj_bias).reshape(*lead, G, 3, H, D // H).unbind(-3)
         q, k, v = (t.transpose(-2, -3) for t in (q, k, v))  # [..., H, G, dh]
         p = self.dropout if self.training else 0.0
         z = F.scaled_dot_product_attention(q, k, v, dropout_p=p)
-        return F.linear(z.transpose(-2, -3).reshape(*lead, G, D), self.out_proj_weight, self.out_proj_bias)
+        return linear(z.transpose(-2, -3).reshape(*lead, G, D), self.out_proj_weight, self.out_proj_bias)
 
 
 class FeedForward(nn.Module):
@@ -136,8 +165,8 @@ class FeedForward(nn.Module):
     def __init__(self, d_model: int, d_ff: int, dropout: float) -> None:
         super().__init__()
         self.norm = nn.LayerNorm(d_model)
-        self.linear1 = nn.Linear(d_model, d_ff)
-        self.linear2 = nn.Linear(d_ff, d_model)
+        self.linear1 = Linear(d_model, d_ff)
+        self.linear2 = Linear(d_ff, d_model)
         self.dropout_inner = nn.Dropout(dropout)
         self.dropout_out = nn.Dropout(dropout)
 

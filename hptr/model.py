@@ -29,7 +29,7 @@ from torch import Tensor, nn
 
 from knarpe_kernels import knn_select
 
-from .layers import MLP, Knn, PointNet, TransformerLayer
+from .layers import MLP, Knn, Linear, PointNet, TransformerLayer
 
 BACKEND_CHOICES = ("auto", "triton", "native", "reference")
 
@@ -73,7 +73,7 @@ class AgentAnchors(nn.Module):
         embedding = torch.empty(n_types, n_anchors, d_model)
         nn.init.xavier_normal_(embedding)
         self.embedding = nn.Parameter(embedding * init_scale)
-        self.combine = nn.Linear(2 * d_model, d_model, bias=False)
+        self.combine = Linear(2 * d_model, d_model, bias=False)
 
     def forward(self, agent_emb: Tensor, agent_type: Tensor, agent_valid: Tensor) -> Tensor:
         anchors = torch.einsum("bat,tgd->bagd", agent_type, self.embedding)  # [B, A, G, D]

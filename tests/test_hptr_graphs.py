@@ -323,7 +323,8 @@ def test_training_module_with_dropout_warns(eager_graphs):
 @pytest.mark.parametrize("precision", ["fp32", "bf16"])
 def test_a_capture_recomputes_no_weight_derived_tensor(precision):
     """Under capture (as hptr.graphs runs it) a streaming step launches what an eager step does:
-    the KNARPE layers' casts and reordered weights are read from their pins, not recomputed."""
+    the KNARPE layers' casts and reordered weights and the Linear layers' autocast casts are read
+    from their pins, not recomputed."""
     pytest.importorskip("triton")
     from benchmarks.host_time import count_step_launches
 
@@ -331,6 +332,8 @@ def test_a_capture_recomputes_no_weight_derived_tensor(precision):
     captured = count_step_launches("triton", precision, capture=True)
     assert captured["pins"] >= 7 * 10, captured  # ~7 per KNARPE call, 10 calls per step
     assert captured["launches"] == eager["launches"], (eager, captured)
+    # no parameter is cast in a step, not even by autocast with its cache off (as in a capture)
+    assert eager["weight_casts"] == captured["weight_casts"] == 0, (eager, captured)
 
 
 # ----------------------------------------------------------------------------------------------

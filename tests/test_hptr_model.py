@@ -445,6 +445,46 @@ def test_float_agent_type_and_train_mode_run():
     assert frozen and all(re.fullmatch(r"anchor_decoder\.\d+\.self_attn\.mlp_rpe\.(weight|bias)", n) for n in frozen)
 
 
+def test_autocast_linears_cast_their_weights_once_and_see_inplace_updates():
+    """hptr's Linear gives autocast's result bit for bit, makes no weight cast once warm (in a
+    fresh autocast context too), recasts after an in-place update, and trains through autocast."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    from hptr.layers import Linear
+
+    seed = fresh_seed()
+    g = generator(seed)
+    ours, plain = Linear(48, 40), torch.nn.Linear(48, 40)
+    plain.load_state_dict(ours.state_dict())
+    x = torch.randn(7, 48, generator=g)
+    casts = []
+
+    class WeightCasts(TorchDispatchMode):
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            if func.__name__.startswith("_to_copy") and any(args[0] is p for p in ours.parameters()):
+                casts.append(func)
+            return func(*args, **(kwargs or {}))
+
+    def both():
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            return ours(x), plain(x)
+
+    with torch.no_grad():
+        a, b = both()
+        assert a.dtype == torch.bfloat16 and torch.equal(a, b), f"seed {seed}"
+        with WeightCasts():
+            both()
+        assert not casts
+        ours.weight.mul_(1.5)
+        plain.weight.mul_(1.5)
+        a, b = both()
+        assert torch.equal(a, b), f"seed {seed}"
+    a, b = both()  # autograd records the call: autocast's own casts, gradients as nn.Linear's
+    a.float().sum().backward()
+    b.float().sum().backward()
+    assert torch.equal(ours.weight.grad, plain.weight.grad) and torch.equal(ours.bias.grad, plain.bias.grad)
+
+
 @pytest.mark.skipif(os.environ.get("TRITON_INTERPRET") != "1" and not torch.cuda.is_available(),
                     reason="the Triton backend needs a GPU or TRITON_INTERPRET=1 (scripts/test.sh sets it)")
 def test_triton_backend_gives_the_reference_predictions():

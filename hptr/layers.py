@@ -43,7 +43,9 @@ def linear(x: Tensor, weight: Tensor, bias: Optional[Tensor] = None) -> Tensor:
     are weight-derived tensors (:mod:`knarpe_kernels.derived`): kept while the weight is
     unchanged, recomputed after an in-place update, pinned and refreshed in a capture. Same
     values as autocast's casts, so the same outputs; ~60 launches fewer per bf16 streaming step.
-    Training (autograd tracks the weight) and tracing keep autocast's own casts.
+    The copies stay while the weights live (half their fp32 size in bf16; HPTR: ~30 MB);
+    ``knarpe_kernels.derived.clear_cache()`` frees them. Training (autograd tracks the weight)
+    and tracing keep autocast's own casts.
     """
     device = x.device.type
     if (torch.is_autocast_enabled(device) and weight.dtype == torch.float32 and not tracked(weight, bias)

@@ -106,6 +106,14 @@ def derived(weight: torch.Tensor, tag: Hashable, make: Callable[[], torch.Tensor
     return out
 
 
+def clear_cache() -> None:
+    """Drop every cached derived tensor, to free their memory (e.g. the bf16 copies of the weights
+    that hptr's Linear layers keep for autocast inference); later calls recompute what they need.
+    Graphs captured before keep reading, and refreshing, their own pins."""
+    global _CACHE
+    _CACHE = None
+
+
 def _restamp_cache(weight: torch.Tensor, tag: Hashable, tensor: torch.Tensor, stamp: Tuple) -> None:
     """A refreshed pin that is also the eager cache's tensor is current again: eager calls reuse it."""
     per_weight = _CACHE.get(weight) if _CACHE is not None else None

@@ -451,6 +451,7 @@ def test_autocast_linears_cast_their_weights_once_and_see_inplace_updates():
     from torch.utils._python_dispatch import TorchDispatchMode
 
     from hptr.layers import Linear
+    from knarpe_kernels.derived import clear_cache
 
     seed = fresh_seed()
     g = generator(seed)
@@ -479,6 +480,11 @@ def test_autocast_linears_cast_their_weights_once_and_see_inplace_updates():
         plain.weight.mul_(1.5)
         a, b = both()
         assert torch.equal(a, b), f"seed {seed}"
+        clear_cache()  # frees the kept casts: the next call makes them again, once
+        with WeightCasts():
+            a, b = both()
+            both()
+        assert len(casts) == 2 and torch.equal(a, b)
     a, b = both()  # autograd records the call: autocast's own casts, gradients as nn.Linear's
     a.float().sum().backward()
     b.float().sum().backward()

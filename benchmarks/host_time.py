@@ -116,6 +116,27 @@ def simulated_capture():
             module.may_keep_tensors = fn
 
 
+@contextlib.contextmanager
+def cuda_autocast_norms():
+    """CPU autocast as CUDA's for layer_norm: in fp32 (CPU autocast keeps the input dtype, so a
+    CPU count would miss the casts around each norm that CUDA makes). Undone on exit."""
+    lib = torch.library.Library("aten", "IMPL")
+    autocast_cpu = torch._C.DispatchKeySet(torch._C.DispatchKey.AutocastCPU)
+
+    def layer_norm_fp32(x, normalized_shape, weight=None, bias=None, eps=1e-5, cudnn_enable=True):
+        def up(t):
+            return t.float() if t is not None and t.dtype in (torch.bfloat16, torch.float16) else t
+
+        with torch._C._ExcludeDispatchKeyGuard(autocast_cpu):
+            return torch.ops.aten.layer_norm(up(x), normalized_shape, up(weight), up(bias), eps, cudnn_enable)
+
+    lib.impl("layer_norm", layer_norm_fp32, "AutocastCPU")
+    try:
+        yield
+    finally:
+        lib._destroy()
+
+
 def count_step_launches(backend: str, precision: str, capture: bool, agents: int = 16, polylines: int = 64) -> Dict:
     """Kernel launches of one HPTR streaming step (WOMD configuration), counted on the CPU:
     every aten op that is not a view or an allocation, plus every Triton launch. ``capture``
@@ -123,7 +144,8 @@ def count_step_launches(backend: str, precision: str, capture: bool, agents: int
     weight-derived tensors pinned, autocast's cast cache off); an eager step runs in its own
     autocast context, as ``with torch.autocast(...): session.step(...)`` does (autocast's cache
     then holds nothing from earlier steps). ``weight_casts`` counts the copies made of the model's
-    parameters. CPU autocast stands in for CUDA's; counts do not depend on the sizes."""
+    parameters. CPU autocast, with CUDA's fp32 layer_norm (:func:`cuda_autocast_norms`), stands in
+    for CUDA's; counts do not depend on the sizes."""
     import collections
 
     import triton.runtime.interpreter as interpreter
@@ -157,7 +179,7 @@ def count_step_launches(backend: str, precision: str, capture: bool, agents: int
     interpreter.InterpretedFunction.run = lambda self, *a, **k: counts.update(["triton"])
     pins = kd.DerivedPins()
     try:
-        with torch.no_grad():
+        with torch.no_grad(), cuda_autocast_norms():
             with autocast():
                 session = model.stream(*(inputs[k] for k in MAP_KEYS))
             args = {k: inputs[k] for k in STEP_KEYS}

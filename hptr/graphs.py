@@ -27,15 +27,15 @@ What is frozen at capture time, and what is not:
   dtype on every replay, whatever the context of the call. Capture runs autocast with its
   weight-cast cache disabled: cached casts would live outside the graph's memory and be freed
   when the caller's autocast context exits, and the graph would read freed memory. hptr's
-  Linear layers keep their own casts (``hptr.layers.linear``) as weight-derived tensors, pinned
+  Linear and LayerNorm layers keep their own casts (``hptr.layers``) as weight-derived tensors, pinned
   like the KNARPE layers' below; any other autocast cast is part of the graph. Either way
   in-place weight updates are seen;
 * parameters and buffers are read from their storage on every replay: in-place updates
   (``load_state_dict``, ``optimizer.step()``, ``copy_``) are seen; replacing a parameter object
   or moving the model (``.to()``) is not: capture again. The KNARPE layers' weight-derived
-  tensors (casts, the folded 1/sqrt(d_head), the internal channel order) and the Linear layers'
-  autocast casts are not recomputed in the graph (~70 launches fewer per HPTR step, ~130 in
-  bf16): the graph reads the ones the warm-up made, and
+  tensors (casts, the folded 1/sqrt(d_head), the internal channel order) and the Linear and
+  LayerNorm layers' autocast casts are not recomputed in the graph (~70 launches fewer per HPTR
+  step, ~130 in bf16): the graph reads the ones the warm-up made, and
   each call first recomputes those whose weight changed in place (``knarpe_kernels.derived``),
   and raises RuntimeError when a weight they come from was replaced or moved;
 * the map of a streaming session: :func:`capture_step` works on a private copy of the session's

@@ -64,6 +64,34 @@ class Linear(nn.Linear):
         return linear(x, self.weight, self.bias)
 
 
+class LayerNorm(nn.LayerNorm):
+    """``nn.LayerNorm`` (same parameters and state-dict names); under autocast, in inference, a
+    16-bit input is normalised in its own dtype.
+
+    CUDA autocast runs layer_norm in fp32: a bf16 input is cast up, and the fp32 output is cast
+    back down by every consumer here (the Linear layers and KNARPE calls compute in bf16), two
+    launches around each norm (~48 per bf16 streaming step). The 16-bit kernel accumulates in
+    fp32 too; only gamma and beta are rounded to the input dtype (cast once, as weight-derived
+    tensors: see :func:`linear`), which moves the output by about one bf16 rounding.
+    Training and tracing keep autocast's fp32 norm.
+    """
+
+    def forward(self, x: Tensor) -> Tensor:
+        device = x.device.type
+        weight, bias = self.weight, self.bias
+        if (torch.is_autocast_enabled(device) and x.dtype == torch.get_autocast_dtype(device)
+                and x.dtype in (torch.bfloat16, torch.float16) and not tracked(x, weight, bias)
+                and not torch.compiler.is_compiling()):
+            dtype = x.dtype
+            if weight is not None:
+                weight = derived(weight, ("autocast", dtype), lambda: self.weight.to(dtype))
+            if bias is not None:
+                bias = derived(bias, ("autocast", dtype), lambda: self.bias.to(dtype))
+            with torch.autocast(device, enabled=False):
+                return F.layer_norm(x, self.normalized_shape, weight, bias, self.eps)
+        return F.layer_norm(x, self.normalized_shape, weight, bias, self.eps)
+
+
 class MLP(nn.Module):
     """Linear layers with ReLU in between; optionally a ReLU after the last one.
 
@@ -166,7 +194,7 @@ class FeedForward(nn.Module):
 
     def __init__(self, d_model: int, d_ff: int, dropout: float) -> None:
         super().__init__()
-        self.norm = nn.LayerNorm(d_model)
+        self.norm = LayerNorm(d_model)
         self.linear1 = Linear(d_model, d_ff)
         self.linear2 = Linear(d_ff, d_model)
         self.dropout_inner = nn.Dropout(dropout)
@@ -199,14 +227,14 @@ class TransformerLayer(nn.Module):
             raise ValueError(f"self_attention must be one of {SELF_ATTENTION_KINDS}, got {self_attention!r}")
         self.self_attention = self_attention
         if self_attention is not None:
-            self.self_norm = nn.LayerNorm(d_model)
+            self.self_norm = LayerNorm(d_model)
             if self_attention == "knarpe":
                 self.self_attn = KnarpeAttention(d_model, n_head, d_rpe=d_rpe, dropout=dropout, backend=backend)
             else:
                 self.self_attn = FullSelfAttention(d_model, n_head, dropout=dropout, unused_rpe_dim=unused_rpe_dim)
             self.self_dropout = nn.Dropout(dropout)
-        self.query_norm = nn.LayerNorm(d_model)
-        self.context_norm = nn.LayerNorm(d_model)
+        self.query_norm = LayerNorm(d_model)
+        self.context_norm = LayerNorm(d_model)
         self.cross_attn = KnarpeAttention(d_model, n_head, d_rpe=d_rpe, dropout=dropout, backend=backend)
         self.cross_dropout = nn.Dropout(dropout)
         self.ff = FeedForward(d_model, d_ff, dropout)

@@ -491,6 +491,50 @@ def test_autocast_linears_cast_their_weights_once_and_see_inplace_updates():
     assert torch.equal(ours.weight.grad, plain.weight.grad) and torch.equal(ours.bias.grad, plain.bias.grad)
 
 
+def test_autocast_layer_norm_stays_in_16_bits_in_inference():
+    """hptr's LayerNorm under autocast normalises a bf16 input in bf16 (fp32 inside) with one
+    launch, within a bf16 rounding of the fp32 norm, sees in-place gamma updates, and in
+    training is nn.LayerNorm under autocast (values and gradients)."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    from hptr.layers import LayerNorm
+
+    seed = fresh_seed()
+    g = generator(seed)
+    ours, plain = LayerNorm(48), torch.nn.LayerNorm(48)
+    with torch.no_grad():
+        ours.weight.copy_(1 + 0.3 * torch.randn(48, generator=g))
+        ours.bias.copy_(0.3 * torch.randn(48, generator=g))
+    plain.load_state_dict(ours.state_dict())
+    x = (3 * torch.randn(7, 48, generator=g) + 1).bfloat16()
+    ops = []
+
+    class Ops(TorchDispatchMode):
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            ops.append(func.__name__.split(".")[0])
+            return func(*args, **(kwargs or {}))
+
+    def fp32_norm():
+        return F.layer_norm(x.float(), (48,), ours.weight, ours.bias, ours.eps)
+
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        out = ours(x)
+        assert out.dtype == torch.bfloat16
+        assert rel_err(out, fp32_norm()) <= 1e-2, f"seed {seed}"
+        with Ops():
+            ours(x)
+        assert [op for op in ops if op not in ("empty", "view")] == ["native_layer_norm"], ops
+        ours.weight.mul_(-2.0)
+        assert rel_err(ours(x), fp32_norm()) <= 1e-2, f"seed {seed}"
+        plain.weight.mul_(-2.0)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        a, b = ours(x), plain(x)
+    assert torch.equal(a, b)
+    a.float().sum().backward()
+    b.float().sum().backward()
+    assert torch.equal(ours.weight.grad, plain.weight.grad) and torch.equal(ours.bias.grad, plain.bias.grad)
+
+
 @pytest.mark.skipif(os.environ.get("TRITON_INTERPRET") != "1" and not torch.cuda.is_available(),
                     reason="the Triton backend needs a GPU or TRITON_INTERPRET=1 (scripts/test.sh sets it)")
 def test_triton_backend_gives_the_reference_predictions():

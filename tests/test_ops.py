@@ -372,6 +372,15 @@ def test_compile_hptr_fullgraph_dynamic_no_recompile(backend):
     assert counter.frame_count == first, f"{counter.frame_count - first} recompilations"
 
 
+def _no_cxx_compiler(exc: BaseException) -> bool:
+    """Whether an exception (or one it was raised from) says Inductor found no working C++ compiler."""
+    while exc is not None:
+        if type(exc).__name__ in ("InvalidCxxCompiler", "CppCompileError") or isinstance(exc, FileNotFoundError):
+            return True
+        exc = exc.__cause__ or exc.__context__
+    return False
+
+
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_compile_inductor_cpu(backend):
     """Inductor on CPU (needs a C++ compiler; skipped when it cannot build); the ops stay
@@ -382,10 +391,10 @@ def test_compile_inductor_cpu(backend):
     try:
         with torch.no_grad():
             got = torch.compile(attn, fullgraph=True)(q, kv, qp, kp, 3)
-    except Exception as exc:  # no compiler on this machine
-        if "fullgraph" in str(exc) or "graph break" in str(exc).lower():
+    except Exception as exc:
+        if not _no_cxx_compiler(exc):  # anything else is a failure of ours, not of the machine
             raise
-        pytest.skip(f"inductor could not build on this machine: {type(exc).__name__}")
+        pytest.skip(f"inductor could not build on this machine: {type(exc).__name__}: {exc}")
     with torch.no_grad():
         want = attn(q, kv, qp, kp, 3)
     assert rel_err(got, want) <= 1e-5

@@ -921,11 +921,15 @@ def finish_output(z, sigma, kept, lse, w_rpe, rpe_bias, out_proj_weight, out_pro
         z_heads = z.view(-1, H, DH).transpose(0, 1)  # [H, BMG, DH]
         sigma_heads = sigma.view(-1, H, d_rpe).transpose(0, 1)
         if exact_kept:
-            # z += W^v_h sigma in place (z is this call's own untracked buffer): the GEMM writes
-            # z's [BMG, D] layout through strides, so fp32 needs no transposing copy, 16-bit one cast
-            z_heads.baddbmm_(sigma_heads, wv.transpose(1, 2))
-            z_all = z.view(-1, D)
-            z_all = z_all if z_all.dtype == cdtype else z_all.to(cdtype)
+            if torch.compiler.is_compiling():  # (Inductor fuses the copy; it cannot lower the strided in-place GEMM)
+                z_all = torch.baddbmm(z_heads, sigma_heads, wv.transpose(1, 2)).transpose(0, 1)
+                z_all = _contiguous_as(z_all, cdtype).view(-1, D)
+            else:
+                # z += W^v_h sigma in place (z is this call's own untracked buffer): the GEMM writes
+                # z's [BMG, D] layout through strides, so fp32 needs no transposing copy, 16-bit one cast
+                z_heads.baddbmm_(sigma_heads, wv.transpose(1, 2))
+                z_all = z.view(-1, D)
+                z_all = z_all if z_all.dtype == cdtype else z_all.to(cdtype)
             if rpe_bias is None and out_proj_bias is None:
                 out = F.linear(z_all, w_out)
             else:

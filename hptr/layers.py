@@ -51,10 +51,13 @@ def linear(x: Tensor, weight: Tensor, bias: Optional[Tensor] = None) -> Tensor:
     if (torch.is_autocast_enabled(device) and weight.dtype == torch.float32 and not tracked(weight, bias)
             and not torch.compiler.is_compiling()):
         dtype = torch.get_autocast_dtype(device)
-        weight = derived(weight, ("autocast", dtype), lambda: weight.to(dtype))
-        if bias is not None:
-            bias = derived(bias, ("autocast", dtype), lambda: bias.to(dtype))
+        weight, bias = _cast_once(weight, dtype), _cast_once(bias, dtype)
     return F.linear(x, weight, bias)
+
+
+def _cast_once(param: Optional[Tensor], dtype: torch.dtype) -> Optional[Tensor]:
+    """``param.to(dtype)``, kept as a weight-derived tensor (None stays None)."""
+    return None if param is None else derived(param, ("autocast", dtype), lambda: param.to(dtype))
 
 
 class Linear(nn.Linear):
@@ -82,11 +85,7 @@ class LayerNorm(nn.LayerNorm):
         if (torch.is_autocast_enabled(device) and x.dtype == torch.get_autocast_dtype(device)
                 and x.dtype in (torch.bfloat16, torch.float16) and not tracked(x, weight, bias)
                 and not torch.compiler.is_compiling()):
-            dtype = x.dtype
-            if weight is not None:
-                weight = derived(weight, ("autocast", dtype), lambda: self.weight.to(dtype))
-            if bias is not None:
-                bias = derived(bias, ("autocast", dtype), lambda: self.bias.to(dtype))
+            weight, bias = _cast_once(weight, x.dtype), _cast_once(bias, x.dtype)
             with torch.autocast(device, enabled=False):
                 return F.layer_norm(x, self.normalized_shape, weight, bias, self.eps)
         return F.layer_norm(x, self.normalized_shape, weight, bias, self.eps)

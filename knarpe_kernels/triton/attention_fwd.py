@@ -849,8 +849,8 @@ def project_inputs(q, kv, in_proj_weight, in_proj_bias, rpe_weight, n_head):
         kv_proj = F.linear(kv.to(cdtype), w_kv, b_kv).contiguous()  # [B, N, 2D]
         # internal channel order (views and one cat, no index tensor)
         w_rpe = derived(rpe_weight, ("internal", cdtype), lambda: to_internal_rpe_order(rpe_weight).to(cdtype))
-        weights = (in_proj_weight, in_proj_bias, rpe_weight)
-        if cdtype in (torch.bfloat16, torch.float16) and not tracked(q, *weights):
+        inference = not tracked(q, in_proj_weight, in_proj_bias, rpe_weight)
+        if cdtype in (torch.bfloat16, torch.float16) and inference:
             # inference in 16 bits: qhat straight from q with the folded weight W^k_h^T W^q_h / sqrt(d_head),
             # one GEMM writing [B*M*G, H*d_rpe] in place of a batched GEMM and a transposing copy (its
             # 4x FLOPs cost nothing on tensor cores; in fp32 they would, for large batches)
@@ -864,7 +864,7 @@ def project_inputs(q, kv, in_proj_weight, in_proj_bias, rpe_weight, n_head):
         else:
             # qhat_gh = W^k_h^T q_gh: [H, B*M*G, DH] @ [H, DH, d_rpe]
             q_heads, w_k = q_scaled.view(-1, H, DH).transpose(0, 1), w_rpe[:D].view(H, DH, d_rpe)
-            if tracked(q, *weights) or torch.compiler.is_compiling():
+            if not inference or torch.compiler.is_compiling():
                 qhat = torch.bmm(q_heads, w_k).transpose(0, 1).reshape(B, M, G, H, d_rpe).contiguous()
             else:
                 # the batched GEMM writes the kernels' [B*M*G, H, d_rpe] layout through strides: no copy
@@ -918,18 +918,19 @@ def finish_output(z, sigma, kept, lse, w_rpe, rpe_bias, out_proj_weight, out_pro
         if wv.dtype != sigma.dtype:  # z, sigma accumulate in fp32 whatever the compute dtype
             wv = derived(w_rpe, ("v", sigma.dtype), lambda: w_rpe[D:].to(sigma.dtype)).view(H, DH, d_rpe)
         w_out = derived(out_proj_weight, ("cast", cdtype), lambda: out_proj_weight.to(cdtype))
+        # z + W^v_h sigma in one batched GEMM over heads, z_all [BMG, H, DH]
         z_heads = z.view(-1, H, DH).transpose(0, 1)  # [H, BMG, DH]
         sigma_heads = sigma.view(-1, H, d_rpe).transpose(0, 1)
+        if exact_kept and not torch.compiler.is_compiling():
+            # in place (z is this call's own untracked buffer): the GEMM writes z's layout through
+            # strides, so z_all is contiguous and fp32 needs no transposing copy below, 16-bit one
+            # cast. (Inductor cannot lower the strided in-place GEMM; it fuses the copy instead.)
+            z_all = z_heads.baddbmm_(sigma_heads, wv.transpose(1, 2)).transpose(0, 1)
+        else:
+            z_all = torch.baddbmm(z_heads, sigma_heads, wv.transpose(1, 2)).transpose(0, 1)  # strided
         if exact_kept:
-            if torch.compiler.is_compiling():  # (Inductor fuses the copy; it cannot lower the strided in-place GEMM)
-                z_all = torch.baddbmm(z_heads, sigma_heads, wv.transpose(1, 2)).transpose(0, 1)
-                z_all = _contiguous_as(z_all, cdtype).view(-1, D)
-            else:
-                # z += W^v_h sigma in place (z is this call's own untracked buffer): the GEMM writes
-                # z's [BMG, D] layout through strides, so fp32 needs no transposing copy, 16-bit one cast
-                z_heads.baddbmm_(sigma_heads, wv.transpose(1, 2))
-                z_all = z.view(-1, D)
-                z_all = z_all if z_all.dtype == cdtype else z_all.to(cdtype)
+            # the transposition (if any) and the cast in one copy
+            z_all = _contiguous_as(z_all, cdtype).view(-1, D)
             if rpe_bias is None and out_proj_bias is None:
                 out = F.linear(z_all, w_out)
             else:
@@ -938,8 +939,6 @@ def finish_output(z, sigma, kept, lse, w_rpe, rpe_bias, out_proj_weight, out_pro
                                  also=(rpe_bias, out_proj_bias))
                 out = torch.addmm(F.linear(kept.view(-1, H).to(cdtype), w_kept), z_all, w_out.t())
             return out.view(B, M, G, D)
-        # z + W^v_h sigma in one batched GEMM
-        z_all = torch.baddbmm(z_heads, sigma_heads, wv.transpose(1, 2)).transpose(0, 1)  # [BMG, H, DH], strided
         if rpe_bias is not None:
             z_all = torch.addcmul(z_all, rpe_bias[D:].to(sigma.dtype).view(H, DH), kept.view(-1, H, 1))
         b_out = None

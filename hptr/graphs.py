@@ -36,9 +36,9 @@ What is frozen at capture time, and what is not:
   tensors (casts, the folded 1/sqrt(d_head), the internal channel order) and the Linear and
   LayerNorm layers' autocast casts are not recomputed in the graph (a WOMD streaming step
   captured without them launches 120 kernels more in fp32, 447 in bf16, counted on the CPU):
-  the graph reads the ones the warm-up made, and
-  each call first recomputes those whose weight changed in place (``knarpe_kernels.derived``),
-  and raises RuntimeError when a weight they come from was replaced or moved;
+  the graph reads the ones the warm-up made, and each call first recomputes those whose weight
+  changed in place (``knarpe_kernels.derived``), and raises RuntimeError when a weight they come
+  from was replaced or moved;
 * the map of a streaming session: :func:`capture_step` works on a private copy of the session's
   :class:`hptr.model.MapEncoding` (the user's session is never aliased);
   :meth:`GraphedStep.set_map` copies another encoding of the same shapes into it.

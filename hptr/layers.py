@@ -73,9 +73,10 @@ class LayerNorm(nn.LayerNorm):
 
     CUDA autocast runs layer_norm in fp32: a bf16 input is cast up, and the fp32 output is cast
     back down by every consumer here (the Linear layers and KNARPE calls compute in bf16), two
-    launches around each norm (52 per bf16 streaming step of the WOMD model, perf-notes v9d). The 16-bit kernel accumulates in
-    fp32 too; only gamma and beta are rounded to the input dtype (cast once, as weight-derived
-    tensors: see :func:`linear`), which moves the output by about one bf16 rounding.
+    launches around each norm (52 per bf16 streaming step of the WOMD model, perf-notes v9d).
+    The 16-bit kernel accumulates in fp32 too; only gamma and beta are rounded to the input
+    dtype (cast once, as weight-derived tensors: see :func:`linear`), which moves the output by
+    about one bf16 rounding.
     Training and tracing keep autocast's fp32 norm.
     """
 

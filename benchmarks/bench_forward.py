@@ -365,7 +365,8 @@ def bench(ctx: Ctx, fn: Callable[[], object], warmup_ms: Optional[float] = None,
     """Median (and 20th / 80th percentiles) of fn's time in ms.
 
     CUDA: ``triton.testing.do_bench(fn, warmup, rep, return_mode="all")`` (CUDA events, L2
-    flushed before each run). CPU: host clock, at least 3 runs.
+    flushed before each run). CPU: host clock, at least 3 runs; with ``rep_ms <= 0`` one run
+    and no warm-up (a smoke run: CI checks that a script works, not how fast).
     """
     warmup_ms = ctx.warmup_ms if warmup_ms is None else warmup_ms
     rep_ms = ctx.rep_ms if rep_ms is None else rep_ms
@@ -373,6 +374,10 @@ def bench(ctx: Ctx, fn: Callable[[], object], warmup_ms: Optional[float] = None,
         import triton.testing
 
         times = triton.testing.do_bench(fn, warmup=warmup_ms, rep=rep_ms, return_mode="all")
+    elif rep_ms <= 0:
+        t0 = time.perf_counter()
+        fn()
+        times = [(time.perf_counter() - t0) * 1e3]
     else:
         t0 = time.perf_counter()
         fn()

@@ -77,7 +77,8 @@ def parse_args(argv=None):
     p.add_argument("--budget-s", type=float, default=None, help="wall-clock budget of the whole run "
                    "(default 540 on CUDA, 1500 on CPU)")
     p.add_argument("--warmup-ms", type=float, default=None, help="do_bench warmup (default 25, quick 20)")
-    p.add_argument("--rep-ms", type=float, default=None, help="do_bench repetition time (default 100, quick 60)")
+    p.add_argument("--rep-ms", type=float, default=None,
+                   help="do_bench repetition time (default 100, quick 60; on the CPU, 0 = one run, no warm-up)")
     p.add_argument("--no-compile", action="store_true", help="skip torch.compile of the reference")
     p.add_argument("--compile-cases", default=None,
                    help='"all" or "case:variant,..." to compile (default, in this order: anchor-to-all B=1:'

@@ -10,7 +10,8 @@
 # including "no tests collected" (pytest's exit code 5).
 # Knobs: PYTHON (interpreter that creates .venv), KNARPE_VENV (default .venv),
 # KNARPE_TEST_WORKERS (pytest-xdist workers; default 2 where there are >= 2 cores, 0 = off),
-# KNARPE_TEST_TIMEOUT (seconds before the run is interrupted; default 1200).
+# KNARPE_TEST_TIMEOUT (seconds before the run is interrupted; default 1200),
+# KNARPE_PLAIN_INTERPRETER=1 (Triton's interpreter without the tests' memo; tests/conftest.py).
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$ROOT"

@@ -18,12 +18,20 @@ import pytest  # noqa: E402
 pytest.importorskip("triton")
 
 ROOT = Path(__file__).resolve().parents[1]
+MEMO_SITE = Path(__file__).resolve().parent / "interpreter_memo_site"
+
+
+def _interpreter_env():
+    """TRITON_INTERPRET=1, and the interpreter memo (see triton_interpreter_memo.py) in the script
+    and in the phase processes it starts."""
+    return dict(os.environ, TRITON_INTERPRET="1",
+                PYTHONPATH=os.pathsep.join(filter(None, [str(MEMO_SITE), os.environ.get("PYTHONPATH")])))
 
 
 def test_ab_phase_runs_and_every_variant_matches_the_reference(tmp_path):
-    env = dict(os.environ, TRITON_INTERPRET="1")
+    env = _interpreter_env()
     cmd = [sys.executable, str(ROOT / "benchmarks" / "gpu_check.py"), "--device", "cpu", "--quick", "--only", "ab",
-           "--out", str(tmp_path), "--budget-s", "400", "--rep-ms", "1", "--warmup-ms", "1",
+           "--out", str(tmp_path), "--budget-s", "400", "--rep-ms", "0", "--warmup-ms", "0",
            "--cases", "enhance-TL,anchor-to-all B=1"]
     proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
@@ -43,7 +51,7 @@ def test_ab_phase_runs_and_every_variant_matches_the_reference(tmp_path):
 
 def test_sanitize_case_runs_every_kernel_path():
     """The script compute-sanitizer runs on the GPU (memcheck, racecheck) must itself work."""
-    env = dict(os.environ, TRITON_INTERPRET="1")
+    env = _interpreter_env()
     proc = subprocess.run([sys.executable, "-m", "benchmarks.sanitize_case", "--device", "cpu", "--tiny"], cwd=ROOT, env=env,
                           capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]

@@ -333,14 +333,16 @@ def test_compile_dropout_seed_is_a_device_tensor(backend):
 
 
 def _hptr(seed, backend):
-    from test_hptr_model import small_model
+    """The small test model with one layer per attention stack, random weights from ``seed``.
+    Tracing time grows with the layer count, and one layer already traces each stack's code."""
+    import hptr
+    from test_hptr_model import SMALL
 
-    model = small_model(seed)
-    model.backend = backend
-    for m in model.modules():
-        if isinstance(m, kk.KnarpeAttention):
-            m.backend = backend
-    model._knn_backend = backend
+    layers = dict(n_intra_map_layers=1, n_enhance_tl_layers=1, n_enhance_agent_layers=1, n_anchor_layers=1)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        model = hptr.HPTR(**{**SMALL, **layers, "backend": backend}).eval()
+    assert all(m.backend == backend for m in model.modules() if isinstance(m, kk.KnarpeAttention))
     return model
 
 

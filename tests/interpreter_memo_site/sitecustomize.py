@@ -1,0 +1,16 @@
+"""Installs the Triton interpreter memo (tests/triton_interpreter_memo.py) in a Python process
+started with this folder on PYTHONPATH: the tests that run our scripts as subprocesses (which
+start their own subprocesses) use it, as the in-process tests do through conftest.py. It
+shadows any other sitecustomize only in those test subprocesses."""
+
+import sys
+from pathlib import Path
+
+_tests = str(Path(__file__).resolve().parents[1])
+sys.path.insert(0, _tests)
+try:
+    import triton_interpreter_memo
+
+    triton_interpreter_memo.install()
+finally:
+    sys.path.remove(_tests)

@@ -14,11 +14,12 @@ module in its globals was already patched during that launch. The launch's own p
 first patch of any module a helper brings in (``tl.core`` for ``tl.min``), run unchanged, and the
 launch still restores what it patched when it ends. The kernels, the numpy they run and their
 outputs are exactly those of the plain interpreter: ``test_interpreter_memo_is_bitwise_neutral``
-(tests/test_triton_forward.py) runs every kernel family both ways and compares bit for bit.
+(tests/test_interpreter_memo.py) runs every kernel family both ways and compares bit for bit.
 
-``tests/conftest.py`` installs it for the in-process tests. Set ``KNARPE_PLAIN_INTERPRETER=1`` to
-run the suite on the untouched interpreter. Scripts that the tests start as subprocesses run on
-the plain interpreter. Where Triton's internals differ from 3.6's (the pinned version), nothing
+``tests/conftest.py`` installs it for the in-process tests, and
+``tests/interpreter_memo_site/sitecustomize.py`` (put on PYTHONPATH by tests/test_gpu_check_cpu.py)
+for the scripts the tests start as subprocesses. Set ``KNARPE_PLAIN_INTERPRETER=1`` to run the
+suite on the untouched interpreter. Where Triton's internals differ from 3.6's (the pinned version), nothing
 is installed and the suite just runs slower.
 """
 
@@ -73,7 +74,6 @@ def install() -> bool:
             return grid_call(self, *args, **kwargs)
         finally:
             launch["depth"] -= 1
-            launch["patched"] = set()
 
     interp._patch_lang = memo_patch_lang
     interp.GridExecutor.__call__ = memo_grid_call

@@ -6,7 +6,9 @@ for the whole call (selection included, eager and as a CUDA-graph replay):
 * G = 1 cases: the heads kernel (default) vs the tensor-core kernel (``HEADS_KERNEL = False``);
 * G > 1 cases: whole neighbour lists (default) vs lists split over programs (``SPLITS = None``,
   the heuristic of ``split_count``), each with block-diagonal (default) or compact
-  (``COMPACT_HEADS = True``: per-head k/v dots, [rows, d_head] v accumulators) heads.
+  (``COMPACT_HEADS = True``: per-head k/v dots, [rows, d_head] v accumulators) heads;
+* fp32 only: the tensor-core kernel with 3xTF32 dots (``FP32_TENSOR_CORE_DOTS``) beside the
+  default "ieee" dots (3xTF32 at BLOCK_K = 16 was wrong on the H200, session 24).
 
 Every variant is checked against the float64 reference on the same selection (rel err), so a
 fast wrong variant shows. Rows go to ``<slug>-ab.json``.
@@ -29,7 +31,11 @@ VARIANT_KNOBS = {
     "split": dict(HEADS_KERNEL=True, SPLITS=None, COMPACT_HEADS=False),
     "compact": dict(HEADS_KERNEL=True, SPLITS=1, COMPACT_HEADS=True),
     "compact+split": dict(HEADS_KERNEL=True, SPLITS=None, COMPACT_HEADS=True),
+    # fp32 only: the tensor-core kernel with 3xTF32 dots (BLOCK_K >= 32) instead of "ieee" ones
+    "dots+3xtf32": dict(HEADS_KERNEL=False, SPLITS=1, COMPACT_HEADS=False, FP32_TENSOR_CORE_DOTS=True),
+    "whole+3xtf32": dict(HEADS_KERNEL=True, SPLITS=1, COMPACT_HEADS=False, FP32_TENSOR_CORE_DOTS=True),
 }
+FP32_ONLY = ("dots+3xtf32", "whole+3xtf32")
 
 
 @contextlib.contextmanager
@@ -67,12 +73,15 @@ def run_ab(ctx: Ctx) -> None:
         with torch.no_grad():
             knn = knn_select_triton(scene["q_pose"], scene["kv_pose"], case.k, kv_invalid=scene["kv_invalid"])
             expect = ref64(scene["q"].double(), scene["kv"].double(), scene["q_pose"], scene["kv_pose"], knn=knn)
-        names: List[str] = ["heads", "dots"] if case.G == 1 else ["whole", "split", "compact", "compact+split"]
+        names: List[str] = (["heads", "dots", "dots+3xtf32"] if case.G == 1
+                            else ["whole", "whole+3xtf32", "split", "compact", "compact+split"])
         expect_grad = train_step(ref64, {**scene, "q": scene["q"].double(), "kv": scene["kv"].double()}, knn) \
             if case.G > 1 else None
         for dtype in (None, torch.bfloat16):
             dname = "bf16-autocast" if dtype else "fp32"
             for name in names:
+                if name in FP32_ONLY and (dtype is not None or not ctx.is_cuda):
+                    continue  # the interpreter's dots are "ieee" whatever the knob says
                 base = {"case": case.name, "variant": dname, "kernel": name}
 
                 def measure(name=name, dtype=dtype):

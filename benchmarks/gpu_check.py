@@ -784,24 +784,26 @@ def run_gpu_tests(ctx) -> None:
     cmd = [sys.executable, "-m", "pytest", "-v", "-p", "no:cacheprovider", "--tb=line", "-rfE", "--durations=10",
            *files]
     # one fixed config per kernel shape: autotuning every test's shape would take the phase's time
-    env = dict(os.environ, TRITON_INTERPRET="0", PYTHONUNBUFFERED="1", KNARPE_AUTOTUNE="0")
+    env = dict(os.environ, TRITON_INTERPRET="0", PYTHONUNBUFFERED="1", KNARPE_AUTOTUNE="0",
+               KNARPE_REPORT_FAILURES_NOW="1")  # tests/conftest.py: each failure's message at once
     t0 = time.time()
     text, rc = _run_captured(cmd, env, timeout=max(10, left - 5))
     lines = text.strip().splitlines()
     summary = lines[-1] if lines else ""
     failures = [ln for ln in lines if ln.startswith(("FAILED", "ERROR"))]
+    messages = [ln[len("KNARPE-FAILURE "):] for ln in lines if ln.startswith("KNARPE-FAILURE ")]
     outcomes = outcomes_of_tests(lines)
     if rc == "timeout":  # no pytest summary line: count what finished
         summary = "stopped at the phase's share after " + ", ".join(
             f"{len(ids)} {o.lower()}" for o, ids in outcomes.items() if ids)
         failures += [f"FAILED {t}" for t in outcomes["FAILED"]] + [f"ERROR {t}" for t in outcomes["ERROR"]]
     ctx.log(f"gputests: rc {rc}: {summary}")
-    for ln in failures[:20]:
-        ctx.log("  " + ln[:300])
+    for ln in (messages or failures)[:30]:
+        ctx.log("  " + ln[:400])
     from benchmarks.bench_forward import _atomic_write_json
 
     _atomic_write_json(ctx.out / f"{ctx.slug}-gputests.json",
-                       {"files": files, "rc": rc, "summary": summary, "failures": failures,
+                       {"files": files, "rc": rc, "summary": summary, "failures": failures, "messages": messages,
                         "counts": {o: len(ids) for o, ids in outcomes.items()}, "passed": outcomes["PASSED"],
                         "seconds": round(time.time() - t0, 1), "tail": lines[-60:]})
 

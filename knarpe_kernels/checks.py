@@ -119,8 +119,12 @@ def check_knn(knn, B: int, M: int, N: int):
     return idx, masked
 
 
-def check_attention_args(q, kv, q_pose, kv_pose, *, d_model: int, kv_invalid, q_invalid, dist_limit, k, knn):
-    """Validate a KnarpeAttention call. Returns (G or None when q is [B, M, D], k, dist_limit)."""
+def check_attention_args(q, kv, q_pose, kv_pose, *, d_model: int, kv_invalid, q_invalid, dist_limit, k, knn,
+                         autocast: bool = False):
+    """Validate a KnarpeAttention call. Returns (G or None when q is [B, M, D], k, dist_limit).
+
+    ``autocast``: torch.autocast is on for q's device; q and kv may then differ in dtype (both
+    are computed in the autocast dtype, as F.linear would)."""
     check_tensor("q", q, floating=True)
     check_tensor("kv", kv, floating=True)
     if q.dim() not in (3, 4):
@@ -135,8 +139,9 @@ def check_attention_args(q, kv, q_pose, kv_pose, *, d_model: int, kv_invalid, q_
     N = kv.shape[1]
     if kv.shape[0] != B:
         raise ValueError(f"kv has batch {kv.shape[0]}, expected B = {B} (from q)")
-    if q.dtype != kv.dtype:
-        raise TypeError(f"q and kv must have one dtype, got q {q.dtype} and kv {kv.dtype}")
+    if q.dtype != kv.dtype and not autocast:
+        raise TypeError(f"q and kv must have one dtype, got q {q.dtype} and kv {kv.dtype} (or run under "
+                        "torch.autocast, which computes both in its dtype)")
     check_pose("q_pose", q_pose, batch=B, count=M, count_name="M")
     check_pose("kv_pose", kv_pose, batch=B, count=N, count_name="N")
     check_mask("kv_invalid", kv_invalid, (B, N), "[B, N]")

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 import os
+from pathlib import Path
 from typing import Dict, List, Optional, Sequence, Tuple, Union
 
 import torch
@@ -26,6 +27,21 @@ PARAM_NAMES = ("in_proj_weight", "in_proj_bias", "out_proj_weight", "out_proj_bi
 # --------------------------------------------------------------------------------------------
 # seeds and comparisons
 # --------------------------------------------------------------------------------------------
+def reference_file(name: str) -> Path:
+    """A file of the project's reference facts (``shared/reference``: the published state-dict
+    listing). Looked up in $KNARPE_REFERENCE_DIR, then the ``shared`` folder beside the
+    checkout (/work/shared), then one inside it. The GPU machine gets neither: gpu_check's
+    command carries a copy and sets the variable (docs/perf-notes.md, "GPU call")."""
+    repo = Path(__file__).resolve().parents[1]
+    dirs = [os.environ.get("KNARPE_REFERENCE_DIR"), repo.parent / "shared" / "reference", "/work/shared/reference",
+            repo / "shared" / "reference"]
+    for d in filter(None, dirs):
+        if (Path(d) / name).is_file():
+            return Path(d) / name
+    raise FileNotFoundError(f"{name}: not in any of {[str(d) for d in dirs if d]}; set KNARPE_REFERENCE_DIR to the "
+                            "folder holding the reference facts (shared/reference)")
+
+
 def fresh_seed() -> int:
     """A new random seed (or KNARPE_TEST_SEED when set, to replay a failure)."""
     env = os.environ.get("KNARPE_TEST_SEED")

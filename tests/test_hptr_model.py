@@ -16,7 +16,6 @@ from __future__ import annotations
 import math
 import os
 import re
-from pathlib import Path
 from typing import Dict, Optional, Tuple
 
 import pytest
@@ -25,11 +24,9 @@ import torch.nn.functional as F
 from torch import Tensor
 
 import hptr
-from helpers import fresh_seed, generator, rel_err
+from helpers import fresh_seed, generator, reference_file, rel_err
 
-REFERENCE_TXT = Path("/work/shared/reference/hptr_published_state_dict.txt")
-if not REFERENCE_TXT.exists():  # a checkout with shared/ inside the repository
-    REFERENCE_TXT = Path(__file__).resolve().parents[1] / "shared" / "reference" / "hptr_published_state_dict.txt"
+REFERENCE_TXT = "hptr_published_state_dict.txt"  # helpers.reference_file finds it
 
 ENC, DEC = "intra_class_encoder", "decoder._decoders.0"
 WOMD_DIMS = dict(agent_attr_dim=29, map_attr_dim=38, tl_attr_dim=5)
@@ -54,7 +51,7 @@ def reference_shapes(hidden: int = 256, n_future_steps: int = 80) -> Dict[str, T
     H = hidden
     scale = {64: H // 4, 128: H // 2, 256: H, 512: 2 * H, 768: 3 * H, 1024: 4 * H, 720: n_future_steps * 9}
     shapes = {}
-    for line in REFERENCE_TXT.read_text().splitlines():
+    for line in reference_file(REFERENCE_TXT).read_text().splitlines():
         if not line.strip() or line.startswith("#"):
             continue
         name, shape = line.split()

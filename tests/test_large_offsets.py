@@ -152,7 +152,13 @@ def _check_backward(c, batch, deterministic_modes, gen, label):
 
             dq_b, dqhat_b, dkv_b = run(False, c["kv_proj"], c["kv_pose"], c["idx"], c["masked"])
             dq_s, dqhat_s, dkv_s = run(True, c["kv_small"], c["pose_small"], c["idx_small"], c["masked_small"])
-            assert torch.equal(dq_b[-1:], dq_s) and torch.equal(dqhat_b[-1:], dqhat_s), f"dq / dqhat {msg}"
+            for what, big, small in (("dq", dq_b[-1:], dq_s), ("dqhat", dqhat_b[-1:], dqhat_s)):
+                # NaN fails torch.equal whatever else holds: say first whether and where it is
+                bad = ~torch.isfinite(small)
+                assert not bad.any(), (f"{what} of the small run not finite at {bad.nonzero()[:4].tolist()} "
+                                       f"([m, g, ...]; {int(bad.sum())} of {small.numel()}, "
+                                       f"max |finite| {small[~bad].abs().max().item():.3g}) {msg}")
+                assert torch.equal(big, small), f"{what} {msg}"
             assert not dq_b[:-1].any() and not dqhat_b[:-1].any(), f"no-neighbour elements' dq must be 0 {msg}"
             rows = dkv_b[-1:, c["uniq"]]
             if deterministic:

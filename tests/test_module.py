@@ -5,16 +5,15 @@ from __future__ import annotations
 
 import math
 import re
-from pathlib import Path
 
 import pytest
 import torch
 
 import knarpe_kernels as kk
 from helpers import (fresh_seed, functional_weights, generator, load_params, make_params, make_scene,
-                     oracle_attention, oracle_encoding, oracle_rel_pose, poison, rel_err)
+                     oracle_attention, oracle_encoding, oracle_rel_pose, poison, reference_file, rel_err)
 
-STATE_DICT_LISTING = Path("/work/shared/reference/hptr_published_state_dict.txt")
+STATE_DICT_LISTING = "hptr_published_state_dict.txt"  # helpers.reference_file finds it
 
 
 def module_for(params, D, H, d_rpe=None, bias=True, dtype=torch.float64, dropout=0.0):
@@ -492,7 +491,7 @@ def test_module_defaults_and_bias_false():
 def _published_attn_group():
     """name -> shape of the first '...attn.*' group of one layer, prefix stripped."""
     groups = {}
-    for line in STATE_DICT_LISTING.read_text().splitlines():
+    for line in reference_file(STATE_DICT_LISTING).read_text().splitlines():
         if not line.strip() or line.startswith("#"):
             continue
         name, shape = line.split()

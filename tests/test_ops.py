@@ -519,6 +519,23 @@ def test_autocast_output_dtype_like_linear(backend, dtype):
     assert compiled.dtype == dtype
 
 
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_autocast_takes_q_and_kv_of_different_dtypes(backend):
+    """Under autocast, q and kv may differ in dtype (a bf16 streaming step attends to map tokens
+    encoded in fp32): the result is the one of both in the autocast dtype, as with F.linear.
+    Outside autocast the mismatch stays a TypeError."""
+    g = generator(fresh_seed())
+    attn = kk.KnarpeAttention(32, 2, d_rpe=16, backend=backend)
+    q, kv, qp, kp = _attn_scene(g)
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        want = attn(q.bfloat16(), kv.bfloat16(), qp, kp, 3)
+        for q_in, kv_in in ((q, kv.bfloat16()), (q.bfloat16(), kv), (q, kv)):
+            got = attn(q_in, kv_in, qp, kp, 3)
+            assert got.dtype == torch.bfloat16 and torch.equal(got, want), (q_in.dtype, kv_in.dtype)
+    with pytest.raises(TypeError, match="q and kv must have one dtype"):
+        attn(q, kv.bfloat16(), qp, kp, 3)
+
+
 @needs_interpreter
 @pytest.mark.parametrize("det", [False, True])
 def test_deterministic_algorithms_select_the_deterministic_backward(det, monkeypatch):

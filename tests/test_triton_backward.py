@@ -41,6 +41,9 @@ ON_CPU_INTERPRETER = os.environ.get("TRITON_INTERPRET") == "1"
 if not ON_CPU_INTERPRETER and not torch.cuda.is_available():
     pytest.skip("needs TRITON_INTERPRET=1 (CPU) or a CUDA device", allow_module_level=True)
 DEVICE = "cpu" if ON_CPU_INTERPRETER else "cuda"
+# float64 kernels run only through the interpreter: Triton 3.6 cannot compile their fp64 dots for
+# sm_90, so the dispatcher refuses float64 on CUDA (test_float64_on_cuda_is_refused_with_the_reason)
+fp64_kernels = pytest.mark.skipif(not ON_CPU_INTERPRETER, reason="float64 kernels: interpreter only (CPU, CI)")
 
 
 @pytest.fixture(autouse=True)
@@ -149,6 +152,7 @@ def _weighted_loss(outs, seed):
 # --------------------------------------------------------------------------------------------
 # gradcheck
 # --------------------------------------------------------------------------------------------
+@fp64_kernels
 @pytest.mark.parametrize("layout", LAYOUTS)
 @pytest.mark.parametrize("G", [None, 2], ids=["G1", "G2"])
 @pytest.mark.parametrize("fused", [True, False], ids=["fused_knn", "given_knn"])
@@ -174,6 +178,7 @@ def test_gradcheck_module_fp64(fused, G, layout, monkeypatch):
     assert torch.autograd.gradcheck(f, leaves, fast_mode=True), f"seed={seed}"
 
 
+@fp64_kernels
 @pytest.mark.parametrize("deterministic", [False, True], ids=["atomic", "deterministic"])
 def test_gradcheck_core_dropout_fixed_seed(deterministic):
     """Forward and backward draw the same dropout mask: the core is differentiable at a fixed
@@ -296,6 +301,7 @@ def test_dropout_keep_rate():
     assert torch.allclose(keep.sum(-1).double() / (k * (1 - p)), kept.double(), rtol=1e-5, atol=1e-6)
 
 
+@fp64_kernels
 @pytest.mark.parametrize("layout", LAYOUTS)
 @pytest.mark.parametrize("G", [1, 3], ids=["G1", "G3"])
 @pytest.mark.parametrize("splits", [1, 2], ids=["whole_lists", "split_lists"])
@@ -442,6 +448,7 @@ def test_core_nan_features_do_not_leak(fused, deterministic):
     assert bool(torch.all(got[2][kv_inv] == 0)) and bool(torch.all(got[0][q_inv] == 0))
 
 
+@fp64_kernels
 def test_core_duplicate_and_out_of_range_indices():
     """A reused selection may name one key twice in a query's list (both slots count) and hold
     out-of-range indices (skipped, as the forward does)."""
@@ -463,6 +470,7 @@ def test_core_duplicate_and_out_of_range_indices():
             assert rel_err(a, b) <= 1e-12, f"seed={seed}"
 
 
+@fp64_kernels
 def test_core_partial_requires_grad_and_unused_outputs():
     seed = fresh_seed()
     scene, (qs, qh, kvp) = _core_inputs(seed, B=1, M=3, N=6, D=16, H=1, G=1, k=3)
@@ -475,6 +483,7 @@ def test_core_partial_requires_grad_and_unused_outputs():
     assert rel_err(g, expect) <= 1e-12, f"seed={seed}"
 
 
+@fp64_kernels
 def test_double_backward_raises():
     scene, leaves = _core_inputs(fresh_seed(), B=1, M=2, N=4, D=16, H=1, G=1, k=2)
     z = attention_bwd.knarpe_core(*leaves, scene["q_pose"], scene["kv_pose"], 2)[0]
@@ -561,6 +570,24 @@ def test_deterministic_bitwise_reproducible_cuda():
     for g in grads[1:]:
         for a, b in zip(g, grads[0]):
             assert torch.equal(a, b), f"seed={seed}"
+
+
+@pytest.mark.skipif(ON_CPU_INTERPRETER, reason="CUDA only")
+def test_float64_on_cuda_is_refused_with_the_reason():
+    """backend="triton" with float64 CUDA tensors fails before any kernel, naming why and the
+    way out; "auto" picks the reference there and computes."""
+    seed = fresh_seed()
+    scene = make_scene(seed, B=1, M=3, N=5, D=32, dtype=torch.float64, kv_invalid_frac=0.2)
+    scene = {n: _dev(t) for n, t in scene.items()}
+    args = (scene["q"], scene["kv"], scene["q_pose"], scene["kv_pose"])
+    fast = kk.KnarpeAttention(32, 2, backend="triton").double().to(DEVICE)
+    with pytest.raises(RuntimeError, match="float64 runs only through the interpreter"):
+        fast(*args, 3, kv_invalid=scene["kv_invalid"])
+    auto = kk.KnarpeAttention(32, 2, backend="auto").double().to(DEVICE)
+    auto.load_state_dict(fast.state_dict())
+    ref = kk.KnarpeAttention(32, 2, backend="reference").double().to(DEVICE)
+    ref.load_state_dict(fast.state_dict())
+    assert torch.equal(auto(*args, 3, kv_invalid=scene["kv_invalid"]), ref(*args, 3, kv_invalid=scene["kv_invalid"]))
 
 
 def test_dispatch_allows_triton_with_grad():

@@ -350,16 +350,48 @@ def test_pinned_derived_tensors_are_read_by_a_capture_and_refreshed_in_place(mon
     assert len(fresh) == 0
 
 
-def test_bf16_autotune_never_picks_the_16_wide_variant():
-    """The BLOCK_K = 16 compilations are wrong for bf16/fp16 on the H100 (perf-notes v2)."""
+def test_autotune_never_picks_the_16_wide_variant_on_tensor_cores(monkeypatch):
+    """The BLOCK_K = 16 compilations are wrong on sm_90 when the dots run on the tensor cores:
+    bf16/fp16 (H100, perf-notes v2), tf32 and 3xTF32 fp32 (H200, session 24). "ieee" fp32 and
+    fp64 dots (FMA units) keep every config, fixed configs are raised the same way."""
     import triton
 
-    prune = attention_fwd.drop_16_wide_for_16_bit("q_ptr")
+    prune = attention_fwd.drop_16_wide_on_tensor_cores("q_ptr")
     configs = [triton.Config({"BLOCK_K": bk}, num_warps=w) for bk in (16, 32) for w in (4, 8)]
-    for dtype in (torch.bfloat16, torch.float16):
-        kept = prune(configs, {"q_ptr": torch.empty(1, dtype=dtype)})
-        assert kept and all(c.kwargs["BLOCK_K"] >= 32 for c in kept)
-    assert prune(configs, {"q_ptr": torch.empty(1)}) == configs
+    tensor_cores = [(torch.bfloat16, "tf32"), (torch.float16, "tf32"), (torch.float32, "tf32"),
+                    (torch.float32, "tf32x3")]
+    for dtype, precision in tensor_cores:
+        kept = prune(configs, {"q_ptr": torch.empty(1, dtype=dtype)}, DOT_PRECISION=precision)
+        assert kept and all(c.kwargs["BLOCK_K"] >= 32 for c in kept), (dtype, precision)
+    for dtype in (torch.float32, torch.float64):
+        assert prune(configs, {"q_ptr": torch.empty(1, dtype=dtype)}, DOT_PRECISION="ieee") == configs
+    monkeypatch.setattr(attention_fwd, "interpreter_on", lambda: False)
+    fixed = dict(BLOCK_K=16, num_warps=8)
+    for dtype, precision in tensor_cores:
+        assert attention_fwd.tensor_core_config(fixed, dtype, precision) == dict(BLOCK_K=32, num_warps=8)
+    assert attention_fwd.tensor_core_config(fixed, torch.float32, "ieee") == fixed
+    monkeypatch.setattr(attention_fwd, "interpreter_on", lambda: True)  # exact dots: its own config
+    assert attention_fwd.tensor_core_config(fixed, torch.bfloat16, "tf32") == fixed
+
+
+def test_fp32_dots_are_ieee_unless_asked(monkeypatch):
+    """fp32 tensor-core kernels use "ieee" dots on the GPU (tf32 / 3xTF32 gave rel err 0.63 on the
+    H200, session 24), whatever torch's tf32 switch says; FP32_TENSOR_CORE_DOTS brings them back
+    for A/B runs. 16-bit inputs are unaffected, fp64 is always "ieee"."""
+    monkeypatch.setattr(attention_fwd, "interpreter_on", lambda: False)
+    tf32 = torch.backends.cuda.matmul.allow_tf32
+    try:
+        for allow in (False, True):
+            torch.backends.cuda.matmul.allow_tf32 = allow
+            assert attention_fwd._dot_precision(torch.float32) == "ieee"
+            assert attention_fwd._dot_precision(torch.float64) == "ieee"
+        monkeypatch.setattr(attention_fwd, "FP32_TENSOR_CORE_DOTS", True)
+        assert attention_fwd._dot_precision(torch.float32) == "tf32"
+        torch.backends.cuda.matmul.allow_tf32 = False
+        assert attention_fwd._dot_precision(torch.float32) == "tf32x3"
+        assert attention_fwd._dot_precision(torch.float64) == "ieee"
+    finally:
+        torch.backends.cuda.matmul.allow_tf32 = tf32
 
 
 def test_heads_kernel_compile_failure_falls_back_to_the_tensor_core_kernel(monkeypatch):
@@ -477,13 +509,16 @@ def test_module_trains_when_no_tensor_core_variant_fits(monkeypatch):
 
 
 def test_tensor_core_variant_order_and_the_error_when_none_fits(monkeypatch):
-    """3xTF32 fp32 (the GPU's default): block-diagonal, compact, compact with FMA dots; 16-bit:
+    """fp32: "ieee" block-diagonal, then compact; with FP32_TENSOR_CORE_DOTS 3xTF32 block-diagonal,
+    compact, compact with FMA dots; 16-bit:
     no FMA fallback; d_head that the compact layout cannot take: none. When nothing fits, the
     error (which the launchers turn into the torch fallback) names every variant's need."""
     from triton.runtime.errors import OutOfResources
 
     monkeypatch.setattr(attention_fwd, "interpreter_on", lambda: False)
     monkeypatch.setattr(attention_fwd, "COMPACT_HEADS", False)
+    assert attention_fwd.tensor_core_variants(256, 4, torch.float32) == ((False, "ieee"), (True, "ieee"))
+    monkeypatch.setattr(attention_fwd, "FP32_TENSOR_CORE_DOTS", True)  # the A/B runs' tensor-core fp32
     tf32 = torch.backends.cuda.matmul.allow_tf32  # a property of torch's cuBLAS module: set and restore
     try:
         torch.backends.cuda.matmul.allow_tf32 = False
@@ -527,3 +562,22 @@ def test_autotune_off_launches_one_fixed_verified_config(monkeypatch):
     assert attention_fwd.pick_kernel(tuned, jit, {"i": 1}, {"f": 1}) == (jit, {"i": 1})
     for dtype in (torch.bfloat16, torch.float16):
         assert attention_fwd.fixed_fwd_config(dtype)["BLOCK_K"] >= 32
+
+
+def test_neighbour_lists_split_inside_cuda_graph_captures_only(monkeypatch):
+    """SPLITS = 1 (the default) keeps whole lists in eager calls; inside a CUDA-graph capture the
+    heuristic splits them (the merge's launches are paid once there). HPTR's anchor decoder on a
+    132-SM card: 64 queries x 360 neighbours -> 6 splits of 64 slots (384 programs)."""
+    cuda = torch.device("cuda")
+    monkeypatch.setattr(attention_fwd, "_sm_count", lambda device: 132)
+    capturing = [False]
+    monkeypatch.setattr(torch.cuda, "is_current_stream_capturing", lambda: capturing[0])
+    assert attention_fwd.split_count(1, 64, 360, cuda) == (1, 384)
+    capturing[0] = True
+    assert attention_fwd.split_count(1, 64, 360, cuda) == (6, 64)
+    assert attention_fwd.split_count(1, 1024, 36, cuda) == (1, 32 * 2)  # enough programs: whole lists
+    assert attention_fwd.split_count(1, 64, 360, torch.device("cpu")) == (1, 384)  # the interpreter: never
+    monkeypatch.setattr(attention_fwd, "SPLIT_IN_GRAPHS", False)
+    assert attention_fwd.split_count(1, 64, 360, cuda) == (1, 384)
+    monkeypatch.setattr(attention_fwd, "SPLITS", 3)  # a forced count holds everywhere
+    assert attention_fwd.split_count(1, 64, 360, cuda)[0] == 3

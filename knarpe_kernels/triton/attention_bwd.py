@@ -53,7 +53,7 @@ from torch.autograd.function import once_differentiable
 from .. import reference
 from ..dispatch import autotune_on, interpreter_on
 from . import attention_fwd
-from .attention_fwd import (_is_pow2, _next_pow2, attention_core_forward, drop_16_wide_for_16_bit,
+from .attention_fwd import (_is_pow2, _next_pow2, attention_core_forward, drop_16_wide_on_tensor_cores,
                             dropout_keep, frequency_table, head_rows, head_tile, heads_chunk, mma,
                             neighbour_chunk, neighbour_rows, pick_kernel, query_frame, rows_pad, seed_tensor,
                             store_head_rows)
@@ -370,9 +370,9 @@ _bwd_key_jit = triton.jit(_bwd_key_kernel)
 _bwd_query_tuned = triton.autotune(
     configs=[triton.Config({"BLOCK_K": bk}, num_warps=w, num_stages=st)
              for bk, w, st in ((16, 8, 1), (16, 8, 2), (16, 4, 1), (16, 16, 1), (32, 8, 1))],
-    key=["G", "H", "DH", "D_RPE", "KP", "DROPOUT", "DETERMINISTIC", "COMPACT"],
+    key=["G", "H", "DH", "D_RPE", "KP", "DROPOUT", "DETERMINISTIC", "COMPACT", "DOT_PRECISION"],
     reset_to_zero=["dkv_ptr"],
-    prune_configs_by={"early_config_prune": drop_16_wide_for_16_bit("q_ptr")},
+    prune_configs_by={"early_config_prune": drop_16_wide_on_tensor_cores("q_ptr")},
 )(_bwd_query_jit)
 _bwd_key_tuned = triton.autotune(
     configs=[triton.Config({"BLOCK_P": bp}, num_warps=w) for bp, w in ((16, 4), (32, 4), (32, 8), (64, 8))],
@@ -470,7 +470,7 @@ def attention_core_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, maske
                     HAS_INVALID=has_invalid, DROPOUT=dropout_p > 0.0, DETERMINISTIC=bool(deterministic),
                     SPLIT_HI_LO=sixteen_bit, DOT_PRECISION=precision,
                     DOT_UPCAST=interpreter_on() and cdtype == torch.bfloat16, ACC=acc_tl,
-                    COMPACT=compact, **config,
+                    COMPACT=compact, **attention_fwd.tensor_core_config(config, cdtype, precision),
                 )
 
             launch_key = (G, H, D // H, d_rpe, _next_pow2(K), cdtype, has_invalid, dropout_p > 0.0,

@@ -564,32 +564,50 @@ def _is_pow2(x: int) -> bool:
     return x > 0 and x & (x - 1) == 0
 
 
-def drop_16_wide_for_16_bit(first_arg: str):
-    """Autotune pruning: no BLOCK_K = 16 variant for bf16/fp16 inputs. On the H100 (triton 3.6)
-    the BLOCK_K = 16 compilations of these kernels give wrong bf16/fp16 results (rel err ~1, any
-    number of warps or padded rows) while BLOCK_K = 32 is right (docs/perf-notes.md, v2)."""
+def on_tensor_cores(dtype: torch.dtype, precision: str) -> bool:
+    """Whether the dots of a tensor-core kernel launch run on the tensor cores: 16-bit inputs, or
+    fp32 inputs with tf32 / 3xTF32 dots ("ieee" fp32 and fp64 dots run on the FMA units)."""
+    return dtype in (torch.bfloat16, torch.float16) or (dtype == torch.float32 and precision in ("tf32", "tf32x3"))
+
+
+def drop_16_wide_on_tensor_cores(first_arg: str):
+    """Autotune pruning: no BLOCK_K = 16 variant when the dots run on the tensor cores. On sm_90
+    (triton 3.6) the BLOCK_K = 16 compilations of these kernels give wrong results (rel err ~1,
+    every query row): bf16/fp16 on the H100 (docs/perf-notes.md, v2) and tf32 / 3xTF32 fp32 on
+    the H200 (session 24: rel err 0.63 with tf32 and with tf32x3 alike, "ieee" right). BLOCK_K =
+    32 was right for bf16."""
 
     def prune(configs, named_args, **kwargs):
-        if named_args[first_arg].dtype not in (torch.bfloat16, torch.float16):
+        if not on_tensor_cores(named_args[first_arg].dtype, kwargs.get("DOT_PRECISION", "ieee")):
             return configs
         return [c for c in configs if c.kwargs["BLOCK_K"] >= 32] or configs[-1:]
 
     return prune
 
 
+def tensor_core_config(config: dict, dtype: torch.dtype, precision: str) -> dict:
+    """A fixed (KNARPE_AUTOTUNE=0 or interpreter) launch config with BLOCK_K raised to 32 where
+    the dots run on the tensor cores (drop_16_wide_on_tensor_cores). The interpreter keeps its
+    config: it computes every dot exactly."""
+    if config.get("BLOCK_K", 32) < 32 and not interpreter_on() and on_tensor_cores(dtype, precision):
+        return dict(config, BLOCK_K=32)
+    return config
+
+
 _knarpe_fwd_jit = triton.jit(_knarpe_fwd_kernel)
 # Tuned per (G, H, d_head, d_rpe, k); never per M or N, so a new scene size does not re-tune.
 _knarpe_fwd_tuned = triton.autotune(
     configs=[triton.Config({"BLOCK_K": bk}, num_warps=w) for bk in (16, 32) for w in (4, 8)],
-    key=["G", "H", "DH", "D_RPE", "KP", "FUSED_KNN", "COMPACT"],
-    prune_configs_by={"early_config_prune": drop_16_wide_for_16_bit("q_ptr")},
+    key=["G", "H", "DH", "D_RPE", "KP", "FUSED_KNN", "COMPACT", "DOT_PRECISION"],
+    prune_configs_by={"early_config_prune": drop_16_wide_on_tensor_cores("q_ptr")},
 )(_knarpe_fwd_jit)
 INTERPRETER_CONFIG = dict(BLOCK_K=16, num_warps=4)
 
 
 def fixed_fwd_config(dtype: torch.dtype) -> dict:
     """The KNARPE_AUTOTUNE=0 config of the tensor-core forward: the fastest correct one of the
-    v2 per-config run (H100): BLOCK_K 16 / 8 warps for fp32, 32 / 8 for bf16/fp16."""
+    v2 per-config run (H100): BLOCK_K 16 / 8 warps for fp32 ("ieee" dots; tensor_core_config
+    raises it to 32 for tf32 dots), 32 / 8 for bf16/fp16."""
     return dict(BLOCK_K=32 if dtype in (torch.bfloat16, torch.float16) else 16, num_warps=8)
 
 from .knn import knn_decode, knn_select_triton, knn_topk_packed, sm_count  # noqa: E402  (the fused path inlines the jit ones)
@@ -604,19 +622,27 @@ def rows_pad(G: int, H: int, dtype: torch.dtype) -> int:
 
     Forward and backward must agree (the dropout offsets depend on it), so both call this. (A
     floor of 32 rows for 16-bit inputs, tried in v2b, was not the fix of the H100's bf16 error:
-    BLOCK_K = 16 was; see drop_16_wide_for_16_bit.) ``dtype`` is kept for that kind of rule.
+    BLOCK_K = 16 was; see drop_16_wide_on_tensor_cores.) ``dtype`` is kept for that kind of rule.
     """
     return max(16, _next_pow2(G * H))
 
 
+# fp32 dots of the tensor-core kernels on the tensor cores (tf32 where torch allows it, else
+# 3xTF32) instead of "ieee" dots on the FMA units. Off: on the H200 (session 24, triton 3.6) the
+# BLOCK_K = 16 compilations with tf32 and 3xTF32 dots gave rel err 0.63 on every query row while
+# "ieee" gave 3e-7. With it on, BLOCK_K = 16 is never compiled for them (drop_16_wide_on_tensor_cores,
+# tensor_core_config); benchmarks/bench_ab.py times both ways until one is shown right and faster.
+FP32_TENSOR_CORE_DOTS = False
+
+
 def _dot_precision(dtype: torch.dtype) -> str:
-    """fp32 dots: tf32 where torch allows it, else 3xTF32 on the GPU (tensor cores at ~fp32
-    accuracy; "ieee" fp32 dots run on the FMA units: 2.5 ms for anchor-to-all in v2)."""
-    if dtype == torch.float64:
+    """input_precision of the tensor-core kernels' fp32 / fp64 dots: "ieee" (fp32 accuracy on the
+    FMA units; v2 measured 2.5 ms for anchor-to-all that way) unless FP32_TENSOR_CORE_DOTS."""
+    if dtype == torch.float32 and FP32_TENSOR_CORE_DOTS and not interpreter_on():
+        return "tf32" if torch.backends.cuda.matmul.allow_tf32 else "tf32x3"
+    if dtype in (torch.float32, torch.float64):
         return "ieee"
-    if dtype == torch.float32 and not torch.backends.cuda.matmul.allow_tf32:
-        return "ieee" if interpreter_on() else "tf32x3"
-    return "tf32"
+    return "tf32"  # 16-bit inputs: ignored by tl.dot
 
 
 # Tests set this: every kernel output buffer starts as NaN / -1 instead of uninitialised memory,
@@ -642,9 +668,14 @@ FUSE_SELECTION = False
 # Splitting each query's neighbour list over several programs (flash-decoding) when B * M
 # programs alone would leave the GPU idle (HPTR: 40 traffic lights, 64 agents' anchors):
 #   None: split_count's heuristic; an int forces that many splits (tests; 1 disables).
-# Off by default: on the H100 the eager call is bound by launch overhead at these sizes, and the
-# merge adds launches (v2: enhance-TL 0.83 -> 1.21 ms with 3 splits); gpu_check times both.
+# Off by default in eager calls: on the H100 they are bound by launch overhead at these sizes,
+# and the merge adds launches (v2: enhance-TL 0.83 -> 1.21 ms with 3 splits); gpu_check times both.
 SPLITS: Optional[int] = 1
+# In a CUDA-graph capture (hptr.graphs, the streaming step) the host cost of the merge is paid
+# once, so SPLITS = 1 means the heuristic there. v10 (session 24): the graphed bf16 streaming step
+# on the H200 spent 2.06 of its 2.89 ms of kernel time in 10 KNARPE launches of 64-query layers
+# (64 programs on 132 SMs, each walking up to 360 neighbours alone).
+SPLIT_IN_GRAPHS = True
 # the heuristic aims at this many programs per SM (a guess: not yet timed on a GPU)
 SPLIT_PROGRAMS_PER_SM = 4
 SPLIT_ALIGN = 32  # split length multiple of every BLOCK_K of the autotune configs
@@ -656,10 +687,14 @@ def _sm_count(device: torch.device) -> int:
 
 def split_count(B: int, M: int, k: int, device: torch.device) -> Tuple[int, int]:
     """(splits, slots per split) of the neighbour lists. Splits never exceed one aligned chunk
-    each, and depend on B * M only through the number of programs (no autotune key changes)."""
+    each, and depend on B * M only through the number of programs (no autotune key changes).
+    SPLITS = 1 (the default) splits by the heuristic inside a CUDA-graph capture (SPLIT_IN_GRAPHS)."""
     chunks = max(1, -(-k // SPLIT_ALIGN))
-    if SPLITS is not None:
-        want = SPLITS
+    forced = SPLITS
+    if forced == 1 and SPLIT_IN_GRAPHS and device.type == "cuda" and torch.cuda.is_current_stream_capturing():
+        forced = None
+    if forced is not None:
+        want = forced
     else:
         want = -(-(SPLIT_PROGRAMS_PER_SM * _sm_count(device)) // max(1, B * M))
     want = max(1, min(int(want), chunks))
@@ -774,7 +809,7 @@ def attention_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, k, *, knn=N
                     DROPOUT=dropout_p > 0.0, DOT_PRECISION=precision,
                     DOT_UPCAST=interpreter_on() and cdtype == torch.bfloat16, ACC=acc_tl,
                     EXACT_D2=not interpreter_on(), COMPACT=compact,
-                    **config,
+                    **tensor_core_config(config, cdtype, precision),
                 )
 
             launch_key = (G, H, D // H, d_rpe, KP, cdtype, knn is None, has_invalid, limit_mode, dropout_p > 0.0,

@@ -108,7 +108,7 @@ def knarpe_attention(
     d_model = in_proj_weight.shape[1]
     G, k, dist_limit = check_attention_args(q, kv, q_pose, kv_pose, d_model=d_model, kv_invalid=kv_invalid,
                                             q_invalid=q_invalid, dist_limit=dist_limit, k=k, knn=knn,
-                                            autocast=autocast_on(q.device.type))
+                                            autocast=isinstance(q, Tensor) and autocast_on(q.device.type))
     d_rpe = check_weights(d_model, n_head, in_proj_weight, in_proj_bias, out_proj_weight, out_proj_bias,
                           rpe_weight, rpe_bias)
     if in_proj_weight.device != q.device:

@@ -5,7 +5,7 @@ CI has no GPU and its kernel tests run through the interpreter, which never comp
 lowers a kernel to a cubin with its bundled ptxas without a GPU; benchmarks/compile_report.py
 drives the real launchers that way (fixed configs, KNARPE_AUTOTUNE=0) and emulates the loader's
 shared-memory check, so a launcher's fallback runs as it would on the card. This caught the G = 6
-fp32 backward's 400 KiB block-diagonal variant (the H100 allows 227 KiB).
+fp32 backward's 400 KiB block-diagonal 3xTF32 variant (the H100 allows 227 KiB).
 """
 
 from __future__ import annotations
@@ -52,6 +52,9 @@ def test_hptr_calls_compile_and_fit_sm90(group, only, tmp_path):
         assert mine[-1]["fits"], f"{label}: {mine[-1]['shared_bytes']} B of shared memory"
         assert all(r["registers"] and r["registers"] <= 255 for r in mine), label
     if group == "G6_backward":
-        # the block-diagonal fp32 G = 6 backward does not fit; the compact variant runs instead
+        # with "ieee" fp32 dots (v10) the block-diagonal fp32 G = 6 backward fits at once; with
+        # 3xTF32 (v5-v9) it needed 400 KiB and the compact variant ran instead (the fallback
+        # order itself: test_triton_forward.py's variant tests)
         g6 = [r for r in records if r["variant"] == "bwd tensor-core G=6 k=360 fp32"]
-        assert [(r["constexprs"]["COMPACT"], r["fits"]) for r in g6] == [(False, False), (True, True)]
+        assert [(r["constexprs"]["COMPACT"], r["constexprs"]["DOT_PRECISION"], r["fits"]) for r in g6] == [
+            (False, "ieee", True)]

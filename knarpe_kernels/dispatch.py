@@ -60,7 +60,7 @@ class BackendChoice:
 
 def autocast_on(device_type: str) -> bool:
     """torch.is_autocast_enabled, false (not an error) for devices autocast does not know."""
-    return torch.amp.is_autocast_available(device_type) and torch.is_autocast_enabled(device_type)
+    return _autocast_available(device_type) and torch.is_autocast_enabled(device_type)
 
 
 def compute_dtype(t: torch.Tensor) -> torch.dtype:
@@ -76,6 +76,14 @@ def _constant_when_traced(fn):
     triton): Dynamo calls ``fn`` once at trace time and bakes the answer into the graph."""
     fn._dynamo_marked_constant = True
     return fn
+
+
+@_constant_when_traced
+def _autocast_available(device_type: str) -> bool:
+    """torch.amp.is_autocast_available, a constant of the process. Dynamo in torch 2.11 cannot
+    trace torch._C._is_autocast_available (later versions fold it to a constant); marked
+    constant, every version calls it once at trace time and bakes the answer into the graph."""
+    return torch.amp.is_autocast_available(device_type)
 
 
 # Answers that cannot change while the process runs are looked up once, at the first call (never

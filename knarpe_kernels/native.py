@@ -8,8 +8,9 @@ direct call to a missing kernel raises with the fix.
 from __future__ import annotations
 
 import importlib
-import importlib.util
 from typing import Optional
+
+from .dispatch import _constant_when_traced, _module_found
 
 _FIX = ("the native extension knarpe_kernels._C is not built: reinstall from source with a C++ "
         "compiler (pip install --no-build-isolation -e .) or use backend='triton'/'reference'")
@@ -22,7 +23,14 @@ def load():
         raise RuntimeError(_FIX) from exc
 
 
+@_constant_when_traced
+def _built() -> bool:
+    """Whether knarpe_kernels._C exists; looked up once. Marked constant: Dynamo in torch 2.11
+    cannot trace importlib.util.find_spec (later versions fold it to a constant)."""
+    return _module_found("knarpe_kernels._C")
+
+
 def why_not(call) -> Optional[str]:
-    if importlib.util.find_spec("knarpe_kernels._C") is None:
+    if not _built():
         return "no native kernels yet (csrc/ holds the plan; knarpe_kernels._C is not built)"
     return "the native extension has no KNARPE attention kernel for this call yet"

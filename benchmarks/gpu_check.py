@@ -584,6 +584,9 @@ def run_check(ctx) -> None:
     if ctx.args.cases:
         want = set(ctx.args.cases.split(","))
         cases = [c for c in cases if c.name in want]
+    # G > 1 (the tensor-core kernels) first: where the GPU has differed from the interpreter
+    # (session 24: fp32 tensor-core dots), and the phase's share may end before the last case
+    cases = sorted(cases, key=lambda c: c.G == 1)
     ctx.log(f"check: {len(cases)} cases x {[v.name for v in vs]}, {ctx.args.random_shapes} random shapes")
     for case in cases:
         for v in vs:

@@ -750,8 +750,9 @@ def big_index_check(ctx, name: str, B: int, N: int, v) -> List[Dict]:
 # the test suite's GPU-only tests (compiled kernels, CUDA graphs, bitwise determinism)
 # --------------------------------------------------------------------------------------------
 # Most GPU-specific first: the phase's share may end the run part-way (what ran is still reported).
-GPU_TEST_FILES = ("tests/test_large_offsets.py", "tests/test_hptr_graphs.py", "tests/test_ops.py",
-                  "tests/test_triton_backward.py", "tests/test_triton_knn.py")
+# the gradients against the reference first (session 24's share ended before their G = 6 rows)
+GPU_TEST_FILES = ("tests/test_triton_backward.py", "tests/test_large_offsets.py", "tests/test_hptr_graphs.py",
+                  "tests/test_ops.py", "tests/test_triton_knn.py")
 TEST_OUTCOMES = ("PASSED", "FAILED", "ERROR", "SKIPPED", "XFAIL", "XPASS")
 
 

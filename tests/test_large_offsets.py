@@ -39,6 +39,13 @@ if not ON_CPU_INTERPRETER and not torch.cuda.is_available():
 DEVICE = "cpu" if ON_CPU_INTERPRETER else "cuda"
 cuda_only = pytest.mark.skipif(DEVICE != "cuda", reason="too big or too slow for the interpreter; runs on CUDA")
 
+@pytest.fixture(autouse=True)
+def fp16_tensor_core_backward(monkeypatch):
+    """These checks are of the kernels' index arithmetic: the fp16 tensor-core backward kernel
+    runs here although fp16 calls on the GPU use the torch core for it (attention_bwd)."""
+    monkeypatch.setattr(attention_bwd, "FP16_TENSOR_CORE_BACKWARD", True)
+
+
 M, K, H, DH, D_RPE = 3, 13, 4, 32, 16
 D = H * DH
 DTYPE = torch.float16

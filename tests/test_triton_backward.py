@@ -35,8 +35,8 @@ from knarpe_kernels.triton.attention_fwd import internal_rpe_order, project_inpu
 
 from helpers import fresh_seed, generator, load_params, make_params, make_scene, rel_err  # noqa: E402
 
-TOL = {torch.float32: 1e-4, torch.bfloat16: 2e-2}
-DTYPE_ID = {torch.float64: "fp64", torch.float32: "fp32", torch.bfloat16: "bf16"}
+TOL = {torch.float32: 1e-4, torch.bfloat16: 2e-2, torch.float16: 1e-2}
+DTYPE_ID = {torch.float64: "fp64", torch.float32: "fp32", torch.bfloat16: "bf16", torch.float16: "fp16"}
 ON_CPU_INTERPRETER = os.environ.get("TRITON_INTERPRET") == "1"
 if not ON_CPU_INTERPRETER and not torch.cuda.is_available():
     pytest.skip("needs TRITON_INTERPRET=1 (CPU) or a CUDA device", allow_module_level=True)
@@ -226,9 +226,17 @@ def _grads(module, q, kv, loss_seed, **kwargs):
 @pytest.mark.parametrize("layout", LAYOUTS)
 @pytest.mark.parametrize("fused", [True, False], ids=["fused_knn", "given_knn"])
 @pytest.mark.parametrize("G", [None, 6], ids=["G1", "G6"])
-@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=lambda d: DTYPE_ID[d])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16, pytest.param(torch.float16, marks=pytest.mark.skipif(
+    ON_CPU_INTERPRETER, reason="fp16: GPU only (the interpreter's exact dots make it bf16's case again)"))],
+    ids=lambda d: DTYPE_ID[d])
 def test_grads_match_reference(dtype, G, fused, layout, monkeypatch):
+    """Outputs and every gradient against the reference's autograd in float64, on one selection.
+    fp16 on the GPU only, with its tensor-core backward kernel on (FP16_TENSOR_CORE_BACKWARD):
+    session 24's G = 6 fp16 backward gave dq ~5e3 where the interpreter gives ~16 (and NaN for one
+    seed) in test_large_offsets, which compares two runs, not a reference. Until these rows pass
+    on a GPU, fp16 calls use the torch core for that backward."""
     _use_layout(layout, monkeypatch)
+    monkeypatch.setattr(attention_bwd, "FP16_TENSOR_CORE_BACKWARD", True)
     seed = fresh_seed()
     msg = f"[{DTYPE_ID[dtype]} G={G} fused={fused} {layout} seed={seed}]"
     B, M, N, D, H, k = 2, 7, 9, 32, 2, 5
@@ -270,6 +278,37 @@ def test_grads_match_reference(dtype, G, fused, layout, monkeypatch):
     counts = torch.stack([torch.bincount(idx[b][~masked[b]], minlength=N) for b in range(B)])
     assert int(counts.max()) >= 4, msg
     assert bool(masked.all(-1).any()), f"{msg} no empty query"
+
+
+def test_fp16_tensor_core_backward_uses_the_torch_core_on_the_gpu(monkeypatch, caplog):
+    """GPU fp16 calls (interpreter_on False here) compute the tensor-core backward with the torch
+    core, saying so once; the gradients equal the kernel's (interpreter) to fp16 rounding."""
+    import logging
+
+    seed = fresh_seed()
+    k = 6
+    scene, leaves = _core_inputs(seed, dtype=torch.float16, B=2, M=4, N=11, D=32, H=2, G=6, k=k)
+    knn = kk.knn_select(scene["q_pose"], scene["kv_pose"], k, kv_invalid=scene["kv_invalid"], backend="reference")
+
+    def grads():
+        outs = attention_bwd.knarpe_core(*leaves, scene["q_pose"], scene["kv_pose"], k, knn=knn,
+                                         q_invalid=scene["q_invalid"])
+        return torch.autograd.grad(_weighted_loss(outs[:4], seed), leaves)
+
+    monkeypatch.setattr(attention_fwd, "TORCH_CORE_FALLBACK", {})
+    if ON_CPU_INTERPRETER:
+        kernel = grads()  # the interpreter runs the kernel
+        assert not attention_fwd.TORCH_CORE_FALLBACK
+        monkeypatch.setattr(attention_bwd, "interpreter_on", lambda: False)  # as on the GPU
+    with caplog.at_level(logging.WARNING, logger="knarpe_kernels"):
+        fallback = grads()
+    assert [kind for kind, _ in attention_fwd.TORCH_CORE_FALLBACK] == ["backward"]
+    assert any("fp16 tensor-core backward" in r.getMessage() for r in caplog.records)
+    for i, name in enumerate(("q_scaled", "qhat", "kv_proj")):
+        assert fallback[i].dtype == torch.float16 and torch.isfinite(fallback[i]).all(), name
+        if ON_CPU_INTERPRETER:  # on the GPU the kernel is the suspect: test_grads_match_reference's fp16 rows
+            err = rel_err(fallback[i], kernel[i])
+            assert err <= 1e-2, f"grad {name}: {err:.2e} seed={seed}"
 
 
 # --------------------------------------------------------------------------------------------

@@ -389,6 +389,15 @@ INTERPRETER_QUERY_CONFIG = dict(BLOCK_K=16, num_warps=4)
 INTERPRETER_KEY_CONFIG = dict(BLOCK_P=16, num_warps=4)
 
 
+# The tensor-core backward (G > 1, or G = 1 without the heads kernel) for fp16 inputs on the GPU.
+# Off: on the H200 (session 24) its dq came out as ~5e3 where the same inputs give ~16 through
+# the interpreter (and NaN for one seed of two), so fp16 calls compute that backward with the
+# torch reference (torch_core_backward: per-pair tensors, the same function) until a GPU run
+# shows the kernel right (tests/test_triton_backward.py's fp16 rows, test_large_offsets.py turn
+# it on). bf16 has the same code path and has not shown this; it was not checked at G = 6.
+FP16_TENSOR_CORE_BACKWARD = False
+
+
 def transposed_neighbours(idx, masked, N):
     """CSR of the pairs that chose each key: (order, offsets).
 
@@ -475,6 +484,13 @@ def attention_core_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, maske
 
             launch_key = (G, H, D // H, d_rpe, _next_pow2(K), cdtype, has_invalid, dropout_p > 0.0,
                           bool(deterministic), autotune_on(), device)
+            if cdtype == torch.float16 and not interpreter_on() and not FP16_TENSOR_CORE_BACKWARD:
+                attention_fwd.warn_torch_core("backward", launch_key, RuntimeError(
+                    "the fp16 tensor-core backward kernel gave wrong gradients on the H200 (session 24, "
+                    "docs/perf-notes.md)"))
+                return torch_core_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, masked, lse, z, sigma,
+                                           kept, dz, dsigma, dlse, dkept, kv_invalid=kv_invalid, dropout_p=dropout_p,
+                                           seed=seed, deterministic=deterministic)
             try:
                 attention_fwd.launch_tensor_core("backward", launch_key,
                                                  attention_fwd.tensor_core_variants(D, H, cdtype), launch_variant)

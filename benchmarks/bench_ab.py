@@ -35,7 +35,7 @@ VARIANT_KNOBS = {
     "dots+3xtf32": dict(HEADS_KERNEL=False, SPLITS=1, COMPACT_HEADS=False, FP32_TENSOR_CORE_DOTS=True),
     "whole+3xtf32": dict(HEADS_KERNEL=True, SPLITS=1, COMPACT_HEADS=False, FP32_TENSOR_CORE_DOTS=True),
 }
-FP32_ONLY = ("dots+3xtf32", "whole+3xtf32")
+FP32_ONLY = tuple(name for name, knobs in VARIANT_KNOBS.items() if knobs.get("FP32_TENSOR_CORE_DOTS"))
 
 
 @contextlib.contextmanager

@@ -20,7 +20,7 @@ def pytest_runtest_logreport(report):
     it happens, so a run the phase stops at its time share still says why tests failed."""
     if report.failed and os.environ.get("KNARPE_REPORT_FAILURES_NOW") == "1":
         crash = getattr(report.longrepr, "reprcrash", None)
-        message = crash.message if crash is not None else str(report.longrepr).strip().splitlines()[-1:]
+        message = crash.message if crash is not None else (str(report.longrepr).strip().splitlines() or [""])[-1]
         where = f"{crash.path}:{crash.lineno}" if crash is not None else ""
-        flat = " ".join(str(message).split())[:600]
+        flat = " ".join(message.split())[:600]
         print(f"\nKNARPE-FAILURE {report.nodeid} ({report.when}) {where}: {flat}", flush=True)

@@ -30,8 +30,9 @@ PARAM_NAMES = ("in_proj_weight", "in_proj_bias", "out_proj_weight", "out_proj_bi
 def reference_file(name: str) -> Path:
     """A file of the project's reference facts (``shared/reference``: the published state-dict
     listing). Looked up in $KNARPE_REFERENCE_DIR, then the ``shared`` folder beside the
-    checkout (/work/shared), then one inside it. The GPU machine gets neither: gpu_check's
-    command carries a copy and sets the variable (docs/perf-notes.md, "GPU call")."""
+    checkout, /work/shared (beside the main checkout, for clones elsewhere), then one inside the
+    checkout. The GPU machine gets none of them: the planned gpu_check command carries a copy and
+    sets the variable (docs/perf-notes.md, "Next")."""
     repo = Path(__file__).resolve().parents[1]
     dirs = [os.environ.get("KNARPE_REFERENCE_DIR"), repo.parent / "shared" / "reference", "/work/shared/reference",
             repo / "shared" / "reference"]

@@ -484,18 +484,18 @@ def attention_core_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, maske
 
             launch_key = (G, H, D // H, d_rpe, _next_pow2(K), cdtype, has_invalid, dropout_p > 0.0,
                           bool(deterministic), autotune_on(), device)
+            why_torch = None  # why this call's core backward runs through the torch reference
             if cdtype == torch.float16 and not interpreter_on() and not FP16_TENSOR_CORE_BACKWARD:
-                attention_fwd.warn_torch_core("backward", launch_key, RuntimeError(
-                    "the fp16 tensor-core backward kernel gave wrong gradients on the H200 (session 24, "
-                    "docs/perf-notes.md)"))
-                return torch_core_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, masked, lse, z, sigma,
-                                           kept, dz, dsigma, dlse, dkept, kv_invalid=kv_invalid, dropout_p=dropout_p,
-                                           seed=seed, deterministic=deterministic)
-            try:
-                attention_fwd.launch_tensor_core("backward", launch_key,
-                                                 attention_fwd.tensor_core_variants(D, H, cdtype), launch_variant)
-            except attention_fwd.NoTensorCoreVariantFits as exc:
-                attention_fwd.warn_torch_core("backward", launch_key, exc)
+                why_torch = RuntimeError("the fp16 tensor-core backward kernel gave wrong gradients on the H200 "
+                                         "(session 24, docs/perf-notes.md)")
+            else:
+                try:
+                    attention_fwd.launch_tensor_core("backward", launch_key,
+                                                     attention_fwd.tensor_core_variants(D, H, cdtype), launch_variant)
+                except attention_fwd.NoTensorCoreVariantFits as exc:
+                    why_torch = exc
+            if why_torch is not None:
+                attention_fwd.warn_torch_core("backward", launch_key, why_torch)
                 return torch_core_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, masked, lse, z, sigma,
                                            kept, dz, dsigma, dlse, dkept, kv_invalid=kv_invalid, dropout_p=dropout_p,
                                            seed=seed, deterministic=deterministic)

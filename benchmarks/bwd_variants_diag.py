@@ -1,0 +1,162 @@
+"""Each variant of the tensor-core backward kernel alone, against the float64 reference's
+autograd, on HPTR shapes: the diagnosis of session 24's fp16 backward error on the H200
+(dq ~5e3 where the interpreter gives ~16; docs/perf-notes.md, v10 (4)), and the first GPU
+check of the bf16 G = 6 gradients.
+
+    KNARPE_AUTOTUNE=0 python benchmarks/bwd_variants_diag.py [anchor|map|all] [--budget-s S]   # GPU
+    TRITON_INTERPRET=1 python benchmarks/bwd_variants_diag.py anchor                             # CPU, tiny
+
+For each case, dtype (fp16, bf16, fp32), layout (block-diagonal / compact), launch config of
+the query kernel (BLOCK_K, warps) and mode (atomics / deterministic), in the priority order
+main() gives (until --budget-s runs out): one line with the
+rel err of the output and of every gradient (q, kv, each parameter), the largest |dq| and its
+reference value, and the number of query rows whose dq is off by more than 1e-2 of the
+largest. The fp16 tensor-core backward is turned on (FP16_TENSOR_CORE_BACKWARD); G = 1 cases
+run the tensor-core kernels (HEADS_KERNEL off). Writes $OUT/bwd_diag.json if $OUT is set.
+"""
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import torch  # noqa: E402
+from benchmarks import cases as C  # noqa: E402
+from knarpe_kernels.triton import attention_bwd as B  # noqa: E402
+from knarpe_kernels.triton import attention_fwd as F  # noqa: E402
+from knarpe_kernels.triton.knn import knn_select_triton  # noqa: E402
+
+DEV = "cuda" if torch.cuda.is_available() else "cpu"
+TINY = DEV == "cpu"
+DTYPES = {"fp16": torch.float16, "bf16": torch.bfloat16, "fp32": torch.float32}
+
+
+def rel_err(a, b):
+    a, b = a.detach().double(), b.detach().double()
+    if not torch.isfinite(a).all():
+        return float("nan")
+    return float((a - b).norm() / b.norm().clamp_min(1e-30))
+
+
+def grads(module, q, kv, scene, knn, weights):
+    q = q.detach().clone().requires_grad_()
+    kv = kv.detach().clone().requires_grad_()
+    module.zero_grad(set_to_none=True)
+    out = module(q, kv, scene["q_pose"], scene["kv_pose"], knn=knn)
+    (out.double() * weights).sum().backward()
+    g = {"q": q.grad, "kv": kv.grad}
+    g.update({n: p.grad for n, p in module.named_parameters()})
+    return out, g
+
+
+def summary(r):
+    """One short line: the full record goes to the JSON file."""
+    head = (f"{r['case']} {r['dtype']} compact={r['variant'][0]} BLOCK_K={r['config']['BLOCK_K']} "
+            f"w={r['config']['num_warps']} det={r['deterministic']}:")
+    if "exc" in r:
+        return f"{head} {r['exc']}"
+    worst = max(r["grads"], key=lambda n: r["grads"][n] if r["grads"][n] == r["grads"][n] else float("inf"))
+    return (f"{head} out {r['out']:.1e} worst grad {worst} {r['grads'][worst]:.1e} (q {r['grads']['q']:.1e}, "
+            f"kv {r['grads']['kv']:.1e}) |dq| {r['dq_absmax']:.3g} vs {r['dq_ref_absmax']:.3g}, "
+            f"{r['dq_bad_rows']} bad rows, {r['s']} s")
+
+
+def with_query_config(config):
+    """pick_kernel that launches the backward query kernel with ``config`` (jit, no autotune)."""
+    original = F.pick_kernel
+
+    def pick(tuned, jit, interpreter_config, fixed_config):
+        if jit is B._bwd_query_jit and not TINY:
+            return jit, dict(config)
+        return original(tuned, jit, interpreter_config, fixed_config)
+
+    return pick
+
+
+def run(case_name, jobs, deadline, out):
+    """jobs: (dtype name, COMPACT, query-kernel config, deterministic), in priority order."""
+    case = C.find_case(case_name)
+    if TINY:
+        case = C.tiny(case)
+    scene = C.make_scene(case, device=DEV, seed=1)
+    mod = C.make_module(case, device=DEV, seed=1, backend="triton").train()
+    with torch.no_grad():
+        knn = knn_select_triton(scene["q_pose"], scene["kv_pose"], case.k, kv_invalid=scene["kv_invalid"])
+    gen = torch.Generator(device=DEV).manual_seed(7)
+    per_dtype = {}
+    for dname, compact, config, deterministic in jobs:
+        if time.time() > deadline:
+            out.append(dict(case=case_name, stopped="budget"))
+            print(json.dumps(out[-1]), flush=True)
+            return
+        dtype = DTYPES[dname]
+        if dname not in per_dtype:
+            fast = C.module_copy(mod, dtype=dtype).train()
+            # the reference runs on the low-precision weights and inputs, in float64
+            ref = C.module_copy(fast, dtype=torch.float64, backend="reference").train()
+            q, kv = scene["q"].to(dtype), scene["kv"].to(dtype)
+            with torch.no_grad():
+                probe = ref(q.double(), kv.double(), scene["q_pose"], scene["kv_pose"], knn=knn)
+            weights = torch.randn(probe.shape, generator=gen, device=DEV, dtype=torch.float64)
+            per_dtype[dname] = (fast, q, kv, weights, grads(ref, q.double(), kv.double(), scene, knn, weights))
+        fast, q, kv, weights, (exp_out, exp) = per_dtype[dname]
+        variant = (compact, F._dot_precision(dtype))
+        F.tensor_core_variants = (lambda v: (lambda D, H, dt: (v,)))(variant)  # this variant only
+        F.TENSOR_CORE_TOO_BIG.clear()
+        B.pick_kernel = with_query_config(config)
+        torch.use_deterministic_algorithms(deterministic, warn_only=True)
+        t0 = time.time()
+        r = dict(case=case_name, dtype=dname, variant=list(variant), config=config, deterministic=deterministic)
+        try:
+            o, g = grads(fast, q, kv, scene, knn, weights)
+            if DEV == "cuda":
+                torch.cuda.synchronize()
+            r["out"] = rel_err(o, exp_out)
+            r["grads"] = {n: rel_err(g[n], exp[n]) for n in exp}
+            dq, dq_ref = g["q"].double(), exp["q"]
+            r["dq_absmax"] = float(dq.abs().max())
+            r["dq_ref_absmax"] = float(dq_ref.abs().max())
+            off = ((dq - dq_ref).abs().flatten(2).amax(-1) > 1e-2 * dq_ref.abs().max()).flatten()
+            r["dq_bad_rows"] = int(off.sum())
+            r["dq_first_bad"] = [int(i) for i in off.nonzero()[:8].flatten()]
+        except Exception as exc:
+            r["exc"] = f"{type(exc).__name__}: {str(exc)[:300]}"
+        r["s"] = round(time.time() - t0, 1)
+        print(summary(r), flush=True)
+        out.append(r)
+
+
+def main():
+    p = argparse.ArgumentParser()
+    p.add_argument("which", nargs="?", default="all", choices=["anchor", "map", "all"])
+    p.add_argument("--budget-s", type=float, default=300.0)
+    p.add_argument("--dtypes", default="fp16,bf16,fp32", help="comma list among fp16, bf16, fp32")
+    args = p.parse_args()
+    deadline = time.time() + args.budget_s
+    B.FP16_TENSOR_CORE_BACKWARD = True
+    F.HEADS_KERNEL = False
+    dtypes = args.dtypes.split(",")
+    if TINY:
+        configs = [dict(BLOCK_K=16, num_warps=4)] * 3
+    else:
+        configs = [dict(BLOCK_K=32, num_warps=8, num_stages=1), dict(BLOCK_K=64, num_warps=8, num_stages=1),
+                   dict(BLOCK_K=32, num_warps=4, num_stages=1)]
+    # what session 24 left open first: each dtype in both layouts at the fixed config, then the
+    # deterministic mode, then the other configs for the 16-bit dtypes
+    jobs = [(d, compact, configs[0], False) for d in dtypes for compact in (False, True)]
+    jobs += [(d, False, configs[0], True) for d in dtypes if d != "fp32"]
+    jobs += [(d, False, c, False) for c in configs[1:] for d in dtypes if d != "fp32"]
+    out = []
+    if args.which in ("anchor", "all"):
+        run("anchor-to-all B=1", jobs, deadline, out)
+    if args.which in ("map", "all"):
+        run("intra-map B=1", [j for j in jobs if j[2] is configs[0] and not j[3]], deadline, out)
+    if os.environ.get("OUT"):
+        with open(os.path.join(os.environ["OUT"], "bwd_diag.json"), "w") as f:
+            json.dump(out, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()

@@ -3,8 +3,12 @@ autograd, on HPTR shapes: the diagnosis of session 24's fp16 backward error on t
 (dq ~5e3 where the interpreter gives ~16; docs/perf-notes.md, v10 (4)), and the first GPU
 check of the bf16 G = 6 gradients.
 
-    KNARPE_AUTOTUNE=0 python benchmarks/bwd_variants_diag.py [anchor|map|all] [--budget-s S]   # GPU
-    TRITON_INTERPRET=1 python benchmarks/bwd_variants_diag.py anchor                             # CPU, tiny
+    KNARPE_AUTOTUNE=0 python benchmarks/bwd_variants_diag.py [offsets|anchor|map|all] [--budget-s S]   # GPU
+    TRITON_INTERPRET=1 python benchmarks/bwd_variants_diag.py anchor                                     # CPU, tiny
+
+"offsets" runs the core (attention_core_forward / _backward) on test_large_offsets' kind of
+inputs (randn projections, random neighbours) at its widths; "anchor" and "map" run the
+module (KnarpeAttention) at HPTR's.
 
 For each case, dtype (fp16, bf16, fp32), layout (block-diagonal / compact), launch config of
 the query kernel (BLOCK_K, warps) and mode (atomics / deterministic), in the priority order
@@ -128,9 +132,75 @@ def run(case_name, jobs, deadline, out):
         out.append(r)
 
 
+def core_inputs(G, M, N, K, D, H, d_rpe, dtype, gen):
+    """test_large_offsets' construction at a chosen shape: randn q_scaled, qhat, kv_proj (logits
+    of std ~5, not a trained layer's), distinct random neighbours, ~20% of slots masked."""
+    q = torch.randn(1, M, G, D, generator=gen).to(dtype)
+    qhat = torch.randn(1, M, G, H, d_rpe, generator=gen).to(dtype)
+    kv = torch.randn(1, N, 2 * D, generator=gen).to(dtype)
+    q_pose, kv_pose = torch.randn(1, M, 3, generator=gen) * 5.0, torch.randn(1, N, 3, generator=gen) * 5.0
+    idx = torch.stack([torch.randperm(N, generator=gen)[:K] for _ in range(M)])[None]
+    masked = torch.rand(1, M, K, generator=gen) < 0.2
+    return [t.to(DEV) for t in (q, qhat, kv, q_pose, kv_pose, idx, masked)]
+
+
+def run_core(label, G, M, N, K, D, H, d_rpe, jobs, deadline, out):
+    """The core forward + backward (attention_core_forward / _backward) against the reference
+    core in float64 on the same low-precision inputs; grads of q_scaled, qhat, kv_proj."""
+    from knarpe_kernels import reference
+
+    gen = torch.Generator().manual_seed(11)
+    per_dtype = {}
+    for dname, compact, config, deterministic in jobs:
+        if time.time() > deadline:
+            out.append(dict(case=label, stopped="budget"))
+            print(json.dumps(out[-1]), flush=True)
+            return
+        dtype = DTYPES[dname]
+        if dname not in per_dtype:
+            q, qhat, kv, q_pose, kv_pose, idx, masked = core_inputs(G, M, N, K, D, H, d_rpe, dtype, gen)
+            leaves = [t.double().requires_grad_() for t in (q, qhat, kv)]
+            z, sigma, lse, kept = reference.attention_core(*leaves, q_pose, kv_pose, idx, masked)
+            dz = torch.randn(z.shape, generator=gen).to(DEV)
+            dsigma = torch.randn(sigma.shape, generator=gen).to(DEV)
+            dkept = torch.randn(kept.shape, generator=gen).to(DEV)
+            torch.autograd.backward([z, sigma, kept], [dz.double(), dsigma.double(), dkept.double()])
+            per_dtype[dname] = ((q, qhat, kv, q_pose, kv_pose, idx, masked), (dz, dsigma, dkept),
+                                (z.detach(), sigma.detach(), lse.detach()), [t.grad for t in leaves])
+        (q, qhat, kv, q_pose, kv_pose, idx, masked), (dz, dsigma, dkept), fwd_ref, grads_ref = per_dtype[dname]
+        variant = (compact, F._dot_precision(dtype))
+        F.tensor_core_variants = (lambda v: (lambda D, H, dt: (v,)))(variant)
+        F.TENSOR_CORE_TOO_BIG.clear()
+        B.pick_kernel = with_query_config(config)
+        t0 = time.time()
+        r = dict(case=label, dtype=dname, variant=list(variant), config=config, deterministic=deterministic)
+        try:
+            z, sigma, lse, kept, sel_idx, sel_masked = F.attention_core_forward(q, qhat, kv, q_pose, kv_pose, K,
+                                                                               knn=(idx, masked))
+            dq, dqhat, dkv = B.attention_core_backward(q, qhat, kv, q_pose, kv_pose, sel_idx, sel_masked, lse, z,
+                                                       sigma, kept, dz, dsigma, None, dkept,
+                                                       deterministic=deterministic)
+            if DEV == "cuda":
+                torch.cuda.synchronize()
+            r["out"] = max(rel_err(a, b) for a, b in zip((z, sigma), fwd_ref[:2]))
+            live = torch.isfinite(fwd_ref[2])
+            r["lse_maxdiff"] = float((lse.double() - fwd_ref[2])[live].abs().max())
+            r["grads"] = {n: rel_err(g, e) for n, g, e in zip(("q", "qhat", "kv"), (dq, dqhat, dkv), grads_ref)}
+            r["dq_absmax"] = float(dq.double().abs().max())
+            r["dq_ref_absmax"] = float(grads_ref[0].abs().max())
+            off = ((dq.double() - grads_ref[0]).abs().flatten(2).amax(-1) > 1e-2 * grads_ref[0].abs().max()).flatten()
+            r["dq_bad_rows"] = int(off.sum())
+            r["dq_first_bad"] = [int(i) for i in off.nonzero()[:8].flatten()]
+        except Exception as exc:
+            r["exc"] = f"{type(exc).__name__}: {str(exc)[:300]}"
+        r["s"] = round(time.time() - t0, 1)
+        print(summary(r), flush=True)
+        out.append(r)
+
+
 def main():
     p = argparse.ArgumentParser()
-    p.add_argument("which", nargs="?", default="all", choices=["anchor", "map", "all"])
+    p.add_argument("which", nargs="?", default="all", choices=["offsets", "anchor", "map", "all"])
     p.add_argument("--budget-s", type=float, default=300.0)
     p.add_argument("--dtypes", default="fp16,bf16,fp32", help="comma list among fp16, bf16, fp32")
     args = p.parse_args()
@@ -149,6 +219,13 @@ def main():
     jobs += [(d, False, configs[0], True) for d in dtypes if d != "fp32"]
     jobs += [(d, False, c, False) for c in configs[1:] for d in dtypes if d != "fp32"]
     out = []
+    if args.which in ("offsets", "all"):
+        # test_large_offsets' shape (D = 128, 4 heads, d_rpe = 16, k = 13), where session 24 saw
+        # the fp16 G = 6 backward fail; then k = 360 at the same widths
+        n = (16, 40) if TINY else (64, 1128)
+        for K in (13, 360) if not TINY else (13,):
+            run_core(f"core G=6 D=128 d_rpe=16 k={K}", 6, n[0], n[1], K, 32 if TINY else 128, 4 if not TINY else 2,
+                     16, [j for j in jobs if not j[3] and j[2] is configs[0]] if K == 360 else jobs, deadline, out)
     if args.which in ("anchor", "all"):
         run("anchor-to-all B=1", jobs, deadline, out)
     if args.which in ("map", "all"):

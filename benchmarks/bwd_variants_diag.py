@@ -222,10 +222,12 @@ def main():
     if args.which in ("offsets", "all"):
         # test_large_offsets' shape (D = 128, 4 heads, d_rpe = 16, k = 13), where session 24 saw
         # the fp16 G = 6 backward fail; then k = 360 at the same widths
-        n = (16, 40) if TINY else (64, 1128)
-        for K in (13, 360) if not TINY else (13,):
-            run_core(f"core G=6 D=128 d_rpe=16 k={K}", 6, n[0], n[1], K, 32 if TINY else 128, 4 if not TINY else 2,
-                     16, [j for j in jobs if not j[3] and j[2] is configs[0]] if K == 360 else jobs, deadline, out)
+        # (M, N, k): the test's own small shape (3 queries, its ~39 distinct rows), then bigger
+        shapes = [(3, 40, 13)] if TINY else [(3, 40, 13), (64, 1128, 13), (64, 1128, 360)]
+        first = [j for j in jobs if not j[3] and j[2] is configs[0]]
+        for i, (m, n, K) in enumerate(shapes):
+            run_core(f"core G=6 D=128 d_rpe=16 M={m} N={n} k={K}", 6, m, n, K, 32 if TINY else 128,
+                     2 if TINY else 4, 16, jobs if i == 0 else first, deadline, out)
     if args.which in ("anchor", "all"):
         run("anchor-to-all B=1", jobs, deadline, out)
     if args.which in ("map", "all"):

@@ -22,6 +22,10 @@ model, entered inside every timed call):
   stream          session.step(...) (the map encoded once by model.stream), eval, no_grad
   stream_graphed  the same step as a CUDA graph (hptr.graphs.capture_step), inputs copied in
                   every call; for both backends
+  stream_compiled_graphed
+                  the step compiled by torch.compile (inductor) and then captured
+                  (capture_step(compile=True)); first scene only, for both backends (compiling
+                  takes tens of seconds per row)
   offline_graphed the offline forward of a fixed-size scene as a CUDA graph (hptr.graphs.capture),
                   inputs copied in every call; for both backends (batches padded to fixed sizes
                   are how a deployed model sees scenes)
@@ -72,6 +76,7 @@ ROOT = Path(__file__).resolve().parents[1]
 BACKENDS = ("triton", "reference")
 DTYPES = ("bf16", "fp32")
 INFER_MEASURES = ("offline", "offline_graphed", "stream", "stream_graphed")
+MEASURES = ("check",) + INFER_MEASURES + ("train", "stream_compiled_graphed", "kernels")
 SCENES_FULL = [(64, 1024), (128, 1024), (256, 1024), (512, 1024), (64, 4096), (128, 4096), (256, 4096),
                (512, 4096)]
 SCENES_QUICK = [(64, 1024), (256, 1024)]
@@ -124,10 +129,11 @@ def scene_name(A: int, M: int) -> str:
 
 
 def plan(quick: bool, tiny: bool, device: str, backends: Sequence[str] = BACKENDS,
-         dtypes: Sequence[str] = DTYPES) -> List[Dict[str, Any]]:
+         dtypes: Sequence[str] = DTYPES, measures: Optional[Sequence[str]] = None) -> List[Dict[str, Any]]:
     """Items in the order they run: each scene (fewest agents and map first), bf16 before fp32,
     inference (check, then offline / stream / stream_graphed per backend) before training; the
-    kernel counts (CUDA, first scene) last."""
+    compiled graphed step and the kernel counts (CUDA, first scene) last. ``measures``: only
+    those (``MEASURES``)."""
     if tiny:
         scenes = SCENES_TINY_QUICK if quick else SCENES_TINY_FULL
     else:
@@ -145,10 +151,16 @@ def plan(quick: bool, tiny: bool, device: str, backends: Sequence[str] = BACKEND
                                   measure="train"))
     if device.startswith("cuda") and scenes:  # last: nice to have
         A, M = scenes[0]
-        for dtype in dtypes:
-            for backend in backends:
-                items.append(dict(scene=scene_name(A, M), agents=A, map=M, dtype=dtype, backend=backend,
-                                  measure="kernels"))
+        for measure in ("stream_compiled_graphed", "kernels"):
+            for dtype in dtypes:
+                for backend in backends:
+                    items.append(dict(scene=scene_name(A, M), agents=A, map=M, dtype=dtype, backend=backend,
+                                      measure=measure))
+    if measures is not None:
+        unknown = sorted(set(measures) - set(MEASURES))
+        if unknown:
+            raise ValueError(f"unknown measure(s) {unknown}; choose among {', '.join(MEASURES)}")
+        items = [it for it in items if it["measure"] in measures]
     for i, it in enumerate(items):
         it["item"] = i
         it["tl"] = TINY_TL if tiny else N_TL
@@ -526,7 +538,8 @@ class Worker:
         return None
 
     def _unavailable(self, item) -> Optional[str]:
-        if item["measure"] in ("stream_graphed", "offline_graphed", "kernels") and not self.is_cuda:
+        if item["measure"] in ("stream_graphed", "stream_compiled_graphed", "offline_graphed", "kernels") \
+                and not self.is_cuda:
             return "CUDA graphs / CUDA kernels need a CUDA device"
         if item["backend"] == "triton":
             return self.triton_unavailable(item)
@@ -612,6 +625,19 @@ class Worker:
         args = {k: step[k] for k in STEP_KEYS}
         got, want = self._measure_graph(item, row, lambda: capture_step(session, example, warmup=3), args,
                                         session.step)
+        row["graphed_equals_eager"] = all(bool(self.torch.equal(a, b)) for a, b in zip(got, want))
+
+    def _m_stream_compiled_graphed(self, item, row):
+        from hptr.graphs import capture_step
+
+        model, inputs = self.model(item["backend"]), self._inputs(item)
+        session = self._session(item, model, inputs)
+        example = {k: inputs[k] for k in STEP_KEYS}
+        step = next_step_inputs(inputs, 1)
+        args = {k: step[k] for k in STEP_KEYS}
+        got, want = self._measure_graph(item, row, lambda: capture_step(session, example, warmup=3, compile=True),
+                                        args, session.step)
+        # inductor fuses and reorders floating-point work: equal within rounding, not bitwise
         row["graphed_equals_eager"] = all(bool(self.torch.equal(a, b)) for a, b in zip(got, want))
 
     def _m_train(self, item, row):
@@ -770,7 +796,7 @@ def worker_main(args) -> int:
         events.write(json.dumps(obj, default=_json_default) + "\n")
         events.flush()
 
-    items = plan(args.quick, args.tiny, args.device)
+    items = plan(args.quick, args.tiny, args.device, measures=args.measures, dtypes=args.dtypes)
     w = Worker(args.device, args.tiny, warmup_ms=args.warmup_ms, rep_ms=args.rep_ms, seed=args.seed,
                threads=args.threads, cpu_triton=args.cpu_triton, first_scene=items[0]["scene"] if items else None)
     if args.start == 0 or args.emit_meta:
@@ -892,7 +918,8 @@ def _tail(path: Path, n: int = 1500) -> str:
 def run(out_dir, quick: bool = False, *, device: Optional[str] = None, tiny: bool = False,
         budget_s: Optional[float] = None, item_timeout_s: Optional[float] = None, isolate: Optional[bool] = None,
         warmup_ms: float = 25.0, rep_ms: float = 100.0, seed: int = 0, print_table: bool = True,
-        threads: Optional[int] = None, cpu_triton: str = "first") -> List[Dict[str, Any]]:
+        threads: Optional[int] = None, cpu_triton: str = "first",
+        measures: Optional[Sequence[str]] = None, dtypes: Sequence[str] = DTYPES) -> List[Dict[str, Any]]:
     """Run the benchmark; write ``<out_dir>/<gpu>-hptr.json``; return the rows (one per item).
 
     ``device``: "cuda" (default when available) or "cpu".
@@ -901,6 +928,7 @@ def run(out_dir, quick: bool = False, *, device: Optional[str] = None, tiny: boo
     ``isolate`` (default: on CUDA): items run in a child process, restarted past a crash.
     CPU only: ``threads`` (torch threads; default 1 with ``tiny``), ``cpu_triton`` ("first":
     the Triton interpreter runs the first scene only, "all", "none"; needs ``tiny``).
+    ``measures``: run only those (see ``MEASURES``); ``dtypes``: among "bf16", "fp32".
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -917,7 +945,7 @@ def run(out_dir, quick: bool = False, *, device: Optional[str] = None, tiny: boo
         isolate = cuda
     if not cuda and tiny and "triton" not in sys.modules and "TRITON_INTERPRET" not in os.environ:
         os.environ["TRITON_INTERPRET"] = "1"  # before anything imports triton (CPU smoke test of the kernels)
-    items = plan(quick, tiny, device)
+    items = plan(quick, tiny, device, measures=measures, dtypes=dtypes)
     meta = dict(started=time.strftime("%Y-%m-%d %H:%M:%S"), quick=quick, tiny=tiny, budget_s=budget_s,
                 item_timeout_s=item_timeout_s, isolate=isolate, n_items=len(items), device_arg=device)
     res = Results(out_dir, meta, items)
@@ -925,7 +953,7 @@ def run(out_dir, quick: bool = False, *, device: Optional[str] = None, tiny: boo
     log(f"{len(items)} items, budget {budget_s:.0f} s, device {device}, out {out_dir}")
     if isolate:
         _run_isolated(res, items, out_dir, device, quick, tiny, deadline, item_timeout_s, warmup_ms, rep_ms, seed,
-                      threads, cpu_triton)
+                      threads, cpu_triton, measures, dtypes)
     else:
         w = Worker(device, tiny, warmup_ms=warmup_ms, rep_ms=rep_ms, seed=seed, threads=threads,
                    cpu_triton=cpu_triton, first_scene=items[0]["scene"] if items else None)
@@ -946,7 +974,8 @@ def run(out_dir, quick: bool = False, *, device: Optional[str] = None, tiny: boo
 
 
 def _run_isolated(res: Results, items, out_dir: Path, device, quick, tiny, deadline, item_timeout_s,
-                  warmup_ms, rep_ms, seed, threads=None, cpu_triton="first") -> None:
+                  warmup_ms, rep_ms, seed, threads=None, cpu_triton="first", measures=None,
+                  dtypes=DTYPES) -> None:
     events_path = out_dir / EVENTS_NAME
     log_path = out_dir / LOG_NAME
     events_path.write_text("")
@@ -959,6 +988,8 @@ def _run_isolated(res: Results, items, out_dir: Path, device, quick, tiny, deadl
                 "--seed", str(seed), "--warmup-ms", str(warmup_ms), "--rep-ms", str(rep_ms),
                 "--deadline", str(deadline), "--cpu-triton", cpu_triton]
         argv += ["--threads", str(threads)] if threads else []
+        argv += ["--measures", ",".join(measures)] if measures is not None else []
+        argv += ["--dtypes", ",".join(dtypes)]
         argv += ["--quick"] * quick + ["--tiny"] * tiny + ["--emit-meta"] * (not res.meta.get("device"))
         proc, logf = _spawn(argv, log_path)
         current, t_item, progressed, killed, started = None, time.time(), False, None, False
@@ -1061,14 +1092,15 @@ def summarize(rows: List[Dict[str, Any]]) -> Dict[str, Any]:
     speedups = []
     for scene, A, M in scenes:
         for dtype in DTYPES:
-            for measure in ("offline", "offline_graphed", "stream", "stream_graphed", "train"):
+            for measure in ("offline", "offline_graphed", "stream", "stream_graphed", "stream_compiled_graphed",
+                            "train"):
                 t, ref = _ms(idx, scene, dtype, "triton", measure), _ms(idx, scene, dtype, "reference", measure)
                 if t is None and ref is None:
                     continue
                 entry = dict(scene=scene, agents=A, map=M, dtype=dtype, measure=measure, triton_ms=t, reference_ms=ref,
                              speedup=(ref / t) if t and ref else None)
-                if measure in ("stream_graphed", "offline_graphed"):
-                    eager_ref = _ms(idx, scene, dtype, "reference", measure.replace("_graphed", ""))
+                if measure in ("stream_graphed", "offline_graphed", "stream_compiled_graphed"):
+                    eager_ref = _ms(idx, scene, dtype, "reference", measure.split("_")[0])
                     entry["speedup_vs_reference_eager"] = (eager_ref / t) if t and eager_ref else None
                 pt, pr = (_ok_value(idx, scene, dtype, b, measure, "peak_mib") for b in ("triton", "reference"))
                 if pt is not None and pr:
@@ -1093,7 +1125,10 @@ def summarize(rows: List[Dict[str, Any]]) -> Dict[str, Any]:
     o = find("offline", A=A0, M=M0)
     og = find("offline_graphed", A=A0, M=M0)
     tr = find("train", A=A0, M=M0)
+    cg = find("stream_compiled_graphed", A=A0, M=M0)
     target(f"streaming step, graphed, {A0} agents, bf16 <= 1 ms", g and g["triton_ms"], TARGETS["stream_ms"], "le")
+    target(f"streaming step, compiled and graphed, {A0} agents, bf16 <= 1 ms", cg and cg["triton_ms"],
+           TARGETS["stream_ms"], "le", "torch.compile (inductor) of the step, then captured")
     target(f"streaming step, eager, {A0} agents, bf16 <= 1 ms", e and e["triton_ms"], TARGETS["stream_ms"], "le",
            "for information: the eager step is launch-bound")
     target(f"offline forward, {A0} agents, bf16 <= 3 ms", o and o["triton_ms"], TARGETS["offline_ms"], "le")
@@ -1139,7 +1174,7 @@ def format_table(rows: List[Dict[str, Any]], meta: Dict[str, Any]) -> str:
     s = summarize(rows)
     lines = [f"HPTR whole model on {meta.get('device', '?')} (torch {meta.get('torch', '?')}, "
              f"triton {meta.get('triton', '?')}); ms = median; peak = extra MiB",
-             f"{'scene':<12} {'dtype':<5} {'measure':<15} {'reference':>10} {'triton':>9} {'speedup':>8} "
+             f"{'scene':<12} {'dtype':<5} {'measure':<23} {'reference':>10} {'triton':>9} {'speedup':>8} "
              f"{'ref MiB':>8} {'tri MiB':>8}"]
     idx = _index(rows)
     for e in s["speedups"]:
@@ -1153,7 +1188,7 @@ def format_table(rows: List[Dict[str, Any]], meta: Dict[str, Any]) -> str:
                 return {"unavailable": "n/a"}.get(r.get("status"), r.get("status", "?"))
             return _f(r.get(key), ".3f" if key == "ms" and (r.get(key) or 0) < 10 else ".1f")
 
-        lines.append(f"{e['scene']:<12} {e['dtype']:<5} {e['measure']:<15} {cell(rr):>10} {cell(rt):>9} "
+        lines.append(f"{e['scene']:<12} {e['dtype']:<5} {e['measure']:<23} {cell(rr):>10} {cell(rt):>9} "
                      f"{_f(e['speedup'], '.1f' if (e['speedup'] or 0) >= 1 else '.3f'):>8} "
                      f"{cell(rr, 'peak_mib'):>8} {cell(rt, 'peak_mib'):>8}")
     for r in rows:  # items without a pair (both failed) still show
@@ -1183,6 +1218,14 @@ def format_table(rows: List[Dict[str, Any]], meta: Dict[str, Any]) -> str:
 
 
 # ----------------------------------------------------------------------------------------------
+def _dtype_list(value: str) -> List[str]:
+    names = [d.strip() for d in value.split(",") if d.strip()]
+    bad = [d for d in names if d not in DTYPES]
+    if bad or not names:
+        raise argparse.ArgumentTypeError(f"dtypes must be among {', '.join(DTYPES)}, got {value!r}")
+    return names
+
+
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -1203,6 +1246,10 @@ def parse_args(argv=None):
     p.add_argument("--threads", type=int, default=None, help="CPU: torch threads (default 1 with --tiny)")
     p.add_argument("--cpu-triton", choices=("first", "all", "none"), default="first",
                    help="CPU with --tiny: scenes the Triton interpreter runs (default: the first only; it is slow)")
+    p.add_argument("--measures", default=None, type=lambda v: [m.strip() for m in v.split(",") if m.strip()],
+                   help=f"comma list: run only these measures (among {', '.join(MEASURES)})")
+    p.add_argument("--dtypes", default=list(DTYPES), type=_dtype_list,
+                   help="comma list among bf16, fp32 (default both)")
     # internal: the child process
     p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--events", default=None, help=argparse.SUPPRESS)
@@ -1227,7 +1274,7 @@ def main(argv=None) -> int:
     rows = run(args.out, args.quick, device=args.device, tiny=args.tiny, budget_s=args.budget_s,
                item_timeout_s=args.item_timeout_s, isolate=False if args.in_process else (True if args.isolate else None),
                warmup_ms=args.warmup_ms, rep_ms=args.rep_ms, seed=args.seed, threads=args.threads,
-               cpu_triton=args.cpu_triton)
+               cpu_triton=args.cpu_triton, measures=args.measures, dtypes=args.dtypes)
     bad = [r for r in rows if r["status"] in ("error", "crashed", "timeout", "mismatch")]
     return 1 if bad else 0
 

@@ -452,10 +452,11 @@ class GraphedStep(GraphedCallable):
     """
 
     def __init__(self, session: StreamSession, inputs=None, *, warmup: int = 3, clone: bool = False, pool=None,
-                 **kwargs) -> None:
+                 compile: Union[bool, Mapping[str, Any]] = False, **kwargs) -> None:
         if not isinstance(session, StreamSession):
             raise TypeError(f"capture_step needs an hptr StreamSession (model.stream(...)), got "
                             f"{type(session).__name__}")
+        compile_options = _compile_options(compile)
         bound = _step_kwargs(inputs, (), kwargs, "capture_step")
         model = session.model
         for name, t in bound.items():
@@ -467,8 +468,14 @@ class GraphedStep(GraphedCallable):
         _check_capture_device([*((n, bound[n]) for n in STEP_ARGS), *extra])
         _warn_if_training(model)
         self.session = StreamSession(model, _clone_map(session.map))
-        super().__init__(self.session.step, (), bound, warmup=warmup, clone=clone, pool=pool,
-                         what="StreamSession.step", extra_tensors=extra)
+        step = self.session.step
+        if compile_options is not None:
+            # compiled during the warm-up runs (before the capture), then captured like the eager step
+            step = torch.compile(step, **compile_options)
+        self.compiled = compile_options is not None
+        super().__init__(step, (), bound, warmup=warmup, clone=clone, pool=pool,
+                         what="StreamSession.step" + (" (torch.compile)" if self.compiled else ""),
+                         extra_tensors=extra)
 
     @property
     def model(self):
@@ -502,8 +509,28 @@ class GraphedStep(GraphedCallable):
                 dst.copy_(src)
 
 
+def _compile_options(compile) -> Optional[Dict[str, Any]]:
+    """torch.compile keyword arguments for ``capture_step(compile=...)``, None for no compile."""
+    if isinstance(compile, bool):
+        return dict(COMPILE_DEFAULTS) if compile else None
+    if isinstance(compile, Mapping):
+        bad = sorted(set(compile) - {"fullgraph", "dynamic", "backend", "mode", "options"})
+        if bad:
+            raise TypeError(f"compile: unknown torch.compile argument(s) {bad} (allowed: fullgraph, dynamic, "
+                            f"backend, mode, options)")
+        if compile.get("mode") in ("reduce-overhead", "max-autotune"):
+            raise ValueError(f"compile: mode {compile['mode']!r} makes torch.compile capture CUDA graphs itself; "
+                             f"capture_step captures the graph: use the default mode or 'max-autotune-no-cudagraphs'")
+        return {**COMPILE_DEFAULTS, **compile}
+    raise TypeError(f"compile must be a bool or a mapping of torch.compile arguments, got {type(compile).__name__}")
+
+
+# capture_step(compile=True): the step traced whole (no graph breaks), for its fixed shapes
+COMPILE_DEFAULTS = {"fullgraph": True, "dynamic": False}
+
+
 def capture_step(session: StreamSession, example_step_inputs=None, *, warmup: int = 3, clone: bool = False,
-                 pool=None, **example_kwargs) -> GraphedStep:
+                 pool=None, compile: Union[bool, Mapping[str, Any]] = False, **example_kwargs) -> GraphedStep:
     """Capture one fixed-size streaming step of ``session`` into a CUDA graph.
 
     Args:
@@ -514,8 +541,18 @@ def capture_step(session: StreamSession, example_step_inputs=None, *, warmup: in
         warmup: eager runs on a side stream before the capture (>= 1).
         clone: the default of every call's ``clone`` (return copies instead of the static outputs).
         pool: a memory pool handle (``GraphedCallable.pool``) to share with another graph.
+        compile: ``True`` (or a mapping of ``torch.compile`` arguments: fullgraph, dynamic,
+            backend, mode, options; defaults ``COMPILE_DEFAULTS``) captures the step compiled by
+            ``torch.compile`` instead of the eager one: inductor fuses the small elementwise,
+            normalisation and cast launches between the KNARPE kernels (the KNARPE ops stay
+            opaque). The compilation happens in the warm-up runs, before the capture (it takes
+            tens of seconds). Modes that capture CUDA graphs themselves are refused. The
+            compiled step reads the weights on every replay, as the eager one does;
+            ``options={"freezing": True}`` folds them into constants instead (faster casts, but
+            in-place weight updates are then not seen).
 
     Run it under ``torch.autocast("cuda", dtype=torch.bfloat16)`` to capture a bf16 step (the
     policy is then frozen into the graph). Returns a :class:`GraphedStep`.
     """
-    return GraphedStep(session, example_step_inputs, warmup=warmup, clone=clone, pool=pool, **example_kwargs)
+    return GraphedStep(session, example_step_inputs, warmup=warmup, clone=clone, pool=pool, compile=compile,
+                       **example_kwargs)

@@ -182,11 +182,13 @@ class FullSelfAttention(nn.Module):
     def forward(self, x: Tensor) -> Tensor:
         *lead, G, D = x.shape
         H = self.n_head
-        q, k, v = linear(x, self.in_proj_weight, self.in_proj_bias).reshape(*lead, G, 3, H, D // H).unbind(-3)
-        q, k, v = (t.transpose(-2, -3) for t in (q, k, v))  # [..., H, G, dh]
+        # SDPA on 4-D [groups, H, G, dh] operands: torch.compile (inductor, torch 2.13 on CPU) returns
+        # a wrongly shaped, wrong result for 5-D transposed ones (tests/test_hptr_compile.py)
+        qkv = linear(x.reshape(-1, G, D), self.in_proj_weight, self.in_proj_bias)
+        q, k, v = (t.transpose(1, 2) for t in qkv.reshape(-1, G, 3, H, D // H).unbind(2))  # [groups, H, G, dh]
         p = self.dropout if self.training else 0.0
         z = F.scaled_dot_product_attention(q, k, v, dropout_p=p)
-        return linear(z.transpose(-2, -3).reshape(*lead, G, D), self.out_proj_weight, self.out_proj_bias)
+        return linear(z.transpose(1, 2).reshape(*lead, G, D), self.out_proj_weight, self.out_proj_bias)
 
 
 class FeedForward(nn.Module):

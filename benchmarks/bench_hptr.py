@@ -26,6 +26,9 @@ model, entered inside every timed call):
                   the step compiled by torch.compile (inductor) and then captured
                   (capture_step(compile=True)); first scene only, for both backends (compiling
                   takes tens of seconds per row)
+  offline_compiled_graphed
+                  the offline forward compiled by torch.compile (inductor, fullgraph, static
+                  shapes) and then captured (hptr.graphs.capture); first scene only
   offline_graphed the offline forward of a fixed-size scene as a CUDA graph (hptr.graphs.capture),
                   inputs copied in every call; for both backends (batches padded to fixed sizes
                   are how a deployed model sees scenes)
@@ -76,7 +79,8 @@ ROOT = Path(__file__).resolve().parents[1]
 BACKENDS = ("triton", "reference")
 DTYPES = ("bf16", "fp32")
 INFER_MEASURES = ("offline", "offline_graphed", "stream", "stream_graphed")
-MEASURES = ("check",) + INFER_MEASURES + ("train", "stream_compiled_graphed", "kernels")
+COMPILED_MEASURES = ("stream_compiled_graphed", "offline_compiled_graphed")
+MEASURES = ("check",) + INFER_MEASURES + ("train",) + COMPILED_MEASURES + ("kernels",)
 SCENES_FULL = [(64, 1024), (128, 1024), (256, 1024), (512, 1024), (64, 4096), (128, 4096), (256, 4096),
                (512, 4096)]
 SCENES_QUICK = [(64, 1024), (256, 1024)]
@@ -151,7 +155,7 @@ def plan(quick: bool, tiny: bool, device: str, backends: Sequence[str] = BACKEND
                                   measure="train"))
     if device.startswith("cuda") and scenes:  # last: nice to have
         A, M = scenes[0]
-        for measure in ("stream_compiled_graphed", "kernels"):
+        for measure in COMPILED_MEASURES + ("kernels",):
             for dtype in dtypes:
                 for backend in backends:
                     items.append(dict(scene=scene_name(A, M), agents=A, map=M, dtype=dtype, backend=backend,
@@ -538,7 +542,7 @@ class Worker:
         return None
 
     def _unavailable(self, item) -> Optional[str]:
-        if item["measure"] in ("stream_graphed", "stream_compiled_graphed", "offline_graphed", "kernels") \
+        if item["measure"] in ("stream_graphed", "offline_graphed", "kernels") + COMPILED_MEASURES \
                 and not self.is_cuda:
             return "CUDA graphs / CUDA kernels need a CUDA device"
         if item["backend"] == "triton":
@@ -639,6 +643,13 @@ class Worker:
                                         args, session.step)
         # inductor fuses and reorders floating-point work: equal within rounding, not bitwise
         row["graphed_equals_eager"] = all(bool(self.torch.equal(a, b)) for a, b in zip(got, want))
+
+    def _m_offline_compiled_graphed(self, item, row):
+        from hptr.graphs import capture
+
+        model, inputs = self.model(item["backend"]), self._inputs(item)
+        compiled = self.torch.compile(model, fullgraph=True, dynamic=False)  # compiled in the warm-up
+        self._measure_graph(item, row, lambda: capture(compiled, warmup=3, **inputs), inputs, model)
 
     def _m_train(self, item, row):
         torch = self.torch
@@ -1092,14 +1103,13 @@ def summarize(rows: List[Dict[str, Any]]) -> Dict[str, Any]:
     speedups = []
     for scene, A, M in scenes:
         for dtype in DTYPES:
-            for measure in ("offline", "offline_graphed", "stream", "stream_graphed", "stream_compiled_graphed",
-                            "train"):
+            for measure in ("offline", "offline_graphed", "stream", "stream_graphed") + COMPILED_MEASURES + ("train",):
                 t, ref = _ms(idx, scene, dtype, "triton", measure), _ms(idx, scene, dtype, "reference", measure)
                 if t is None and ref is None:
                     continue
                 entry = dict(scene=scene, agents=A, map=M, dtype=dtype, measure=measure, triton_ms=t, reference_ms=ref,
                              speedup=(ref / t) if t and ref else None)
-                if measure in ("stream_graphed", "offline_graphed", "stream_compiled_graphed"):
+                if measure in ("stream_graphed", "offline_graphed") + COMPILED_MEASURES:
                     eager_ref = _ms(idx, scene, dtype, "reference", measure.split("_")[0])
                     entry["speedup_vs_reference_eager"] = (eager_ref / t) if t and eager_ref else None
                 pt, pr = (_ok_value(idx, scene, dtype, b, measure, "peak_mib") for b in ("triton", "reference"))
@@ -1134,6 +1144,9 @@ def summarize(rows: List[Dict[str, Any]]) -> Dict[str, Any]:
     target(f"offline forward, {A0} agents, bf16 <= 3 ms", o and o["triton_ms"], TARGETS["offline_ms"], "le")
     target(f"offline forward, graphed, {A0} agents, bf16 <= 3 ms", og and og["triton_ms"], TARGETS["offline_ms"],
            "le", "a fixed-size scene as a CUDA graph")
+    ocg = find("offline_compiled_graphed", A=A0, M=M0)
+    target(f"offline forward, compiled and graphed, {A0} agents, bf16 <= 3 ms", ocg and ocg["triton_ms"],
+           TARGETS["offline_ms"], "le", "torch.compile (inductor) of the model, then captured")
     target("streaming step >= 10x reference (graphed triton vs eager reference)",
            g and g.get("speedup_vs_reference_eager"), TARGETS["speedup_infer"], "ge")
     target("streaming step >= 10x reference (both graphed)", g and g.get("speedup"), TARGETS["speedup_infer"], "ge")
@@ -1226,6 +1239,14 @@ def _dtype_list(value: str) -> List[str]:
     return names
 
 
+def _measure_list(value: str) -> List[str]:
+    names = [m.strip() for m in value.split(",") if m.strip()]
+    bad = [m for m in names if m not in MEASURES]
+    if bad or not names:
+        raise argparse.ArgumentTypeError(f"measures must be among {', '.join(MEASURES)}, got {value!r}")
+    return names
+
+
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -1246,7 +1267,7 @@ def parse_args(argv=None):
     p.add_argument("--threads", type=int, default=None, help="CPU: torch threads (default 1 with --tiny)")
     p.add_argument("--cpu-triton", choices=("first", "all", "none"), default="first",
                    help="CPU with --tiny: scenes the Triton interpreter runs (default: the first only; it is slow)")
-    p.add_argument("--measures", default=None, type=lambda v: [m.strip() for m in v.split(",") if m.strip()],
+    p.add_argument("--measures", default=None, type=_measure_list,
                    help=f"comma list: run only these measures (among {', '.join(MEASURES)})")
     p.add_argument("--dtypes", default=list(DTYPES), type=_dtype_list,
                    help="comma list among bf16, fp32 (default both)")

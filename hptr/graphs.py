@@ -521,6 +521,9 @@ def _compile_options(compile) -> Optional[Dict[str, Any]]:
         if compile.get("mode") in ("reduce-overhead", "max-autotune"):
             raise ValueError(f"compile: mode {compile['mode']!r} makes torch.compile capture CUDA graphs itself; "
                              f"capture_step captures the graph: use the default mode or 'max-autotune-no-cudagraphs'")
+        if compile.get("backend") == "cudagraphs":
+            raise ValueError("compile: backend 'cudagraphs' captures CUDA graphs itself; capture_step captures the "
+                             "graph: use inductor (the default) or another backend")
         return {**COMPILE_DEFAULTS, **compile}
     raise TypeError(f"compile must be a bool or a mapping of torch.compile arguments, got {type(compile).__name__}")
 

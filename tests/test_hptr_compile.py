@@ -81,4 +81,6 @@ def test_capture_step_compile_argument_is_checked(eager_graphs):  # noqa: F811
         eager_graphs.capture_step(session, step, compile={"fulgraph": True})
     with pytest.raises(ValueError, match="reduce-overhead.*capture CUDA graphs itself"):
         eager_graphs.capture_step(session, step, compile={"mode": "reduce-overhead"})
+    with pytest.raises(ValueError, match="backend 'cudagraphs' captures CUDA graphs itself"):
+        eager_graphs.capture_step(session, step, compile={"backend": "cudagraphs"})
     assert not eager_graphs.capture_step(session, step, warmup=1).compiled

@@ -550,7 +550,8 @@ def capture_step(session: StreamSession, example_step_inputs=None, *, warmup: in
             normalisation and cast launches between the KNARPE kernels (the KNARPE ops stay
             opaque). The compilation happens in the warm-up runs, before the capture (it takes
             tens of seconds). Modes that capture CUDA graphs themselves are refused. The
-            compiled step reads the weights on every replay, as the eager one does;
+            compiled step reads the weights on every replay, as the eager one does (the
+            weight-derived tensors, casts included, are then computed in the graph, not pinned);
             ``options={"freezing": True}`` folds them into constants instead (faster casts, but
             in-place weight updates are then not seen).
 

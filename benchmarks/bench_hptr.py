@@ -619,7 +619,7 @@ class Worker:
         row["stream_vs_offline_rel_err"] = {n: _finite(rel_err(a, b)) for n, a, b in zip(("conf", "pred"), got[1:],
                                                                                           want[1:])}
 
-    def _m_stream_graphed(self, item, row):
+    def _m_stream_graphed(self, item, row, compile=False):
         from hptr.graphs import capture_step
 
         model, inputs = self.model(item["backend"]), self._inputs(item)
@@ -627,22 +627,13 @@ class Worker:
         example = {k: inputs[k] for k in STEP_KEYS}
         step = next_step_inputs(inputs, 1)
         args = {k: step[k] for k in STEP_KEYS}
-        got, want = self._measure_graph(item, row, lambda: capture_step(session, example, warmup=3), args,
-                                        session.step)
+        got, want = self._measure_graph(item, row, lambda: capture_step(session, example, warmup=3, compile=compile),
+                                        args, session.step)
+        # compiled: inductor fuses and reorders floating-point work, so equal within rounding only
         row["graphed_equals_eager"] = all(bool(self.torch.equal(a, b)) for a, b in zip(got, want))
 
     def _m_stream_compiled_graphed(self, item, row):
-        from hptr.graphs import capture_step
-
-        model, inputs = self.model(item["backend"]), self._inputs(item)
-        session = self._session(item, model, inputs)
-        example = {k: inputs[k] for k in STEP_KEYS}
-        step = next_step_inputs(inputs, 1)
-        args = {k: step[k] for k in STEP_KEYS}
-        got, want = self._measure_graph(item, row, lambda: capture_step(session, example, warmup=3, compile=True),
-                                        args, session.step)
-        # inductor fuses and reorders floating-point work: equal within rounding, not bitwise
-        row["graphed_equals_eager"] = all(bool(self.torch.equal(a, b)) for a, b in zip(got, want))
+        self._m_stream_graphed(item, row, compile=True)
 
     def _m_offline_compiled_graphed(self, item, row):
         from hptr.graphs import capture

@@ -79,8 +79,44 @@ def with_query_config(config):
     return pick
 
 
+def dq_stats(dq, dq_ref):
+    """The largest |dq| (kernel, reference) and the query rows whose dq is off by > 1e-2 of the largest."""
+    dq, dq_ref = dq.detach().double(), dq_ref.detach().double()
+    off = ((dq - dq_ref).abs().flatten(2).amax(-1) > 1e-2 * dq_ref.abs().max()).flatten()
+    return dict(dq_absmax=float(dq.abs().max()), dq_ref_absmax=float(dq_ref.abs().max()), dq_bad_rows=int(off.sum()),
+                dq_first_bad=[int(i) for i in off.nonzero()[:8].flatten()])
+
+
+def run_jobs(label, jobs, deadline, out, prepare, evaluate):
+    """jobs: (dtype name, COMPACT, query-kernel config, deterministic), in priority order. Per dtype
+    ``prepare(dtype)`` makes the inputs and the reference once; per job, with only that variant and
+    config launchable, ``evaluate(prepared, deterministic)`` returns the record's measurements."""
+    per_dtype = {}
+    for dname, compact, config, deterministic in jobs:
+        if time.time() > deadline:
+            out.append(dict(case=label, stopped="budget"))
+            print(json.dumps(out[-1]), flush=True)
+            return
+        dtype = DTYPES[dname]
+        if dname not in per_dtype:
+            per_dtype[dname] = prepare(dtype)
+        variant = (compact, F._dot_precision(dtype))
+        F.tensor_core_variants = (lambda v: (lambda D, H, dt: (v,)))(variant)  # this variant only
+        F.TENSOR_CORE_TOO_BIG.clear()
+        B.pick_kernel = with_query_config(config)
+        t0 = time.time()
+        r = dict(case=label, dtype=dname, variant=list(variant), config=config, deterministic=deterministic)
+        try:
+            r.update(evaluate(per_dtype[dname], deterministic))
+        except Exception as exc:
+            r["exc"] = f"{type(exc).__name__}: {str(exc)[:300]}"
+        r["s"] = round(time.time() - t0, 1)
+        print(summary(r), flush=True)
+        out.append(r)
+
+
 def run(case_name, jobs, deadline, out):
-    """jobs: (dtype name, COMPACT, query-kernel config, deterministic), in priority order."""
+    """The module (KnarpeAttention, training mode) at a case's shape: output and every gradient."""
     case = C.find_case(case_name)
     if TINY:
         case = C.tiny(case)
@@ -89,47 +125,26 @@ def run(case_name, jobs, deadline, out):
     with torch.no_grad():
         knn = knn_select_triton(scene["q_pose"], scene["kv_pose"], case.k, kv_invalid=scene["kv_invalid"])
     gen = torch.Generator(device=DEV).manual_seed(7)
-    per_dtype = {}
-    for dname, compact, config, deterministic in jobs:
-        if time.time() > deadline:
-            out.append(dict(case=case_name, stopped="budget"))
-            print(json.dumps(out[-1]), flush=True)
-            return
-        dtype = DTYPES[dname]
-        if dname not in per_dtype:
-            fast = C.module_copy(mod, dtype=dtype).train()
-            # the reference runs on the low-precision weights and inputs, in float64
-            ref = C.module_copy(fast, dtype=torch.float64, backend="reference").train()
-            q, kv = scene["q"].to(dtype), scene["kv"].to(dtype)
-            with torch.no_grad():
-                probe = ref(q.double(), kv.double(), scene["q_pose"], scene["kv_pose"], knn=knn)
-            weights = torch.randn(probe.shape, generator=gen, device=DEV, dtype=torch.float64)
-            per_dtype[dname] = (fast, q, kv, weights, grads(ref, q.double(), kv.double(), scene, knn, weights))
-        fast, q, kv, weights, (exp_out, exp) = per_dtype[dname]
-        variant = (compact, F._dot_precision(dtype))
-        F.tensor_core_variants = (lambda v: (lambda D, H, dt: (v,)))(variant)  # this variant only
-        F.TENSOR_CORE_TOO_BIG.clear()
-        B.pick_kernel = with_query_config(config)
+
+    def prepare(dtype):
+        fast = C.module_copy(mod, dtype=dtype).train()
+        # the reference runs on the low-precision weights and inputs, in float64
+        ref = C.module_copy(fast, dtype=torch.float64, backend="reference").train()
+        q, kv = scene["q"].to(dtype), scene["kv"].to(dtype)
+        with torch.no_grad():
+            probe = ref(q.double(), kv.double(), scene["q_pose"], scene["kv_pose"], knn=knn)
+        weights = torch.randn(probe.shape, generator=gen, device=DEV, dtype=torch.float64)
+        return fast, q, kv, weights, grads(ref, q.double(), kv.double(), scene, knn, weights)
+
+    def evaluate(prepared, deterministic):
+        fast, q, kv, weights, (exp_out, exp) = prepared
         torch.use_deterministic_algorithms(deterministic, warn_only=True)
-        t0 = time.time()
-        r = dict(case=case_name, dtype=dname, variant=list(variant), config=config, deterministic=deterministic)
-        try:
-            o, g = grads(fast, q, kv, scene, knn, weights)
-            if DEV == "cuda":
-                torch.cuda.synchronize()
-            r["out"] = rel_err(o, exp_out)
-            r["grads"] = {n: rel_err(g[n], exp[n]) for n in exp}
-            dq, dq_ref = g["q"].double(), exp["q"]
-            r["dq_absmax"] = float(dq.abs().max())
-            r["dq_ref_absmax"] = float(dq_ref.abs().max())
-            off = ((dq - dq_ref).abs().flatten(2).amax(-1) > 1e-2 * dq_ref.abs().max()).flatten()
-            r["dq_bad_rows"] = int(off.sum())
-            r["dq_first_bad"] = [int(i) for i in off.nonzero()[:8].flatten()]
-        except Exception as exc:
-            r["exc"] = f"{type(exc).__name__}: {str(exc)[:300]}"
-        r["s"] = round(time.time() - t0, 1)
-        print(summary(r), flush=True)
-        out.append(r)
+        o, g = grads(fast, q, kv, scene, knn, weights)
+        if DEV == "cuda":
+            torch.cuda.synchronize()
+        return dict(out=rel_err(o, exp_out), grads={n: rel_err(g[n], exp[n]) for n in exp}, **dq_stats(g["q"], exp["q"]))
+
+    run_jobs(case_name, jobs, deadline, out, prepare, evaluate)
 
 
 def core_inputs(G, M, N, K, D, H, d_rpe, dtype, gen):
@@ -150,52 +165,30 @@ def run_core(label, G, M, N, K, D, H, d_rpe, jobs, deadline, out):
     from knarpe_kernels import reference
 
     gen = torch.Generator().manual_seed(11)
-    per_dtype = {}
-    for dname, compact, config, deterministic in jobs:
-        if time.time() > deadline:
-            out.append(dict(case=label, stopped="budget"))
-            print(json.dumps(out[-1]), flush=True)
-            return
-        dtype = DTYPES[dname]
-        if dname not in per_dtype:
-            q, qhat, kv, q_pose, kv_pose, idx, masked = core_inputs(G, M, N, K, D, H, d_rpe, dtype, gen)
-            leaves = [t.double().requires_grad_() for t in (q, qhat, kv)]
-            z, sigma, lse, kept = reference.attention_core(*leaves, q_pose, kv_pose, idx, masked)
-            dz = torch.randn(z.shape, generator=gen).to(DEV)
-            dsigma = torch.randn(sigma.shape, generator=gen).to(DEV)
-            dkept = torch.randn(kept.shape, generator=gen).to(DEV)
-            torch.autograd.backward([z, sigma, kept], [dz.double(), dsigma.double(), dkept.double()])
-            per_dtype[dname] = ((q, qhat, kv, q_pose, kv_pose, idx, masked), (dz, dsigma, dkept),
-                                (z.detach(), sigma.detach(), lse.detach()), [t.grad for t in leaves])
-        (q, qhat, kv, q_pose, kv_pose, idx, masked), (dz, dsigma, dkept), fwd_ref, grads_ref = per_dtype[dname]
-        variant = (compact, F._dot_precision(dtype))
-        F.tensor_core_variants = (lambda v: (lambda D, H, dt: (v,)))(variant)
-        F.TENSOR_CORE_TOO_BIG.clear()
-        B.pick_kernel = with_query_config(config)
-        t0 = time.time()
-        r = dict(case=label, dtype=dname, variant=list(variant), config=config, deterministic=deterministic)
-        try:
-            z, sigma, lse, kept, sel_idx, sel_masked = F.attention_core_forward(q, qhat, kv, q_pose, kv_pose, K,
-                                                                               knn=(idx, masked))
-            dq, dqhat, dkv = B.attention_core_backward(q, qhat, kv, q_pose, kv_pose, sel_idx, sel_masked, lse, z,
-                                                       sigma, kept, dz, dsigma, None, dkept,
-                                                       deterministic=deterministic)
-            if DEV == "cuda":
-                torch.cuda.synchronize()
-            r["out"] = max(rel_err(a, b) for a, b in zip((z, sigma), fwd_ref[:2]))
-            live = torch.isfinite(fwd_ref[2])
-            r["lse_maxdiff"] = float((lse.double() - fwd_ref[2])[live].abs().max())
-            r["grads"] = {n: rel_err(g, e) for n, g, e in zip(("q", "qhat", "kv"), (dq, dqhat, dkv), grads_ref)}
-            r["dq_absmax"] = float(dq.double().abs().max())
-            r["dq_ref_absmax"] = float(grads_ref[0].abs().max())
-            off = ((dq.double() - grads_ref[0]).abs().flatten(2).amax(-1) > 1e-2 * grads_ref[0].abs().max()).flatten()
-            r["dq_bad_rows"] = int(off.sum())
-            r["dq_first_bad"] = [int(i) for i in off.nonzero()[:8].flatten()]
-        except Exception as exc:
-            r["exc"] = f"{type(exc).__name__}: {str(exc)[:300]}"
-        r["s"] = round(time.time() - t0, 1)
-        print(summary(r), flush=True)
-        out.append(r)
+
+    def prepare(dtype):
+        inputs = core_inputs(G, M, N, K, D, H, d_rpe, dtype, gen)
+        leaves = [t.double().requires_grad_() for t in inputs[:3]]
+        z, sigma, lse, kept = reference.attention_core(*leaves, *inputs[3:])
+        upstream = [torch.randn(t.shape, generator=gen).to(DEV) for t in (z, sigma, kept)]
+        torch.autograd.backward([z, sigma, kept], [t.double() for t in upstream])
+        return inputs, upstream, (z.detach(), sigma.detach(), lse.detach()), [t.grad for t in leaves]
+
+    def evaluate(prepared, deterministic):
+        (q, qhat, kv, q_pose, kv_pose, idx, masked), (dz, dsigma, dkept), fwd_ref, grads_ref = prepared
+        z, sigma, lse, kept, sel_idx, sel_masked = F.attention_core_forward(q, qhat, kv, q_pose, kv_pose, K,
+                                                                           knn=(idx, masked))
+        dq, dqhat, dkv = B.attention_core_backward(q, qhat, kv, q_pose, kv_pose, sel_idx, sel_masked, lse, z, sigma,
+                                                   kept, dz, dsigma, None, dkept, deterministic=deterministic)
+        if DEV == "cuda":
+            torch.cuda.synchronize()
+        live = torch.isfinite(fwd_ref[2])
+        return dict(out=max(rel_err(a, b) for a, b in zip((z, sigma), fwd_ref[:2])),
+                    lse_maxdiff=float((lse.double() - fwd_ref[2])[live].abs().max()),
+                    grads={n: rel_err(g, e) for n, g, e in zip(("q", "qhat", "kv"), (dq, dqhat, dkv), grads_ref)},
+                    **dq_stats(dq, grads_ref[0]))
+
+    run_jobs(label, jobs, deadline, out, prepare, evaluate)
 
 
 def main():
@@ -209,7 +202,7 @@ def main():
     F.HEADS_KERNEL = False
     dtypes = args.dtypes.split(",")
     if TINY:
-        configs = [dict(BLOCK_K=16, num_warps=4)] * 3
+        configs = [dict(BLOCK_K=16, num_warps=4)]  # the interpreter's one config
     else:
         configs = [dict(BLOCK_K=32, num_warps=8, num_stages=1), dict(BLOCK_K=64, num_warps=8, num_stages=1),
                    dict(BLOCK_K=32, num_warps=4, num_stages=1)]
@@ -220,9 +213,9 @@ def main():
     jobs += [(d, False, c, False) for c in configs[1:] for d in dtypes if d != "fp32"]
     out = []
     if args.which in ("offsets", "all"):
-        # test_large_offsets' shape (D = 128, 4 heads, d_rpe = 16, k = 13), where session 24 saw
-        # the fp16 G = 6 backward fail; then k = 360 at the same widths
-        # (M, N, k): the test's own small shape (3 queries, its ~39 distinct rows), then bigger
+        # test_large_offsets' widths (D = 128, 4 heads, d_rpe = 16), where session 24 saw the fp16
+        # G = 6 backward fail. (M, N, k): the test's own small shape (3 queries over its ~39
+        # distinct rows, k = 13) with every job, then bigger ones, k = 360 too, with the first jobs
         shapes = [(3, 40, 13)] if TINY else [(3, 40, 13), (64, 1128, 13), (64, 1128, 360)]
         first = [j for j in jobs if not j[3] and j[2] is configs[0]]
         for i, (m, n, K) in enumerate(shapes):

@@ -39,6 +39,7 @@ if not ON_CPU_INTERPRETER and not torch.cuda.is_available():
 DEVICE = "cpu" if ON_CPU_INTERPRETER else "cuda"
 cuda_only = pytest.mark.skipif(DEVICE != "cuda", reason="too big or too slow for the interpreter; runs on CUDA")
 
+
 @pytest.fixture(autouse=True)
 def fp16_tensor_core_backward(monkeypatch):
     """These checks are of the kernels' index arithmetic: the fp16 tensor-core backward kernel

@@ -103,6 +103,35 @@ class Compiled:
     warps_per_sm: Optional[int] = None
     occupancy_limit: Optional[str] = None  # what bounds programs_per_sm
     fits: Optional[bool] = None  # shared memory within what one program may have (else not launched)
+    # the kernel's tensor-core dots (from its TTGIR): "MxKxN dtype kWidth" each; see miscompiled_dots
+    dots: Optional[List[str]] = None
+    miscompiled_dots: Optional[List[str]] = None
+
+
+# A 16-bit MMA dot operand with kWidth = 8 (what Triton 3.6 gives an operand converted in
+# registers, e.g. the encoding cast from fp32) and K = 16: compiled for sm_90, such dots gave wrong
+# results on the H200 and the H100 (docs/perf-notes.md: v2's bf16 BLOCK_K = 16, session 26's d_rpe =
+# 16). The kernels avoid the shape (BLOCK_K >= 32 on the tensor cores, encodings >= 32 wide); this
+# flags any that comes back.
+_DOT = re.compile(
+    r"tt\.dot .*: tensor<(\d+)x(\d+)x(\w+), #ttg\.dot_op<\{opIdx = 0, parent = #(\w+)(?:, kWidth = (\d+))?\}>> \* "
+    r"tensor<\d+x(\d+)x\w+, #ttg\.dot_op<\{opIdx = 1, parent = #\w+(?:, kWidth = (\d+))?\}>>")
+
+
+def tensor_core_dots(ttgir: str) -> List[dict]:
+    """The MMA dots of a kernel's TTGIR: dicts M, K, N, dtype, kwidth (of either operand, the larger)."""
+    dots = []
+    for m in _DOT.finditer(ttgir):
+        rows, depth, dtype, parent, kw_a, cols, kw_b = m.groups()
+        if not parent.startswith("mma"):
+            continue  # a blocked-layout (FMA) dot
+        dots.append(dict(M=int(rows), K=int(depth), N=int(cols), dtype=dtype,
+                         kwidth=max(int(kw_a or 0), int(kw_b or 0))))
+    return dots
+
+
+def miscompiled(dot: dict) -> bool:
+    return dot["dtype"] in ("bf16", "f16") and dot["K"] < 32 and dot["kwidth"] >= 8
 
 
 def _plain(value):
@@ -184,6 +213,10 @@ def compile_only(target: GPUTarget, records: List[Compiled], variant: Callable[[
             record.programs_per_sm, record.warps_per_sm, record.occupancy_limit = programs_per_sm(
                 target.arch, record.registers or 0, record.num_warps, record.shared_bytes)
             record.fits = record.shared_bytes <= SM_LIMITS[target.arch][3]
+            dots = tensor_core_dots(kernel.asm.get("ttgir", ""))
+            record.dots = [f"{d['M']}x{d['K']}x{d['N']} {d['dtype']} kWidth {d['kwidth']}" for d in dots]
+            record.miscompiled_dots = [f"{d['M']}x{d['K']}x{d['N']} {d['dtype']} kWidth {d['kwidth']}"
+                                       for d in dots if miscompiled(d)]
         records.append(record)
         if kernel is not None and not record.fits:
             # what loading it on such a GPU does: the launchers then try their next variant
@@ -302,6 +335,7 @@ CALLS = [
     Call("bwd heads G=1 k=36", "backward", 1, 36, _backward(deterministic=False)),
     Call("bwd heads G=1 k=36 deterministic", "backward", 1, 36, _backward(deterministic=True)),
     Call("bwd heads G=1 k=36 dropout", "backward", 1, 36, _backward(deterministic=False, dropout=0.1)),
+    Call("bwd tensor-core G=1 k=36", "backward", 1, 36, _backward(deterministic=False, heads=False)),
     Call("bwd tensor-core G=6 k=360", "backward", 6, 360, _backward(deterministic=False)),
     Call("bwd compact G=6 k=360", "backward", 6, 360, _backward(deterministic=False, compact=True)),
 ]
@@ -363,6 +397,8 @@ def format_row(rec: Compiled) -> str:
     if rec.error:
         return f"{what} FAILED: {rec.error}"
     spill = f"spill {rec.stack_bytes:>4} B {rec.spill_instructions:>4} ops" if rec.stack_bytes else "no spill"
+    if rec.miscompiled_dots:
+        what += f" MISCOMPILED DOT SHAPE {rec.miscompiled_dots}"
     if not rec.fits:
         return f"{what} regs {rec.registers:>3}  {spill:<20} smem {rec.shared_bytes / 1024:6.1f} KiB  DOES NOT FIT"
     return (f"{what} regs {rec.registers:>3}  {spill:<20} smem {rec.shared_bytes / 1024:6.1f} KiB  "
@@ -411,15 +447,17 @@ def main(argv=None) -> int:
     failed = [r for r in records if r.error]
     spilled = [r for r in records if not r.error and (r.stack_bytes or r.local_bytes)]
     too_big = [r for r in records if r.fits is False]
+    bad_dots = [r for r in records if r.miscompiled_dots]
     print(f"\n{len(records)} variants for sm_{args.arch} in {time.perf_counter() - start:.0f} s: "
           f"{len(failed)} failed (compiler error, or no variant of a call fits), {len(too_big)} do not fit "
-          f"(the launchers moved on), {len(spilled)} spill registers")
+          f"(the launchers moved on), {len(spilled)} spill registers, {len(bad_dots)} have a dot shape "
+          f"Triton 3.6 miscompiles (16-bit, K < 32, kWidth 8)")
     if args.out:
         payload = {"arch": args.arch, "shape": {"D": D, "H": H, "d_rpe": D_RPE},
                    "triton": triton.__version__, "torch": torch.__version__,
                    "records": [dataclasses.asdict(r) for r in records]}
         args.out.write_text(json.dumps(payload, indent=1))
-    return 1 if failed else 0
+    return 1 if failed or bad_dots else 0
 
 
 if __name__ == "__main__":

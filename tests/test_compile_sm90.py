@@ -58,3 +58,27 @@ def test_hptr_calls_compile_and_fit_sm90(group, only, tmp_path):
         g6 = [r for r in records if r["variant"] == "bwd tensor-core G=6 k=360 fp32"]
         assert [(r["constexprs"]["COMPACT"], r["constexprs"]["DOT_PRECISION"], r["fits"]) for r in g6] == [
             (False, "ieee", True)]
+
+
+def test_no_dot_of_the_miscompiled_shape_sm90(tmp_path):
+    """No 16-bit tensor-core dot with K < 32 whose operand has kWidth 8 (compile_report's
+    ``miscompiled``): Triton 3.6 gets that dot wrong on sm_90 (the H200, session 26: d_rpe = 16 gave
+    rel err 0.67-1.0 in fp16 and bf16; v2 on the H100: bf16 BLOCK_K = 16). The shape that made it,
+    16 encoding columns, here with d_head = 16 too (its k/v dots are 16 deep but keep kWidth 4,
+    and were right on the H200); every tensor-core path, forward and backward. bf16 only: fp16
+    compiles to the same TTGIR but for the element type (perf-notes, session 25)."""
+    env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
+    env["TRITON_CACHE_DIR"] = str(tmp_path / "triton-cache")
+    out = tmp_path / "report.json"
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "compile_report.py"), "--arch", "90", "--fixed", "--dtypes", "bf16",
+         "--shape", "64,4,16", "--only", "tensor-core,compact", "--out", str(out)],
+        cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
+    assert out.exists(), proc.stdout[-4000:] + proc.stderr[-4000:]
+    records = json.loads(out.read_text())["records"]
+    compiled = [r for r in records if not r["error"]]
+    assert {r["kernel"] for r in compiled} >= {"_knarpe_fwd_kernel", "_bwd_query_kernel"}, proc.stdout[-4000:]
+    assert all(r["dots"] for r in compiled if r["kernel"] in ("_knarpe_fwd_kernel", "_bwd_query_kernel"))
+    bad = {r["variant"]: r["miscompiled_dots"] for r in compiled if r["miscompiled_dots"]}
+    assert not bad, bad
+    assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-4000:]

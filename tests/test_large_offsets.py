@@ -43,7 +43,7 @@ cuda_only = pytest.mark.skipif(DEVICE != "cuda", reason="too big or too slow for
 @pytest.fixture(autouse=True)
 def fp16_tensor_core_backward(monkeypatch):
     """These checks are of the kernels' index arithmetic: the fp16 tensor-core backward kernel
-    runs here although fp16 calls on the GPU use the torch core for it (attention_bwd)."""
+    runs here whatever the switch says (attention_bwd.FP16_TENSOR_CORE_BACKWARD)."""
     monkeypatch.setattr(attention_bwd, "FP16_TENSOR_CORE_BACKWARD", True)
 
 

@@ -231,10 +231,8 @@ def _grads(module, q, kv, loss_seed, **kwargs):
     ids=lambda d: DTYPE_ID[d])
 def test_grads_match_reference(dtype, G, fused, layout, monkeypatch):
     """Outputs and every gradient against the reference's autograd in float64, on one selection.
-    fp16 on the GPU only, with its tensor-core backward kernel on (FP16_TENSOR_CORE_BACKWARD):
-    session 24's G = 6 fp16 backward gave dq ~5e3 where the interpreter gives ~16 (and NaN for one
-    seed) in test_large_offsets, which compares two runs, not a reference. Until these rows pass
-    on a GPU, fp16 calls use the torch core for that backward."""
+    fp16 on the GPU only, with its tensor-core backward kernel on (FP16_TENSOR_CORE_BACKWARD, the
+    switch that session 24 turned off and session 26 on again: attention_bwd says why)."""
     _use_layout(layout, monkeypatch)
     monkeypatch.setattr(attention_bwd, "FP16_TENSOR_CORE_BACKWARD", True)
     seed = fresh_seed()
@@ -280,10 +278,49 @@ def test_grads_match_reference(dtype, G, fused, layout, monkeypatch):
     assert bool(masked.all(-1).any()), f"{msg} no empty query"
 
 
-def test_fp16_tensor_core_backward_uses_the_torch_core_on_the_gpu(monkeypatch, caplog):
-    """GPU fp16 calls (interpreter_on False here) compute the tensor-core backward with the torch
-    core, saying so once; the gradients equal the kernel's (interpreter) to fp16 rounding."""
+@pytest.mark.parametrize("d_rpe", [8, 16, 24])
+@pytest.mark.parametrize("G", [None, 6], ids=["G1_tensor_core", "G6"])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16, pytest.param(torch.float16, marks=pytest.mark.skipif(
+    ON_CPU_INTERPRETER, reason="fp16: GPU only (the interpreter's exact dots make it bf16's case again)"))],
+    ids=lambda d: DTYPE_ID[d])
+def test_narrow_encodings_match_reference(dtype, G, d_rpe, monkeypatch):
+    """Encodings narrower than 32 columns, padded to 32 for the dots over them
+    (attention_fwd.RPE_U_PAD_MIN): output and every gradient against the reference. On the H200,
+    16 columns unpadded gave rel err 0.67-1.0 in fp16 and bf16 (a miscompiled 16-deep dot, which
+    the interpreter cannot show); the padding must change no result. G = 1 on the tensor-core
+    kernel (the heads kernel has no dots)."""
+    monkeypatch.setattr(attention_fwd, "HEADS_KERNEL", False)
+    seed = fresh_seed()
+    msg = f"[{DTYPE_ID[dtype]} G={G} d_rpe={d_rpe} seed={seed}]"
+    B, M, N, D, H, k = 1, 5, 11, 32, 2, 6
+    scene = make_scene(seed, B=B, M=M, N=N, D=D, G=G, dtype=torch.float64, pose_dtype=torch.float32,
+                       kv_invalid_frac=0.2, spread=4.0)
+    scene = {n: _dev(t) for n, t in scene.items()}
+    params = make_params(seed, D, d_rpe=d_rpe, dtype=torch.float64)
+    ref = load_params(kk.KnarpeAttention(D, H, d_rpe=d_rpe, backend="reference").double(), params)
+    fast = kk.KnarpeAttention(D, H, d_rpe=d_rpe, backend="triton").to(dtype)
+    fast.load_state_dict(ref.state_dict())
+    ref.load_state_dict({n: t.to(dtype).double() for n, t in fast.state_dict().items()})
+    ref, fast = ref.to(DEVICE), fast.to(DEVICE)
+    idx, masked = kk.knn_select(scene["q_pose"], scene["kv_pose"], k, kv_invalid=scene["kv_invalid"],
+                                backend="reference")
+    q, kv = scene["q"].to(dtype), scene["kv"].to(dtype)
+    poses = dict(q_pose=scene["q_pose"], kv_pose=scene["kv_pose"], knn=(idx, masked))
+    out, got, _ = _grads(fast, q, kv, seed, **poses)
+    expect_out, expect, _ = _grads(ref, q.double(), kv.double(), seed, **poses)
+    assert rel_err(out, expect_out) <= TOL[dtype] / 2, msg
+    for name, g in expect.items():
+        err = rel_err(got[name], g)
+        assert err <= TOL[dtype], f"{msg} grad {name}: rel err {err:.2e} > {TOL[dtype]:.0e}"
+
+
+def test_fp16_tensor_core_backward_switched_off_uses_the_torch_core(monkeypatch, caplog):
+    """With FP16_TENSOR_CORE_BACKWARD off, GPU fp16 calls (interpreter_on False here) compute the
+    tensor-core backward with the torch core, saying so once; the gradients equal the kernel's
+    (interpreter) to fp16 rounding."""
     import logging
+
+    monkeypatch.setattr(attention_bwd, "FP16_TENSOR_CORE_BACKWARD", False)
 
     seed = fresh_seed()
     k = 6
@@ -306,7 +343,7 @@ def test_fp16_tensor_core_backward_uses_the_torch_core_on_the_gpu(monkeypatch, c
     assert any("fp16 tensor-core backward" in r.getMessage() for r in caplog.records)
     for i, name in enumerate(("q_scaled", "qhat", "kv_proj")):
         assert fallback[i].dtype == torch.float16 and torch.isfinite(fallback[i]).all(), name
-        if ON_CPU_INTERPRETER:  # on the GPU the kernel is the suspect: test_grads_match_reference's fp16 rows
+        if ON_CPU_INTERPRETER:  # on the GPU: test_grads_match_reference's fp16 rows check the kernel
             err = rel_err(fallback[i], kernel[i])
             assert err <= 1e-2, f"grad {name}: {err:.2e} seed={seed}"
 

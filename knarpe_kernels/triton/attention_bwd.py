@@ -55,7 +55,7 @@ from ..dispatch import autotune_on, interpreter_on
 from . import attention_fwd
 from .attention_fwd import (_is_pow2, _next_pow2, attention_core_forward, drop_16_wide_on_tensor_cores,
                             dropout_keep, frequency_table, head_rows, head_tile, heads_chunk, mma,
-                            neighbour_chunk, neighbour_rows, pick_kernel, query_frame, rows_pad, seed_tensor,
+                            neighbour_chunk, neighbour_rows, pick_kernel, query_frame, seed_tensor,
                             store_head_rows)
 
 # Tests set this: every buffer the backward kernels must fully write starts as NaN, so an
@@ -389,13 +389,14 @@ INTERPRETER_QUERY_CONFIG = dict(BLOCK_K=16, num_warps=4)
 INTERPRETER_KEY_CONFIG = dict(BLOCK_P=16, num_warps=4)
 
 
-# The tensor-core backward (G > 1, or G = 1 without the heads kernel) for fp16 inputs on the GPU.
-# Off: on the H200 (session 24) its dq came out as ~5e3 where the same inputs give ~16 through
-# the interpreter (and NaN for one seed of two), so fp16 calls compute that backward with the
-# torch reference (torch_core_backward: per-pair tensors, the same function) until a GPU run
-# shows the kernel right (tests/test_triton_backward.py's fp16 rows, test_large_offsets.py turn
-# it on). bf16 has the same code path and has not shown this; it was not checked at G = 6.
-FP16_TENSOR_CORE_BACKWARD = False
+# The tensor-core backward (G > 1, or G = 1 without the heads kernel) for fp16 inputs on the GPU;
+# False computes that backward with the torch reference (torch_core_backward) instead. Session 24
+# turned it off after test_large_offsets' fp16 G = 6 backward gave dq ~5e3 (interpreter: ~16) and
+# a NaN on the H200; session 26 found the cause on the H200: that test's d_rpe = 16 made 16-deep
+# dots over the encoding, which Triton 3.6 miscompiles for fp16 and bf16 alike, forward and
+# backward (attention_fwd.RPE_U_PAD_MIN now pads them to 32), while at HPTR's shape the fp16 and
+# bf16 G = 6 gradients were right (rel err 5.7e-4 and 4.6e-3, every variant). So on again.
+FP16_TENSOR_CORE_BACKWARD = True
 
 
 def transposed_neighbours(idx, masked, N):
@@ -454,8 +455,7 @@ def attention_core_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, maske
                 idx, masked.contiguous().view(torch.int8), kvi, f_xy, lse, z, sigma, kept, dz, dsigma, dkept, dlse,
                 dq, dqhat, dkv, coef, M, N, K, float(dropout_p), seed_tensor(seed, device))
         acc_tl = tl.float64 if acc == torch.float64 else tl.float32
-        # R_PAD = 2 U_PAD >= 16: the dots over the encoding need K >= 16 on GPUs
-        U_PAD, GH_PAD = max(8, _next_pow2(d_rpe // 2)), rows_pad(G, H, cdtype)
+        U_PAD, GH_PAD = attention_fwd.rpe_pad(d_rpe), attention_fwd.rows_pad(G, H, cdtype)
         ran_heads = False
         if G == 1 and _is_pow2(H) and _is_pow2(D // H):
             kernel, config = pick_kernel(_bwd_heads_tuned, _bwd_heads_jit, INTERPRETER_HEADS_CONFIG,
@@ -478,7 +478,7 @@ def attention_core_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, maske
                     GH_PAD=GH_PAD, G_PAD=max(16, _next_pow2(G)), KP=_next_pow2(K),
                     HAS_INVALID=has_invalid, DROPOUT=dropout_p > 0.0, DETERMINISTIC=bool(deterministic),
                     SPLIT_HI_LO=sixteen_bit, DOT_PRECISION=precision,
-                    DOT_UPCAST=interpreter_on() and cdtype == torch.bfloat16, ACC=acc_tl,
+                    DOT_UPCAST=attention_fwd.dot_upcast(cdtype), ACC=acc_tl,
                     COMPACT=compact, **attention_fwd.tensor_core_config(config, cdtype, precision),
                 )
 

@@ -617,6 +617,29 @@ def _next_pow2(x: int) -> int:
     return 1 << max(0, (x - 1).bit_length())
 
 
+# Floor of U_PAD: the encoding's padded width 2 U_PAD is at least 32 columns. The encoding is a
+# dot operand converted in registers (fp32 -> the inputs' dtype), for which Triton 3.6 gives its
+# sm_90 MMA operands kWidth = 8; such a 16-bit dot with K = 16 is miscompiled (session 26, H200:
+# d_rpe = 16, i.e. 16 columns, gave rel err 0.67-1.0 in fp16 and bf16, forward and backward; v2's
+# bf16 BLOCK_K = 16 error was the same shape of dot). compile_report.py flags any such dot
+# (test_compile_sm90.py). Channels past d_rpe get zero weights, so the padding changes no result.
+RPE_U_PAD_MIN = 16
+# 16-bit dots of the tensor-core kernels fed as fp32 ("ieee", exact products, on the FMA units), as
+# under the interpreter for bf16; a diagnostic knob (benchmarks/fwd16_diag.py), off.
+UPCAST_16BIT_DOTS = False
+
+
+def rpe_pad(d_rpe: int) -> int:
+    """U_PAD of a launch (forward and backward): half the encoding's padded width (RPE_U_PAD_MIN)."""
+    return max(RPE_U_PAD_MIN, _next_pow2(d_rpe // 2))
+
+
+def dot_upcast(dtype: torch.dtype) -> bool:
+    """DOT_UPCAST of a launch: the interpreter's bf16 dot is wrong, so it gets fp32 operands."""
+    sixteen = dtype in (torch.bfloat16, torch.float16)
+    return (interpreter_on() and dtype == torch.bfloat16) or (UPCAST_16BIT_DOTS and sixteen)
+
+
 def rows_pad(G: int, H: int, dtype: torch.dtype) -> int:
     """GH_PAD, the padded number of (group, head) rows of the kernels' dots (>= 16 for tl.dot).
 
@@ -780,8 +803,7 @@ def attention_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, k, *, knn=N
         q_pose_g, kv_pose_g = q_pose.detach().to(geo).contiguous(), kv_pose.detach().to(geo).contiguous()
         seed_t = seed_tensor(seed, device)
         acc_tl = tl.float64 if acc == torch.float64 else tl.float32
-        # U_PAD >= 8: the encoding is a dot operand, and GPU dots need K >= 16
-        U_PAD, GH_PAD = max(8, _next_pow2(d_rpe // 2)), rows_pad(G, H, cdtype)
+        U_PAD, GH_PAD = rpe_pad(d_rpe), rows_pad(G, H, cdtype)
         ran_heads = False
         if knn is not None and G == 1 and _is_pow2(H) and _is_pow2(D // H):
             kernel, config = pick_kernel(_knarpe_fwd_heads_tuned, _knarpe_fwd_heads_jit, INTERPRETER_HEADS_CONFIG,
@@ -807,7 +829,7 @@ def attention_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, k, *, knn=N
                     GH_PAD=GH_PAD, G_PAD=max(16, _next_pow2(G)), KP=KP,
                     BLOCK_N=max(KP, 16), FUSED_KNN=knn is None, HAS_INVALID=has_invalid, LIMIT_MODE=limit_mode,
                     DROPOUT=dropout_p > 0.0, DOT_PRECISION=precision,
-                    DOT_UPCAST=interpreter_on() and cdtype == torch.bfloat16, ACC=acc_tl,
+                    DOT_UPCAST=dot_upcast(cdtype), ACC=acc_tl,
                     EXACT_D2=not interpreter_on(), COMPACT=compact,
                     **tensor_core_config(config, cdtype, precision),
                 )

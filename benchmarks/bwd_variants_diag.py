@@ -226,6 +226,7 @@ def main():
     if args.which in ("map", "all"):
         run("intra-map B=1", [j for j in jobs if j[2] is configs[0] and not j[3]], deadline, out)
     if os.environ.get("OUT"):
+        os.makedirs(os.environ["OUT"], exist_ok=True)
         with open(os.path.join(os.environ["OUT"], "bwd_diag.json"), "w") as f:
             json.dump(out, f, indent=1)
 

@@ -170,6 +170,7 @@ def main():
             print(f"{name:18s} z {r['z']:.1e} sigma {r['sigma']:.1e} lse {r['lse']:.1e} bad rows "
                   f"{r['bad_rows']}/{r['rows']} by head {r['bad_by_head']}{g} ({r['s']} s)", flush=True)
     if os.environ.get("OUT"):
+        os.makedirs(os.environ["OUT"], exist_ok=True)
         with open(os.path.join(os.environ["OUT"], "fwd16_diag.json"), "w") as f:
             json.dump(out, f, indent=1)
 

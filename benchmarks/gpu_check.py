@@ -1150,10 +1150,12 @@ def render_summary(out: Path, slug: str, phase_time: Dict, total_s: float) -> st
     fails = [c for c in att if c.get("pass") is False or c.get("status") in ("error", "timeout", "crashed")]
     skipped = [c for c in att + others if c.get("status") in ("skipped", "unavailable")]
     set_fail = [c for c in sets if c.get("pass") is False]
+    set_wrong = [c for c in set_fail if c.get("status", "ok") == "ok"]  # the rest did not finish (error, timeout)
     ties = sum(int(c.get("n_ties") or 0) for c in sets)
     L.append("-" * 100)
     L.append(f"CHECK attention: {n_pass} pass, {len(fails)} fail/error, {len(skipped)} skipped | neighbour sets: "
-             f"{sum(1 for c in sets if c.get('pass'))} exact, {len(set_fail)} wrong ({ties} tie queries) | "
+             f"{sum(1 for c in sets if c.get('pass'))} exact, {len(set_wrong)} wrong ({ties} tie queries), "
+             f"{len(set_fail) - len(set_wrong)} not finished | "
              f"grads: {sum(1 for g in grads if g.get('pass'))}/{len(grads)} pass"
              + (f" | {len(others)} whole-item errors" if others else ""))
     worst = {}

@@ -65,14 +65,15 @@ def test_no_dot_of_the_miscompiled_shape_sm90(tmp_path):
     ``miscompiled``): Triton 3.6 gets that dot wrong on sm_90 (the H200, session 26: d_rpe = 16 gave
     rel err 0.67-1.0 in fp16 and bf16; v2 on the H100: bf16 BLOCK_K = 16). The shape that made it,
     16 encoding columns, here with d_head = 16 too (its k/v dots are 16 deep but keep kWidth 4,
-    and were right on the H200); every tensor-core path, forward and backward. bf16 only: fp16
-    compiles to the same TTGIR but for the element type (perf-notes, session 25)."""
+    and were right on the H200); every tensor-core path, forward and backward (the one-launch
+    forward runs the same attention loop after its selection: left out for CI time). bf16 only:
+    fp16 compiles to the same TTGIR but for the element type (perf-notes, session 25)."""
     env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
     env["TRITON_CACHE_DIR"] = str(tmp_path / "triton-cache")
     out = tmp_path / "report.json"
     proc = subprocess.run(
         [sys.executable, str(ROOT / "benchmarks" / "compile_report.py"), "--arch", "90", "--fixed", "--dtypes", "bf16",
-         "--shape", "64,4,16", "--only", "tensor-core,compact", "--out", str(out)],
+         "--shape", "64,4,16", "--only", "fwd tensor-core,fwd compact,bwd tensor-core,bwd compact", "--out", str(out)],
         cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
     assert out.exists(), proc.stdout[-4000:] + proc.stderr[-4000:]
     records = json.loads(out.read_text())["records"]

@@ -103,7 +103,7 @@ class Compiled:
     warps_per_sm: Optional[int] = None
     occupancy_limit: Optional[str] = None  # what bounds programs_per_sm
     fits: Optional[bool] = None  # shared memory within what one program may have (else not launched)
-    # the kernel's tensor-core dots (from its TTGIR): "MxKxN dtype kWidth" each; see miscompiled_dots
+    # the kernel's mma.sync dots (from its TTGIR): "MxKxN dtype kWidth k" each; see miscompiled()
     dots: Optional[List[str]] = None
     miscompiled_dots: Optional[List[str]] = None
 
@@ -119,7 +119,10 @@ _DOT = re.compile(
 
 
 def tensor_core_dots(ttgir: str) -> List[dict]:
-    """The MMA dots of a kernel's TTGIR: dicts M, K, N, dtype, kwidth (of either operand, the larger)."""
+    """The mma.sync dots of a kernel's TTGIR (``tt.dot`` with an ``nvidia_mma`` parent): dicts M, K,
+    N, dtype, kwidth (of either operand, the larger). Hopper's wgmma dots (``ttng.warp_group_dot``,
+    64-row tiles, operands in shared memory, no kWidth) are not listed; these kernels' dots have 16
+    or 32 rows and compile to mma.sync (test_compile_sm90 asserts that some were found)."""
     dots = []
     for m in _DOT.finditer(ttgir):
         rows, depth, dtype, parent, kw_a, cols, kw_b = m.groups()

@@ -13,7 +13,7 @@ wrong), and each job changes one thing from it (encoding width, head width, G, i
 launch config, the padding, fp32-fed dots), reporting the core forward's rel err against the
 float64 reference on the same 16-bit inputs and how many (query, group, head) rows are off.
 
-    KNARPE_AUTOTUNE=0 python benchmarks/fwd16_diag.py [--budget-s S] [--backward]   # GPU
+    python benchmarks/fwd16_diag.py [--budget-s S] [--backward]   # GPU (sets KNARPE_AUTOTUNE=0)
     TRITON_INTERPRET=1 python benchmarks/fwd16_diag.py --tiny                       # CPU
 
 With ``--backward`` each job also runs the core backward (atomics) and reports its worst
@@ -91,6 +91,7 @@ def configure(c):
     variant = (c["compact"], F._dot_precision(DTYPES[c["dtype"]]))
     F.tensor_core_variants = lambda D, H, dt: (variant,)
     F.TENSOR_CORE_TOO_BIG.clear()
+    F.TORCH_CORE_FALLBACK.clear()  # run_job reports whether the job fell back to the torch core
     F.HEADS_KERNEL = False
     F.RPE_U_PAD_MIN = c["u_pad_min"]
     F.UPCAST_16BIT_DOTS = c["upcast"]
@@ -128,6 +129,8 @@ def run_job(c, gen, backward):
              lse=float((lse.double() - lse_ref.detach()).nan_to_num(0.0, 0.0, 0.0).abs().max()),
              bad_rows=int((diff > 1e-2 * zr.abs().max()).sum()), rows=int(diff.numel()),
              bad_by_head=[int(v) for v in (diff > 1e-2 * zr.abs().max()).sum((0, 1, 2)).tolist()])
+    # a variant that does not fit the GPU computes the core with the torch reference: not a kernel result
+    r["torch_core"] = sorted(kind for kind, _ in F.TORCH_CORE_FALLBACK)
     if backward:
         gen_up = torch.Generator().manual_seed(5)
         up = [torch.randn(t.shape, generator=gen_up).to(DEV) for t in (z_ref, s_ref, kept_ref)]
@@ -137,6 +140,7 @@ def run_job(c, gen, backward):
         if DEV == "cuda":
             torch.cuda.synchronize()
         r["grads"] = {n: rel_err(g, l.grad) for n, g, l in zip(("q", "qhat", "kv"), (dq, dqhat, dkv), leaves)}
+        r["torch_core"] = sorted(kind for kind, _ in F.TORCH_CORE_FALLBACK)
     return r
 
 
@@ -147,6 +151,7 @@ def main():
     p.add_argument("--tiny", action="store_true", help="interpreter-sized shapes (CPU)")
     args = p.parse_args()
     deadline = time.time() + args.budget_s
+    os.environ["KNARPE_AUTOTUNE"] = "0"  # each job's own launch config, forward (fixed_fwd_config) and backward
     B.FP16_TENSOR_CORE_BACKWARD = True
     out = []
     for name, change in jobs(args.tiny or DEV == "cpu"):
@@ -167,6 +172,7 @@ def main():
             print(f"{name:18s} {r['exc']}", flush=True)
         else:
             g = "" if "grads" not in r else " grads " + " ".join(f"{n} {v:.1e}" for n, v in r["grads"].items())
+            g += f" TORCH CORE {r['torch_core']}" if r["torch_core"] else ""
             print(f"{name:18s} z {r['z']:.1e} sigma {r['sigma']:.1e} lse {r['lse']:.1e} bad rows "
                   f"{r['bad_rows']}/{r['rows']} by head {r['bad_by_head']}{g} ({r['s']} s)", flush=True)
     if os.environ.get("OUT"):

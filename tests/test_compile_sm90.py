@@ -1,5 +1,6 @@
 """The tensor-core kernels (HPTR's anchor decoder, G = 6) compile for the H100 (sm_90) at HPTR's
-shapes, and every such call finds a variant whose shared memory one program may have there.
+shapes, every such call finds a variant whose shared memory one program may have there, and no
+tensor-core path compiles a dot of the shape Triton 3.6 gets wrong there (16-bit, K = 16, kWidth 8).
 
 CI has no GPU and its kernel tests run through the interpreter, which never compiles. Triton
 lowers a kernel to a cubin with its bundled ptxas without a GPU; benchmarks/compile_report.py
@@ -22,8 +23,8 @@ pytest.importorskip("triton")
 
 ROOT = Path(__file__).resolve().parents[1]
 
-# (id, --only filter): two processes, so that xdist workers share the compiling. Only the fp32
-# G = 6 paths, whose shared memory is near the limit (129-417 KiB; bf16 needs 62-152 KiB, the knn
+# (id, --only filter): two processes, so that xdist workers share the compiling. The fit tests
+# take only the fp32 G = 6 paths, whose shared memory is near the limit (129-417 KiB; bf16 needs 62-152 KiB, the knn
 # and G = 1 heads kernels 4-32 KiB): the full report (`python benchmarks/compile_report.py`,
 # every path, dtype and autotune config) takes ~3 min, too long for CI on two cores.
 GROUPS = [

@@ -200,10 +200,10 @@ def test_gradcheck_core_dropout_fixed_seed(deterministic):
 # --------------------------------------------------------------------------------------------
 # against the reference backend's autograd
 # --------------------------------------------------------------------------------------------
-def _modules(D, H, dtype, seed):
-    params = make_params(seed, D, dtype=torch.float64)
-    ref = load_params(kk.KnarpeAttention(D, H, backend="reference").double(), params)
-    fast = kk.KnarpeAttention(D, H, backend="triton").to(dtype)
+def _modules(D, H, dtype, seed, d_rpe=None):
+    params = make_params(seed, D, d_rpe=d_rpe, dtype=torch.float64)
+    ref = load_params(kk.KnarpeAttention(D, H, d_rpe=d_rpe, backend="reference").double(), params)
+    fast = kk.KnarpeAttention(D, H, d_rpe=d_rpe, backend="triton").to(dtype)
     fast.load_state_dict(ref.state_dict())
     ref.load_state_dict({n: t.to(dtype).double() for n, t in fast.state_dict().items()})
     return ref.to(DEVICE), fast.to(DEVICE)
@@ -296,12 +296,7 @@ def test_narrow_encodings_match_reference(dtype, G, d_rpe, monkeypatch):
     scene = make_scene(seed, B=B, M=M, N=N, D=D, G=G, dtype=torch.float64, pose_dtype=torch.float32,
                        kv_invalid_frac=0.2, spread=4.0)
     scene = {n: _dev(t) for n, t in scene.items()}
-    params = make_params(seed, D, d_rpe=d_rpe, dtype=torch.float64)
-    ref = load_params(kk.KnarpeAttention(D, H, d_rpe=d_rpe, backend="reference").double(), params)
-    fast = kk.KnarpeAttention(D, H, d_rpe=d_rpe, backend="triton").to(dtype)
-    fast.load_state_dict(ref.state_dict())
-    ref.load_state_dict({n: t.to(dtype).double() for n, t in fast.state_dict().items()})
-    ref, fast = ref.to(DEVICE), fast.to(DEVICE)
+    ref, fast = _modules(D, H, dtype, seed, d_rpe=d_rpe)
     idx, masked = kk.knn_select(scene["q_pose"], scene["kv_pose"], k, kv_invalid=scene["kv_invalid"],
                                 backend="reference")
     q, kv = scene["q"].to(dtype), scene["kv"].to(dtype)

@@ -392,10 +392,11 @@ INTERPRETER_KEY_CONFIG = dict(BLOCK_P=16, num_warps=4)
 # The tensor-core backward (G > 1, or G = 1 without the heads kernel) for fp16 inputs on the GPU;
 # False computes that backward with the torch reference (torch_core_backward) instead. Session 24
 # turned it off after test_large_offsets' fp16 G = 6 backward gave dq ~5e3 (interpreter: ~16) and
-# a NaN on the H200; session 26 found the cause on the H200: that test's d_rpe = 16 made 16-deep
-# dots over the encoding, which Triton 3.6 miscompiles for fp16 and bf16 alike, forward and
-# backward (attention_fwd.RPE_U_PAD_MIN now pads them to 32), while at HPTR's shape the fp16 and
-# bf16 G = 6 gradients were right (rel err 5.7e-4 and 4.6e-3, every variant). So on again.
+# a NaN on the H200. Session 26 showed on the H200 that fp16 and bf16 alike were wrong at that
+# test's d_rpe = 16, in the forward already, and traced it on the CPU (sm_90 TTGIR) to the 16-deep
+# dots over the encoding, which attention_fwd.RPE_U_PAD_MIN now pads to 32 (not yet re-run on a
+# card); at HPTR's shape (d_rpe = 256) the fp16 and bf16 G = 6 gradients were right (rel err 5.7e-4
+# and 4.6e-3 in both layouts, atomics and deterministic, BLOCK_K 32 / 8 warps). So on again.
 FP16_TENSOR_CORE_BACKWARD = True
 
 
@@ -462,9 +463,9 @@ def attention_core_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, maske
                                          dict(BLOCK_K=8, num_warps=4))
 
             def launch():
-                kernel[(M, B)](*args, H=H, DH=D // H, D_RPE=d_rpe, U_PAD=U_PAD, GH_PAD=GH_PAD,
-                               HAS_INVALID=has_invalid, DROPOUT=dropout_p > 0.0, DETERMINISTIC=bool(deterministic),
-                               ACC=acc_tl, **config)
+                kernel[(M, B)](*args, H=H, DH=D // H, D_RPE=d_rpe, U_PAD=attention_fwd.rpe_pad(d_rpe, dots=False),
+                               GH_PAD=GH_PAD, HAS_INVALID=has_invalid, DROPOUT=dropout_p > 0.0,
+                               DETERMINISTIC=bool(deterministic), ACC=acc_tl, **config)
 
             ran_heads = attention_fwd.launch_heads_kernel("backward", (H, D // H, d_rpe, cdtype), launch)
         if not ran_heads:

@@ -184,8 +184,8 @@ def store_head_rows(ptr, acc, r_g, r_h, r_ok, d, d_ok, G: tl.constexpr, G_PAD: t
 
 @triton.jit
 def mma(a, b, PRECISION: tl.constexpr, UPCAST: tl.constexpr):
-    """tl.dot with fp32 accumulation. UPCAST feeds bf16 operands as fp32: the same products
-    (bf16 values are exact in fp32), used under the interpreter, whose bf16 dot is wrong."""
+    """tl.dot with fp32 accumulation. UPCAST feeds 16-bit operands as fp32: the same products
+    (bf16 and fp16 values are exact in fp32); ``dot_upcast`` says when."""
     if UPCAST:
         return tl.dot(a.to(tl.float32), b.to(tl.float32), input_precision="ieee")
     return tl.dot(a, b, input_precision=PRECISION)
@@ -629,13 +629,16 @@ RPE_U_PAD_MIN = 16
 UPCAST_16BIT_DOTS = False
 
 
-def rpe_pad(d_rpe: int) -> int:
-    """U_PAD of a launch (forward and backward): half the encoding's padded width (RPE_U_PAD_MIN)."""
-    return max(RPE_U_PAD_MIN, _next_pow2(d_rpe // 2))
+def rpe_pad(d_rpe: int, dots: bool = True) -> int:
+    """U_PAD of a launch (forward and backward): half the encoding's padded width, at least
+    RPE_U_PAD_MIN for the tensor-core kernels (``dots``) and 8 for the heads kernels, whose
+    products over the encoding are reductions on the CUDA cores, not dots."""
+    return max(RPE_U_PAD_MIN if dots else 8, _next_pow2(d_rpe // 2))
 
 
 def dot_upcast(dtype: torch.dtype) -> bool:
-    """DOT_UPCAST of a launch: the interpreter's bf16 dot is wrong, so it gets fp32 operands."""
+    """DOT_UPCAST of a launch: fp32 operands for the interpreter's bf16 dots (its bf16 dot is
+    wrong) and, with the UPCAST_16BIT_DOTS knob, for every 16-bit dot."""
     sixteen = dtype in (torch.bfloat16, torch.float16)
     return (interpreter_on() and dtype == torch.bfloat16) or (UPCAST_16BIT_DOTS and sixteen)
 
@@ -813,8 +816,8 @@ def attention_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, k, *, knn=N
                 kernel[(M, B, splits)](
                     q_scaled, qhat, kv_proj, q_pose_g, kv_pose_g, idx, masked.view(torch.int8), f_xy,
                     z, sigma, lse, kept, M, N, k, float(dropout_p), seed_t, split_len,
-                    H=H, DH=D // H, D_RPE=d_rpe, U_PAD=U_PAD, GH_PAD=GH_PAD, DROPOUT=dropout_p > 0.0, ACC=acc_tl,
-                    **config)
+                    H=H, DH=D // H, D_RPE=d_rpe, U_PAD=rpe_pad(d_rpe, dots=False), GH_PAD=GH_PAD,
+                    DROPOUT=dropout_p > 0.0, ACC=acc_tl, **config)
 
             ran_heads = launch_heads_kernel("forward", (H, D // H, d_rpe, cdtype), launch)
         if not ran_heads:

@@ -18,8 +18,12 @@ cd "$ROOT"
 
 source "$ROOT/scripts/setup_env.sh"
 
-if [ -z "${TRITON_INTERPRET+x}" ] && [ "$HAVE_CUDA" != 1 ]; then
-  export TRITON_INTERPRET=1  # no CUDA GPU: Triton kernels run on CPU tensors through the interpreter
+if [ -z "${TRITON_INTERPRET+x}" ]; then
+  if [ "$HAVE_CUDA" = 1 ]; then
+    export TRITON_INTERPRET=0  # a CUDA GPU: the compiled kernels (the test modules alone would default to 1)
+  else
+    export TRITON_INTERPRET=1  # no CUDA GPU: Triton kernels run on CPU tensors through the interpreter
+  fi
 fi
 say "$("$VPY" -V) | torch $TORCH_VERSION | CUDA GPU: $([ "$HAVE_CUDA" = 1 ] && echo yes || echo no) | TRITON_INTERPRET=${TRITON_INTERPRET:-unset}"
 

@@ -1,9 +1,17 @@
-"""Suite-wide set-up: the Triton interpreter memo (see triton_interpreter_memo.py for why it is
-safe), announced in pytest's header; failure messages printed as they happen on request."""
+"""Suite-wide set-up: TRITON_INTERPRET's default, the Triton interpreter memo (see
+triton_interpreter_memo.py for why it is safe), announced in pytest's header; failure messages
+printed as they happen on request."""
 
 import os
 
+import torch
+
 import triton_interpreter_memo
+
+# Where TRITON_INTERPRET is unset: the compiled kernels on a machine with a CUDA GPU, the
+# interpreter (CPU tensors) elsewhere. The kernel test modules default it to 1 when run alone;
+# without this, a plain `pytest` on a GPU machine would feed CUDA tensors to the interpreter.
+os.environ.setdefault("TRITON_INTERPRET", "0" if torch.cuda.is_available() else "1")
 
 
 def pytest_configure(config):

@@ -1222,20 +1222,20 @@ def format_table(rows: List[Dict[str, Any]], meta: Dict[str, Any]) -> str:
 
 
 # ----------------------------------------------------------------------------------------------
-def _dtype_list(value: str) -> List[str]:
-    names = [d.strip() for d in value.split(",") if d.strip()]
-    bad = [d for d in names if d not in DTYPES]
-    if bad or not names:
-        raise argparse.ArgumentTypeError(f"dtypes must be among {', '.join(DTYPES)}, got {value!r}")
-    return names
+def _comma_list(what: str, allowed: Sequence[str]):
+    """An argparse type: a non-empty comma list of names among ``allowed``."""
+
+    def parse(value: str) -> List[str]:
+        names = [n.strip() for n in value.split(",") if n.strip()]
+        if not names or any(n not in allowed for n in names):
+            raise argparse.ArgumentTypeError(f"{what} must be among {', '.join(allowed)}, got {value!r}")
+        return names
+
+    return parse
 
 
-def _measure_list(value: str) -> List[str]:
-    names = [m.strip() for m in value.split(",") if m.strip()]
-    bad = [m for m in names if m not in MEASURES]
-    if bad or not names:
-        raise argparse.ArgumentTypeError(f"measures must be among {', '.join(MEASURES)}, got {value!r}")
-    return names
+_dtype_list = _comma_list("dtypes", DTYPES)
+_measure_list = _comma_list("measures", MEASURES)
 
 
 def parse_args(argv=None):

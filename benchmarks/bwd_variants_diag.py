@@ -142,17 +142,19 @@ def run(case_name, jobs, deadline, out):
         o, g = grads(fast, q, kv, scene, knn, weights)
         if DEV == "cuda":
             torch.cuda.synchronize()
-        return dict(out=rel_err(o, exp_out), grads={n: rel_err(g[n], exp[n]) for n in exp}, **dq_stats(g["q"], exp["q"]))
+        return dict(out=rel_err(o, exp_out), grads={n: rel_err(g[n], exp[n]) for n in exp},
+                    **dq_stats(g["q"], exp["q"]))
 
     run_jobs(case_name, jobs, deadline, out, prepare, evaluate)
 
 
-def core_inputs(G, M, N, K, D, H, d_rpe, dtype, gen):
+def core_inputs(G, M, N, K, D, H, d_rpe, dtype, gen, scale=1.0):
     """test_large_offsets' construction at a chosen shape: randn q_scaled, qhat, kv_proj (logits
-    of std ~5, not a trained layer's), distinct random neighbours, ~20% of slots masked."""
-    q = torch.randn(1, M, G, D, generator=gen).to(dtype)
-    qhat = torch.randn(1, M, G, H, d_rpe, generator=gen).to(dtype)
-    kv = torch.randn(1, N, 2 * D, generator=gen).to(dtype)
+    of std ~5, not a trained layer's; times ``scale``), distinct random neighbours, ~20% of slots
+    masked."""
+    q = (torch.randn(1, M, G, D, generator=gen) * scale).to(dtype)
+    qhat = (torch.randn(1, M, G, H, d_rpe, generator=gen) * scale).to(dtype)
+    kv = (torch.randn(1, N, 2 * D, generator=gen) * scale).to(dtype)
     q_pose, kv_pose = torch.randn(1, M, 3, generator=gen) * 5.0, torch.randn(1, N, 3, generator=gen) * 5.0
     idx = torch.stack([torch.randperm(N, generator=gen)[:K] for _ in range(M)])[None]
     masked = torch.rand(1, M, K, generator=gen) < 0.2
@@ -225,10 +227,15 @@ def main():
         run("anchor-to-all B=1", jobs, deadline, out)
     if args.which in ("map", "all"):
         run("intra-map B=1", [j for j in jobs if j[2] is configs[0] and not j[3]], deadline, out)
+    save_under_out("bwd_diag.json", out)
+
+
+def save_under_out(name, records):
+    """Write ``records`` as $OUT/``name`` (JSON) when $OUT is set, creating the folder."""
     if os.environ.get("OUT"):
         os.makedirs(os.environ["OUT"], exist_ok=True)
-        with open(os.path.join(os.environ["OUT"], "bwd_diag.json"), "w") as f:
-            json.dump(out, f, indent=1)
+        with open(os.path.join(os.environ["OUT"], name), "w") as f:
+            json.dump(records, f, indent=1)
 
 
 if __name__ == "__main__":

@@ -216,10 +216,10 @@ def compile_only(target: GPUTarget, records: List[Compiled], variant: Callable[[
             record.programs_per_sm, record.warps_per_sm, record.occupancy_limit = programs_per_sm(
                 target.arch, record.registers or 0, record.num_warps, record.shared_bytes)
             record.fits = record.shared_bytes <= SM_LIMITS[target.arch][3]
-            dots = tensor_core_dots(kernel.asm.get("ttgir", ""))
-            record.dots = [f"{d['M']}x{d['K']}x{d['N']} {d['dtype']} kWidth {d['kwidth']}" for d in dots]
-            record.miscompiled_dots = [f"{d['M']}x{d['K']}x{d['N']} {d['dtype']} kWidth {d['kwidth']}"
-                                       for d in dots if miscompiled(d)]
+            dots = [(f"{d['M']}x{d['K']}x{d['N']} {d['dtype']} kWidth {d['kwidth']}", miscompiled(d))
+                    for d in tensor_core_dots(kernel.asm.get("ttgir", ""))]
+            record.dots = [name for name, _ in dots]
+            record.miscompiled_dots = [name for name, bad in dots if bad]
         records.append(record)
         if kernel is not None and not record.fits:
             # what loading it on such a GPU does: the launchers then try their next variant

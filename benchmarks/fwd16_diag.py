@@ -28,6 +28,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import torch  # noqa: E402
+from benchmarks.bwd_variants_diag import core_inputs, rel_err, save_under_out, with_query_config  # noqa: E402
 from knarpe_kernels import reference  # noqa: E402
 from knarpe_kernels.triton import attention_bwd as B  # noqa: E402
 from knarpe_kernels.triton import attention_fwd as F  # noqa: E402
@@ -66,26 +67,6 @@ def jobs(tiny: bool):
     ]
 
 
-def rel_err(a, b):
-    a, b = a.detach().double(), b.detach().double()
-    if not torch.isfinite(a).all():
-        return float("nan")
-    return float((a - b).norm() / b.norm().clamp_min(1e-30))
-
-
-def inputs(c, gen):
-    """test_large_offsets' construction (bwd_variants_diag.core_inputs), inputs scaled by c['scale']."""
-    dtype = DTYPES[c["dtype"]]
-    s = c["scale"]
-    q = (torch.randn(1, c["M"], c["G"], c["D"], generator=gen) * s).to(dtype)
-    qhat = (torch.randn(1, c["M"], c["G"], c["H"], c["d_rpe"], generator=gen) * s).to(dtype)
-    kv = (torch.randn(1, c["N"], 2 * c["D"], generator=gen) * s).to(dtype)
-    q_pose, kv_pose = torch.randn(1, c["M"], 3, generator=gen) * 5.0, torch.randn(1, c["N"], 3, generator=gen) * 5.0
-    idx = torch.stack([torch.randperm(c["N"], generator=gen)[: c["k"]] for _ in range(c["M"])])[None]
-    masked = torch.rand(1, c["M"], c["k"], generator=gen) < 0.2
-    return [t.to(DEV) for t in (q, qhat, kv, q_pose, kv_pose, idx, masked)]
-
-
 def configure(c):
     """Only the job's layout and launch config are launchable; padding and upcast knobs set."""
     variant = (c["compact"], F._dot_precision(DTYPES[c["dtype"]]))
@@ -99,21 +80,12 @@ def configure(c):
     F.rows_pad = lambda G, H, dtype: max(rows_min, F._next_pow2(G * H))
     config = dict(BLOCK_K=c["block_k"], num_warps=c["warps"])
     F.fixed_fwd_config = lambda dtype: dict(config)
-    original = ORIGINAL_PICK
-
-    def pick(tuned, jit, interpreter_config, fixed_config):
-        if jit is B._bwd_query_jit and DEV == "cuda":
-            return jit, dict(config, num_stages=1)
-        return original(tuned, jit, interpreter_config, fixed_config)
-
-    B.pick_kernel = pick
-
-
-ORIGINAL_PICK = B.pick_kernel
+    B.pick_kernel = with_query_config(dict(config, num_stages=1))
 
 
 def run_job(c, gen, backward):
-    q, qhat, kv, q_pose, kv_pose, idx, masked = inputs(c, gen)
+    q, qhat, kv, q_pose, kv_pose, idx, masked = core_inputs(c["G"], c["M"], c["N"], c["k"], c["D"], c["H"],
+                                                            c["d_rpe"], DTYPES[c["dtype"]], gen, c["scale"])
     leaves = [t.double().requires_grad_() for t in (q, qhat, kv)]
     z_ref, s_ref, lse_ref, kept_ref = reference.attention_core(*leaves, q_pose, kv_pose, idx, masked)
     configure(c)
@@ -175,10 +147,7 @@ def main():
             g += f" TORCH CORE {r['torch_core']}" if r["torch_core"] else ""
             print(f"{name:18s} z {r['z']:.1e} sigma {r['sigma']:.1e} lse {r['lse']:.1e} bad rows "
                   f"{r['bad_rows']}/{r['rows']} by head {r['bad_by_head']}{g} ({r['s']} s)", flush=True)
-    if os.environ.get("OUT"):
-        os.makedirs(os.environ["OUT"], exist_ok=True)
-        with open(os.path.join(os.environ["OUT"], "fwd16_diag.json"), "w") as f:
-            json.dump(out, f, indent=1)
+    save_under_out("fwd16_diag.json", out)
 
 
 if __name__ == "__main__":

@@ -24,8 +24,8 @@ pytest.importorskip("triton")
 ROOT = Path(__file__).resolve().parents[1]
 
 # (id, --only filter): two processes, so that xdist workers share the compiling. The fit tests
-# take only the fp32 G = 6 paths, whose shared memory is near the limit (129-417 KiB; bf16 needs 62-152 KiB, the knn
-# and G = 1 heads kernels 4-32 KiB): the full report (`python benchmarks/compile_report.py`,
+# take only the fp32 G = 6 paths, whose shared memory is near the limit (129-417 KiB; bf16 needs
+# 62-152 KiB, the knn and G = 1 heads kernels 4-32 KiB): the full report (`python benchmarks/compile_report.py`,
 # every path, dtype and autotune config) takes ~3 min, too long for CI on two cores.
 GROUPS = [
     ("G6_forward", "fwd tensor-core G=6,fwd compact G=6"),

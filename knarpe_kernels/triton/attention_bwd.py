@@ -395,8 +395,9 @@ INTERPRETER_KEY_CONFIG = dict(BLOCK_P=16, num_warps=4)
 # a NaN on the H200. Session 26 showed on the H200 that fp16 and bf16 alike were wrong at that
 # test's d_rpe = 16, in the forward already, and traced it on the CPU (sm_90 TTGIR) to the 16-deep
 # dots over the encoding, which attention_fwd.RPE_U_PAD_MIN now pads to 32 (then right on the
-# H200, fp16 gradients 4.3e-4 at d_rpe = 16; benchmarks/fwd16_diag.py); at HPTR's shape (d_rpe = 256) the fp16 and bf16 G = 6 gradients were right (rel err 5.7e-4
-# and 4.6e-3 in both layouts, atomics and deterministic, BLOCK_K 32 / 8 warps). So on again.
+# H200, fp16 gradients 4.3e-4 at d_rpe = 16; benchmarks/fwd16_diag.py); at HPTR's shape (d_rpe =
+# 256) the fp16 and bf16 G = 6 gradients were right (rel err 5.7e-4 and 4.6e-3 in both layouts,
+# atomics and deterministic, BLOCK_K 32 / 8 warps). So on again.
 FP16_TENSOR_CORE_BACKWARD = True
 
 

@@ -622,8 +622,8 @@ def _next_pow2(x: int) -> int:
 # sm_90 MMA operands kWidth = 8; such a 16-bit dot with K = 16 is miscompiled (session 26, H200:
 # d_rpe = 16, i.e. 16 columns, gave rel err 0.67-1.0 in fp16 and bf16, forward and backward, and
 # 32 columns 1.2e-3 on the same inputs (benchmarks/fwd16_diag.py); v2's bf16 BLOCK_K = 16 error was
-# the same shape of dot). compile_report.py flags any such dot
-# (test_compile_sm90.py). Channels past d_rpe get zero weights, so the padding changes no result.
+# the same shape of dot). compile_report.py flags any such dot (test_compile_sm90.py). Channels
+# past d_rpe get zero weights, so the padding changes no result.
 RPE_U_PAD_MIN = 16
 # 16-bit dots of the tensor-core kernels fed as fp32 ("ieee", exact products, on the FMA units), as
 # under the interpreter for bf16; a diagnostic knob (benchmarks/fwd16_diag.py), off.

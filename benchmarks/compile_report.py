@@ -14,11 +14,13 @@ configs, after the kernel's own pruning), drives the real launchers at HPTR's sh
 ``cuobjdump -res-usage``. No kernel runs; outputs of the launchers are garbage and unused.
 
 Columns: registers per thread (255 is the most a thread can have); spills as the stack frame
-ptxas gives each thread (cuobjdump's STACK; these kernels keep no local arrays, so any frame is
-spilled registers) and the number of spill instructions (STL/LDL) in the SASS; the shared memory
-a program asks for; and the programs that fit on one SM by registers (65536 per SM, allocated
-per warp in units of 256), shared memory (per SM, 1 KiB reserved per program) and the per-SM
-limits of warps and programs, with the warps that makes.
+ptxas gives each thread (cuobjdump's STACK; the fp32 kernels keep no local arrays, so any frame is
+spilled registers; before v13 every one had 32 B, libdevice sinf / cosf's Payne-Hanek array)
+and the number of spill instructions (STL/LDL) in the SASS; the shared memory a program asks
+for; the programs that fit on one SM by registers (65536 per SM, allocated per warp in units of
+256), shared memory (per SM, 1 KiB reserved per program) and the per-SM limits of warps and
+programs, with the warps that makes; and the neighbour loop's instructions per chunk with how
+many threads evaluate each encoding element ("encoding x1.0": once; ``main_loop``).
 
 Must run without TRITON_INTERPRET=1 (the interpreter never compiles). It patches Triton
 internals (JITFunction.run, Autotuner.run, the active driver) as they are in the pinned
@@ -98,6 +100,9 @@ class Compiled:
     stack_bytes: Optional[int] = None  # per thread; > 0: spilled registers (no local arrays here)
     local_bytes: Optional[int] = None
     spill_instructions: Optional[int] = None  # STL + LDL in the SASS (static count)
+    loop_instructions: Optional[int] = None  # the neighbour loop's body (static count; main_loop)
+    loop_angles: Optional[int] = None  # encoding angles one thread evaluates per chunk
+    ideal_angles: Optional[float] = None  # ... were each evaluated by one thread (ideal_angles)
     shared_bytes: Optional[int] = None  # what the launch asks for (Triton's dynamic shared memory)
     programs_per_sm: Optional[int] = None
     warps_per_sm: Optional[int] = None
@@ -154,12 +159,49 @@ def _cuobjdump(cubin: bytes, *flags: str) -> str:
 
 
 def resource_usage(cubin: bytes) -> Dict[str, int]:
-    """REG, STACK, LOCAL and SHARED of the (one) function in ``cubin``, from cuobjdump, and
-    SPILL_OPS, the number of local-memory stores and loads in its SASS."""
+    """REG, STACK, LOCAL and SHARED of the (one) function in ``cubin``, from cuobjdump; SPILL_OPS,
+    the number of local-memory stores and loads in its SASS; and its main loop's LOOP_OPS and
+    LOOP_ANGLES (``main_loop``)."""
     found = dict(re.findall(r"\b(REG|STACK|SHARED|LOCAL):(\d+)", _cuobjdump(cubin, "-res-usage")))
     usage = {key: int(value) for key, value in found.items()}
-    usage["SPILL_OPS"] = len(re.findall(r"\b(?:STL|LDL)(?:\.\w+)*\s", _cuobjdump(cubin, "-sass")))
+    sass = _cuobjdump(cubin, "-sass")
+    usage["SPILL_OPS"] = len(re.findall(r"\b(?:STL|LDL)(?:\.\w+)*\s", sass))
+    usage["LOOP_OPS"], usage["LOOP_ANGLES"] = main_loop(sass)
     return usage
+
+
+_SASS_OP = re.compile(r"^\s*/\*([0-9a-f]{4,})\*/\s+(?:@!?U?P\w+\s+)?([A-Z][A-Z0-9_.]*)(.*)$")
+
+
+def main_loop(sass: str):
+    """(instructions, FRND instructions) of the widest loop in the SASS (the span of its longest
+    backward branch): the attention kernels' neighbour loop, one BLOCK_K chunk per iteration. The
+    encoding's sincos rounds each angle once (``attention_fwd.sincos``), so FRND counts the
+    angles one thread evaluates per chunk; over ``ideal_angles`` it is how many threads compute
+    each encoding element. (None, None) for a kernel without a loop."""
+    ops = []
+    for line in sass.splitlines():
+        m = _SASS_OP.match(line)
+        if m:
+            ops.append((int(m.group(1), 16), m.group(2), m.group(3)))
+    spans = []
+    for offset, op, rest in ops:
+        target = re.search(r"0x([0-9a-f]+)", rest) if op.startswith("BRA") else None
+        if target and int(target.group(1), 16) < offset:
+            spans.append((int(target.group(1), 16), offset))
+    if not spans:
+        return None, None
+    lo, hi = max(spans, key=lambda span: span[1] - span[0])
+    body = [op for offset, op, _ in ops if lo <= offset <= hi]
+    return len(body), sum(op.startswith("FRND") for op in body)
+
+
+def ideal_angles(constexprs: Dict, num_warps: int) -> Optional[float]:
+    """Angles per thread per neighbour chunk when each is evaluated once: BLOCK_K x U_PAD over the
+    program's threads (None for kernels without an encoding)."""
+    if "U_PAD" not in constexprs or "BLOCK_K" not in constexprs:
+        return None
+    return constexprs["BLOCK_K"] * constexprs["U_PAD"] / (32 * num_warps)
 
 
 def programs_per_sm(arch: int, registers: int, num_warps: int, shared: int):
@@ -211,8 +253,10 @@ def compile_only(target: GPUTarget, records: List[Compiled], variant: Callable[[
             record.stack_bytes = usage.get("STACK", 0)
             record.local_bytes = usage.get("LOCAL", 0)
             record.spill_instructions = usage["SPILL_OPS"]
+            record.loop_instructions, record.loop_angles = usage["LOOP_OPS"], usage["LOOP_ANGLES"]
             record.shared_bytes = kernel.metadata.shared
             record.num_warps, record.num_stages = kernel.metadata.num_warps, kernel.metadata.num_stages
+            record.ideal_angles = ideal_angles(record.constexprs, record.num_warps)
             record.programs_per_sm, record.warps_per_sm, record.occupancy_limit = programs_per_sm(
                 target.arch, record.registers or 0, record.num_warps, record.shared_bytes)
             record.fits = record.shared_bytes <= SM_LIMITS[target.arch][3]
@@ -404,8 +448,13 @@ def format_row(rec: Compiled) -> str:
         what += f" MISCOMPILED DOT SHAPE {rec.miscompiled_dots}"
     if not rec.fits:
         return f"{what} regs {rec.registers:>3}  {spill:<20} smem {rec.shared_bytes / 1024:6.1f} KiB  DOES NOT FIT"
+    loop = ""
+    if rec.loop_instructions:
+        loop = f"  loop {rec.loop_instructions:>5} ops"
+        if rec.ideal_angles:
+            loop += f", encoding x{rec.loop_angles / rec.ideal_angles:.1f}"
     return (f"{what} regs {rec.registers:>3}  {spill:<20} smem {rec.shared_bytes / 1024:6.1f} KiB  "
-            f"{rec.programs_per_sm:>2} prog/SM ({rec.warps_per_sm:>2} warps, {rec.occupancy_limit})  "
+            f"{rec.programs_per_sm:>2} prog/SM ({rec.warps_per_sm:>2} warps, {rec.occupancy_limit}){loop}  "
             f"[{rec.seconds:.0f} s]")
 
 

@@ -154,6 +154,41 @@ def test_forward_split_neighbour_lists(case_id, kwargs, splits, monkeypatch):
     _compare(case_id, fused=True, **kwargs)
 
 
+MERGE_SHAPES = [
+    # (S, B, M, G, D, H, d_rpe): odd row counts (not a multiple of the kernel's 8 rows), d_head and
+    # d_rpe not powers of two, S not a power of two
+    ("S2 G1", (2, 1, 5, 1, 8, 2, 8)),
+    ("S3 G6 odd", (3, 2, 3, 6, 12, 2, 24)),
+    ("S5 hptr-anchor", (5, 1, 4, 6, 64, 4, 64)),
+]
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64], ids=["fp32", "fp64"])
+@pytest.mark.parametrize("shape_id,shape", MERGE_SHAPES, ids=[c[0] for c in MERGE_SHAPES])
+def test_merge_splits_kernel_matches_torch_merge(shape_id, shape, dtype):
+    """The one-launch merge of split softmax states equals the torch merge (log-sum-exp weights),
+    on rows where some splits or every split saw no neighbour (lse = -inf, zero states)."""
+    S, B, M, G, D, H, d_rpe = shape
+    gen = torch.Generator().manual_seed(fresh_seed())
+    lse = torch.randn(S, B, M, G, H, generator=gen, dtype=dtype) * 4
+    empty = torch.rand(S, B, M, G, H, generator=gen) < 0.3
+    empty[:, 0, 0] = True  # a query with no neighbour in any split
+    lse = lse.masked_fill(empty, -float("inf"))
+    z = torch.randn(S, B, M, G, H, D // H, generator=gen, dtype=dtype).masked_fill(empty[..., None], 0.0)
+    sigma = torch.randn(S, B, M, G, H, d_rpe, generator=gen, dtype=dtype).masked_fill(empty[..., None], 0.0)
+    kept = torch.rand(S, B, M, G, H, generator=gen, dtype=dtype).masked_fill(empty, 0.0)
+    z = z.reshape(S, B, M, G, D)
+    expect = attention_fwd.merge_splits(z, sigma, lse, kept)
+    got = attention_fwd.merge_splits_triton(z, sigma, lse, kept)
+    for name, e, g in zip(("z", "sigma", "lse", "kept"), expect, got):
+        assert g.shape == e.shape and g.dtype == e.dtype, name
+        assert not torch.isnan(g).any(), f"{shape_id} {name}: NaN (an unwritten element)"
+        assert torch.equal(torch.isinf(g), torch.isinf(e)), name
+        finite = torch.isfinite(e)
+        assert rel_err(g[finite], e[finite]) < TOL[dtype], name
+    assert torch.equal(got[0][0, 0], torch.zeros_like(got[0][0, 0]))  # no neighbour anywhere: exactly 0
+
+
 def test_split_count_heuristic_fills_the_gpu_without_depending_on_tuning_keys(monkeypatch):
     monkeypatch.setattr(attention_fwd, "_sm_count", lambda device: 132)
     dev = torch.device("cuda")

@@ -241,7 +241,7 @@ def _bwd_heads_kernel(
 ):
     """_bwd_query_kernel for G = 1 on the CUDA cores (see the forward's _knarpe_fwd_heads_kernel):
     rows are the H heads, every product is an fp32 [BLOCK_K, H, DH] or [BLOCK_K, H, d_rpe]
-    reduction, accumulators are exactly [H, DH] and [H, d_rpe]. Same formulas, validity rules,
+    reduction, accumulators are exactly [H, DH] and [d_rpe, H]. Same formulas, validity rules,
     dropout offsets and outputs (atomics into dkv, or the per-pair coefficients)."""
     D: tl.constexpr = H * DH
     R_PAD: tl.constexpr = 2 * U_PAD
@@ -264,15 +264,15 @@ def _bwd_heads_kernel(
     q3 = tl.load(q_ptr + hd_off, mask=hd_mask, other=0.0).to(ACC)
     dz3 = tl.load(dz_ptr + hd_off, mask=hd_mask, other=0.0).to(ACC)
     z3 = tl.load(z_ptr + hd_off, mask=hd_mask, other=0.0).to(ACC)
-    rc_off = row * (H * D_RPE) + h[:, None] * D_RPE + c[None, :]
-    rc_mask = live[:, None] & c_ok[None, :]
+    rc_off = row * (H * D_RPE) + h[None, :] * D_RPE + c[:, None]  # [R_PAD, H] (see heads_chunk)
+    rc_mask = live[None, :] & c_ok[:, None]
     qhat = tl.load(qhat_ptr + rc_off, mask=rc_mask, other=0.0).to(ACC)
     dsig = tl.load(dsigma_ptr + rc_off, mask=rc_mask, other=0.0).to(ACC)
     sig = tl.load(sigma_ptr + rc_off, mask=rc_mask, other=0.0).to(ACC)
     dkept = tl.load(dkept_ptr + row * H + h, mask=live, other=0.0).to(ACC)
     kept = tl.load(kept_ptr + row * H + h, mask=live, other=0.0).to(ACC)
     dlse = tl.load(dlse_ptr + row * H + h, mask=live, other=0.0).to(ACC)
-    delta = tl.sum(dz3 * z3, axis=1) + tl.sum(dsig * sig, axis=1) + dkept * kept - dlse  # [H]
+    delta = tl.sum(dz3 * z3, axis=1) + tl.sum(dsig * sig, axis=0) + dkept * kept - dlse  # [H]
 
     qx, qy, qyaw, cos_q, sin_q = query_frame(q_pose_ptr, row)
     kv_base = kv_ptr + pid_b * N * (2 * D)
@@ -280,7 +280,7 @@ def _bwd_heads_kernel(
     kv_pose_base = kv_pose_ptr + pid_b * N * 3
 
     dq_acc = tl.zeros((H, DH), ACC)
-    dqhat_acc = tl.zeros((H, R_PAD), ACC)
+    dqhat_acc = tl.zeros((R_PAD, H), ACC)
     if DROPOUT:
         seed = tl.load(seed_ptr)
     for start in range(0, K, BLOCK_K):
@@ -292,7 +292,7 @@ def _bwd_heads_kernel(
 
         pair_ok = valid[:, None] & live[None, :]  # [BLOCK_K, H]
         alpha = tl.where(pair_ok, tl.exp(tl.where(pair_ok, s - lse[None, :], 0.0)), 0.0)
-        da = tl.sum(v3 * dz3[None, :, :], axis=2) + tl.sum(rho_c[:, None, :] * dsig[None, :, :], axis=2)
+        da = tl.sum(v3 * dz3[None, :, :], axis=2) + tl.sum(rho_c[:, :, None] * dsig[None, :, :], axis=1)
         da += dkept[None, :]
         if DROPOUT:
             keep = dropout_keep(seed, row, h[None, :], j[:, None], K, GH_PAD, dropout_p)
@@ -303,7 +303,7 @@ def _bwd_heads_kernel(
         ds = alpha * (da - delta[None, :])  # [BLOCK_K, H]; zero on masked slots and dead heads
 
         dq_acc += tl.sum(ds[:, :, None] * k3, axis=0)
-        dqhat_acc += tl.sum(ds[:, :, None] * rho_c[:, None, :], axis=0)
+        dqhat_acc += tl.sum(ds[:, None, :] * rho_c[:, :, None], axis=0)
         if DETERMINISTIC:
             coef_off = (row * K + j[:, None]) * (2 * H) + h[None, :]
             tl.store(coef_ptr + coef_off, ds, mask=j_ok[:, None])
@@ -315,7 +315,7 @@ def _bwd_heads_kernel(
             tl.atomic_add(dkv_base + kv_off + D, a_drop[:, :, None] * dz3[None, :, :], mask=kv_mask, sem="relaxed")
 
     tl.store(dq_ptr + row * D + h[:, None] * DH + dh[None, :], dq_acc)
-    tl.store(dqhat_ptr + rc_off, dqhat_acc, mask=c_ok[None, :])
+    tl.store(dqhat_ptr + rc_off, dqhat_acc, mask=c_ok[:, None])
 
 
 def _bwd_key_kernel(

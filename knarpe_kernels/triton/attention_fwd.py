@@ -66,6 +66,48 @@ def internal_rpe_order(d_rpe: int, device=None) -> torch.Tensor:
 
 
 @triton.jit
+def sincos(angle):
+    """(cos, sin) of fp32 angles with one shared range reduction and two short polynomials.
+
+    tl.cos / tl.sin are libdevice's cosf / sinf, and each call inlines, beside its fast path, a
+    slow path for |x| > 105615 (Payne-Hanek, with a local-memory array): ~80 instructions of code
+    per element, the registers it needs, and 25-odd executed per element even on the fast path.
+    An encoding tile has tens of elements per thread, so that was most of each loop iteration
+    (sm_90 SASS: 6369 of the heads kernel's instructions per iteration before, 1850 after).
+
+    Here q = round(x 2/pi) and r = x - q pi/2 (|r| <= pi/4; pi/2 in three parts whose first two
+    have few significant bits, so q * part is exact in fp32 without an FMA too, as under the
+    interpreter), then minimax polynomials on [-pi/4, pi/4] (cephes' sinf / cosf coefficients)
+    and the quadrant q mod 4 swaps and negates them. Error vs float64 sin / cos of the fp32
+    angle: <= 1e-7 absolute for |x| <= 1e4 (the encoding's range: metres times frequencies
+    <= 1, yaw times <= d_rpe / 4), 1e-6 at 1e5 (interpreter); torch's fp32 sin: 4e-8.
+    """
+    q = tl.floor(angle * 0.6366197723675814 + 0.5)
+    r = tl.fma(q, -1.5703125, angle)
+    r = tl.fma(q, -4.837512969970703125e-4, r)
+    r = tl.fma(q, -7.54978995489188216e-8, r)
+    z = r * r
+    s = r + r * z * (-1.6666654611e-1 + z * (8.3321608736e-3 + z * -1.9515295891e-4))
+    c = 1.0 - 0.5 * z + z * z * (4.166664568298827e-2 + z * (-1.388731625493765e-3 + z * 2.443315711809948e-5))
+    n = q.to(tl.int32)
+    odd = (n & 1) != 0
+    sin_v = tl.where(odd, c, s)
+    cos_v = tl.where(odd, s, c)
+    sin_v = tl.where((n & 2) != 0, -sin_v, sin_v)
+    cos_v = tl.where(((n + 1) & 2) != 0, -cos_v, cos_v)
+    return cos_v, sin_v
+
+
+@triton.jit
+def cos_sin(angle):
+    """(cos, sin): sincos for fp32, libdevice for fp64 (poses given in fp64 keep fp64 accuracy)."""
+    if angle.dtype == tl.float64:
+        return tl.cos(angle), tl.sin(angle)
+    else:
+        return sincos(angle)
+
+
+@triton.jit
 def rpe_tile(rx, ry, ryaw, f_xy_ptr, D_RPE: tl.constexpr, U_PAD: tl.constexpr, BLOCK_K: tl.constexpr,
              GEO: tl.constexpr):
     """RPE of BLOCK_K relative poses in the internal channel order -> [BLOCK_K, 2 * U_PAD] (GEO).
@@ -79,7 +121,8 @@ def rpe_tile(rx, ry, ryaw, f_xy_ptr, D_RPE: tl.constexpr, U_PAD: tl.constexpr, B
     freq = tl.where(u < N4, f_xy, (u - N4 + 1).to(GEO))
     src = tl.where((u < N8)[None, :], rx[:, None], tl.where((u < N4)[None, :], ry[:, None], ryaw[:, None]))
     angle = src * freq[None, :]
-    return tl.reshape(tl.join(tl.cos(angle), tl.sin(angle)), (BLOCK_K, 2 * U_PAD))
+    cos_a, sin_a = cos_sin(angle)
+    return tl.reshape(tl.join(cos_a, sin_a), (BLOCK_K, 2 * U_PAD))
 
 
 @triton.jit
@@ -89,7 +132,8 @@ def query_frame(q_pose_ptr, row):
     qx = tl.load(q_pose_ptr + row * 3 + 0)
     qy = tl.load(q_pose_ptr + row * 3 + 1)
     qyaw = tl.load(q_pose_ptr + row * 3 + 2)
-    return qx, qy, qyaw, tl.cos(qyaw), tl.sin(qyaw)
+    cos_q, sin_q = cos_sin(qyaw)
+    return qx, qy, qyaw, cos_q, sin_q
 
 
 @triton.jit
@@ -225,15 +269,22 @@ def dropout_keep_mask(seed_t, B: int, M: int, G: int, H: int, K: int, dropout_p:
 
 
 @triton.jit
-def heads_chunk(rho, k_tile, v_tile, q3, qhat, q_ptr, H: tl.constexpr, DH: tl.constexpr,
+def heads_chunk(rho, k_tile, v_tile, q3, qhat_t, q_ptr, H: tl.constexpr, DH: tl.constexpr,
                 BLOCK_K: tl.constexpr, ACC: tl.constexpr):
     """The heads kernels' (G = 1) view of one neighbour chunk, shared by forward and backward:
     rho rounded to the inputs' dtype (as the dot kernels see it), k and v as [BLOCK_K, H, DH],
-    and the logits [BLOCK_K, H] = q_h . k_jh + q^_h . rho_j, all in ACC."""
+    and the logits [BLOCK_K, H] = q_h . k_jh + q^_h . rho_j, all in ACC.
+
+    Per-head encoding operands are [R_PAD, H] (qhat_t, and the backward's) and their products
+    [BLOCK_K, R_PAD, H]: the channels then spread over the lanes and warps and the heads stay in
+    registers, so each encoding element is computed by one thread. As [BLOCK_K, H, R_PAD] (the
+    layout of k3), 4 lanes per head group held the same encoding and each computed it (sm_90
+    SASS: 32 angles per thread per 8-neighbour chunk instead of 8; loop 1850 -> 1426 instructions).
+    """
     rho_c = rho.to(q_ptr.dtype.element_ty).to(ACC)  # [BLOCK_K, R_PAD]
     k3 = tl.reshape(k_tile, (BLOCK_K, H, DH)).to(ACC)
     v3 = tl.reshape(v_tile, (BLOCK_K, H, DH)).to(ACC)
-    logits = tl.sum(k3 * q3[None, :, :], axis=2) + tl.sum(rho_c[:, None, :] * qhat[None, :, :], axis=2)
+    logits = tl.sum(k3 * q3[None, :, :], axis=2) + tl.sum(rho_c[:, :, None] * qhat_t[None, :, :], axis=1)
     return rho_c, k3, v3, logits
 
 
@@ -376,7 +427,7 @@ def _knarpe_fwd_heads_kernel(
     block-diagonal accumulators [rows, D] of which 1/H is used: the kernel spends its registers
     on padding and spills (v2: 0.8 ms for intra-map). Here the rows are the H heads, the
     products are [BLOCK_K, H, DH] and [BLOCK_K, H, d_rpe] reductions on the CUDA cores in fp32,
-    and the accumulators hold exactly [H, DH] and [H, d_rpe]. H and DH are powers of two.
+    and the accumulators hold exactly [H, DH] and [d_rpe, H]. H and DH are powers of two.
     Outputs, split layout and dropout offsets are those of _knarpe_fwd_kernel.
     """
     D: tl.constexpr = H * DH
@@ -394,8 +445,8 @@ def _knarpe_fwd_heads_kernel(
     c = tl.arange(0, R_PAD)
     c_ok = c < D_RPE
     q3 = tl.load(q_ptr + row * D + h[:, None] * DH + dh[None, :]).to(ACC)  # [H, DH]
-    qhat = tl.load(qhat_ptr + row * (H * D_RPE) + h[:, None] * D_RPE + c[None, :], mask=c_ok[None, :],
-                   other=0.0).to(ACC)  # [H, R_PAD]
+    qhat_t = tl.load(qhat_ptr + row * (H * D_RPE) + h[None, :] * D_RPE + c[:, None], mask=c_ok[:, None],
+                     other=0.0).to(ACC)  # [R_PAD, H]
     qx, qy, qyaw, cos_q, sin_q = query_frame(q_pose_ptr, row)
     kv_base = kv_ptr + pid_b * N * (2 * D)
     kv_pose_base = kv_pose_ptr + pid_b * N * 3
@@ -404,14 +455,14 @@ def _knarpe_fwd_heads_kernel(
     l_i = tl.zeros((H,), ACC)
     kept = tl.zeros((H,), ACC)
     acc_v = tl.zeros((H, DH), ACC)
-    acc_r = tl.zeros((H, R_PAD), ACC)
+    acc_r = tl.zeros((R_PAD, H), ACC)
     if DROPOUT:
         seed = tl.load(seed_ptr)
     for start in range(pid_s * split_len, tl.minimum(pid_s * split_len + split_len, K), BLOCK_K):
         j, valid, nbr, rho, k_tile, v_tile = neighbour_chunk(
             start, row, K, N, pid_b, idx_ptr, masked_ptr, f_xy_ptr, kv_base, kv_pose_base, f_xy_ptr,
             qx, qy, qyaw, cos_q, sin_q, d, d_ok, False, D, D_RPE, U_PAD, BLOCK_K)
-        rho_c, k3, v3, logits = heads_chunk(rho, k_tile, v_tile, q3, qhat, q_ptr, H, DH, BLOCK_K, ACC)
+        rho_c, k3, v3, logits = heads_chunk(rho, k_tile, v_tile, q3, qhat_t, q_ptr, H, DH, BLOCK_K, ACC)
         logits = tl.where(valid[:, None], logits, -float("inf"))  # [BLOCK_K, H]
 
         m_new = tl.maximum(m_i, tl.max(logits, axis=0))
@@ -424,14 +475,14 @@ def _knarpe_fwd_heads_kernel(
             p = tl.where(keep, p / (1.0 - dropout_p), 0.0)
         kept = kept * scale + tl.sum(p, axis=0)
         acc_v = acc_v * scale[:, None] + tl.sum(p[:, :, None] * v3, axis=0)
-        acc_r = acc_r * scale[:, None] + tl.sum(p[:, :, None] * rho_c[:, None, :], axis=0)
+        acc_r = acc_r * scale[None, :] + tl.sum(p[:, None, :] * rho_c[:, :, None], axis=0)
         m_i = m_new
 
     has_nbr = l_i > 0.0
     inv_l = tl.where(has_nbr, 1.0 / tl.where(has_nbr, l_i, 1.0), 0.0)
     tl.store(z_ptr + out_row * D + h[:, None] * DH + dh[None, :], acc_v * inv_l[:, None])
-    tl.store(sigma_ptr + out_row * (H * D_RPE) + h[:, None] * D_RPE + c[None, :], acc_r * inv_l[:, None],
-             mask=c_ok[None, :])
+    tl.store(sigma_ptr + out_row * (H * D_RPE) + h[None, :] * D_RPE + c[:, None], acc_r * inv_l[None, :],
+             mask=c_ok[:, None])
     lse = tl.where(has_nbr, m_i + tl.log(tl.where(has_nbr, l_i, 1.0)), -float("inf"))
     tl.store(lse_ptr + out_row * H + h, lse)
     tl.store(asum_ptr + out_row * H + h, kept * inv_l)
@@ -730,7 +781,8 @@ def split_count(B: int, M: int, k: int, device: torch.device) -> Tuple[int, int]
 
 
 def merge_splits(z, sigma, lse, kept):
-    """Combine per-split softmax states [S, ...] into one (log-sum-exp weighting).
+    """Combine per-split softmax states [S, ...] into one (log-sum-exp weighting): the torch
+    reference of ``_merge_splits_kernel`` (tests compare the two).
 
     Each split's z, sigma, kept are normalised by its own sum; a split with no neighbour has
     lse = -inf and weight 0, a query with none at all keeps lse = -inf and zeros."""
@@ -742,6 +794,61 @@ def merge_splits(z, sigma, lse, kept):
     sigma = (sigma * w[..., None]).sum(0)
     kept = (kept * w).sum(0)
     return z, sigma, lse_all, kept
+
+
+@triton.jit
+def _merge_splits_kernel(z_ptr, sigma_ptr, lse_ptr, kept_ptr, z_out_ptr, sigma_out_ptr, lse_out_ptr, kept_out_ptr,
+                         R, S, DH: tl.constexpr, D_RPE: tl.constexpr, DH_PAD: tl.constexpr, RPE_PAD: tl.constexpr,
+                         S_PAD: tl.constexpr, BLOCK_R: tl.constexpr):
+    """merge_splits for BLOCK_R (query, group, head) rows r: the S splits' states of a row are
+    z [S, R, DH], sigma [S, R, d_rpe], lse and kept [S, R] (the split outputs, contiguous)."""
+    r = tl.program_id(0).to(tl.int64) * BLOCK_R + tl.arange(0, BLOCK_R)
+    r_ok = r < R
+    s = tl.arange(0, S_PAD)
+    lse = tl.load(lse_ptr + s[:, None] * R + r[None, :], mask=(s < S)[:, None] & r_ok[None, :], other=-float("inf"))
+    top = tl.max(lse, axis=0)
+    top_safe = tl.where(top == -float("inf"), 0.0, top)
+    total = tl.sum(tl.exp(lse - top_safe[None, :]), axis=0)
+    lse_all = tl.where(top == -float("inf"), -float("inf"), top_safe + tl.log(tl.where(total > 0.0, total, 1.0)))
+    shift = tl.where(lse_all == -float("inf"), 0.0, lse_all)
+    e = tl.arange(0, DH_PAD)
+    c = tl.arange(0, RPE_PAD)
+    z_mask = r_ok[:, None] & (e < DH)[None, :]
+    sig_mask = r_ok[:, None] & (c < D_RPE)[None, :]
+    z_acc = tl.zeros((BLOCK_R, DH_PAD), lse.dtype)
+    sig_acc = tl.zeros((BLOCK_R, RPE_PAD), lse.dtype)
+    kept_acc = tl.zeros((BLOCK_R,), lse.dtype)
+    for split in range(S):
+        w = tl.exp(tl.load(lse_ptr + split * R + r, mask=r_ok, other=-float("inf")) - shift)  # [BLOCK_R]
+        z_s = tl.load(z_ptr + (split * R + r[:, None]) * DH + e[None, :], mask=z_mask, other=0.0)
+        sig_s = tl.load(sigma_ptr + (split * R + r[:, None]) * D_RPE + c[None, :], mask=sig_mask, other=0.0)
+        z_acc += w[:, None] * z_s
+        sig_acc += w[:, None] * sig_s
+        kept_acc += w * tl.load(kept_ptr + split * R + r, mask=r_ok, other=0.0)
+    tl.store(z_out_ptr + r[:, None] * DH + e[None, :], z_acc, mask=z_mask)
+    tl.store(sigma_out_ptr + r[:, None] * D_RPE + c[None, :], sig_acc, mask=sig_mask)
+    tl.store(lse_out_ptr + r, lse_all, mask=r_ok)
+    tl.store(kept_out_ptr + r, kept_acc, mask=r_ok)
+
+
+def merge_splits_triton(z, sigma, lse, kept):
+    """merge_splits in one launch. In a CUDA graph the torch version is ~13 small kernels per
+    layer (logsumexp, exp, where, four products and sums); session 26's graphed streaming step
+    spent ~0.1 ms in its 40 sums alone."""
+    S, B, M, G, D = z.shape
+    H, d_rpe = lse.shape[-1], sigma.shape[-1]
+    R = B * M * G * H
+    z_out = _out((B, M, G, D), z.dtype, z.device)
+    sigma_out = _out((B, M, G, H, d_rpe), sigma.dtype, z.device)
+    lse_out = _out((B, M, G, H), lse.dtype, z.device)
+    kept_out = _out((B, M, G, H), kept.dtype, z.device)
+    if R:
+        block_r = 8
+        _merge_splits_kernel[(triton.cdiv(R, block_r),)](
+            z, sigma, lse, kept, z_out, sigma_out, lse_out, kept_out, R, S,
+            DH=D // H, D_RPE=d_rpe, DH_PAD=_next_pow2(D // H), RPE_PAD=_next_pow2(d_rpe), S_PAD=_next_pow2(S),
+            BLOCK_R=block_r, num_warps=4)
+    return z_out, sigma_out, lse_out, kept_out
 
 
 def seed_tensor(seed, device) -> torch.Tensor:
@@ -851,7 +958,7 @@ def attention_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, k, *, knn=N
                 return torch_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, masked.view(torch.bool),
                                           dropout_p, seed_t)
     if splits > 1:
-        z, sigma, lse, kept = merge_splits(z, sigma, lse, kept)
+        z, sigma, lse, kept = merge_splits_triton(z, sigma, lse, kept)
     masked = masked.view(torch.bool)
     if knn is None and q_invalid is not None:
         masked = masked | q_invalid[:, :, None]

@@ -26,6 +26,10 @@ model, entered inside every timed call):
                   the step compiled by torch.compile (inductor) and then captured
                   (capture_step(compile=True)); first scene only, for both backends (compiling
                   takes tens of seconds per row)
+  stream_frozen_graphed
+                  the same with inductor's freezing (capture_step(compile={"options":
+                  {"freezing": True}})): the weights, and so every weight cast and
+                  weight-derived tensor, folded into constants of the compiled step
   offline_compiled_graphed
                   the offline forward compiled by torch.compile (inductor, fullgraph, static
                   shapes) and then captured (hptr.graphs.capture); first scene only
@@ -79,7 +83,7 @@ ROOT = Path(__file__).resolve().parents[1]
 BACKENDS = ("triton", "reference")
 DTYPES = ("bf16", "fp32")
 INFER_MEASURES = ("offline", "offline_graphed", "stream", "stream_graphed")
-COMPILED_MEASURES = ("stream_compiled_graphed", "offline_compiled_graphed")
+COMPILED_MEASURES = ("stream_compiled_graphed", "stream_frozen_graphed", "offline_compiled_graphed")
 MEASURES = ("check",) + INFER_MEASURES + ("train",) + COMPILED_MEASURES + ("kernels",)
 SCENES_FULL = [(64, 1024), (128, 1024), (256, 1024), (512, 1024), (64, 4096), (128, 4096), (256, 4096),
                (512, 4096)]
@@ -635,6 +639,9 @@ class Worker:
     def _m_stream_compiled_graphed(self, item, row):
         self._m_stream_graphed(item, row, compile=True)
 
+    def _m_stream_frozen_graphed(self, item, row):
+        self._m_stream_graphed(item, row, compile={"options": {"freezing": True}})
+
     def _m_offline_compiled_graphed(self, item, row):
         from hptr.graphs import capture
 
@@ -1127,9 +1134,12 @@ def summarize(rows: List[Dict[str, Any]]) -> Dict[str, Any]:
     og = find("offline_graphed", A=A0, M=M0)
     tr = find("train", A=A0, M=M0)
     cg = find("stream_compiled_graphed", A=A0, M=M0)
+    fg = find("stream_frozen_graphed", A=A0, M=M0)
     target(f"streaming step, graphed, {A0} agents, bf16 <= 1 ms", g and g["triton_ms"], TARGETS["stream_ms"], "le")
     target(f"streaming step, compiled and graphed, {A0} agents, bf16 <= 1 ms", cg and cg["triton_ms"],
            TARGETS["stream_ms"], "le", "torch.compile (inductor) of the step, then captured")
+    target(f"streaming step, frozen, compiled and graphed, {A0} agents, bf16 <= 1 ms", fg and fg["triton_ms"],
+           TARGETS["stream_ms"], "le", "the same with inductor's freezing (weights folded into constants)")
     target(f"streaming step, eager, {A0} agents, bf16 <= 1 ms", e and e["triton_ms"], TARGETS["stream_ms"], "le",
            "for information: the eager step is launch-bound")
     target(f"offline forward, {A0} agents, bf16 <= 3 ms", o and o["triton_ms"], TARGETS["offline_ms"], "le")

@@ -48,16 +48,22 @@ def test_full_self_attention_compiled_equals_eager(lead):
     assert rel_err(got, want) <= 1e-5, f"seed {seed}"
 
 
-def test_capture_step_compiled_equals_eager(eager_graphs):  # noqa: F811
-    """capture_step(compile=True): the step compiled by inductor (during the warm-up), replayed
-    on new inputs, equals the eager step within fp32 rounding; a one-layer-each model."""
+COMPILE_ARGS = [("compile", True), ("frozen", {"options": {"freezing": True}})]
+
+
+@pytest.mark.parametrize("compile_arg", [c for _, c in COMPILE_ARGS], ids=[i for i, _ in COMPILE_ARGS])
+def test_capture_step_compiled_equals_eager(eager_graphs, compile_arg):  # noqa: F811
+    """capture_step(compile=...): the step compiled by inductor (during the warm-up), replayed
+    on new inputs, equals the eager step within fp32 rounding; a one-layer-each model. "frozen":
+    inductor's freezing folds the weights (and so the KNARPE weight-derived tensors) into
+    constants."""
     seed = fresh_seed()
     torch.manual_seed(seed)
     model = hptr.HPTR(**{**SMALL, **ONE_LAYER_EACH}).eval()
     inputs = make_inputs(seed, B=2)
     with torch.no_grad():
         session = model.stream(*(inputs[k] for k in MAP_KEYS))
-    graphed = eager_graphs.capture_step(session, {k: inputs[k] for k in STEP_KEYS}, warmup=1, compile=True)
+    graphed = eager_graphs.capture_step(session, {k: inputs[k] for k in STEP_KEYS}, warmup=1, compile=compile_arg)
     assert graphed.compiled
     for i in range(2):
         new = _new_step_inputs(inputs, seed + 1 + i)

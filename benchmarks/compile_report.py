@@ -360,6 +360,23 @@ def _backward(*, deterministic: bool, heads: bool = True, compact: bool = False,
     return run
 
 
+def _value_epilogue(splits: int):
+    def run(call: Call, dtype):
+        from knarpe_kernels.triton import attention_fwd
+
+        if dtype == torch.float32:  # the epilogue kernel is for 16-bit inference only
+            return
+        B, M = 1, 64
+        gen = torch.Generator().manual_seed(0)
+        lead = (splits,) if splits > 1 else ()
+        attention_fwd.value_epilogue(
+            torch.randn(*lead, B, M, call.G, D, generator=gen), torch.randn(*lead, B, M, call.G, H, D_RPE, generator=gen),
+            torch.randn(*lead, B, M, call.G, H, generator=gen), torch.rand(*lead, B, M, call.G, H, generator=gen),
+            torch.randn(H, D // H, D_RPE, generator=gen).to(dtype))
+
+    return run
+
+
 def _knn(call: Call, dtype):
     from knarpe_kernels.triton.knn import knn_select_triton
 
@@ -379,6 +396,8 @@ CALLS = [
     Call("fwd compact G=6 k=360", "forward", 6, 360, _forward(fused=False, compact=True)),
     Call("fwd one-launch G=1 k=36", "forward", 1, 36, _forward(fused=True)),
     Call("fwd one-launch compact G=6 k=360", "forward", 6, 360, _forward(fused=True, compact=True)),
+    Call("fwd value epilogue G=6", "forward", 6, 360, _value_epilogue(splits=1)),
+    Call("fwd value epilogue G=1 split", "forward", 1, 144, _value_epilogue(splits=5)),
     Call("bwd heads G=1 k=36", "backward", 1, 36, _backward(deterministic=False)),
     Call("bwd heads G=1 k=36 deterministic", "backward", 1, 36, _backward(deterministic=True)),
     Call("bwd heads G=1 k=36 dropout", "backward", 1, 36, _backward(deterministic=False, dropout=0.1)),

@@ -74,13 +74,15 @@ def test_no_dot_of_the_miscompiled_shape_sm90(tmp_path):
     out = tmp_path / "report.json"
     proc = subprocess.run(
         [sys.executable, str(ROOT / "benchmarks" / "compile_report.py"), "--arch", "90", "--fixed", "--dtypes", "bf16",
-         "--shape", "64,4,16", "--only", "fwd tensor-core,fwd compact,bwd tensor-core,bwd compact", "--out", str(out)],
+         "--shape", "64,4,16", "--only", "fwd tensor-core,fwd compact,bwd tensor-core,bwd compact,fwd value epilogue",
+         "--out", str(out)],
         cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
     assert out.exists(), proc.stdout[-4000:] + proc.stderr[-4000:]
     records = json.loads(out.read_text())["records"]
     compiled = [r for r in records if not r["error"]]
-    assert {r["kernel"] for r in compiled} >= {"_knarpe_fwd_kernel", "_bwd_query_kernel"}, proc.stdout[-4000:]
-    assert all(r["dots"] for r in compiled if r["kernel"] in ("_knarpe_fwd_kernel", "_bwd_query_kernel"))
+    dot_kernels = ("_knarpe_fwd_kernel", "_bwd_query_kernel", "_value_epilogue_kernel")
+    assert {r["kernel"] for r in compiled} >= set(dot_kernels), proc.stdout[-4000:]
+    assert all(r["dots"] for r in compiled if r["kernel"] in dot_kernels)
     bad = {r["variant"]: r["miscompiled_dots"] for r in compiled if r["miscompiled_dots"]}
     assert not bad, bad
     assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-4000:]

@@ -189,6 +189,44 @@ def test_merge_splits_kernel_matches_torch_merge(shape_id, shape, dtype):
     assert torch.equal(got[0][0, 0], torch.zeros_like(got[0][0, 0]))  # no neighbour anywhere: exactly 0
 
 
+EPILOGUE_SWEEP = [
+    # 16-bit inference: the value epilogue kernel (z + W^v sigma, merge of split lists) in place of
+    # the fp32 GEMM and cast; d_head and d_rpe not powers of two, queries with no neighbour
+    ("G1_bf16", dict(dtype=torch.bfloat16, q_invalid_frac=0.3)),
+    ("G3_fp16", dict(G=3, D=64, H=4, dtype=torch.float16)),
+    ("H3_drpe24_bf16", dict(D=48, H=3, d_rpe=24, dtype=torch.bfloat16, kv_invalid_frac=0.3)),
+    ("nobias_bf16", dict(bias=False, dtype=torch.bfloat16)),
+]
+
+
+@pytest.mark.parametrize("splits", [1, 3])
+@pytest.mark.parametrize("case_id,kwargs", EPILOGUE_SWEEP, ids=[c[0] for c in EPILOGUE_SWEEP])
+def test_value_epilogue_kernel_matches_reference(case_id, kwargs, splits, monkeypatch):
+    """The fused value epilogue runs (counted) and the output matches the float64 reference,
+    whole lists and lists split over programs."""
+    monkeypatch.setattr(attention_fwd, "SPLITS", splits)
+    monkeypatch.setattr(attention_fwd, "SPLIT_ALIGN", 16)  # the interpreter's BLOCK_K
+    calls = []
+    real = attention_fwd.value_epilogue
+    monkeypatch.setattr(attention_fwd, "value_epilogue", lambda *a: calls.append(a[0].dim()) or real(*a))
+    _compare(case_id, fused=False, **{**dict(N=61, k=40), **kwargs})
+    assert calls == [5 if splits > 1 else 4], calls
+
+
+def test_value_epilogue_equals_the_separate_launches(monkeypatch):
+    """FUSED_VALUE_EPILOGUE off (merge, fp32 GEMM, cast) and on agree to bf16 rounding."""
+    seed = fresh_seed()
+    scene = make_scene(seed, B=2, M=5, N=40, D=32, G=2, dtype=torch.float64)
+    ref, fast = _modules(32, 2, None, True, torch.bfloat16, seed)
+    knn = kk.knn_select(scene["q_pose"], scene["kv_pose"], 20, backend="reference")
+    outs = []
+    for fused in (False, True):
+        monkeypatch.setattr(attention_fwd, "FUSED_VALUE_EPILOGUE", fused)
+        with torch.no_grad():
+            outs.append(fast(scene["q"].bfloat16(), scene["kv"].bfloat16(), scene["q_pose"], scene["kv_pose"], knn=knn))
+    assert rel_err(outs[1], outs[0]) < 1e-2, f"seed {seed}"
+
+
 def test_split_count_heuristic_fills_the_gpu_without_depending_on_tuning_keys(monkeypatch):
     monkeypatch.setattr(attention_fwd, "_sm_count", lambda device: 132)
     dev = torch.device("cuda")

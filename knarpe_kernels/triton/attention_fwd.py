@@ -851,6 +851,81 @@ def merge_splits_triton(z, sigma, lse, kept):
     return z_out, sigma_out, lse_out, kept_out
 
 
+@triton.jit
+def _value_epilogue_kernel(z_ptr, sigma_ptr, lse_ptr, kept_ptr, wv_ptr, z_all_ptr, lse_out_ptr, kept_out_ptr,
+                           Q, S, H: tl.constexpr, DH: tl.constexpr, D_RPE: tl.constexpr, DH_PAD: tl.constexpr,
+                           RPE_PAD: tl.constexpr, S_PAD: tl.constexpr, BLOCK_Q: tl.constexpr,
+                           UPCAST: tl.constexpr):
+    """z_all = z + W^v_h sigma for BLOCK_Q (query, group) rows q and one head h, merging the S
+    split states on the way (S = 1: none), written in the weights' dtype.
+
+    The split states are those of _merge_splits_kernel (row (q, h) of z [S, Q H, DH], sigma
+    [S, Q H, d_rpe], lse and kept [S, Q H]); W^v_h^T [d_rpe, DH] comes from wv (the value rows
+    of the internal-order encoding weight, [H, DH, d_rpe]). The merged sigma is rounded to that
+    dtype for the tensor-core dot (fp32 accumulation), as a 16-bit GEMM of it would."""
+    h = tl.program_id(1)
+    q = tl.program_id(0).to(tl.int64) * BLOCK_Q + tl.arange(0, BLOCK_Q)
+    q_ok = q < Q
+    R = Q * H
+    r = q * H + h
+    s = tl.arange(0, S_PAD)
+    lse = tl.load(lse_ptr + s[:, None] * R + r[None, :], mask=(s < S)[:, None] & q_ok[None, :], other=-float("inf"))
+    top = tl.max(lse, axis=0)
+    top_safe = tl.where(top == -float("inf"), 0.0, top)
+    total = tl.sum(tl.exp(lse - top_safe[None, :]), axis=0)
+    lse_all = tl.where(top == -float("inf"), -float("inf"), top_safe + tl.log(tl.where(total > 0.0, total, 1.0)))
+    shift = tl.where(lse_all == -float("inf"), 0.0, lse_all)
+    e = tl.arange(0, DH_PAD)
+    c = tl.arange(0, RPE_PAD)
+    z_mask = q_ok[:, None] & (e < DH)[None, :]
+    sig_mask = q_ok[:, None] & (c < D_RPE)[None, :]
+    z_acc = tl.zeros((BLOCK_Q, DH_PAD), tl.float32)
+    sig_acc = tl.zeros((BLOCK_Q, RPE_PAD), tl.float32)
+    kept_acc = tl.zeros((BLOCK_Q,), tl.float32)
+    for split in range(S):
+        w = tl.exp(tl.load(lse_ptr + split * R + r, mask=q_ok, other=-float("inf")) - shift)
+        z_acc += w[:, None] * tl.load(z_ptr + (split * R + r[:, None]) * DH + e[None, :], mask=z_mask, other=0.0)
+        sig_acc += w[:, None] * tl.load(sigma_ptr + (split * R + r[:, None]) * D_RPE + c[None, :], mask=sig_mask,
+                                        other=0.0)
+        kept_acc += w * tl.load(kept_ptr + split * R + r, mask=q_ok, other=0.0)
+    wv_t = tl.load(wv_ptr + (h * DH + e[None, :]) * D_RPE + c[:, None], mask=(c < D_RPE)[:, None] & (e < DH)[None, :],
+                   other=0.0)  # [RPE_PAD, DH_PAD]
+    z_all = z_acc + mma(sig_acc.to(wv_t.dtype), wv_t, "tf32", UPCAST)  # (input_precision: fp32 operands only)
+    tl.store(z_all_ptr + q[:, None] * (H * DH) + h * DH + e[None, :], z_all.to(z_all_ptr.dtype.element_ty),
+             mask=z_mask)
+    tl.store(lse_out_ptr + r, lse_all, mask=q_ok)
+    tl.store(kept_out_ptr + r, kept_acc, mask=q_ok)
+
+
+# Inference in 16 bits (no autograd, no dropout): the kernel after the attention computes z + W^v_h
+# sigma itself (and merges split lists on the way), in place of the merge, an fp32 batched GEMM and
+# a cast to the compute dtype (three launches per layer; session 26's graphed step spent ~0.1 ms in
+# those GEMMs alone). False: the separate launches (A/B runs).
+FUSED_VALUE_EPILOGUE = True
+
+
+def value_epilogue(z, sigma, lse, kept, wv):
+    """(z_all [B, M, G, D] in wv's dtype, lse, kept [B, M, G, H] fp32): z + W^v_h sigma of the
+    attention kernel's fp32 outputs (with a leading split dimension S, or without: S = 1), wv
+    the [H, DH, d_rpe] value rows of the internal-order encoding weight, 16-bit."""
+    if z.dim() == 4:
+        z, sigma, lse, kept = z[None], sigma[None], lse[None], kept[None]
+    z, sigma, lse, kept = z.contiguous(), sigma.contiguous(), lse.contiguous(), kept.contiguous()
+    S, B, M, G, D = z.shape
+    H, DH, d_rpe = wv.shape
+    Q = B * M * G
+    z_all = _out((B, M, G, D), wv.dtype, z.device)
+    lse_out = _out((B, M, G, H), lse.dtype, z.device)
+    kept_out = _out((B, M, G, H), kept.dtype, z.device)
+    if Q:
+        block_q = 16  # the dot's M
+        _value_epilogue_kernel[(triton.cdiv(Q, block_q), H)](
+            z, sigma, lse, kept, wv, z_all, lse_out, kept_out, Q, S,
+            H=H, DH=DH, D_RPE=d_rpe, DH_PAD=max(16, _next_pow2(DH)), RPE_PAD=max(32, _next_pow2(d_rpe)),
+            S_PAD=_next_pow2(S), BLOCK_Q=block_q, UPCAST=dot_upcast(wv.dtype), num_warps=4)
+    return z_all, lse_out, kept_out
+
+
 def seed_tensor(seed, device) -> torch.Tensor:
     """The dropout seed as the kernels read it: a one-element int64 tensor on ``device``.
 
@@ -864,7 +939,8 @@ def seed_tensor(seed, device) -> torch.Tensor:
 
 
 def attention_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, k, *, knn=None, kv_invalid=None,
-                           dist_limit=None, q_invalid=None, dropout_p=0.0, seed=0, fuse_selection=None):
+                           dist_limit=None, q_invalid=None, dropout_p=0.0, seed=0, fuse_selection=None,
+                           value_weight=None):
     """Launch the fused kernel on projected inputs.
 
     q_scaled [B, M, G, D] (q projections times 1/sqrt(d_head)), qhat [B, M, G, H, d_rpe]
@@ -874,7 +950,8 @@ def attention_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, k, *, knn=N
     Returns (fp32, or fp64 for fp64 inputs) z [B, M, G, D] (sum a v), sigma [B, M, G, H, d_rpe] (sum a rho, internal order),
     lse and kept [B, M, G, H] (log-sum-exp of the scaled logits, -inf for a query with no
     neighbour; sum of kept weights, 1 without dropout), and the selection (idx int64, masked bool)
-    with q_invalid folded into masked.
+    with q_invalid folded into masked. With ``value_weight`` (W^v as [H, DH, d_rpe], 16-bit, for
+    inference) z comes back as z + W^v_h sigma in that dtype and sigma as None (``value_epilogue``).
     """
     B, M, G, D = q_scaled.shape
     H, d_rpe = qhat.shape[3], qhat.shape[4]
@@ -955,9 +1032,16 @@ def attention_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, k, *, knn=N
                     idx, masked = knn_select_triton(q_pose, kv_pose, k, kv_invalid=kv_invalid, dist_limit=dist_limit)
                     if q_invalid is not None:
                         masked = masked | q_invalid[:, :, None]
-                return torch_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, masked.view(torch.bool),
-                                          dropout_p, seed_t)
-    if splits > 1:
+                out = torch_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, masked.view(torch.bool),
+                                         dropout_p, seed_t)
+                if value_weight is not None:
+                    z_all, lse_out, kept_out = value_epilogue(*out[:4], value_weight)
+                    out = (z_all, None, lse_out, kept_out) + out[4:]
+                return out
+    if value_weight is not None:
+        z, lse, kept = value_epilogue(z, sigma, lse, kept, value_weight)
+        sigma = None
+    elif splits > 1:
         z, sigma, lse, kept = merge_splits_triton(z, sigma, lse, kept)
     masked = masked.view(torch.bool)
     if knn is None and q_invalid is not None:
@@ -1098,15 +1182,8 @@ def finish_output(z, sigma, kept, lse, w_rpe, rpe_bias, out_proj_weight, out_pro
             z_all = torch.baddbmm(z_heads, sigma_heads, wv.transpose(1, 2)).transpose(0, 1)  # strided
         if exact_kept:
             # the transposition (if any) and the cast in one copy
-            z_all = _contiguous_as(z_all, cdtype).view(-1, D)
-            if rpe_bias is None and out_proj_bias is None:
-                out = F.linear(z_all, w_out)
-            else:
-                w_kept = derived(out_proj_weight, ("kept-bias", cdtype),
-                                 lambda: _kept_bias_weight(rpe_bias, out_proj_weight, out_proj_bias, H, cdtype),
-                                 also=(rpe_bias, out_proj_bias))
-                out = torch.addmm(F.linear(kept.view(-1, H).to(cdtype), w_kept), z_all, w_out.t())
-            return out.view(B, M, G, D)
+            return project_out(_contiguous_as(z_all, cdtype).view(B, M, G, D), kept, rpe_bias, out_proj_weight,
+                               out_proj_bias, H)
         if rpe_bias is not None:
             z_all = torch.addcmul(z_all, rpe_bias[D:].to(sigma.dtype).view(H, DH), kept.view(-1, H, 1))
         b_out = None
@@ -1117,6 +1194,24 @@ def finish_output(z, sigma, kept, lse, w_rpe, rpe_bias, out_proj_weight, out_pro
     if q_invalid is not None:
         empty = empty | q_invalid
     return out.masked_fill(empty[:, :, None, None], 0.0)
+
+
+def project_out(z_all, kept, rpe_bias, out_proj_weight, out_proj_bias, n_head):
+    """The exact-kept tail of ``finish_output``: ``z_all W_out^T + kept [W_out,h b^v_h + b_out /
+    H]_h^T`` for z_all [B, M, G, D] in the compute dtype (z + W^v_h sigma)."""
+    B, M, G, D = z_all.shape
+    cdtype = z_all.dtype
+    with torch.autocast(z_all.device.type, enabled=False):
+        w_out = derived(out_proj_weight, ("cast", cdtype), lambda: out_proj_weight.to(cdtype))
+        z_flat = z_all.reshape(-1, D)
+        if rpe_bias is None and out_proj_bias is None:
+            out = F.linear(z_flat, w_out)
+        else:
+            w_kept = derived(out_proj_weight, ("kept-bias", cdtype),
+                             lambda: _kept_bias_weight(rpe_bias, out_proj_weight, out_proj_bias, n_head, cdtype),
+                             also=(rpe_bias, out_proj_bias))
+            out = torch.addmm(F.linear(kept.view(-1, n_head).to(cdtype), w_kept), z_flat, w_out.t())
+    return out.view(B, M, G, D)
 
 
 def _contiguous_as(t: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
@@ -1181,8 +1276,16 @@ def knarpe_attention_triton(q, kv, q_pose, kv_pose, k, in_proj_weight, in_proj_b
         idx = knn[0]
         masked = knn[1] if q_invalid is None else knn[1] | q_invalid[:, :, None]
         if eager:
+            fused_value = (FUSED_VALUE_EPILOGUE and dropout_p == 0.0 and w_rpe.dtype in (torch.bfloat16, torch.float16)
+                           and not tracked(rpe_bias, out_proj_weight, out_proj_bias))
+            D, d_rpe = q_scaled.shape[-1], qhat.shape[-1]
+            value_weight = w_rpe[D:].view(n_head, D // n_head, d_rpe) if fused_value else None
             z, sigma, lse, kept, _, _ = attention_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx.shape[2],
-                                                               knn=(idx, masked), dropout_p=dropout_p, seed=seed)
+                                                               knn=(idx, masked), dropout_p=dropout_p, seed=seed,
+                                                               value_weight=value_weight)
+            if fused_value:
+                out = project_out(z, kept, rpe_bias, out_proj_weight, out_proj_bias, n_head)
+                return (out[:, :, 0] if squeeze else out), (idx, masked)
         else:
             z, sigma, lse, kept = torch.ops.knarpe.attention_core(
                 q_scaled, qhat, kv_proj, q_pose.detach(), kv_pose.detach(), idx, masked, float(dropout_p), seed,

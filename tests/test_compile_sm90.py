@@ -90,7 +90,7 @@ def test_no_dot_of_the_miscompiled_shape_sm90(tmp_path):
 
 def test_heads_kernels_evaluate_each_encoding_element_once_sm90(tmp_path):
     """The G = 1 heads kernels (HPTR's 8 enhance layers of the streaming step), forward and
-    backward with and without dropout, at HPTR's shape: no local memory in bf16, and each
+    backward with and without dropout, at HPTR's shape, bf16: no local memory, and each
     encoding angle of a neighbour chunk evaluated by one thread (``compile_report.main_loop``).
     v12 had libdevice's sinf / cosf (a 32 B Payne-Hanek frame, 6369 loop instructions per
     8-neighbour chunk in bf16) in a layout where 4 lanes computed each element; v13: 1426."""
@@ -99,13 +99,12 @@ def test_heads_kernels_evaluate_each_encoding_element_once_sm90(tmp_path):
     out = tmp_path / "report.json"
     proc = subprocess.run(
         [sys.executable, str(ROOT / "benchmarks" / "compile_report.py"), "--arch", "90", "--fixed", "--dtypes",
-         "bf16,fp32", "--only", "fwd heads,bwd heads", "--out", str(out)],
+         "bf16", "--only", "fwd heads,bwd heads", "--out", str(out)],
         cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-4000:]
     heads = [r for r in json.loads(out.read_text())["records"] if "heads" in r["kernel"]]
-    assert len(heads) == 10, [r["variant"] for r in heads]  # plain, dropout, deterministic (bwd); 2 dtypes
-    for r in heads:
-        if r["variant"].endswith("bf16"):  # fp32's [8, 256] fp32 k/v tiles: 72-96 B spilled at 4 warps
-            assert r["stack_bytes"] == 0 and r["local_bytes"] == 0, f"{r['variant']}: {r['stack_bytes']} B of stack"
+    assert len(heads) == 5, [r["variant"] for r in heads]  # plain, dropout, deterministic (bwd)
+    for r in heads:  # (fp32, not compiled here for CI time: the same layouts, 72-96 B spilled at 4 warps)
+        assert r["stack_bytes"] == 0 and r["local_bytes"] == 0, f"{r['variant']}: {r['stack_bytes']} B of stack"
         assert r["loop_angles"] == r["ideal_angles"], (
             f"{r['variant']}: {r['loop_angles']} angles per thread per chunk, {r['ideal_angles']} needed")

@@ -797,13 +797,12 @@ def merge_splits(z, sigma, lse, kept):
 
 
 @triton.jit
-def _merge_splits_kernel(z_ptr, sigma_ptr, lse_ptr, kept_ptr, z_out_ptr, sigma_out_ptr, lse_out_ptr, kept_out_ptr,
-                         R, S, DH: tl.constexpr, D_RPE: tl.constexpr, DH_PAD: tl.constexpr, RPE_PAD: tl.constexpr,
-                         S_PAD: tl.constexpr, BLOCK_R: tl.constexpr):
-    """merge_splits for BLOCK_R (query, group, head) rows r: the S splits' states of a row are
-    z [S, R, DH], sigma [S, R, d_rpe], lse and kept [S, R] (the split outputs, contiguous)."""
-    r = tl.program_id(0).to(tl.int64) * BLOCK_R + tl.arange(0, BLOCK_R)
-    r_ok = r < R
+def merged_split_rows(z_ptr, sigma_ptr, lse_ptr, kept_ptr, r, r_ok, R, S, DH: tl.constexpr, D_RPE: tl.constexpr,
+                      DH_PAD: tl.constexpr, RPE_PAD: tl.constexpr, S_PAD: tl.constexpr):
+    """The log-sum-exp merge of rows r (mask r_ok) of S split states z [S, R, DH], sigma
+    [S, R, d_rpe], lse and kept [S, R] (contiguous): (z, sigma, kept, lse) of the whole lists,
+    accumulated in lse's dtype; rows with no neighbour in any split get lse = -inf and zeros.
+    Shared by _merge_splits_kernel and _value_epilogue_kernel."""
     s = tl.arange(0, S_PAD)
     lse = tl.load(lse_ptr + s[:, None] * R + r[None, :], mask=(s < S)[:, None] & r_ok[None, :], other=-float("inf"))
     top = tl.max(lse, axis=0)
@@ -815,18 +814,33 @@ def _merge_splits_kernel(z_ptr, sigma_ptr, lse_ptr, kept_ptr, z_out_ptr, sigma_o
     c = tl.arange(0, RPE_PAD)
     z_mask = r_ok[:, None] & (e < DH)[None, :]
     sig_mask = r_ok[:, None] & (c < D_RPE)[None, :]
-    z_acc = tl.zeros((BLOCK_R, DH_PAD), lse.dtype)
-    sig_acc = tl.zeros((BLOCK_R, RPE_PAD), lse.dtype)
-    kept_acc = tl.zeros((BLOCK_R,), lse.dtype)
+    z_acc = tl.zeros((r.shape[0], DH_PAD), lse.dtype)
+    sig_acc = tl.zeros((r.shape[0], RPE_PAD), lse.dtype)
+    kept_acc = tl.zeros((r.shape[0],), lse.dtype)
     for split in range(S):
-        w = tl.exp(tl.load(lse_ptr + split * R + r, mask=r_ok, other=-float("inf")) - shift)  # [BLOCK_R]
-        z_s = tl.load(z_ptr + (split * R + r[:, None]) * DH + e[None, :], mask=z_mask, other=0.0)
-        sig_s = tl.load(sigma_ptr + (split * R + r[:, None]) * D_RPE + c[None, :], mask=sig_mask, other=0.0)
-        z_acc += w[:, None] * z_s
-        sig_acc += w[:, None] * sig_s
+        w = tl.exp(tl.load(lse_ptr + split * R + r, mask=r_ok, other=-float("inf")) - shift)
+        z_acc += w[:, None] * tl.load(z_ptr + (split * R + r[:, None]) * DH + e[None, :], mask=z_mask, other=0.0)
+        sig_acc += w[:, None] * tl.load(sigma_ptr + (split * R + r[:, None]) * D_RPE + c[None, :], mask=sig_mask,
+                                        other=0.0)
         kept_acc += w * tl.load(kept_ptr + split * R + r, mask=r_ok, other=0.0)
+    return z_acc, sig_acc, kept_acc, lse_all
+
+
+@triton.jit
+def _merge_splits_kernel(z_ptr, sigma_ptr, lse_ptr, kept_ptr, z_out_ptr, sigma_out_ptr, lse_out_ptr, kept_out_ptr,
+                         R, S, DH: tl.constexpr, D_RPE: tl.constexpr, DH_PAD: tl.constexpr, RPE_PAD: tl.constexpr,
+                         S_PAD: tl.constexpr, BLOCK_R: tl.constexpr):
+    """merge_splits for BLOCK_R (query, group, head) rows r: the S splits' states of a row are
+    z [S, R, DH], sigma [S, R, d_rpe], lse and kept [S, R] (the split outputs, contiguous)."""
+    r = tl.program_id(0).to(tl.int64) * BLOCK_R + tl.arange(0, BLOCK_R)
+    r_ok = r < R
+    z_acc, sig_acc, kept_acc, lse_all = merged_split_rows(z_ptr, sigma_ptr, lse_ptr, kept_ptr, r, r_ok, R, S, DH,
+                                                          D_RPE, DH_PAD, RPE_PAD, S_PAD)
+    e = tl.arange(0, DH_PAD)
+    c = tl.arange(0, RPE_PAD)
+    z_mask = r_ok[:, None] & (e < DH)[None, :]
     tl.store(z_out_ptr + r[:, None] * DH + e[None, :], z_acc, mask=z_mask)
-    tl.store(sigma_out_ptr + r[:, None] * D_RPE + c[None, :], sig_acc, mask=sig_mask)
+    tl.store(sigma_out_ptr + r[:, None] * D_RPE + c[None, :], sig_acc, mask=r_ok[:, None] & (c < D_RPE)[None, :])
     tl.store(lse_out_ptr + r, lse_all, mask=r_ok)
     tl.store(kept_out_ptr + r, kept_acc, mask=r_ok)
 
@@ -868,31 +882,15 @@ def _value_epilogue_kernel(z_ptr, sigma_ptr, lse_ptr, kept_ptr, wv_ptr, z_all_pt
     q_ok = q < Q
     R = Q * H
     r = q * H + h
-    s = tl.arange(0, S_PAD)
-    lse = tl.load(lse_ptr + s[:, None] * R + r[None, :], mask=(s < S)[:, None] & q_ok[None, :], other=-float("inf"))
-    top = tl.max(lse, axis=0)
-    top_safe = tl.where(top == -float("inf"), 0.0, top)
-    total = tl.sum(tl.exp(lse - top_safe[None, :]), axis=0)
-    lse_all = tl.where(top == -float("inf"), -float("inf"), top_safe + tl.log(tl.where(total > 0.0, total, 1.0)))
-    shift = tl.where(lse_all == -float("inf"), 0.0, lse_all)
+    z_acc, sig_acc, kept_acc, lse_all = merged_split_rows(z_ptr, sigma_ptr, lse_ptr, kept_ptr, r, q_ok, R, S, DH,
+                                                          D_RPE, DH_PAD, RPE_PAD, S_PAD)
     e = tl.arange(0, DH_PAD)
     c = tl.arange(0, RPE_PAD)
-    z_mask = q_ok[:, None] & (e < DH)[None, :]
-    sig_mask = q_ok[:, None] & (c < D_RPE)[None, :]
-    z_acc = tl.zeros((BLOCK_Q, DH_PAD), tl.float32)
-    sig_acc = tl.zeros((BLOCK_Q, RPE_PAD), tl.float32)
-    kept_acc = tl.zeros((BLOCK_Q,), tl.float32)
-    for split in range(S):
-        w = tl.exp(tl.load(lse_ptr + split * R + r, mask=q_ok, other=-float("inf")) - shift)
-        z_acc += w[:, None] * tl.load(z_ptr + (split * R + r[:, None]) * DH + e[None, :], mask=z_mask, other=0.0)
-        sig_acc += w[:, None] * tl.load(sigma_ptr + (split * R + r[:, None]) * D_RPE + c[None, :], mask=sig_mask,
-                                        other=0.0)
-        kept_acc += w * tl.load(kept_ptr + split * R + r, mask=q_ok, other=0.0)
     wv_t = tl.load(wv_ptr + (h * DH + e[None, :]) * D_RPE + c[:, None], mask=(c < D_RPE)[:, None] & (e < DH)[None, :],
                    other=0.0)  # [RPE_PAD, DH_PAD]
     z_all = z_acc + mma(sig_acc.to(wv_t.dtype), wv_t, "tf32", UPCAST)  # (input_precision: fp32 operands only)
-    tl.store(z_all_ptr + q[:, None] * (H * DH) + h * DH + e[None, :], z_all.to(z_all_ptr.dtype.element_ty),
-             mask=z_mask)
+    tl.store(z_all_ptr + r[:, None] * DH + e[None, :], z_all.to(z_all_ptr.dtype.element_ty),
+             mask=q_ok[:, None] & (e < DH)[None, :])
     tl.store(lse_out_ptr + r, lse_all, mask=q_ok)
     tl.store(kept_out_ptr + r, kept_acc, mask=q_ok)
 
@@ -1260,6 +1258,7 @@ def knarpe_attention_triton(q, kv, q_pose, kv_pose, k, in_proj_weight, in_proj_b
     q4 = q[:, :, None] if squeeze else q
     q_scaled, qhat, kv_proj, w_rpe = project_inputs(q4, kv, in_proj_weight, in_proj_bias, rpe_weight, n_head)
     seed = ops.dropout_seed(dropout_p, q.device)
+    value_weight = None  # the fused value epilogue's W^v, where it runs
     if knn is None and FUSE_SELECTION:
         from .attention_bwd import knarpe_core
 
@@ -1276,20 +1275,20 @@ def knarpe_attention_triton(q, kv, q_pose, kv_pose, k, in_proj_weight, in_proj_b
         idx = knn[0]
         masked = knn[1] if q_invalid is None else knn[1] | q_invalid[:, :, None]
         if eager:
-            fused_value = (FUSED_VALUE_EPILOGUE and dropout_p == 0.0 and w_rpe.dtype in (torch.bfloat16, torch.float16)
-                           and not tracked(rpe_bias, out_proj_weight, out_proj_bias))
-            D, d_rpe = q_scaled.shape[-1], qhat.shape[-1]
-            value_weight = w_rpe[D:].view(n_head, D // n_head, d_rpe) if fused_value else None
+            if (FUSED_VALUE_EPILOGUE and dropout_p == 0.0 and w_rpe.dtype in (torch.bfloat16, torch.float16)
+                    and not tracked(rpe_bias, out_proj_weight, out_proj_bias)):
+                D, d_rpe = q_scaled.shape[-1], qhat.shape[-1]
+                value_weight = w_rpe[D:].view(n_head, D // n_head, d_rpe)
             z, sigma, lse, kept, _, _ = attention_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx.shape[2],
                                                                knn=(idx, masked), dropout_p=dropout_p, seed=seed,
                                                                value_weight=value_weight)
-            if fused_value:
-                out = project_out(z, kept, rpe_bias, out_proj_weight, out_proj_bias, n_head)
-                return (out[:, :, 0] if squeeze else out), (idx, masked)
         else:
             z, sigma, lse, kept = torch.ops.knarpe.attention_core(
                 q_scaled, qhat, kv_proj, q_pose.detach(), kv_pose.detach(), idx, masked, float(dropout_p), seed,
                 deterministic)
-    out = finish_output(z, sigma, kept, lse, w_rpe, rpe_bias, out_proj_weight, out_proj_bias, q_invalid, n_head,
-                        dropout_p)
+    if value_weight is not None:  # z is z + W^v_h sigma already (value_epilogue)
+        out = project_out(z, kept, rpe_bias, out_proj_weight, out_proj_bias, n_head)
+    else:
+        out = finish_output(z, sigma, kept, lse, w_rpe, rpe_bias, out_proj_weight, out_proj_bias, q_invalid, n_head,
+                            dropout_p)
     return (out[:, :, 0] if squeeze else out), (idx, masked)

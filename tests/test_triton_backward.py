@@ -627,6 +627,59 @@ def test_deterministic_matches_atomic():
         assert rel_err(det[name], atomic[name]) <= 1e-6, f"{name} seed={seed}"
 
 
+CHUNKS = [("dh32_chunk16", 64, 2, 16), ("dh32_whole", 64, 2, 0), ("dh16_chunk16", 64, 4, 16),
+          ("dh64_chunk32", 128, 2, 32)]
+
+
+@pytest.mark.parametrize("layout", LAYOUTS)
+@pytest.mark.parametrize("case_id,D,H,chunk", CHUNKS, ids=[c[0] for c in CHUNKS])
+def test_fma_dot_chunks_change_no_result(case_id, D, H, chunk, layout, monkeypatch):
+    """fp32 "ieee" dots over DOT_CHUNK columns at a time (attention_fwd.chunked_row_dots: the
+    logits, forward and backward, and the backward's da) give what whole-width dots give, up to
+    fp32 summation order, outputs and gradients; dead query rows may hold NaN (never read)."""
+    _use_layout(layout, monkeypatch)
+    seed = fresh_seed()
+    k = 9
+    scene, leaves = _core_inputs(seed, dtype=torch.float32, B=2, M=5, N=13, D=D, H=H, G=6, k=k,
+                                 kv_invalid_frac=0.2, q_invalid_frac=0.3)
+    q_inv = scene["q_invalid"]
+    leaves = [t.detach().clone() for t in leaves]
+    leaves[0][q_inv] = math.nan
+    idx, masked = kk.knn_select(scene["q_pose"], scene["kv_pose"], k, kv_invalid=scene["kv_invalid"],
+                                backend="reference")
+    calls = []
+    real = attention_fwd.fma_dot_chunk
+    monkeypatch.setattr(attention_fwd, "fma_dot_chunk", lambda *a: calls.append(real(*a)) or calls[-1])
+
+    def run(fma_chunk):
+        monkeypatch.setattr(attention_fwd, "FMA_DOT_CHUNK", fma_chunk)
+        x = [t.detach().clone().requires_grad_() for t in leaves]
+        outs = attention_bwd.knarpe_core(*x, scene["q_pose"], scene["kv_pose"], k, knn=(idx, masked),
+                                         q_invalid=q_inv)
+        return outs[:4], torch.autograd.grad(_weighted_loss(outs[:4], seed), x)
+
+    calls.clear()
+    outs, grads = run(chunk)
+    assert calls == [min(chunk, D // H)] * 2, calls  # forward, backward
+    want_outs, want_grads = run(32 if chunk == 0 else 0)
+    msg = f"[{case_id} {layout} seed={seed}]"
+    for name, a, b in zip(("z", "sigma", "lse", "kept"), outs, want_outs):
+        assert torch.equal(torch.isinf(a), torch.isinf(b)), f"{msg} {name}"
+        fin = torch.isfinite(b)
+        assert rel_err(a[fin], b[fin]) <= 1e-6, f"{msg} {name}: {rel_err(a[fin], b[fin]):.2e}"
+    for name, a, b in zip(("q_scaled", "qhat", "kv_proj"), grads, want_grads):
+        assert bool(torch.isfinite(a).all()), f"{msg} grad {name}"
+        assert rel_err(a, b) <= 1e-6, f"{msg} grad {name}: {rel_err(a, b):.2e}"
+
+
+def test_fma_dot_chunk_choice():
+    chunk = attention_fwd.fma_dot_chunk
+    assert chunk(torch.float32, "ieee", 64) == 32 and chunk(torch.float64, "ieee", 128) == 32
+    assert chunk(torch.float32, "ieee", 16) == 16 and chunk(torch.float32, "ieee", 48) == 16
+    assert chunk(torch.float32, "ieee", 24) == 0  # no 16-deep chunk divides it: whole-width dots
+    assert chunk(torch.float32, "tf32x3", 64) == 0 and chunk(torch.bfloat16, "tf32", 64) == 0
+
+
 @pytest.mark.skipif(not torch.cuda.is_available() or ON_CPU_INTERPRETER,
                     reason="bitwise run-to-run reproducibility is only meaningful on a GPU")
 def test_deterministic_bitwise_reproducible_cuda():

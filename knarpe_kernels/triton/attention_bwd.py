@@ -53,10 +53,10 @@ from torch.autograd.function import once_differentiable
 from .. import reference
 from ..dispatch import autotune_on, interpreter_on
 from . import attention_fwd
-from .attention_fwd import (_is_pow2, _next_pow2, attention_core_forward, drop_16_wide_on_tensor_cores,
-                            dropout_keep, frequency_table, head_rows, head_tile, heads_chunk, mma,
-                            neighbour_chunk, neighbour_rows, pick_kernel, query_frame, seed_tensor,
-                            store_head_rows)
+from .attention_fwd import (_is_pow2, _next_pow2, attention_core_forward, chunked_row_dots,
+                            drop_16_wide_on_tensor_cores, dropout_keep, frequency_table, head_rows, head_tile,
+                            heads_chunk, mma, neighbour_chunk, neighbour_poses, neighbour_rows, pick_kernel,
+                            query_frame, rpe_tile, seed_tensor, store_head_rows)
 
 # Tests set this: every buffer the backward kernels must fully write starts as NaN, so an
 # element a kernel fails to write shows up (the atomic accumulator always starts at zero).
@@ -79,9 +79,11 @@ def _bwd_query_kernel(
     BLOCK_K: tl.constexpr, KP: tl.constexpr,
     HAS_INVALID: tl.constexpr, DROPOUT: tl.constexpr, DETERMINISTIC: tl.constexpr, SPLIT_HI_LO: tl.constexpr,
     DOT_PRECISION: tl.constexpr, DOT_UPCAST: tl.constexpr, ACC: tl.constexpr, COMPACT: tl.constexpr,
+    DOT_CHUNK: tl.constexpr,
 ):
     """COMPACT (as the forward's): row (g, h) holds only its own head's d_head columns of q, dz,
-    z and dq, and the k / v products run per head on [BLOCK_K, d_head] tiles."""
+    z and dq, and the k / v products run per head on [BLOCK_K, d_head] tiles. DOT_CHUNK > 0 (as
+    the forward's): the logits and da as dots over DOT_CHUNK columns (chunked_row_dots)."""
     D: tl.constexpr = H * DH
     GH: tl.constexpr = G * H
     R_PAD: tl.constexpr = 2 * U_PAD
@@ -113,7 +115,8 @@ def _bwd_query_kernel(
     z_bd = tl.load(z_ptr + bd_off, mask=own, other=0.0).to(ACC)
     rc_off = row * (GH * D_RPE) + r[:, None] * D_RPE + c[None, :]
     rc_mask = live[:, None] & c_ok[None, :]
-    qhat = tl.load(qhat_ptr + rc_off, mask=rc_mask, other=0.0)
+    if DOT_CHUNK == 0:  # else chunked_row_dots reads q-hat a chunk at a time
+        qhat = tl.load(qhat_ptr + rc_off, mask=rc_mask, other=0.0)
     dsig = tl.load(dsigma_ptr + rc_off, mask=rc_mask, other=0.0).to(ACC)
     sig = tl.load(sigma_ptr + rc_off, mask=rc_mask, other=0.0).to(ACC)
     dkept = tl.load(dkept_ptr + row * GH + r, mask=live, other=0.0).to(ACC)
@@ -125,10 +128,10 @@ def _bwd_query_kernel(
     # cancellation da' - Delta with Delta taken in fp32: for 16-bit dtypes dz and dsigma go in as
     # hi + lo pairs (two dots each, ~16 mantissa bits), else their rounding dominates the error
     dz_c = dz_bd.to(q_bd.dtype)
-    dsig_c = dsig.to(qhat.dtype)
+    dsig_c = dsig.to(q_bd.dtype)
     if SPLIT_HI_LO:
         dz_lo = (dz_bd - dz_c.to(ACC)).to(q_bd.dtype)
-        dsig_lo = (dsig - dsig_c.to(ACC)).to(qhat.dtype)
+        dsig_lo = (dsig - dsig_c.to(ACC)).to(q_bd.dtype)
 
     qx, qy, qyaw, cos_q, sin_q = query_frame(q_pose_ptr, row)
     kv_base = kv_ptr + pid_b * N * (2 * D)
@@ -144,7 +147,16 @@ def _bwd_query_kernel(
         seed = tl.load(seed_ptr)  # the forward's seed tensor: the same Philox stream
     for start in range(0, K, BLOCK_K):
         # ---- the forward's chunk (the same function): selection, validity, rho, k and v ----
-        if COMPACT:
+        if DOT_CHUNK > 0:
+            j, valid, nbr, rx, ry, ryaw = neighbour_poses(
+                start, row, K, N, pid_b, idx_ptr, masked_ptr, kv_invalid_ptr, kv_pose_base,
+                qx, qy, qyaw, cos_q, sin_q, HAS_INVALID, BLOCK_K)
+            rho = rpe_tile(rx, ry, ryaw, f_xy_ptr, D_RPE, U_PAD, BLOCK_K, qx.dtype)
+            if not COMPACT:
+                kv_off = nbr[:, None] * (2 * D) + d[None, :]
+                kv_mask = valid[:, None] & d_ok[None, :]
+                k_tile = tl.load(kv_base + kv_off, mask=kv_mask, other=0.0)
+        elif COMPACT:
             j, valid, nbr, rho = neighbour_rows(
                 start, row, K, N, pid_b, idx_ptr, masked_ptr, kv_invalid_ptr, kv_pose_base, f_xy_ptr,
                 qx, qy, qyaw, cos_q, sin_q, HAS_INVALID, D_RPE, U_PAD, BLOCK_K)
@@ -154,11 +166,15 @@ def _bwd_query_kernel(
                 qx, qy, qyaw, cos_q, sin_q, d, d_ok, HAS_INVALID, D, D_RPE, U_PAD, BLOCK_K)
             kv_off = nbr[:, None] * (2 * D) + d[None, :]
             kv_mask = valid[:, None] & d_ok[None, :]
-        rho_c = rho.to(qhat.dtype)
+        rho_c = rho.to(q_ptr.dtype.element_ty)
         j_ok = j < K
 
         # ---- recompute the normalised weights; da'_j = dz . v_j + dsigma . rho_j + dkept ----
-        if COMPACT:
+        if DOT_CHUNK > 0:  # fp32 / fp64 "ieee" dots over DOT_CHUNK columns at a time
+            s, da = chunked_row_dots(q_ptr, qhat_ptr, dz_ptr, dsigma_ptr, row, kv_base, nbr, valid, rx, ry, ryaw,
+                                     f_xy_ptr, r, r_g, r_h, live, G, H, DH, D_RPE, U_PAD, GH_PAD, BLOCK_K,
+                                     DOT_CHUNK, ACC, True)
+        elif COMPACT:
             s = mma(qhat, tl.trans(rho_c), DOT_PRECISION, DOT_UPCAST)  # [GH_PAD, BLOCK_K]
             da = mma(dsig_c, tl.trans(rho_c), DOT_PRECISION, DOT_UPCAST)
             if SPLIT_HI_LO:
@@ -481,7 +497,8 @@ def attention_core_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, maske
                     HAS_INVALID=has_invalid, DROPOUT=dropout_p > 0.0, DETERMINISTIC=bool(deterministic),
                     SPLIT_HI_LO=sixteen_bit, DOT_PRECISION=precision,
                     DOT_UPCAST=attention_fwd.dot_upcast(cdtype), ACC=acc_tl,
-                    COMPACT=compact, **attention_fwd.tensor_core_config(config, cdtype, precision),
+                    COMPACT=compact, DOT_CHUNK=attention_fwd.fma_dot_chunk(cdtype, precision, D // H),
+                    **attention_fwd.tensor_core_config(config, cdtype, precision),
                 )
 
             launch_key = (G, H, D // H, d_rpe, _next_pow2(K), cdtype, has_invalid, dropout_p > 0.0,

@@ -108,21 +108,27 @@ def cos_sin(angle):
 
 
 @triton.jit
-def rpe_tile(rx, ry, ryaw, f_xy_ptr, D_RPE: tl.constexpr, U_PAD: tl.constexpr, BLOCK_K: tl.constexpr,
+def rpe_cols(rx, ry, ryaw, f_xy_ptr, U0, D_RPE: tl.constexpr, UC: tl.constexpr, BLOCK_K: tl.constexpr,
              GEO: tl.constexpr):
-    """RPE of BLOCK_K relative poses in the internal channel order -> [BLOCK_K, 2 * U_PAD] (GEO).
-
-    Channels past d_rpe hold finite garbage; callers zero their weights.
-    """
+    """Channels 2 U0 .. 2 (U0 + UC) of the RPE of BLOCK_K relative poses (internal order, angles
+    U0 .. U0 + UC): [BLOCK_K, 2 UC] (GEO). Channels past d_rpe hold finite garbage; callers zero
+    their weights."""
     N8: tl.constexpr = D_RPE // 8
     N4: tl.constexpr = D_RPE // 4
-    u = tl.arange(0, U_PAD)
+    u = U0 + tl.arange(0, UC)
     f_xy = tl.load(f_xy_ptr + (u % N8), mask=u < N4, other=0.0)
     freq = tl.where(u < N4, f_xy, (u - N4 + 1).to(GEO))
     src = tl.where((u < N8)[None, :], rx[:, None], tl.where((u < N4)[None, :], ry[:, None], ryaw[:, None]))
     angle = src * freq[None, :]
     cos_a, sin_a = cos_sin(angle)
-    return tl.reshape(tl.join(cos_a, sin_a), (BLOCK_K, 2 * U_PAD))
+    return tl.reshape(tl.join(cos_a, sin_a), (BLOCK_K, 2 * UC))
+
+
+@triton.jit
+def rpe_tile(rx, ry, ryaw, f_xy_ptr, D_RPE: tl.constexpr, U_PAD: tl.constexpr, BLOCK_K: tl.constexpr,
+             GEO: tl.constexpr):
+    """RPE of BLOCK_K relative poses in the internal channel order -> [BLOCK_K, 2 * U_PAD] (GEO)."""
+    return rpe_cols(rx, ry, ryaw, f_xy_ptr, 0, D_RPE, U_PAD, BLOCK_K, GEO)
 
 
 @triton.jit
@@ -137,16 +143,12 @@ def query_frame(q_pose_ptr, row):
 
 
 @triton.jit
-def neighbour_rows(start, row, K, N, pid_b, idx_ptr, masked_ptr, kv_invalid_ptr, kv_pose_base,
-                   f_xy_ptr, qx, qy, qyaw, cos_q, sin_q, HAS_INVALID: tl.constexpr,
-                   D_RPE: tl.constexpr, U_PAD: tl.constexpr, BLOCK_K: tl.constexpr):
-    """Slots start .. start + BLOCK_K of one query's selection: the forward and the backward
-    read them through this one function, so both see the same neighbours and encodings.
-
-    Returns (j, valid, nbr, rho [BLOCK_K, R_PAD] in the poses' dtype). A slot is valid if it is
-    in range, unmasked, points inside kv, its key is not padding (HAS_INVALID) and its relative
-    pose is finite; invalid slots read nothing, point at key 0 and have rho of a zero pose.
-    """
+def neighbour_poses(start, row, K, N, pid_b, idx_ptr, masked_ptr, kv_invalid_ptr, kv_pose_base,
+                    qx, qy, qyaw, cos_q, sin_q, HAS_INVALID: tl.constexpr, BLOCK_K: tl.constexpr):
+    """Slots start .. start + BLOCK_K of one query's selection: (j, valid, nbr, rx, ry, ryaw), the
+    neighbours' poses in the query's frame (poses' dtype). A slot is valid if it is in range,
+    unmasked, points inside kv, its key is not padding (HAS_INVALID) and its relative pose is
+    finite; invalid slots read nothing, point at key 0 and get a zero pose."""
     j = start + tl.arange(0, BLOCK_K)
     j_ok = j < K
     nbr = tl.load(idx_ptr + row * K + j, mask=j_ok, other=0).to(tl.int64)
@@ -169,6 +171,18 @@ def neighbour_rows(start, row, K, N, pid_b, idx_ptr, masked_ptr, kv_invalid_ptr,
     rx = tl.where(valid, rx, 0.0)
     ry = tl.where(valid, ry, 0.0)
     ryaw = tl.where(valid, ryaw, 0.0)
+    return j, valid, nbr, rx, ry, ryaw
+
+
+@triton.jit
+def neighbour_rows(start, row, K, N, pid_b, idx_ptr, masked_ptr, kv_invalid_ptr, kv_pose_base,
+                   f_xy_ptr, qx, qy, qyaw, cos_q, sin_q, HAS_INVALID: tl.constexpr,
+                   D_RPE: tl.constexpr, U_PAD: tl.constexpr, BLOCK_K: tl.constexpr):
+    """neighbour_poses and their encodings: (j, valid, nbr, rho [BLOCK_K, R_PAD] in the poses'
+    dtype; invalid slots have the rho of a zero pose). The forward and the backward read a
+    selection through this one function, so both see the same neighbours and encodings."""
+    j, valid, nbr, rx, ry, ryaw = neighbour_poses(start, row, K, N, pid_b, idx_ptr, masked_ptr, kv_invalid_ptr,
+                                                  kv_pose_base, qx, qy, qyaw, cos_q, sin_q, HAS_INVALID, BLOCK_K)
     rho = rpe_tile(rx, ry, ryaw, f_xy_ptr, D_RPE, U_PAD, BLOCK_K, qx.dtype)
     return j, valid, nbr, rho
 
@@ -236,6 +250,53 @@ def mma(a, b, PRECISION: tl.constexpr, UPCAST: tl.constexpr):
 
 
 @triton.jit
+def chunked_row_dots(a_ptr, ahat_ptr, b_ptr, bhat_ptr, row, kv_base, nbr, valid, rx, ry, ryaw, f_xy_ptr,
+                     r, r_g, r_h, rows_ok, G: tl.constexpr, H: tl.constexpr, DH: tl.constexpr,
+                     D_RPE: tl.constexpr, U_PAD: tl.constexpr, GH_PAD: tl.constexpr, BLOCK_K: tl.constexpr,
+                     CHUNK: tl.constexpr, ACC: tl.constexpr, SECOND: tl.constexpr):
+    """Per (group, head) row and neighbour: a . k_j + ahat . rho_j [GH_PAD, BLOCK_K] (the logits:
+    a = q, ahat = q-hat), and with SECOND also b . v_j + bhat . rho_j (the backward's da: b = dz,
+    bhat = dsigma; else zeros). a, b are [G, D] per query (row (g, h) takes head h's columns),
+    ahat, bhat [G, H, d_rpe]; rows outside ``rows_ok`` read nothing and give 0.
+
+    As "ieee" dots over CHUNK columns at a time. Triton lowers an "ieee" dot to FMAs that give
+    each thread whole rows of A and columns of B over all of K, so whole-width dots (K = D = 256,
+    K = d_rpe = 256) needed ~800 registers a thread and spilled nearly everything (sm_90: 32
+    registers and a 5-14 KB stack in every fp32 G = 6 forward variant). Here each dot has K =
+    CHUNK: the per-query rows are re-read a chunk at a time (L1 hits), k / v in CHUNK-column
+    pieces of the neighbours' rows, the encoding a piece at a time (rpe_cols). Same products.
+    """
+    D: tl.constexpr = H * DH
+    UC: tl.constexpr = CHUNK // 2  # angles per encoding chunk (cos and sin of each)
+    cc = tl.arange(0, CHUNK)
+    x = tl.zeros((GH_PAD, BLOCK_K), ACC)
+    y = tl.zeros((GH_PAD, BLOCK_K), ACC)
+    for hh in tl.static_range(H):
+        head_ok = (rows_ok & (r_h == hh))[:, None]
+        for c0 in tl.static_range(0, DH, CHUNK):
+            col = hh * DH + c0 + cc
+            kv_off = nbr[:, None] * (2 * D) + col[None, :]
+            k_c = tl.load(kv_base + kv_off, mask=valid[:, None], other=0.0)
+            a_c = tl.load(a_ptr + row * (G * D) + r_g[:, None] * D + col[None, :], mask=head_ok, other=0.0)
+            x += tl.dot(a_c.to(k_c.dtype), tl.trans(k_c), input_precision="ieee")
+            if SECOND:
+                v_c = tl.load(kv_base + kv_off + D, mask=valid[:, None], other=0.0)
+                b_c = tl.load(b_ptr + row * (G * D) + r_g[:, None] * D + col[None, :], mask=head_ok, other=0.0)
+                y += tl.dot(b_c.to(v_c.dtype), tl.trans(v_c), input_precision="ieee")
+    for u0 in tl.static_range(0, U_PAD, UC):
+        ch = 2 * u0 + cc
+        hat_off = row * (G * H * D_RPE) + r[:, None] * D_RPE + ch[None, :]
+        hat_ok = rows_ok[:, None] & (ch < D_RPE)[None, :]
+        ahat_c = tl.load(ahat_ptr + hat_off, mask=hat_ok, other=0.0)
+        rho_c = rpe_cols(rx, ry, ryaw, f_xy_ptr, u0, D_RPE, UC, BLOCK_K, rx.dtype).to(ahat_c.dtype)
+        x += tl.dot(ahat_c, tl.trans(rho_c), input_precision="ieee")
+        if SECOND:
+            bhat_c = tl.load(bhat_ptr + hat_off, mask=hat_ok, other=0.0)
+            y += tl.dot(bhat_c.to(rho_c.dtype), tl.trans(rho_c), input_precision="ieee")
+    return x, y
+
+
+@triton.jit
 def dropout_keep(seed, row, r, j, K, GH_PAD: tl.constexpr, dropout_p):
     """Kept pairs of query row ``row``: (group, head) rows ``r`` x slots ``j`` (broadcastable
     index tensors, either orientation). Every forward and backward kernel draws its mask here,
@@ -298,13 +359,14 @@ def _knarpe_fwd_kernel(
     BLOCK_K: tl.constexpr, KP: tl.constexpr, BLOCK_N: tl.constexpr,
     FUSED_KNN: tl.constexpr, HAS_INVALID: tl.constexpr, LIMIT_MODE: tl.constexpr,
     DROPOUT: tl.constexpr, DOT_PRECISION: tl.constexpr, DOT_UPCAST: tl.constexpr, ACC: tl.constexpr,
-    EXACT_D2: tl.constexpr, COMPACT: tl.constexpr,
+    EXACT_D2: tl.constexpr, COMPACT: tl.constexpr, DOT_CHUNK: tl.constexpr,
 ):
     """The core for any G: rows are the (group, head) pairs r = g H + h, the products tensor-core
     dots. COMPACT (d_head a power of two): row (g, h) holds only its own head's d_head columns of q
     and of the v accumulator, and the k / v dots run per head on [BLOCK_K, d_head] tiles, instead
     of block-diagonal [rows, D] operands and accumulators of which 1/H is used (registers: the
-    G = 6 kernel spills with the block-diagonal ones).
+    G = 6 kernel spills with the block-diagonal ones). DOT_CHUNK > 0 ("ieee" fp32 / fp64 dots,
+    on the FMA units): the logits as dots over DOT_CHUNK columns at a time (chunked_row_dots).
     """
     D: tl.constexpr = H * DH
     R_PAD: tl.constexpr = 2 * U_PAD  # padded encoding width
@@ -325,10 +387,11 @@ def _knarpe_fwd_kernel(
     c_ok = c < D_RPE
     if COMPACT:
         dh = tl.arange(0, DH)  # one head's columns (head_tile)
-    q_off, q_mask = head_rows(r_g, r_h, r_ok, d, d_ok, D, DH, COMPACT)
-    q_rows = tl.load(q_ptr + row * (G * D) + q_off, mask=q_mask, other=0.0)
-    qhat = tl.load(qhat_ptr + row * (G * H * D_RPE) + r[:, None] * D_RPE + c[None, :],
-                   mask=r_ok[:, None] & c_ok[None, :], other=0.0)
+    if DOT_CHUNK == 0:  # else chunked_row_dots reads q and q-hat a chunk at a time
+        q_off, q_mask = head_rows(r_g, r_h, r_ok, d, d_ok, D, DH, COMPACT)
+        q_rows = tl.load(q_ptr + row * (G * D) + q_off, mask=q_mask, other=0.0)
+        qhat = tl.load(qhat_ptr + row * (G * H * D_RPE) + r[:, None] * D_RPE + c[None, :],
+                       mask=r_ok[:, None] & c_ok[None, :], other=0.0)
     qx, qy, qyaw, cos_q, sin_q = query_frame(q_pose_ptr, row)
     kv_base = kv_ptr + pid_b * N * (2 * D)
     kv_pose_base = kv_pose_ptr + pid_b * N * 3
@@ -363,7 +426,18 @@ def _knarpe_fwd_kernel(
         seed = tl.load(seed_ptr)  # a device tensor: no host sync, a new draw per CUDA-graph replay
     # split_len is a multiple of every BLOCK_K, so no chunk straddles two splits
     for start in range(pid_s * split_len, tl.minimum(pid_s * split_len + split_len, K), BLOCK_K):
-        if COMPACT:
+        if DOT_CHUNK > 0:
+            j, valid, nbr, rx, ry, ryaw = neighbour_poses(
+                start, row, K, N, pid_b, idx_ptr, masked_ptr, kv_invalid_ptr, kv_pose_base,
+                qx, qy, qyaw, cos_q, sin_q, HAS_INVALID, BLOCK_K)
+            logits, _ = chunked_row_dots(q_ptr, qhat_ptr, q_ptr, qhat_ptr, row, kv_base, nbr, valid, rx, ry, ryaw,
+                                         f_xy_ptr, r, r_g, r_h, r_ok, G, H, DH, D_RPE, U_PAD, GH_PAD, BLOCK_K,
+                                         DOT_CHUNK, ACC, False)
+            rho_c = rpe_tile(rx, ry, ryaw, f_xy_ptr, D_RPE, U_PAD, BLOCK_K, qx.dtype).to(q_ptr.dtype.element_ty)
+            if not COMPACT:
+                v_tile = tl.load(kv_base + nbr[:, None] * (2 * D) + D + d[None, :],
+                                 mask=valid[:, None] & d_ok[None, :], other=0.0)
+        elif COMPACT:
             j, valid, nbr, rho = neighbour_rows(
                 start, row, K, N, pid_b, idx_ptr, masked_ptr, kv_invalid_ptr, kv_pose_base, f_xy_ptr,
                 qx, qy, qyaw, cos_q, sin_q, HAS_INVALID, D_RPE, U_PAD, BLOCK_K)
@@ -723,6 +797,22 @@ def _dot_precision(dtype: torch.dtype) -> str:
     return "tf32"  # 16-bit inputs: ignored by tl.dot
 
 
+# Columns per "ieee" logits dot of the tensor-core kernels (chunked_row_dots); 0: whole-width dots
+# (the fp32 G = 6 kernels before v14, which spill; kept for A/B runs).
+FMA_DOT_CHUNK = 32
+
+
+def fma_dot_chunk(dtype: torch.dtype, precision: str, d_head: int) -> int:
+    """DOT_CHUNK of a tensor-core forward launch: FMA_DOT_CHUNK (at most d_head, a power of two
+    dividing it) where the dots run on the FMA units (fp32 / fp64 "ieee"), else 0."""
+    if FMA_DOT_CHUNK <= 0 or dtype not in (torch.float32, torch.float64) or precision != "ieee":
+        return 0
+    chunk = 1 << (min(FMA_DOT_CHUNK, d_head).bit_length() - 1)  # a power of two (tl.arange)
+    while chunk > 16 and d_head % chunk:
+        chunk //= 2
+    return chunk if chunk >= 16 and d_head % chunk == 0 else 0  # a dot's K is at least 16
+
+
 # Tests set this: every kernel output buffer starts as NaN / -1 instead of uninitialised memory,
 # so an element the kernel fails to write shows up.
 POISON_OUTPUTS = False
@@ -1017,6 +1107,7 @@ def attention_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, k, *, knn=N
                     DROPOUT=dropout_p > 0.0, DOT_PRECISION=precision,
                     DOT_UPCAST=dot_upcast(cdtype), ACC=acc_tl,
                     EXACT_D2=not interpreter_on(), COMPACT=compact,
+                    DOT_CHUNK=fma_dot_chunk(cdtype, precision, D // H),
                     **tensor_core_config(config, cdtype, precision),
                 )
 

@@ -377,11 +377,20 @@ def _value_epilogue(splits: int):
     return run
 
 
-def _knn(call: Call, dtype):
-    from knarpe_kernels.triton.knn import knn_select_triton
+def _knn(call: Call, dtype, splits: int = 1):
+    from knarpe_kernels.triton import knn
 
     _, _, _, q_pose, kv_pose, _, kv_invalid = _inputs(1, call.k, torch.float32)
-    knn_select_triton(q_pose, kv_pose, call.k, kv_invalid=kv_invalid, dist_limit=torch.full(q_pose.shape[:2], 1500.0))
+    saved, knn.KNN_SPLITS = knn.KNN_SPLITS, splits  # the split kernels: graph captures on the GPU
+    try:
+        knn.knn_select_triton(q_pose, kv_pose, call.k, kv_invalid=kv_invalid,
+                              dist_limit=torch.full(q_pose.shape[:2], 1500.0))
+    finally:
+        knn.KNN_SPLITS = saved
+
+
+def _knn_split(call: Call, dtype):
+    _knn(call, dtype, splits=4)
 
 
 CALLS = [
@@ -389,6 +398,8 @@ CALLS = [
     Call("knn k=72", "knn", 1, 72, _knn),
     Call("knn k=144", "knn", 1, 144, _knn),
     Call("knn k=360", "knn", 1, 360, _knn),
+    Call("knn k=144 split", "knn", 1, 144, _knn_split),
+    Call("knn k=360 split", "knn", 1, 360, _knn_split),
     Call("fwd heads G=1 k=36", "forward", 1, 36, _forward(fused=False)),
     Call("fwd heads G=1 k=36 dropout", "forward", 1, 36, _forward(fused=False, dropout=0.1)),
     Call("fwd tensor-core G=1 k=36", "forward", 1, 36, _forward(fused=False, heads=False)),

@@ -180,6 +180,50 @@ def test_matches_oracle(case, path, gen):
     check(q, kv, k, inv, lim, seed=gen.initial_seed())
 
 
+SPLIT_CASES = [c for c in CASES if c[2] >= 100]
+
+
+@pytest.mark.parametrize("splits", [2, 3])
+@pytest.mark.parametrize("case", SPLIT_CASES, ids=[_case_id(c) for c in SPLIT_CASES])
+def test_split_key_ranges_match_oracle(case, splits, path, gen, monkeypatch):
+    """Keys split over several programs, then one merge launch (KNN_SPLITS; inside CUDA-graph
+    captures by default): the same selection, ties and limits included; a split may hold fewer
+    valid keys than k, or none."""
+    monkeypatch.setattr(knn_mod, "KNN_SPLITS", splits)
+    calls = []
+    real = knn_mod._knn_merge_splits_kernel
+
+    class Spy:
+        def __getitem__(self, grid):
+            calls.append(grid)
+            return real[grid]
+
+    monkeypatch.setattr(knn_mod, "_knn_merge_splits_kernel", Spy())
+    B, M, N, k, use_inv, lim_kind = case
+    q = rand_pose(gen, B, M)
+    kv = rand_pose(gen, B, N)
+    kv[:, -N // 4:, :2] += 1e4  # the last split's keys far away: its list loses the merge
+    inv = rand_invalid(gen, B, N) if use_inv else None
+    lim = torch.rand(B, M, generator=gen) * 20.0 if lim_kind == "tensor" else (9.0 if lim_kind == "float" else None)
+    check(q, kv, k, inv, lim, seed=gen.initial_seed())
+    assert len(calls) == 1
+
+
+def test_split_count_heuristic(monkeypatch):
+    cpu, cuda = torch.device("cpu"), torch.device("cuda")
+    assert knn_mod.knn_split_count(32, 1128, cpu) == (1, 1128)  # the heuristic: in captures only
+    monkeypatch.setattr(knn_mod, "sm_count", lambda device: 132)
+    monkeypatch.setattr(torch.cuda, "is_current_stream_capturing", lambda: True)
+    # the streaming step's anchor selection (64 queries, 2 rows a block) and agents-to-map (4 a block)
+    assert knn_mod.knn_split_count(32, 1128, cuda) == (4, 288)
+    assert knn_mod.knn_split_count(16, 1064, cuda) == (4, 288)
+    assert knn_mod.knn_split_count(4, 64, cuda)[0] == 1  # few keys: one program's work
+    assert knn_mod.knn_split_count(400, 1128, cuda)[0] == 1  # enough programs already
+    monkeypatch.setattr(knn_mod, "KNN_SPLITS", 8)
+    assert knn_mod.knn_split_count(400, 1000, cuda) == (8, 128)
+    assert knn_mod.knn_split_count(400, 40, cuda) == (2, 32)  # at least 32 keys a split
+
+
 @pytest.mark.parametrize("order", ["far_first", "near_first"])
 def test_streaming_order(order, path, gen):
     """Keys sorted by distance: every tile merges (far_first) or most skip."""

@@ -434,15 +434,24 @@ def _knn_select_kernel(
     stride_qb, stride_qm, stride_qc,
     stride_kb, stride_kn, stride_kc,
     stride_ib, stride_in,
-    stride_lb, stride_lm,
+    stride_lb, stride_lm, split_len, part_ptr,
     HAS_INVALID: tl.constexpr, LIMIT_MODE: tl.constexpr, EXACT_D2: tl.constexpr,
     BUFFERED: tl.constexpr, KP: tl.constexpr, BLOCK_M: tl.constexpr, BLOCK_N: tl.constexpr,
-    CAP: tl.constexpr,
+    CAP: tl.constexpr, SPLIT: tl.constexpr,
 ):
+    """SPLIT: program (p, s) selects among keys s * split_len .. (s + 1) * split_len only and
+    writes its packed sorted list (global key indices) to part_ptr [S, B * M, KP] for
+    _knn_merge_splits_kernel; else it decodes and stores the selection."""
     # persistent: program p handles (batch, row-block) tiles p, p + P, ...
     pid = tl.program_id(0)
-    buf = buf_ptr + pid.to(tl.int64) * (BLOCK_M * CAP)
+    pid_s = tl.program_id(1)
+    buf = buf_ptr + (pid_s * tl.num_programs(0) + pid).to(tl.int64) * (BLOCK_M * CAP)
     offs_c = tl.arange(0, KP)
+    n_start = pid_s * split_len
+    if SPLIT:
+        n_here = tl.minimum(N - n_start, split_len)
+    else:
+        n_here = N
     for tile in range(pid, num_tiles, tl.num_programs(0)):
         pid_b = (tile // num_m_blocks).to(tl.int64)
         offs_m = (tile % num_m_blocks) * BLOCK_M + tl.arange(0, BLOCK_M)
@@ -452,27 +461,64 @@ def _knn_select_kernel(
         qx = tl.load(q_row, mask=row_ok, other=float("nan")).to(tl.float32)
         qy = tl.load(q_row + stride_qc, mask=row_ok, other=float("nan")).to(tl.float32)
 
-        kv_b = kv_ptr + pid_b * stride_kb
-        inv_b = inv_ptr + pid_b * stride_ib
+        kv_b = kv_ptr + pid_b * stride_kb + n_start * stride_kn
+        inv_b = inv_ptr + pid_b * stride_ib + n_start * stride_in
         if BUFFERED:
-            best = knn_topk_packed_buffered(qx, qy, kv_b, inv_b, N, K, stride_kn, stride_kc, stride_in, buf,
+            best = knn_topk_packed_buffered(qx, qy, kv_b, inv_b, n_here, K, stride_kn, stride_kc, stride_in, buf,
                                             HAS_INVALID, KP, BLOCK_N, CAP, EXACT_D2)
         else:
-            best = knn_topk_packed(qx, qy, kv_b, inv_b, N, K, stride_kn, stride_kc, stride_in,
+            best = knn_topk_packed(qx, qy, kv_b, inv_b, n_here, K, stride_kn, stride_kc, stride_in,
                                    HAS_INVALID, KP, BLOCK_N, EXACT_D2)
-
-        if LIMIT_MODE == 2:
-            lim = tl.load(lim_ptr + pid_b * stride_lb + offs_m * stride_lm, mask=row_ok,
-                          other=0.0).to(tl.float32)
+        if SPLIT:
+            # local key index -> global (padding stays the largest key); slots past K dropped
+            best = tl.where((best == _PAD_KEY) | (offs_c >= K)[None, :], _PAD_KEY, best + n_start)
+            rows = (num_tiles // num_m_blocks) * M  # B * M
+            part = part_ptr + (pid_s.to(tl.int64) * rows + pid_b * M + offs_m)[:, None] * KP + offs_c[None, :]
+            tl.store(part, best, mask=row_ok[:, None])
         else:
-            lim = tl.full([BLOCK_M], lim_value, tl.float32)
-        lim2 = lim * tl.abs(lim)
-        idx, masked = knn_decode(best, N, lim2, LIMIT_MODE != 0)
+            _store_selection(best, pid_b, offs_m, row_ok, lim_ptr, stride_lb, stride_lm, lim_value, idx_ptr,
+                             msk_ptr, M, N, K, LIMIT_MODE)
 
-        out = (pid_b * M + offs_m)[:, None] * K + offs_c[None, :]
-        omask = row_ok[:, None] & (offs_c < K)[None, :]
-        tl.store(idx_ptr + out, idx, mask=omask)
-        tl.store(msk_ptr + out, masked, mask=omask)
+
+@triton.jit
+def _store_selection(best, pid_b, offs_m, row_ok, lim_ptr, stride_lb, stride_lm, lim_value, idx_ptr, msk_ptr,
+                     M, N, K, LIMIT_MODE: tl.constexpr):
+    """Decode sorted packed lists best [BLOCK_M, KP] of rows offs_m of batch pid_b (the distance
+    limit applied) and store the first K slots into idx / masked [B, M, K]."""
+    BLOCK_M: tl.constexpr = best.shape[0]
+    offs_c = tl.arange(0, best.shape[1])
+    if LIMIT_MODE == 2:
+        lim = tl.load(lim_ptr + pid_b * stride_lb + offs_m * stride_lm, mask=row_ok, other=0.0).to(tl.float32)
+    else:
+        lim = tl.full([BLOCK_M], lim_value, tl.float32)
+    lim2 = lim * tl.abs(lim)
+    idx, masked = knn_decode(best, N, lim2, LIMIT_MODE != 0)
+    out = (pid_b * M + offs_m)[:, None] * K + offs_c[None, :]
+    omask = row_ok[:, None] & (offs_c < K)[None, :]
+    tl.store(idx_ptr + out, idx, mask=omask)
+    tl.store(msk_ptr + out, masked, mask=omask)
+
+
+@triton.jit
+def _knn_merge_splits_kernel(part_ptr, lim_ptr, idx_ptr, msk_ptr, M, N, K, S, lim_value, num_m_blocks, num_tiles,
+                             stride_lb, stride_lm, LIMIT_MODE: tl.constexpr, KP: tl.constexpr,
+                             BLOCK_M: tl.constexpr):
+    """The selection of row block ``program_id(0)`` from the S per-split lists of
+    _knn_select_kernel (SPLIT): each list holds its key range's K nearest, so the K smallest of
+    their union are the K nearest of all keys (packed keys are distinct and order by (d2, j))."""
+    tile = tl.program_id(0)
+    pid_b = (tile // num_m_blocks).to(tl.int64)
+    offs_m = (tile % num_m_blocks) * BLOCK_M + tl.arange(0, BLOCK_M)
+    row_ok = offs_m < M
+    rows = (num_tiles // num_m_blocks) * M  # B * M
+    offs_c = tl.arange(0, KP)
+    best = tl.full([BLOCK_M, KP], _PAD_KEY, tl.int64)
+    for split in range(0, S):
+        part = tl.load(part_ptr + (split * rows + pid_b * M + offs_m)[:, None] * KP + offs_c[None, :],
+                       mask=row_ok[:, None], other=_PAD_KEY)
+        best = knn_merge_tile(best, part, KP)
+    _store_selection(best, pid_b, offs_m, row_ok, lim_ptr, stride_lb, stride_lm, lim_value, idx_ptr, msk_ptr,
+                     M, N, K, LIMIT_MODE)
 
 
 # --------------------------------------------------------------------------
@@ -523,6 +569,27 @@ def sm_count(device: torch.device) -> int:
     if key not in _SM_COUNT:
         _SM_COUNT[key] = torch.cuda.get_device_properties(key).multi_processor_count
     return _SM_COUNT[key]
+
+
+# Splitting each query block's keys over several programs, then merging their lists (one more
+# launch): None = inside CUDA-graph captures only, by knn_split_count's heuristic (eager calls are
+# bound by the host's launch cost, session 2); an int forces that many splits (tests; 1: never).
+# The streaming step's five selections had 3-32 programs each on 132 SMs, 27 us a call (session 28).
+KNN_SPLITS = None
+KNN_SPLIT_MIN_KEYS = 256  # keys per split at least (a guess: not yet timed on a GPU)
+
+
+def knn_split_count(num_tiles: int, N: int, device: torch.device):
+    """(splits, keys per split: a multiple of 32) of one selection call with ``num_tiles`` row
+    blocks; never more splits than about 2 programs per SM need."""
+    want = KNN_SPLITS
+    if want is None:
+        if device.type != "cuda" or not torch.cuda.is_current_stream_capturing():
+            return 1, N
+        want = min(triton.cdiv(2 * sm_count(device), max(1, num_tiles)), max(1, N // KNN_SPLIT_MIN_KEYS))
+    want = max(1, min(int(want), triton.cdiv(N, 32)))
+    split_len = triton.cdiv(triton.cdiv(N, want), 32) * 32
+    return triton.cdiv(N, split_len), split_len
 
 
 def _num_programs(device, num_tiles, num_warps):
@@ -645,8 +712,11 @@ def knn_select_triton(q_pose, kv_pose, k, kv_invalid=None, dist_limit=None):
     num_m_blocks = triton.cdiv(M, block_m)
     num_tiles = B * num_m_blocks
     nprog = _num_programs(device, num_tiles, num_warps)
+    splits, split_len = knn_split_count(num_tiles, N, device)
     cap = knn_buffer_cap(kp, block_n) if buffered else 1
-    scratch = torch.empty(nprog * block_m * cap if buffered else 1, dtype=torch.int64, device=device)
+    scratch = torch.empty(splits * nprog * block_m * cap if buffered else 1, dtype=torch.int64, device=device)
+    # per-split lists [S, B * M, KP] (packed keys), merged by _knn_merge_splits_kernel
+    parts = torch.empty((splits, B * M, kp) if splits > 1 else (1,), dtype=torch.int64, device=device)
 
     if kv_invalid is not None:
         inv, has_inv, sib, sin = kv_invalid, True, kv_invalid.stride(0), kv_invalid.stride(1)
@@ -665,14 +735,18 @@ def knn_select_triton(q_pose, kv_pose, k, kv_invalid=None, dist_limit=None):
             lim_value = float(torch.tensor(float(dist_limit), dtype=torch.float32))
 
     exact_d2 = device.type == "cuda" and torch.version.hip is None
-    _knn_select_kernel[(nprog,)](
+    _knn_select_kernel[(nprog, splits)](
         q_pose, kv_pose, inv, lim_t, idx, masked, scratch,
         M, N, k, lim_value, num_m_blocks, num_tiles,
         q_pose.stride(0), q_pose.stride(1), q_pose.stride(2),
         kv_pose.stride(0), kv_pose.stride(1), kv_pose.stride(2),
-        sib, sin, slb, slm,
+        sib, sin, slb, slm, split_len, parts,
         HAS_INVALID=has_inv, LIMIT_MODE=limit_mode, EXACT_D2=exact_d2,
-        BUFFERED=buffered, KP=kp, BLOCK_M=block_m, BLOCK_N=block_n, CAP=cap,
+        BUFFERED=buffered, KP=kp, BLOCK_M=block_m, BLOCK_N=block_n, CAP=cap, SPLIT=splits > 1,
         num_warps=num_warps,
     )
+    if splits > 1:
+        _knn_merge_splits_kernel[(num_tiles,)](
+            parts, lim_t, idx, masked, M, N, k, splits, lim_value, num_m_blocks, num_tiles, slb, slm,
+            LIMIT_MODE=limit_mode, KP=kp, BLOCK_M=block_m, num_warps=num_warps)
     return idx, masked

@@ -38,6 +38,9 @@ model, entered inside every timed call):
                   are how a deployed model sees scenes)
   train           train mode: forward, loss = sum of conf and pred (a stand-in until a real
                   training loss exists), backward, AdamW step (lr 1e-6), zero_grad
+  train_graphed   the same step captured whole (hptr.graphs.capture_train_step, AdamW
+                  capturable): replays of forward, loss, backward and optimizer step (CUDA);
+                  capture_peak_mib / static_mib: the memory of the warm-up and capture
   check           (one row per scene x dtype) relative errors of both backends' offline outputs
                   against the reference backend in fp32, and stream == offline
   kernels         (first scene only) CUDA kernels launched by one eager step / forward (profiler)
@@ -84,7 +87,8 @@ BACKENDS = ("triton", "reference")
 DTYPES = ("bf16", "fp32")
 INFER_MEASURES = ("offline", "offline_graphed", "stream", "stream_graphed")
 COMPILED_MEASURES = ("stream_compiled_graphed", "stream_frozen_graphed", "offline_compiled_graphed")
-MEASURES = ("check",) + INFER_MEASURES + ("train",) + COMPILED_MEASURES + ("kernels",)
+TRAIN_MEASURES = ("train", "train_graphed")
+MEASURES = ("check",) + INFER_MEASURES + TRAIN_MEASURES + COMPILED_MEASURES + ("kernels",)
 SCENES_FULL = [(64, 1024), (128, 1024), (256, 1024), (512, 1024), (64, 4096), (128, 4096), (256, 4096),
                (512, 4096)]
 SCENES_QUICK = [(64, 1024), (256, 1024)]
@@ -154,9 +158,10 @@ def plan(quick: bool, tiny: bool, device: str, backends: Sequence[str] = BACKEND
                 for backend in backends:
                     items.append(dict(scene=scene_name(A, M), agents=A, map=M, dtype=dtype, backend=backend,
                                       measure=measure))
-            for backend in backends:
-                items.append(dict(scene=scene_name(A, M), agents=A, map=M, dtype=dtype, backend=backend,
-                                  measure="train"))
+            for measure in TRAIN_MEASURES:
+                for backend in backends:
+                    items.append(dict(scene=scene_name(A, M), agents=A, map=M, dtype=dtype, backend=backend,
+                                      measure=measure))
     if device.startswith("cuda") and scenes:  # last: nice to have
         A, M = scenes[0]
         for measure in COMPILED_MEASURES + ("kernels",):
@@ -510,7 +515,7 @@ class Worker:
                 row.setdefault("status", "ok")
         except Exception as exc:  # noqa: BLE001 - every item is caught and recorded
             oom = isinstance(exc, getattr(torch.cuda, "OutOfMemoryError", ())) or "out of memory" in str(exc)
-            refused = item["measure"] == "train" and "cannot run this call" in str(exc)
+            refused = item["measure"] in TRAIN_MEASURES and "cannot run this call" in str(exc)
             row.update(status="oom" if oom else ("refused" if refused else "error"), error=err_str(exc),
                        traceback=traceback.format_exc(limit=6)[-2000:])
             if refused:
@@ -546,7 +551,7 @@ class Worker:
         return None
 
     def _unavailable(self, item) -> Optional[str]:
-        if item["measure"] in ("stream_graphed", "offline_graphed", "kernels") + COMPILED_MEASURES \
+        if item["measure"] in ("stream_graphed", "offline_graphed", "train_graphed", "kernels") + COMPILED_MEASURES \
                 and not self.is_cuda:
             return "CUDA graphs / CUDA kernels need a CUDA device"
         if item["backend"] == "triton":
@@ -674,6 +679,33 @@ class Worker:
             return None
 
         self.measure_fn(fn, row)
+        row["params_finite_after"] = all(bool(torch.isfinite(p).all()) for p in model.parameters())
+
+    def _m_train_graphed(self, item, row):
+        from hptr.graphs import capture_train_step
+
+        torch = self.torch
+        base = self.model(item["backend"])
+        inputs = self._inputs(item)
+        model = copy.deepcopy(base).train()
+        opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-6, capturable=True)
+        row["loss"] = TRAIN_LOSS_NOTE
+
+        def loss_fn(out):
+            _, conf, pred = out
+            return conf.float().sum() + pred.float().sum()
+
+        torch.cuda.synchronize()
+        before = torch.cuda.memory_allocated()
+        torch.cuda.reset_peak_memory_stats()
+        t0 = time.perf_counter()
+        with self.autocast(item["dtype"]):
+            step = capture_train_step(model, opt, loss_fn, warmup=3, **inputs)
+        torch.cuda.synchronize()
+        row["capture_s"] = round(time.perf_counter() - t0, 3)
+        row["capture_peak_mib"] = (torch.cuda.max_memory_allocated() - before) / 2**20
+        row["static_mib"] = (torch.cuda.memory_allocated() - before) / 2**20
+        self.measure_fn(step.replay, row)
         row["params_finite_after"] = all(bool(torch.isfinite(p).all()) for p in model.parameters())
 
     def _m_check(self, item, row):
@@ -1101,7 +1133,7 @@ def summarize(rows: List[Dict[str, Any]]) -> Dict[str, Any]:
     speedups = []
     for scene, A, M in scenes:
         for dtype in DTYPES:
-            for measure in ("offline", "offline_graphed", "stream", "stream_graphed") + COMPILED_MEASURES + ("train",):
+            for measure in ("offline", "offline_graphed", "stream", "stream_graphed") + COMPILED_MEASURES + TRAIN_MEASURES:
                 t, ref = _ms(idx, scene, dtype, "triton", measure), _ms(idx, scene, dtype, "reference", measure)
                 if t is None and ref is None:
                     continue
@@ -1133,6 +1165,7 @@ def summarize(rows: List[Dict[str, Any]]) -> Dict[str, Any]:
     o = find("offline", A=A0, M=M0)
     og = find("offline_graphed", A=A0, M=M0)
     tr = find("train", A=A0, M=M0)
+    tg = find("train_graphed", A=A0, M=M0)
     cg = find("stream_compiled_graphed", A=A0, M=M0)
     fg = find("stream_frozen_graphed", A=A0, M=M0)
     target(f"streaming step, graphed, {A0} agents, bf16 <= 1 ms", g and g["triton_ms"], TARGETS["stream_ms"], "le")
@@ -1154,6 +1187,8 @@ def summarize(rows: List[Dict[str, Any]]) -> Dict[str, Any]:
     target("offline forward >= 10x reference", o and o.get("speedup"), TARGETS["speedup_infer"], "ge")
     target("training step >= 3x faster", tr and tr.get("speedup"), TARGETS["speedup_train"], "ge")
     target("training step <= 1/3 of the memory", tr and tr.get("memory_ratio"), TARGETS["memory_train"], "le")
+    target("training step, graphed (both backends), >= 3x faster", tg and tg.get("speedup"), TARGETS["speedup_train"],
+           "ge", "hptr.graphs.capture_train_step: forward, loss, backward, AdamW step as one CUDA graph")
 
     scaling = []
     for backend in BACKENDS:

@@ -28,9 +28,10 @@ DEFAULT_PNG = ROOT / "docs" / "hptr-latency.png"
 DEFAULT_MD = ROOT / "docs" / "hptr-benchmarks.md"
 PLOTTED = ("offline", "offline_graphed", "stream", "stream_graphed")
 LABELS = {"offline": "offline forward", "offline_graphed": "offline forward (CUDA graph)",
-          "stream": "streaming step (eager)", "stream_graphed": "streaming step (CUDA graph)", "train": "training step"}
+          "stream": "streaming step (eager)", "stream_graphed": "streaming step (CUDA graph)", "train": "training step",
+          "train_graphed": "training step (CUDA graph)"}
 COLORS = {"offline": "tab:blue", "offline_graphed": "tab:purple", "stream": "tab:orange", "stream_graphed": "tab:green",
-          "train": "tab:red"}
+          "train": "tab:red", "train_graphed": "tab:brown"}
 
 
 def load(path: Path) -> Dict[str, Any]:

@@ -4,6 +4,9 @@
     step = hptr.graphs.capture_step(session, example_step_inputs)   # dict or tuple, step order
     valid, conf, pred = step(**new_step_inputs)     # copy in, replay, return the static outputs
 
+    train = hptr.graphs.capture_train_step(model.train(), opt, loss_fn, **batch)  # opt capturable
+    loss = train(**next_batch)                      # forward, loss, backward, optimizer step
+
     g = hptr.graphs.capture(attn, q, kv, q_pose, kv_pose, 36)      # a KnarpeAttention call
     out = g(q2, kv2, q_pose2, kv_pose2, 36)
 
@@ -43,10 +46,11 @@ What is frozen at capture time, and what is not:
   :class:`hptr.model.MapEncoding` (the user's session is never aliased);
   :meth:`GraphedStep.set_map` copies another encoding of the same shapes into it.
 
-Inference only: capture and replay run under ``torch.no_grad`` (use
-``torch.cuda.make_graphed_callables`` for graphed training). Dropout in training mode would be
-frozen by the graph (the Triton kernels take their seed on the host): capture in ``eval()``
-mode; a warning says so otherwise. Not thread-safe: one graph, one set of static buffers.
+:func:`capture` and :func:`capture_step` are for inference: capture and replay run under
+``torch.no_grad``, and a module in training mode with dropout gets a warning (capture in
+``eval()`` mode). :func:`capture_train_step` captures a whole training step instead (forward,
+loss, backward, optimizer step; dropout masks are drawn anew on every replay). Not thread-safe:
+one graph, one set of static buffers.
 
 CPU tensors cannot be captured: :func:`capture` and :func:`capture_step` raise ``ValueError``
 naming the first CPU tensor (and saying whether CUDA is available at all).
@@ -70,7 +74,8 @@ from .stream import StreamSession
 
 STEP_ARGS = ("agent_valid", "agent_type", "agent_attr", "agent_pose", "tl_valid", "tl_attr", "tl_pose")
 
-__all__ = ["capture", "capture_step", "GraphedCallable", "GraphedStep", "STEP_ARGS"]
+__all__ = ["capture", "capture_step", "capture_train_step", "GraphedCallable", "GraphedStep", "GraphedTrainStep",
+           "STEP_ARGS"]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -560,3 +565,137 @@ def capture_step(session: StreamSession, example_step_inputs=None, *, warmup: in
     """
     return GraphedStep(session, example_step_inputs, warmup=warmup, clone=clone, pool=pool, compile=compile,
                        **example_kwargs)
+
+
+# ----------------------------------------------------------------------------------------------
+# the training step
+def _check_capturable(optimizer: torch.optim.Optimizer) -> None:
+    if not isinstance(optimizer, torch.optim.Optimizer):
+        raise TypeError(f"optimizer must be a torch.optim.Optimizer, got {type(optimizer).__name__}")
+    for i, group in enumerate(optimizer.param_groups):
+        if group.get("capturable") is False:
+            raise ValueError(
+                f"optimizer.param_groups[{i}] has capturable=False: a CUDA graph cannot capture its step "
+                f"(it keeps its step count on the host). Construct it with capturable=True, e.g. "
+                f"torch.optim.AdamW(model.parameters(), lr=..., capturable=True)")
+
+
+class GraphedTrainStep:
+    """A captured training step: forward, ``loss_fn``, backward and ``optimizer.step()``; see
+    :func:`capture_train_step`.
+
+    Attributes:
+        static_inputs: the flattened input leaves (static buffers), in ``input_names`` order.
+        static_loss: the loss tensor the graph writes (overwritten by every replay).
+        autocast_dtype: the autocast dtype frozen into the graph (None: autocast was off).
+    """
+
+    def __init__(self, model: torch.nn.Module, optimizer: torch.optim.Optimizer, loss_fn: Callable[[Any], Tensor],
+                 args: Sequence[Any], kwargs: Mapping[str, Any], *, warmup: int = 3) -> None:
+        if isinstance(warmup, bool) or not isinstance(warmup, int) or warmup < 1:
+            raise ValueError(f"warmup must be an int >= 1 (lazy initialisation, the optimizer's state and Triton "
+                             f"autotuning must happen before capture), got {warmup!r}")
+        if not isinstance(model, torch.nn.Module):
+            raise TypeError(f"model must be a torch.nn.Module, got {type(model).__name__}")
+        if not callable(loss_fn):
+            raise TypeError(f"loss_fn must be callable (model outputs -> scalar loss), got {type(loss_fn).__name__}")
+        _check_capturable(optimizer)
+        self.model, self.optimizer, self.loss_fn = model, optimizer, loss_fn
+        self._spec = _InputSpec(args, kwargs, None)
+        params = [(f"parameter {n}", p) for n, p in model.named_parameters() if p.requires_grad]
+        self.device = _check_capture_device([*self._spec.tensor_leaves(args, kwargs), *params])
+        self.autocast_dtype = (torch.get_autocast_dtype("cuda") if torch.is_autocast_enabled("cuda") else None)
+        with torch.inference_mode(False), torch.no_grad():
+            self.static_inputs: List[Any] = [
+                leaf.detach().clone() if isinstance(leaf, Tensor) else leaf
+                for leaf in self._spec.flatten(args, kwargs, check=False)]
+        s_args, s_kwargs = self._spec.unflatten(self.static_inputs)
+
+        def run():
+            loss = loss_fn(model(*s_args, **s_kwargs))
+            if not isinstance(loss, Tensor) or loss.numel() != 1 or not loss.requires_grad:
+                raise ValueError("loss_fn must return a one-element tensor that requires grad (the loss), got "
+                                 + (f"shape {tuple(loss.shape)}, requires_grad={loss.requires_grad}"
+                                    if isinstance(loss, Tensor) else type(loss).__name__))
+            loss.backward()
+            optimizer.step()
+            return loss.detach()
+
+        @contextlib.contextmanager
+        def context():
+            with contextlib.ExitStack() as stack:
+                stack.enter_context(torch.inference_mode(False))
+                stack.enter_context(torch.enable_grad())
+                if self.autocast_dtype is not None:
+                    # no weight-cast cache: cached casts would live outside the graph's memory
+                    stack.enter_context(torch.autocast("cuda", dtype=self.autocast_dtype, cache_enabled=False))
+                yield
+
+        def step():
+            # grads set to None before the capture are allocated by it (in the graph's pool) and
+            # then rewritten, not accumulated, by every replay: the graph holds no zero_grad
+            optimizer.zero_grad(set_to_none=True)
+            return run()
+
+        self._runner = _new_runner(self.device, warmup)
+        try:
+            self.static_loss = self._runner.capture(step, context)
+        except ValueError:  # loss_fn's result refused by run(), as it is
+            raise
+        except Exception as exc:  # noqa: BLE001 - re-raised with the usual causes
+            raise _capture_error("the training step", exc) from exc
+
+    @property
+    def input_names(self) -> List[str]:
+        return list(self._spec.names)
+
+    def replay(self) -> Tensor:
+        """One training step on the current static inputs; returns the static loss."""
+        self._runner.replay()
+        return self.static_loss
+
+    def __call__(self, *args, **kwargs) -> Tensor:
+        """Validate and copy the batch in, then one training step (forward, loss, backward,
+        optimizer step) by replaying the graph. Returns the loss: a static tensor that the next
+        call overwrites (``.clone()`` or ``.item()`` it to keep it)."""
+        with torch.no_grad():
+            for static, new in zip(self.static_inputs, self._spec.flatten(args, kwargs)):
+                if isinstance(static, Tensor) and new is not static:
+                    static.copy_(new)
+        return self.replay()
+
+
+def capture_train_step(model: torch.nn.Module, optimizer: torch.optim.Optimizer, loss_fn: Callable[[Any], Tensor],
+                       *example_args, warmup: int = 3, **example_kwargs) -> GraphedTrainStep:
+    """Capture one fixed-size training step into a CUDA graph: ``loss_fn(model(*example_args,
+    **example_kwargs))``, its backward and ``optimizer.step()``; each call copies a new batch of
+    the same shapes in and replays it. For HPTR::
+
+        opt = torch.optim.AdamW(model.parameters(), lr=1e-4, capturable=True)
+        train = hptr.graphs.capture_train_step(model.train(), opt, lambda out: my_loss(out, target), **batch)
+        for batch in loader:                      # padded to the captured sizes
+            loss = train(**batch)                 # static: clone it to keep it
+
+    The eager step is bound by the host (~3000 small launches for the WOMD model: ~130 ms a step
+    on the device machine of session 28, whichever backend); a replay launches none of them.
+
+    What the capture fixes and what it does not:
+
+    * the ``warmup`` runs (>= 1, on a side stream) are real training steps on the example batch:
+      they initialise the optimizer's state, cuBLAS and Triton (compilation, autotuning);
+    * the optimizer must be capturable (``capturable=True`` for Adam / AdamW; ``ValueError``
+      otherwise); its learning rate and other hyper-parameters are the capture's (a scheduler
+      must write them into tensors in place, or capture again);
+    * gradients: set to None before the capture, then written by every replay into the graph's
+      memory (``p.grad`` is that static tensor between calls); no gradient accumulation;
+    * dropout (``nn.Dropout`` and the KNARPE kernels' attention dropout) draws new masks on
+      every replay (the CUDA generator's graph-safe offsets, and a seed drawn on the device);
+    * under ``torch.autocast`` at capture time the graph computes in that dtype on every replay;
+    * the model's parameters are updated in place by the replayed ``optimizer.step()``: the
+      same model can also be evaluated eagerly between calls (``model.eval()`` then
+      ``model.train()`` again: the mode is read at capture time only).
+
+    ``loss_fn`` must return a one-element tensor that requires grad. CPU tensors cannot be
+    captured (``ValueError`` naming the first).
+    """
+    return GraphedTrainStep(model, optimizer, loss_fn, example_args, example_kwargs, warmup=warmup)

@@ -319,6 +319,81 @@ def test_training_module_with_dropout_warns(eager_graphs):
         eager_graphs.capture(attn, q, q, pose, pose, 3)
 
 
+# ----------------------------------------------------------------------------------------------
+# the training step
+def _train_loss(out):
+    _, conf, pred = out
+    return conf.float().square().mean() + pred.float().square().mean()
+
+
+def _train_pair(seed, device="cpu", backend="reference"):
+    """Two equal models in train mode (dropout 0: runs comparable step by step)."""
+    torch.manual_seed(seed)
+    a = hptr.HPTR(**{**SMALL, "backend": backend, "dropout": 0.0}).to(device).train()
+    b = hptr.HPTR(**{**SMALL, "backend": backend, "dropout": 0.0}).to(device).train()
+    b.load_state_dict(a.state_dict())
+    return a, b
+
+
+def _params_rel_err(a, b):
+    return max(rel_err(p, q) for p, q in zip(a.parameters(), b.parameters()))
+
+
+def test_train_step_replays_equal_eager_steps(eager_graphs):
+    """Each call copies the batch in and runs forward, loss, backward and the optimizer step (the
+    eager stand-in of a replay); the parameters follow eager training step by step. (The
+    stand-in's capture is itself a step, as a graph capture is not: counted below.)"""
+    seed = fresh_seed()
+    graphed, eager = _train_pair(seed)
+    batches = [make_inputs(seed + i) for i in range(3)]
+    opt_g = torch.optim.SGD(graphed.parameters(), lr=1e-2, momentum=0.9)
+    opt_e = torch.optim.SGD(eager.parameters(), lr=1e-2, momentum=0.9)
+
+    def eager_step(batch):
+        opt_e.zero_grad(set_to_none=True)
+        loss = _train_loss(eager(**batch))
+        loss.backward()
+        opt_e.step()
+        return loss.detach()
+
+    train = eager_graphs.capture_train_step(graphed, opt_g, _train_loss, warmup=2, **batches[0])
+    for _ in range(2 + 1):  # the warm-up steps, and the stand-in's capture
+        eager_step(batches[0])
+    assert _params_rel_err(graphed, eager) <= 1e-6, f"seed={seed}"
+    assert sorted(train.input_names) == sorted(batches[0]) and len(train.static_inputs) == len(batches[0])
+    for batch in batches[1:]:
+        loss = train(**batch)
+        want = eager_step(batch)
+        assert loss is train.static_loss and rel_err(loss, want) <= 1e-6, f"seed={seed}"
+        assert _params_rel_err(graphed, eager) <= 1e-6, f"seed={seed}"
+    with pytest.raises(ValueError, match="agent_pose"):
+        train(**{**batches[1], "agent_pose": batches[1]["agent_pose"][:, :2]})
+
+
+def test_train_step_argument_errors(eager_graphs):
+    model, _ = _train_pair(0)
+    batch = make_inputs(0)
+    sgd = torch.optim.SGD(model.parameters(), lr=1e-3)
+    adamw = torch.optim.AdamW(model.parameters(), lr=1e-3)  # capturable=False
+    with pytest.raises(ValueError, match=r"capturable=False.*capturable=True"):
+        eager_graphs.capture_train_step(model, adamw, _train_loss, **batch)
+    with pytest.raises(TypeError, match="optimizer must be a torch.optim.Optimizer"):
+        eager_graphs.capture_train_step(model, object(), _train_loss, **batch)
+    with pytest.raises(TypeError, match="loss_fn must be callable"):
+        eager_graphs.capture_train_step(model, sgd, 3.0, **batch)
+    with pytest.raises(ValueError, match="warmup must be an int >= 1"):
+        eager_graphs.capture_train_step(model, sgd, _train_loss, warmup=0, **batch)
+    with pytest.raises(ValueError, match="one-element tensor that requires grad"):
+        eager_graphs.capture_train_step(model, sgd, lambda out: out[1], **batch)
+
+
+def test_train_step_refuses_cpu_tensors():
+    model, _ = _train_pair(0)
+    sgd = torch.optim.SGD(model.parameters(), lr=1e-3)
+    with pytest.raises(ValueError, match=r"agent_\w+ is on cpu.*CUDA graphs"):
+        graphs.capture_train_step(model, sgd, _train_loss, **make_inputs(0))
+
+
 @pytest.mark.skipif(os.environ.get("TRITON_INTERPRET") != "1", reason="counts through the Triton interpreter")
 @pytest.mark.parametrize("precision", ["fp32", "bf16"])
 def test_a_capture_recomputes_no_weight_derived_tensor(precision):
@@ -345,6 +420,35 @@ def _cuda_session(seed, backend, B=2, A=5, M=12):
     with torch.no_grad():
         session = model.stream(*(inputs[k] for k in MAP_KEYS))
     return model, inputs, session
+
+
+@needs_cuda
+@pytest.mark.parametrize("backend", ["reference", "triton"])
+def test_cuda_train_step_replays_equal_eager_steps(backend):
+    """A real graph: AdamW (capturable), forward, loss, backward and step per replay; the
+    parameters follow eager training on the same batches (the capture itself runs no step)."""
+    seed = fresh_seed()
+    graphed, eager = _train_pair(seed, "cuda", backend)
+    batches = [{k: v.cuda() for k, v in make_inputs(seed + i).items()} for i in range(4)]
+    opt_g = torch.optim.AdamW(graphed.parameters(), lr=1e-3, capturable=True)
+    opt_e = torch.optim.AdamW(eager.parameters(), lr=1e-3, capturable=True)
+
+    def eager_step(batch):
+        opt_e.zero_grad(set_to_none=True)
+        loss = _train_loss(eager(**batch))
+        loss.backward()
+        opt_e.step()
+        return loss.detach()
+
+    train = graphs.capture_train_step(graphed, opt_g, _train_loss, warmup=2, **batches[0])
+    for _ in range(2):
+        eager_step(batches[0])
+    for batch in batches[1:]:
+        loss = train(**batch).clone()
+        want = eager_step(batch)
+        msg = f"[{backend} seed={seed}]"
+        assert rel_err(loss, want) <= 1e-4, msg
+        assert _params_rel_err(graphed, eager) <= 1e-4, msg  # atomics: fp32 summation order differs
 
 
 @needs_cuda

@@ -782,7 +782,9 @@ def run_gpu_tests(ctx) -> None:
     if not ctx.is_cuda:
         ctx.log("gputests: CUDA only; skipped")
         return
-    files = [f for f in GPU_TEST_FILES if (ROOT / f).exists()]
+    # KNARPE_GPU_TEST_FILES (comma list): other files or another order, e.g. what a cut-short run missed
+    chosen = [f.strip() for f in os.environ.get("KNARPE_GPU_TEST_FILES", "").split(",") if f.strip()]
+    files = [f for f in (chosen or GPU_TEST_FILES) if (ROOT / f).exists()]
     left = ctx.deadline - time.time() if math.isfinite(ctx.deadline) else 600
     # -v: one line per finished test, so a run stopped by the share still says what passed
     cmd = [sys.executable, "-m", "pytest", "-v", "-p", "no:cacheprovider", "--tb=line", "-rfE", "--durations=10",

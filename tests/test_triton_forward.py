@@ -426,10 +426,11 @@ def test_pinned_derived_tensors_are_read_by_a_capture_and_refreshed_in_place(mon
 def test_autotune_never_picks_the_16_wide_variant_on_tensor_cores(monkeypatch):
     """The BLOCK_K = 16 compilations are wrong on sm_90 when the dots run on the tensor cores:
     bf16/fp16 (H100, perf-notes v2), tf32 and 3xTF32 fp32 (H200, session 24). "ieee" fp32 and
-    fp64 dots (FMA units) keep every config, fixed configs are raised the same way."""
+    fp64 dots (FMA units) keep every BLOCK_K but no 4-warp config (they spill KBs on sm_90);
+    fixed configs are raised the same way."""
     import triton
 
-    prune = attention_fwd.drop_16_wide_on_tensor_cores("q_ptr")
+    prune = attention_fwd.prune_tile_configs("q_ptr")
     configs = [triton.Config({"BLOCK_K": bk}, num_warps=w) for bk in (16, 32) for w in (4, 8)]
     tensor_cores = [(torch.bfloat16, "tf32"), (torch.float16, "tf32"), (torch.float32, "tf32"),
                     (torch.float32, "tf32x3")]
@@ -437,7 +438,10 @@ def test_autotune_never_picks_the_16_wide_variant_on_tensor_cores(monkeypatch):
         kept = prune(configs, {"q_ptr": torch.empty(1, dtype=dtype)}, DOT_PRECISION=precision)
         assert kept and all(c.kwargs["BLOCK_K"] >= 32 for c in kept), (dtype, precision)
     for dtype in (torch.float32, torch.float64):
-        assert prune(configs, {"q_ptr": torch.empty(1, dtype=dtype)}, DOT_PRECISION="ieee") == configs
+        kept = prune(configs, {"q_ptr": torch.empty(1, dtype=dtype)}, DOT_PRECISION="ieee")
+        assert kept == [c for c in configs if c.num_warps == 8], dtype
+    four = [c for c in configs if c.num_warps == 4]
+    assert prune(four, {"q_ptr": torch.empty(1, dtype=torch.float32)}, DOT_PRECISION="ieee") == four  # never none
     monkeypatch.setattr(attention_fwd, "interpreter_on", lambda: False)
     fixed = dict(BLOCK_K=16, num_warps=8)
     for dtype, precision in tensor_cores:

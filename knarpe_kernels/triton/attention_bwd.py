@@ -54,9 +54,9 @@ from .. import reference
 from ..dispatch import autotune_on, interpreter_on
 from . import attention_fwd
 from .attention_fwd import (_is_pow2, _next_pow2, attention_core_forward, chunked_row_dots,
-                            drop_16_wide_on_tensor_cores, dropout_keep, frequency_table, head_rows, head_tile,
+                            dropout_keep, frequency_table, head_rows, head_tile,
                             heads_chunk, mma, neighbour_chunk, neighbour_poses, neighbour_rows, pick_kernel,
-                            query_frame, rpe_tile, seed_tensor, store_head_rows)
+                            prune_tile_configs, query_frame, rpe_tile, seed_tensor, store_head_rows)
 
 # Tests set this: every buffer the backward kernels must fully write starts as NaN, so an
 # element a kernel fails to write shows up (the atomic accumulator always starts at zero).
@@ -388,7 +388,7 @@ _bwd_query_tuned = triton.autotune(
              for bk, w, st in ((16, 8, 1), (16, 8, 2), (16, 4, 1), (16, 16, 1), (32, 8, 1))],
     key=["G", "H", "DH", "D_RPE", "KP", "DROPOUT", "DETERMINISTIC", "COMPACT", "DOT_PRECISION"],
     reset_to_zero=["dkv_ptr"],
-    prune_configs_by={"early_config_prune": drop_16_wide_on_tensor_cores("q_ptr")},
+    prune_configs_by={"early_config_prune": prune_tile_configs("q_ptr")},
 )(_bwd_query_jit)
 _bwd_key_tuned = triton.autotune(
     configs=[triton.Config({"BLOCK_P": bp}, num_warps=w) for bp, w in ((16, 4), (32, 4), (32, 8), (64, 8))],

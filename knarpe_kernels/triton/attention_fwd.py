@@ -737,24 +737,30 @@ def on_tensor_cores(dtype: torch.dtype, precision: str) -> bool:
     return dtype in (torch.bfloat16, torch.float16) or (dtype == torch.float32 and precision in ("tf32", "tf32x3"))
 
 
-def drop_16_wide_on_tensor_cores(first_arg: str):
-    """Autotune pruning: no BLOCK_K = 16 variant when the dots run on the tensor cores. On sm_90
-    (triton 3.6) the BLOCK_K = 16 compilations of these kernels give wrong results (rel err ~1,
-    every query row): bf16/fp16 on the H100 (docs/perf-notes.md, v2) and tf32 / 3xTF32 fp32 on
-    the H200 (session 24: rel err 0.63 with tf32 and with tf32x3 alike, "ieee" right). BLOCK_K =
-    32 was right for bf16."""
+def prune_tile_configs(first_arg: str):
+    """Autotune pruning of the tensor-core kernels' configs, by where their dots run:
+
+    * tensor cores: no BLOCK_K = 16 variant. On sm_90 (triton 3.6) those compilations give wrong
+      results (rel err ~1, every query row): bf16/fp16 on the H100 (docs/perf-notes.md, v2) and
+      tf32 / 3xTF32 fp32 on the H200 (session 24: rel err 0.63 with tf32 and tf32x3 alike,
+      "ieee" right). BLOCK_K = 32 was right for bf16.
+    * FMA units (fp32 / fp64 "ieee"): no 4-warp variant. At HPTR's G = 6 shapes they spill 2.7-20
+      KB a thread on sm_90 even with v14's chunked dots (compile-report-sm90.json), and each
+      takes 10-20 s to compile: first-call autotuning time (the fp32 training step's first call
+      took 98 s in session 28) for a config that cannot win.
+    """
 
     def prune(configs, named_args, **kwargs):
-        if not on_tensor_cores(named_args[first_arg].dtype, kwargs.get("DOT_PRECISION", "ieee")):
-            return configs
-        return [c for c in configs if c.kwargs["BLOCK_K"] >= 32] or configs[-1:]
+        if on_tensor_cores(named_args[first_arg].dtype, kwargs.get("DOT_PRECISION", "ieee")):
+            return [c for c in configs if c.kwargs["BLOCK_K"] >= 32] or configs[-1:]
+        return [c for c in configs if c.num_warps >= 8] or configs
 
     return prune
 
 
 def tensor_core_config(config: dict, dtype: torch.dtype, precision: str) -> dict:
     """A fixed (KNARPE_AUTOTUNE=0 or interpreter) launch config with BLOCK_K raised to 32 where
-    the dots run on the tensor cores (drop_16_wide_on_tensor_cores). The interpreter keeps its
+    the dots run on the tensor cores (prune_tile_configs). The interpreter keeps its
     config: it computes every dot exactly."""
     if config.get("BLOCK_K", 32) < 32 and not interpreter_on() and on_tensor_cores(dtype, precision):
         return dict(config, BLOCK_K=32)
@@ -766,7 +772,7 @@ _knarpe_fwd_jit = triton.jit(_knarpe_fwd_kernel)
 _knarpe_fwd_tuned = triton.autotune(
     configs=[triton.Config({"BLOCK_K": bk}, num_warps=w) for bk in (16, 32) for w in (4, 8)],
     key=["G", "H", "DH", "D_RPE", "KP", "FUSED_KNN", "COMPACT", "DOT_PRECISION"],
-    prune_configs_by={"early_config_prune": drop_16_wide_on_tensor_cores("q_ptr")},
+    prune_configs_by={"early_config_prune": prune_tile_configs("q_ptr")},
 )(_knarpe_fwd_jit)
 INTERPRETER_CONFIG = dict(BLOCK_K=16, num_warps=4)
 
@@ -816,7 +822,7 @@ def rows_pad(G: int, H: int, dtype: torch.dtype) -> int:
 
     Forward and backward must agree (the dropout offsets depend on it), so both call this. (A
     floor of 32 rows for 16-bit inputs, tried in v2b, was not the fix of the H100's bf16 error:
-    BLOCK_K = 16 was; see drop_16_wide_on_tensor_cores.) ``dtype`` is kept for that kind of rule.
+    BLOCK_K = 16 was; see prune_tile_configs.) ``dtype`` is kept for that kind of rule.
     """
     return max(16, _next_pow2(G * H))
 
@@ -824,7 +830,7 @@ def rows_pad(G: int, H: int, dtype: torch.dtype) -> int:
 # fp32 dots of the tensor-core kernels on the tensor cores (tf32 where torch allows it, else
 # 3xTF32) instead of "ieee" dots on the FMA units. Off: on the H200 (session 24, triton 3.6) the
 # BLOCK_K = 16 compilations with tf32 and 3xTF32 dots gave rel err 0.63 on every query row while
-# "ieee" gave 3e-7. With it on, BLOCK_K = 16 is never compiled for them (drop_16_wide_on_tensor_cores,
+# "ieee" gave 3e-7. With it on, BLOCK_K = 16 is never compiled for them (prune_tile_configs,
 # tensor_core_config); benchmarks/bench_ab.py times both ways until one is shown right and faster.
 FP32_TENSOR_CORE_DOTS = False
 

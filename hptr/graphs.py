@@ -270,6 +270,33 @@ def _capture_error(what: str, exc: BaseException) -> RuntimeError:
         f"compiling/autotuning during capture (increase warmup)")
 
 
+def _check_warmup(warmup: Any, before_capture: str) -> None:
+    if isinstance(warmup, bool) or not isinstance(warmup, int) or warmup < 1:
+        raise ValueError(f"warmup must be an int >= 1 ({before_capture} must happen before capture), got {warmup!r}")
+
+
+def _static_buffers(leaves: Sequence[Any]) -> List[Any]:
+    """Copies of the tensor leaves (the graph's static inputs), other leaves as they are: normal
+    tensors even under inference_mode, so that later calls may copy into them anywhere."""
+    with torch.inference_mode(False), torch.no_grad():
+        out: List[Any] = []
+        for leaf in leaves:
+            if isinstance(leaf, Tensor):
+                buf = torch.empty_like(leaf, memory_format=torch.preserve_format)
+                buf.copy_(leaf)
+                out.append(buf)
+            else:
+                out.append(leaf)
+    return out
+
+
+def _copy_into(static_inputs: Sequence[Any], leaves: Sequence[Any]) -> None:
+    with torch.no_grad():
+        for static, new in zip(static_inputs, leaves):
+            if isinstance(static, Tensor) and new is not static:
+                static.copy_(new)
+
+
 # ----------------------------------------------------------------------------------------------
 # the graphed callables
 class GraphedCallable:
@@ -287,9 +314,7 @@ class GraphedCallable:
     def __init__(self, fn: Callable, args: Sequence[Any], kwargs: Mapping[str, Any], *, warmup: int = 3,
                  clone: bool = False, pool=None, arg_names: Optional[Sequence[str]] = None,
                  what: Optional[str] = None, extra_tensors: Sequence[Tuple[str, Tensor]] = ()) -> None:
-        if isinstance(warmup, bool) or not isinstance(warmup, int) or warmup < 1:
-            raise ValueError(f"warmup must be an int >= 1 (lazy initialisation and Triton autotuning must "
-                             f"happen before capture), got {warmup!r}")
+        _check_warmup(warmup, "lazy initialisation and Triton autotuning")
         self.fn = fn
         self.clone_default = bool(clone)
         self._what = what or getattr(fn, "__qualname__", None) or type(fn).__name__
@@ -300,16 +325,7 @@ class GraphedCallable:
             _warn_if_training(fn)
         self.autocast_dtype = (torch.get_autocast_dtype("cuda") if torch.is_autocast_enabled("cuda") else None)
 
-        # normal tensors even under inference_mode, so that later calls may copy into them anywhere
-        with torch.inference_mode(False), torch.no_grad():
-            self.static_inputs: List[Any] = []
-            for leaf in self._spec.flatten(args, kwargs, check=False):
-                if isinstance(leaf, Tensor):
-                    buf = torch.empty_like(leaf, memory_format=torch.preserve_format)
-                    buf.copy_(leaf)
-                    self.static_inputs.append(buf)
-                else:
-                    self.static_inputs.append(leaf)
+        self.static_inputs: List[Any] = _static_buffers(self._spec.flatten(args, kwargs, check=False))
         self._runner = _new_runner(self.device, warmup, pool)
         s_args, s_kwargs = self._spec.unflatten(self.static_inputs)
         self.derived_pins = DerivedPins()
@@ -345,10 +361,7 @@ class GraphedCallable:
         return self._runner.pool()
 
     def _load(self, leaves: Sequence[Any]) -> None:
-        with torch.no_grad():
-            for static, new in zip(self.static_inputs, leaves):
-                if isinstance(static, Tensor) and new is not static:
-                    static.copy_(new)
+        _copy_into(self.static_inputs, leaves)
 
     def _result(self, clone: Optional[bool]):
         if self.clone_default if clone is None else clone:
@@ -592,9 +605,7 @@ class GraphedTrainStep:
 
     def __init__(self, model: torch.nn.Module, optimizer: torch.optim.Optimizer, loss_fn: Callable[[Any], Tensor],
                  args: Sequence[Any], kwargs: Mapping[str, Any], *, warmup: int = 3) -> None:
-        if isinstance(warmup, bool) or not isinstance(warmup, int) or warmup < 1:
-            raise ValueError(f"warmup must be an int >= 1 (lazy initialisation, the optimizer's state and Triton "
-                             f"autotuning must happen before capture), got {warmup!r}")
+        _check_warmup(warmup, "lazy initialisation, the optimizer's state and Triton autotuning")
         if not isinstance(model, torch.nn.Module):
             raise TypeError(f"model must be a torch.nn.Module, got {type(model).__name__}")
         if not callable(loss_fn):
@@ -605,10 +616,7 @@ class GraphedTrainStep:
         params = [(f"parameter {n}", p) for n, p in model.named_parameters() if p.requires_grad]
         self.device = _check_capture_device([*self._spec.tensor_leaves(args, kwargs), *params])
         self.autocast_dtype = (torch.get_autocast_dtype("cuda") if torch.is_autocast_enabled("cuda") else None)
-        with torch.inference_mode(False), torch.no_grad():
-            self.static_inputs: List[Any] = [
-                leaf.detach().clone() if isinstance(leaf, Tensor) else leaf
-                for leaf in self._spec.flatten(args, kwargs, check=False)]
+        self.static_inputs: List[Any] = _static_buffers(self._spec.flatten(args, kwargs, check=False))
         s_args, s_kwargs = self._spec.unflatten(self.static_inputs)
 
         def run():
@@ -658,10 +666,7 @@ class GraphedTrainStep:
         """Validate and copy the batch in, then one training step (forward, loss, backward,
         optimizer step) by replaying the graph. Returns the loss: a static tensor that the next
         call overwrites (``.clone()`` or ``.item()`` it to keep it)."""
-        with torch.no_grad():
-            for static, new in zip(self.static_inputs, self._spec.flatten(args, kwargs)):
-                if isinstance(static, Tensor) and new is not static:
-                    static.copy_(new)
+        _copy_into(self.static_inputs, self._spec.flatten(args, kwargs))
         return self.replay()
 
 

@@ -339,6 +339,14 @@ def _params_rel_err(a, b):
     return max(rel_err(p, q) for p, q in zip(a.parameters(), b.parameters()))
 
 
+def _eager_train_step(model, opt, batch):
+    opt.zero_grad(set_to_none=True)
+    loss = _train_loss(model(**batch))
+    loss.backward()
+    opt.step()
+    return loss.detach()
+
+
 def test_train_step_replays_equal_eager_steps(eager_graphs):
     """Each call copies the batch in and runs forward, loss, backward and the optimizer step (the
     eager stand-in of a replay); the parameters follow eager training step by step. (The
@@ -349,21 +357,14 @@ def test_train_step_replays_equal_eager_steps(eager_graphs):
     opt_g = torch.optim.SGD(graphed.parameters(), lr=1e-2, momentum=0.9)
     opt_e = torch.optim.SGD(eager.parameters(), lr=1e-2, momentum=0.9)
 
-    def eager_step(batch):
-        opt_e.zero_grad(set_to_none=True)
-        loss = _train_loss(eager(**batch))
-        loss.backward()
-        opt_e.step()
-        return loss.detach()
-
     train = eager_graphs.capture_train_step(graphed, opt_g, _train_loss, warmup=2, **batches[0])
     for _ in range(2 + 1):  # the warm-up steps, and the stand-in's capture
-        eager_step(batches[0])
+        _eager_train_step(eager, opt_e, batches[0])
     assert _params_rel_err(graphed, eager) <= 1e-6, f"seed={seed}"
     assert sorted(train.input_names) == sorted(batches[0]) and len(train.static_inputs) == len(batches[0])
     for batch in batches[1:]:
         loss = train(**batch)
-        want = eager_step(batch)
+        want = _eager_train_step(eager, opt_e, batch)
         assert loss is train.static_loss and rel_err(loss, want) <= 1e-6, f"seed={seed}"
         assert _params_rel_err(graphed, eager) <= 1e-6, f"seed={seed}"
     with pytest.raises(ValueError, match="agent_pose"):
@@ -433,19 +434,12 @@ def test_cuda_train_step_replays_equal_eager_steps(backend):
     opt_g = torch.optim.AdamW(graphed.parameters(), lr=1e-3, capturable=True)
     opt_e = torch.optim.AdamW(eager.parameters(), lr=1e-3, capturable=True)
 
-    def eager_step(batch):
-        opt_e.zero_grad(set_to_none=True)
-        loss = _train_loss(eager(**batch))
-        loss.backward()
-        opt_e.step()
-        return loss.detach()
-
     train = graphs.capture_train_step(graphed, opt_g, _train_loss, warmup=2, **batches[0])
     for _ in range(2):
-        eager_step(batches[0])
+        _eager_train_step(eager, opt_e, batches[0])
     for batch in batches[1:]:
         loss = train(**batch).clone()
-        want = eager_step(batch)
+        want = _eager_train_step(eager, opt_e, batch)
         msg = f"[{backend} seed={seed}]"
         assert rel_err(loss, want) <= 1e-4, msg
         assert _params_rel_err(graphed, eager) <= 1e-4, msg  # atomics: fp32 summation order differs

@@ -182,45 +182,43 @@ def slot_poses(usable, nbr, N, pid_b, kv_invalid_ptr, kv_pose_base, qx, qy, qyaw
 
 
 @triton.jit
-def neighbour_poses(start, row, K, N, pid_b, idx_ptr, masked_ptr, kv_invalid_ptr, kv_pose_base,
-                    qx, qy, qyaw, cos_q, sin_q, HAS_INVALID: tl.constexpr, BLOCK_K: tl.constexpr):
-    """selection_slots then slot_poses: (j, valid, nbr, rx, ry, ryaw); invalid slots point at
-    key 0 unless usable (then at their own key) and have a zero pose."""
-    j, usable, nbr = selection_slots(start, row, K, N, idx_ptr, masked_ptr, BLOCK_K)
-    valid, rx, ry, ryaw = slot_poses(usable, nbr, N, pid_b, kv_invalid_ptr, kv_pose_base, qx, qy, qyaw,
-                                     cos_q, sin_q, HAS_INVALID)
-    return j, valid, nbr, rx, ry, ryaw
-
-
-@triton.jit
 def neighbour_rows(start, row, K, N, pid_b, idx_ptr, masked_ptr, kv_invalid_ptr, kv_pose_base,
                    f_xy_ptr, qx, qy, qyaw, cos_q, sin_q, HAS_INVALID: tl.constexpr,
                    D_RPE: tl.constexpr, U_PAD: tl.constexpr, BLOCK_K: tl.constexpr):
-    """neighbour_poses and their encodings: (j, valid, nbr, rho [BLOCK_K, R_PAD] in the poses'
-    dtype; invalid slots have the rho of a zero pose). The forward and the backward read a
-    selection through this one function, so both see the same neighbours and encodings."""
-    j, valid, nbr, rx, ry, ryaw = neighbour_poses(start, row, K, N, pid_b, idx_ptr, masked_ptr, kv_invalid_ptr,
-                                                  kv_pose_base, qx, qy, qyaw, cos_q, sin_q, HAS_INVALID, BLOCK_K)
+    """selection_slots, slot_poses and their encodings: (j, valid, nbr, rho [BLOCK_K, R_PAD] in the
+    poses' dtype; invalid slots have the rho of a zero pose). The forward and the backward read a
+    selection through these functions, so both see the same neighbours and encodings."""
+    j, usable, nbr = selection_slots(start, row, K, N, idx_ptr, masked_ptr, BLOCK_K)
+    valid, rx, ry, ryaw = slot_poses(usable, nbr, N, pid_b, kv_invalid_ptr, kv_pose_base, qx, qy, qyaw,
+                                     cos_q, sin_q, HAS_INVALID)
     rho = rpe_tile(rx, ry, ryaw, f_xy_ptr, D_RPE, U_PAD, BLOCK_K, qx.dtype)
     return j, valid, nbr, rho
 
 
 @triton.jit
-def slot_chunk(usable, nbr, N, pid_b, kv_invalid_ptr, kv_base, kv_pose_base, f_xy_ptr, qx, qy, qyaw, cos_q, sin_q,
-               d, d_ok, HAS_INVALID: tl.constexpr, D: tl.constexpr, D_RPE: tl.constexpr, U_PAD: tl.constexpr,
-               BLOCK_K: tl.constexpr):
-    """(valid, rho, k_tile, v_tile) of slots from selection_slots: slot_poses, the encodings, and
-    the keys' k and v tiles [BLOCK_K, D_PAD], loaded under ``usable`` (in flight with the poses,
-    not after them) and zeroed where the slot is not valid (padding keys may hold NaN)."""
-    valid, rx, ry, ryaw = slot_poses(usable, nbr, N, pid_b, kv_invalid_ptr, kv_pose_base, qx, qy, qyaw,
-                                     cos_q, sin_q, HAS_INVALID)
-    rho = rpe_tile(rx, ry, ryaw, f_xy_ptr, D_RPE, U_PAD, BLOCK_K, qx.dtype)
+def kv_tiles(kv_base, nbr, usable, valid, d, d_ok, D: tl.constexpr):
+    """The slots' keys' k and v tiles [BLOCK_K, D_PAD] (kv_proj rows, row stride 2 D): loaded under
+    ``usable`` (in flight with the poses, not after them), zeroed where the slot is not valid
+    (padding keys may hold NaN). A caller that uses one of the two never loads the other."""
     kv_off = nbr[:, None] * (2 * D) + d[None, :]
     kv_mask = usable[:, None] & d_ok[None, :]
     k_tile = tl.load(kv_base + kv_off, mask=kv_mask, other=0.0)
     v_tile = tl.load(kv_base + kv_off + D, mask=kv_mask, other=0.0)
     k_tile = tl.where(valid[:, None], k_tile, tl.zeros_like(k_tile))
     v_tile = tl.where(valid[:, None], v_tile, tl.zeros_like(v_tile))
+    return k_tile, v_tile
+
+
+@triton.jit
+def slot_chunk(usable, nbr, N, pid_b, kv_invalid_ptr, kv_base, kv_pose_base, f_xy_ptr, qx, qy, qyaw, cos_q, sin_q,
+               d, d_ok, HAS_INVALID: tl.constexpr, D: tl.constexpr, D_RPE: tl.constexpr, U_PAD: tl.constexpr,
+               BLOCK_K: tl.constexpr):
+    """(valid, rho, k_tile, v_tile) of slots from selection_slots: slot_poses, the encodings and
+    kv_tiles."""
+    valid, rx, ry, ryaw = slot_poses(usable, nbr, N, pid_b, kv_invalid_ptr, kv_pose_base, qx, qy, qyaw,
+                                     cos_q, sin_q, HAS_INVALID)
+    rho = rpe_tile(rx, ry, ryaw, f_xy_ptr, D_RPE, U_PAD, BLOCK_K, qx.dtype)
+    k_tile, v_tile = kv_tiles(kv_base, nbr, usable, valid, d, d_ok, D)
     return valid, rho, k_tile, v_tile
 
 
@@ -473,8 +471,7 @@ def _knarpe_fwd_kernel(
                                          DOT_CHUNK, ACC, False)
             rho_c = rpe_tile(rx, ry, ryaw, f_xy_ptr, D_RPE, U_PAD, BLOCK_K, qx.dtype).to(q_ptr.dtype.element_ty)
             if not COMPACT:
-                v_tile = tl.load(kv_base + nbr[:, None] * (2 * D) + D + d[None, :],
-                                 mask=valid[:, None] & d_ok[None, :], other=0.0)
+                _, v_tile = kv_tiles(kv_base, nbr, usable, valid, d, d_ok, D)
         elif COMPACT:
             valid, rx, ry, ryaw = slot_poses(usable, nbr, N, pid_b, kv_invalid_ptr, kv_pose_base, qx, qy, qyaw,
                                              cos_q, sin_q, HAS_INVALID)

@@ -107,6 +107,14 @@ TARGETS = {
     "speedup_train": 3.0,  # training step >= 3x faster
     "memory_train": 1 / 3,  # with <= 1/3 of the memory
 }
+
+
+def _train_loss(out):
+    """The stand-in training loss (TRAIN_LOSS_NOTE) of the model's (valid, conf, pred)."""
+    _, conf, pred = out
+    return conf.float().sum() + pred.float().sum()
+
+
 EVENTS_NAME = "bench_hptr.events.jsonl"
 LOG_NAME = "bench_hptr.log"
 
@@ -654,12 +662,12 @@ class Worker:
         compiled = self.torch.compile(model, fullgraph=True, dynamic=False)  # compiled in the warm-up
         self._measure_graph(item, row, lambda: capture(compiled, warmup=3, **inputs), inputs, model)
 
-    def _m_train(self, item, row):
+    def _train_setup(self, item, row, capturable: bool):
+        """(a train-mode copy of the item's model, its AdamW (lr 1e-6), the inputs) for the
+        training measures; records the loss note and the backend the attention picks with grad."""
         torch = self.torch
-        base = self.model(item["backend"])
-        inputs = self._inputs(item)
-        model = copy.deepcopy(base).train()
-        opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-6)
+        model = copy.deepcopy(self.model(item["backend"])).train()
+        opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-6, capturable=capturable)
         row["loss"] = TRAIN_LOSS_NOTE
         try:
             attn = model.intra_map[0].cross_attn
@@ -668,39 +676,33 @@ class Worker:
                 row["attention_backend_with_grad"] = attn.explain_backend(q, k=36).chosen
         except Exception as exc:  # noqa: BLE001
             row["attention_backend_with_grad"] = f"refused: {err_str(exc)}"
+        return model, opt, self._inputs(item)
+
+    def _m_train(self, item, row):
+        model, opt, inputs = self._train_setup(item, row, capturable=False)
 
         def fn():
             with self.autocast(item["dtype"]):
-                _, conf, pred = model(**inputs)
-                loss = conf.float().sum() + pred.float().sum()
+                loss = _train_loss(model(**inputs))
             loss.backward()
             opt.step()
             opt.zero_grad(set_to_none=True)
             return None
 
         self.measure_fn(fn, row)
-        row["params_finite_after"] = all(bool(torch.isfinite(p).all()) for p in model.parameters())
+        row["params_finite_after"] = all(bool(self.torch.isfinite(p).all()) for p in model.parameters())
 
     def _m_train_graphed(self, item, row):
         from hptr.graphs import capture_train_step
 
         torch = self.torch
-        base = self.model(item["backend"])
-        inputs = self._inputs(item)
-        model = copy.deepcopy(base).train()
-        opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-6, capturable=True)
-        row["loss"] = TRAIN_LOSS_NOTE
-
-        def loss_fn(out):
-            _, conf, pred = out
-            return conf.float().sum() + pred.float().sum()
-
+        model, opt, inputs = self._train_setup(item, row, capturable=True)
         torch.cuda.synchronize()
         before = torch.cuda.memory_allocated()
         torch.cuda.reset_peak_memory_stats()
         t0 = time.perf_counter()
         with self.autocast(item["dtype"]):
-            step = capture_train_step(model, opt, loss_fn, warmup=3, **inputs)
+            step = capture_train_step(model, opt, _train_loss, warmup=3, **inputs)
         torch.cuda.synchronize()
         row["capture_s"] = round(time.perf_counter() - t0, 3)
         row["capture_peak_mib"] = (torch.cuda.max_memory_allocated() - before) / 2**20

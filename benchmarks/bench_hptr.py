@@ -708,6 +708,7 @@ class Worker:
         row["capture_peak_mib"] = (torch.cuda.max_memory_allocated() - before) / 2**20
         row["static_mib"] = (torch.cuda.memory_allocated() - before) / 2**20
         self.measure_fn(step.replay, row)
+        row.update(self._profile_kernels("graph", step.replay))  # where the backward's time goes
         row["params_finite_after"] = all(bool(torch.isfinite(p).all()) for p in model.parameters())
 
     def _m_check(self, item, row):

@@ -789,6 +789,10 @@ def run_gpu_tests(ctx) -> None:
     # -v: one line per finished test, so a run stopped by the share still says what passed
     cmd = [sys.executable, "-m", "pytest", "-v", "-p", "no:cacheprovider", "--tb=line", "-rfE", "--durations=10",
            *files]
+    # KNARPE_GPU_TEST_K: a pytest -k expression, e.g. "cuda or gpu" for the CUDA-only tests of a file
+    # whose interpreter-run tests a previous run already passed on the card
+    if os.environ.get("KNARPE_GPU_TEST_K", "").strip():
+        cmd += ["-k", os.environ["KNARPE_GPU_TEST_K"].strip()]
     # one fixed config per kernel shape: autotuning every test's shape would take the phase's time
     env = dict(os.environ, TRITON_INTERPRET="0", PYTHONUNBUFFERED="1", KNARPE_AUTOTUNE="0",
                KNARPE_REPORT_FAILURES_NOW="1")  # tests/conftest.py: each failure's message at once
@@ -809,7 +813,8 @@ def run_gpu_tests(ctx) -> None:
     from benchmarks.bench_forward import _atomic_write_json
 
     _atomic_write_json(ctx.out / f"{ctx.slug}-gputests.json",
-                       {"files": files, "rc": rc, "summary": summary, "failures": failures, "messages": messages,
+                       {"files": files, "k": os.environ.get("KNARPE_GPU_TEST_K", "").strip() or None, "rc": rc,
+                        "summary": summary, "failures": failures, "messages": messages,
                         "counts": {o: len(ids) for o, ids in outcomes.items()}, "passed": outcomes["PASSED"],
                         "seconds": round(time.time() - t0, 1), "tail": lines[-60:]})
 

@@ -57,7 +57,7 @@ def test_hptr_calls_compile_and_fit_sm90(group, only, tmp_path):
     fp32 = [r for r in records if r["variant"].endswith("fp32") and r["constexprs"].get("DOT_PRECISION") == "ieee"]
     assert fp32 and all(r["constexprs"]["DOT_CHUNK"] == 32 for r in fp32), label
     for r in fp32:
-        assert r["stack_bytes"] <= (256 if group == "G6_forward" else 512), (r["variant"], r["stack_bytes"])
+        assert r["stack_bytes"] <= (64 if group == "G6_forward" else 512), (r["variant"], r["stack_bytes"])
     if group == "G6_backward":
         # with "ieee" fp32 dots (v10) the block-diagonal fp32 G = 6 backward fits at once; with
         # 3xTF32 (v5-v9) it needed 400 KiB and the compact variant ran instead (the fallback

@@ -423,26 +423,44 @@ def _cuda_session(seed, backend, B=2, A=5, M=12):
     return model, inputs, session
 
 
+def _flat(tensors):
+    return torch.cat([t.detach().flatten() for t in tensors])
+
+
 @needs_cuda
 @pytest.mark.parametrize("backend", ["reference", "triton"])
 def test_cuda_train_step_replays_equal_eager_steps(backend):
-    """A real graph: AdamW (capturable), forward, loss, backward and step per replay; the
-    parameters follow eager training on the same batches (the capture itself runs no step)."""
+    """A real graph: AdamW (capturable), forward, loss, backward and step per replay; the loss,
+    the gradients and the parameters follow eager training on the same batches (the capture
+    itself runs no step).
+
+    Why eps = 1e-6 and two parameter bounds: some gradients are zero in exact arithmetic (the
+    attention's key bias: softmax ignores a shift shared by all keys), so both runs hold only
+    rounding noise there (atomics: fp32 summation order differs), and AdamW at its default eps
+    (1e-8) turns noise into +-lr steps of random sign (session 29, H200: parameter rel err 1e-3
+    (reference) and 6e-3 (triton) per tensor). On the CPU, 1e-10 of gradient noise gives 8e-7
+    over all parameters and 9e-5 in the worst tensor at eps = 1e-6."""
     seed = fresh_seed()
     graphed, eager = _train_pair(seed, "cuda", backend)
     batches = [{k: v.cuda() for k, v in make_inputs(seed + i).items()} for i in range(4)]
-    opt_g = torch.optim.AdamW(graphed.parameters(), lr=1e-3, capturable=True)
-    opt_e = torch.optim.AdamW(eager.parameters(), lr=1e-3, capturable=True)
+    opt_g = torch.optim.AdamW(graphed.parameters(), lr=1e-3, eps=1e-6, capturable=True)
+    opt_e = torch.optim.AdamW(eager.parameters(), lr=1e-3, eps=1e-6, capturable=True)
 
     train = graphs.capture_train_step(graphed, opt_g, _train_loss, warmup=2, **batches[0])
     for _ in range(2):
         _eager_train_step(eager, opt_e, batches[0])
-    for batch in batches[1:]:
+    params_g, params_e = list(graphed.parameters()), list(eager.parameters())
+    for step, batch in enumerate(batches[1:]):
         loss = train(**batch).clone()
         want = _eager_train_step(eager, opt_e, batch)
-        msg = f"[{backend} seed={seed}]"
+        msg = f"[{backend} seed={seed} step {step}]"
         assert rel_err(loss, want) <= 1e-4, msg
-        assert _params_rel_err(graphed, eager) <= 1e-4, msg  # atomics: fp32 summation order differs
+        used = [(p, q) for p, q in zip(params_g, params_e) if q.grad is not None]  # (the anchors' unused RPE MLPs)
+        assert all(p.grad is not None for p, _ in used), msg
+        assert rel_err(_flat(p.grad for p, _ in used), _flat(q.grad for _, q in used)) <= 1e-4, msg
+        assert rel_err(_flat(params_g), _flat(params_e)) <= 1e-5, msg
+        assert _params_rel_err(graphed, eager) <= 1e-3, msg
+        assert all(int(opt_g.state[p]["step"]) == int(opt_e.state[q]["step"]) == step + 3 for p, q in used), msg
 
 
 @needs_cuda

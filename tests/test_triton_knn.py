@@ -186,8 +186,7 @@ SPLIT_CASES = [c for c in CASES if c[2] >= 100]
 @pytest.mark.parametrize("splits", [2, 3])
 @pytest.mark.parametrize("case", SPLIT_CASES, ids=[_case_id(c) for c in SPLIT_CASES])
 def test_split_key_ranges_match_oracle(case, splits, path, gen, monkeypatch):
-    """Keys split over several programs, then one merge launch (KNN_SPLITS; inside CUDA-graph
-    captures by default): the same selection, ties and limits included; a split may hold fewer
+    """Keys split over several programs, then one merge launch (KNN_SPLITS; off by default): the same selection, ties and limits included; a split may hold fewer
     valid keys than k, or none."""
     monkeypatch.setattr(knn_mod, "KNN_SPLITS", splits)
     calls = []
@@ -211,9 +210,11 @@ def test_split_key_ranges_match_oracle(case, splits, path, gen, monkeypatch):
 
 def test_split_count_heuristic(monkeypatch):
     cpu, cuda = torch.device("cpu"), torch.device("cuda")
+    monkeypatch.setattr(torch.cuda, "is_current_stream_capturing", lambda: True)
+    assert knn_mod.knn_split_count(32, 1128, cuda) == (1, 1128)  # off by default (session 29)
+    monkeypatch.setattr(knn_mod, "KNN_SPLITS", None)
     assert knn_mod.knn_split_count(32, 1128, cpu) == (1, 1128)  # the heuristic: in captures only
     monkeypatch.setattr(knn_mod, "sm_count", lambda device: 132)
-    monkeypatch.setattr(torch.cuda, "is_current_stream_capturing", lambda: True)
     # the streaming step's anchor selection (64 queries, 2 rows a block) and agents-to-map (4 a block)
     assert knn_mod.knn_split_count(32, 1128, cuda) == (4, 288)
     assert knn_mod.knn_split_count(16, 1064, cuda) == (4, 288)

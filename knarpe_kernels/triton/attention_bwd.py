@@ -55,9 +55,8 @@ from ..dispatch import autotune_on, interpreter_on
 from . import attention_fwd
 from .attention_fwd import (_is_pow2, _next_pow2, attention_core_forward, chunked_row_dots,
                             dropout_keep, frequency_table, head_rows, head_tile,
-                            heads_chunk, kv_tiles, mma, neighbour_chunk, neighbour_rows, pick_kernel,
-                            prune_tile_configs, query_frame, rpe_tile, seed_tensor, selection_slots, slot_poses,
-                            store_head_rows)
+                            heads_chunk, mma, neighbour_chunk, neighbour_poses, neighbour_rows, pick_kernel,
+                            prune_tile_configs, query_frame, rpe_tile, seed_tensor, store_head_rows)
 
 # Tests set this: every buffer the backward kernels must fully write starts as NaN, so an
 # element a kernel fails to write shows up (the atomic accumulator always starts at zero).
@@ -149,14 +148,14 @@ def _bwd_query_kernel(
     for start in range(0, K, BLOCK_K):
         # ---- the forward's chunk (the same function): selection, validity, rho, k and v ----
         if DOT_CHUNK > 0:
-            j, usable, nbr = selection_slots(start, row, K, N, idx_ptr, masked_ptr, BLOCK_K)
-            valid, rx, ry, ryaw = slot_poses(usable, nbr, N, pid_b, kv_invalid_ptr, kv_pose_base, qx, qy, qyaw,
-                                             cos_q, sin_q, HAS_INVALID)
+            j, valid, nbr, rx, ry, ryaw = neighbour_poses(
+                start, row, K, N, pid_b, idx_ptr, masked_ptr, kv_invalid_ptr, kv_pose_base,
+                qx, qy, qyaw, cos_q, sin_q, HAS_INVALID, BLOCK_K)
             rho = rpe_tile(rx, ry, ryaw, f_xy_ptr, D_RPE, U_PAD, BLOCK_K, qx.dtype)
             if not COMPACT:
-                k_tile, _ = kv_tiles(kv_base, nbr, usable, valid, d, d_ok, D)
                 kv_off = nbr[:, None] * (2 * D) + d[None, :]
                 kv_mask = valid[:, None] & d_ok[None, :]
+                k_tile = tl.load(kv_base + kv_off, mask=kv_mask, other=0.0)
         elif COMPACT:
             j, valid, nbr, rho = neighbour_rows(
                 start, row, K, N, pid_b, idx_ptr, masked_ptr, kv_invalid_ptr, kv_pose_base, f_xy_ptr,

@@ -143,31 +143,24 @@ def query_frame(q_pose_ptr, row):
 
 
 @triton.jit
-def selection_slots(start, row, K, N, idx_ptr, masked_ptr, BLOCK_K: tl.constexpr):
-    """Slots start .. start + BLOCK_K of one query's selection: (j, usable, nbr). usable: inside
-    the list, unmasked and naming a key inside kv; nbr: that key, 0 where not usable (never read
-    outside kv, whatever idx holds). Every other load of a chunk depends on these two, so the
-    forward kernels load the next chunk's slots while they work on this one."""
+def neighbour_poses(start, row, K, N, pid_b, idx_ptr, masked_ptr, kv_invalid_ptr, kv_pose_base,
+                    qx, qy, qyaw, cos_q, sin_q, HAS_INVALID: tl.constexpr, BLOCK_K: tl.constexpr):
+    """Slots start .. start + BLOCK_K of one query's selection: (j, valid, nbr, rx, ry, ryaw), the
+    neighbours' poses in the query's frame (poses' dtype). A slot is valid if it is in range,
+    unmasked, points inside kv, its key is not padding (HAS_INVALID) and its relative pose is
+    finite; invalid slots read nothing, point at key 0 and get a zero pose."""
     j = start + tl.arange(0, BLOCK_K)
     j_ok = j < K
     nbr = tl.load(idx_ptr + row * K + j, mask=j_ok, other=0).to(tl.int64)
-    usable = j_ok & (tl.load(masked_ptr + row * K + j, mask=j_ok, other=1) == 0) & (nbr >= 0) & (nbr < N)
-    nbr = tl.where(usable, nbr, 0)
-    return j, usable, nbr
-
-
-@triton.jit
-def slot_poses(usable, nbr, N, pid_b, kv_invalid_ptr, kv_pose_base, qx, qy, qyaw, cos_q, sin_q,
-               HAS_INVALID: tl.constexpr):
-    """(valid, rx, ry, ryaw): the slots' keys' poses in the query's frame (poses' dtype). A usable
-    slot is valid if its key is not padding (HAS_INVALID) and its relative pose is finite; the
-    others get a zero pose. The loads are masked by ``usable`` only, so none waits for another."""
-    valid = usable
+    valid = j_ok & (tl.load(masked_ptr + row * K + j, mask=j_ok, other=1) == 0)
+    valid = valid & (nbr >= 0) & (nbr < N)  # never read outside kv, whatever idx holds
+    nbr = tl.where(valid, nbr, 0)
     if HAS_INVALID:
-        valid = valid & (tl.load(kv_invalid_ptr + pid_b * N + nbr, mask=usable, other=1) == 0)
-    kx = tl.load(kv_pose_base + nbr * 3 + 0, mask=usable, other=0.0)
-    ky = tl.load(kv_pose_base + nbr * 3 + 1, mask=usable, other=0.0)
-    kyaw = tl.load(kv_pose_base + nbr * 3 + 2, mask=usable, other=0.0)
+        valid = valid & (tl.load(kv_invalid_ptr + pid_b * N + nbr, mask=valid, other=1) == 0)
+
+    kx = tl.load(kv_pose_base + nbr * 3 + 0, mask=valid, other=0.0)
+    ky = tl.load(kv_pose_base + nbr * 3 + 1, mask=valid, other=0.0)
+    kyaw = tl.load(kv_pose_base + nbr * 3 + 2, mask=valid, other=0.0)
     dx = kx - qx
     dy = ky - qy
     rx = cos_q * dx + sin_q * dy
@@ -178,48 +171,20 @@ def slot_poses(usable, nbr, N, pid_b, kv_invalid_ptr, kv_pose_base, qx, qy, qyaw
     rx = tl.where(valid, rx, 0.0)
     ry = tl.where(valid, ry, 0.0)
     ryaw = tl.where(valid, ryaw, 0.0)
-    return valid, rx, ry, ryaw
+    return j, valid, nbr, rx, ry, ryaw
 
 
 @triton.jit
 def neighbour_rows(start, row, K, N, pid_b, idx_ptr, masked_ptr, kv_invalid_ptr, kv_pose_base,
                    f_xy_ptr, qx, qy, qyaw, cos_q, sin_q, HAS_INVALID: tl.constexpr,
                    D_RPE: tl.constexpr, U_PAD: tl.constexpr, BLOCK_K: tl.constexpr):
-    """selection_slots, slot_poses and their encodings: (j, valid, nbr, rho [BLOCK_K, R_PAD] in the
-    poses' dtype; invalid slots have the rho of a zero pose). The forward and the backward read a
-    selection through these functions, so both see the same neighbours and encodings."""
-    j, usable, nbr = selection_slots(start, row, K, N, idx_ptr, masked_ptr, BLOCK_K)
-    valid, rx, ry, ryaw = slot_poses(usable, nbr, N, pid_b, kv_invalid_ptr, kv_pose_base, qx, qy, qyaw,
-                                     cos_q, sin_q, HAS_INVALID)
+    """neighbour_poses and their encodings: (j, valid, nbr, rho [BLOCK_K, R_PAD] in the poses'
+    dtype; invalid slots have the rho of a zero pose). The forward and the backward read a
+    selection through this one function, so both see the same neighbours and encodings."""
+    j, valid, nbr, rx, ry, ryaw = neighbour_poses(start, row, K, N, pid_b, idx_ptr, masked_ptr, kv_invalid_ptr,
+                                                  kv_pose_base, qx, qy, qyaw, cos_q, sin_q, HAS_INVALID, BLOCK_K)
     rho = rpe_tile(rx, ry, ryaw, f_xy_ptr, D_RPE, U_PAD, BLOCK_K, qx.dtype)
     return j, valid, nbr, rho
-
-
-@triton.jit
-def kv_tiles(kv_base, nbr, usable, valid, d, d_ok, D: tl.constexpr):
-    """The slots' keys' k and v tiles [BLOCK_K, D_PAD] (kv_proj rows, row stride 2 D): loaded under
-    ``usable`` (in flight with the poses, not after them), zeroed where the slot is not valid
-    (padding keys may hold NaN). A caller that uses one of the two never loads the other."""
-    kv_off = nbr[:, None] * (2 * D) + d[None, :]
-    kv_mask = usable[:, None] & d_ok[None, :]
-    k_tile = tl.load(kv_base + kv_off, mask=kv_mask, other=0.0)
-    v_tile = tl.load(kv_base + kv_off + D, mask=kv_mask, other=0.0)
-    k_tile = tl.where(valid[:, None], k_tile, tl.zeros_like(k_tile))
-    v_tile = tl.where(valid[:, None], v_tile, tl.zeros_like(v_tile))
-    return k_tile, v_tile
-
-
-@triton.jit
-def slot_chunk(usable, nbr, N, pid_b, kv_invalid_ptr, kv_base, kv_pose_base, f_xy_ptr, qx, qy, qyaw, cos_q, sin_q,
-               d, d_ok, HAS_INVALID: tl.constexpr, D: tl.constexpr, D_RPE: tl.constexpr, U_PAD: tl.constexpr,
-               BLOCK_K: tl.constexpr):
-    """(valid, rho, k_tile, v_tile) of slots from selection_slots: slot_poses, the encodings and
-    kv_tiles."""
-    valid, rx, ry, ryaw = slot_poses(usable, nbr, N, pid_b, kv_invalid_ptr, kv_pose_base, qx, qy, qyaw,
-                                     cos_q, sin_q, HAS_INVALID)
-    rho = rpe_tile(rx, ry, ryaw, f_xy_ptr, D_RPE, U_PAD, BLOCK_K, qx.dtype)
-    k_tile, v_tile = kv_tiles(kv_base, nbr, usable, valid, d, d_ok, D)
-    return valid, rho, k_tile, v_tile
 
 
 @triton.jit
@@ -227,12 +192,14 @@ def neighbour_chunk(start, row, K, N, pid_b, idx_ptr, masked_ptr, kv_invalid_ptr
                     f_xy_ptr, qx, qy, qyaw, cos_q, sin_q, d, d_ok, HAS_INVALID: tl.constexpr, D: tl.constexpr,
                     D_RPE: tl.constexpr, U_PAD: tl.constexpr, BLOCK_K: tl.constexpr):
     """neighbour_rows plus the neighbours' k and v tiles [BLOCK_K, D_PAD] (zeros for invalid slots):
-    returns (j, valid, nbr, rho, k_tile, v_tile). The forward and the backward read a selection
-    through these functions, so both see the same neighbours and encodings."""
-    j, usable, nbr = selection_slots(start, row, K, N, idx_ptr, masked_ptr, BLOCK_K)
-    valid, rho, k_tile, v_tile = slot_chunk(usable, nbr, N, pid_b, kv_invalid_ptr, kv_base, kv_pose_base, f_xy_ptr,
-                                            qx, qy, qyaw, cos_q, sin_q, d, d_ok, HAS_INVALID, D, D_RPE, U_PAD,
-                                            BLOCK_K)
+    returns (j, valid, nbr, rho, k_tile, v_tile)."""
+    j, valid, nbr, rho = neighbour_rows(start, row, K, N, pid_b, idx_ptr, masked_ptr, kv_invalid_ptr,
+                                        kv_pose_base, f_xy_ptr, qx, qy, qyaw, cos_q, sin_q, HAS_INVALID,
+                                        D_RPE, U_PAD, BLOCK_K)
+    kv_off = nbr[:, None] * (2 * D) + d[None, :]
+    kv_mask = valid[:, None] & d_ok[None, :]
+    k_tile = tl.load(kv_base + kv_off, mask=kv_mask, other=0.0)
+    v_tile = tl.load(kv_base + kv_off + D, mask=kv_mask, other=0.0)
     return j, valid, nbr, rho, k_tile, v_tile
 
 
@@ -458,32 +425,31 @@ def _knarpe_fwd_kernel(
     if DROPOUT:
         seed = tl.load(seed_ptr)  # a device tensor: no host sync, a new draw per CUDA-graph replay
     # split_len is a multiple of every BLOCK_K, so no chunk straddles two splits
-    first = pid_s * split_len
-    j, usable, nbr = selection_slots(first, row, K, N, idx_ptr, masked_ptr, BLOCK_K)
-    for start in range(first, tl.minimum(first + split_len, K), BLOCK_K):
-        # the next chunk's slots load while this chunk is computed (every other load waits on them)
-        j_next, usable_next, nbr_next = selection_slots(start + BLOCK_K, row, K, N, idx_ptr, masked_ptr, BLOCK_K)
+    for start in range(pid_s * split_len, tl.minimum(pid_s * split_len + split_len, K), BLOCK_K):
         if DOT_CHUNK > 0:
-            valid, rx, ry, ryaw = slot_poses(usable, nbr, N, pid_b, kv_invalid_ptr, kv_pose_base, qx, qy, qyaw,
-                                             cos_q, sin_q, HAS_INVALID)
+            j, valid, nbr, rx, ry, ryaw = neighbour_poses(
+                start, row, K, N, pid_b, idx_ptr, masked_ptr, kv_invalid_ptr, kv_pose_base,
+                qx, qy, qyaw, cos_q, sin_q, HAS_INVALID, BLOCK_K)
             logits, _ = chunked_row_dots(q_ptr, qhat_ptr, q_ptr, qhat_ptr, row, kv_base, nbr, valid, rx, ry, ryaw,
                                          f_xy_ptr, r, r_g, r_h, r_ok, G, H, DH, D_RPE, U_PAD, GH_PAD, BLOCK_K,
                                          DOT_CHUNK, ACC, False)
             rho_c = rpe_tile(rx, ry, ryaw, f_xy_ptr, D_RPE, U_PAD, BLOCK_K, qx.dtype).to(q_ptr.dtype.element_ty)
             if not COMPACT:
-                _, v_tile = kv_tiles(kv_base, nbr, usable, valid, d, d_ok, D)
+                v_tile = tl.load(kv_base + nbr[:, None] * (2 * D) + D + d[None, :],
+                                 mask=valid[:, None] & d_ok[None, :], other=0.0)
         elif COMPACT:
-            valid, rx, ry, ryaw = slot_poses(usable, nbr, N, pid_b, kv_invalid_ptr, kv_pose_base, qx, qy, qyaw,
-                                             cos_q, sin_q, HAS_INVALID)
-            rho_c = rpe_tile(rx, ry, ryaw, f_xy_ptr, D_RPE, U_PAD, BLOCK_K, qx.dtype).to(qhat.dtype)
+            j, valid, nbr, rho = neighbour_rows(
+                start, row, K, N, pid_b, idx_ptr, masked_ptr, kv_invalid_ptr, kv_pose_base, f_xy_ptr,
+                qx, qy, qyaw, cos_q, sin_q, HAS_INVALID, D_RPE, U_PAD, BLOCK_K)
+            rho_c = rho.to(qhat.dtype)  # the dtype of the dots
             logits = mma(qhat, tl.trans(rho_c), DOT_PRECISION, DOT_UPCAST)  # [GH_PAD, BLOCK_K]
             for hh in tl.static_range(H):  # each row keeps the product with its own head's keys
                 k_h = head_tile(kv_base, nbr, valid, hh * DH, dh, D)
                 logits += tl.where((r_h == hh)[:, None], mma(q_rows, tl.trans(k_h), DOT_PRECISION, DOT_UPCAST), 0.0)
         else:
-            valid, rho, k_tile, v_tile = slot_chunk(usable, nbr, N, pid_b, kv_invalid_ptr, kv_base, kv_pose_base,
-                                                    f_xy_ptr, qx, qy, qyaw, cos_q, sin_q, d, d_ok, HAS_INVALID, D,
-                                                    D_RPE, U_PAD, BLOCK_K)
+            j, valid, nbr, rho, k_tile, v_tile = neighbour_chunk(
+                start, row, K, N, pid_b, idx_ptr, masked_ptr, kv_invalid_ptr, kv_base, kv_pose_base, f_xy_ptr,
+                qx, qy, qyaw, cos_q, sin_q, d, d_ok, HAS_INVALID, D, D_RPE, U_PAD, BLOCK_K)
             rho_c = rho.to(qhat.dtype)  # the dtype of the dots
             logits = mma(q_rows, tl.trans(k_tile), DOT_PRECISION, DOT_UPCAST)
             logits += mma(qhat, tl.trans(rho_c), DOT_PRECISION, DOT_UPCAST)  # [GH_PAD, BLOCK_K]
@@ -508,7 +474,6 @@ def _knarpe_fwd_kernel(
             acc_v += mma(p.to(v_tile.dtype), v_tile, DOT_PRECISION, DOT_UPCAST)
         acc_r = acc_r * scale[:, None] + mma(p.to(rho_c.dtype), rho_c, DOT_PRECISION, DOT_UPCAST)
         m_i = m_new
-        j, usable, nbr = j_next, usable_next, nbr_next
 
     # ---- epilogue: normalise, keep each row's own head, store ----------------------------
     has_nbr = l_i > 0.0
@@ -567,13 +532,10 @@ def _knarpe_fwd_heads_kernel(
     acc_r = tl.zeros((R_PAD, H), ACC)
     if DROPOUT:
         seed = tl.load(seed_ptr)
-    first = pid_s * split_len
-    j, usable, nbr = selection_slots(first, row, K, N, idx_ptr, masked_ptr, BLOCK_K)
-    for start in range(first, tl.minimum(first + split_len, K), BLOCK_K):
-        # the next chunk's slots load while this chunk is computed (every other load waits on them)
-        j_next, usable_next, nbr_next = selection_slots(start + BLOCK_K, row, K, N, idx_ptr, masked_ptr, BLOCK_K)
-        valid, rho, k_tile, v_tile = slot_chunk(usable, nbr, N, pid_b, f_xy_ptr, kv_base, kv_pose_base, f_xy_ptr,
-                                                qx, qy, qyaw, cos_q, sin_q, d, d_ok, False, D, D_RPE, U_PAD, BLOCK_K)
+    for start in range(pid_s * split_len, tl.minimum(pid_s * split_len + split_len, K), BLOCK_K):
+        j, valid, nbr, rho, k_tile, v_tile = neighbour_chunk(
+            start, row, K, N, pid_b, idx_ptr, masked_ptr, f_xy_ptr, kv_base, kv_pose_base, f_xy_ptr,
+            qx, qy, qyaw, cos_q, sin_q, d, d_ok, False, D, D_RPE, U_PAD, BLOCK_K)
         rho_c, k3, v3, logits = heads_chunk(rho, k_tile, v_tile, q3, qhat_t, q_ptr, H, DH, BLOCK_K, ACC)
         logits = tl.where(valid[:, None], logits, -float("inf"))  # [BLOCK_K, H]
 
@@ -589,7 +551,6 @@ def _knarpe_fwd_heads_kernel(
         acc_v = acc_v * scale[:, None] + tl.sum(p[:, :, None] * v3, axis=0)
         acc_r = acc_r * scale[None, :] + tl.sum(p[:, None, :] * rho_c[:, :, None], axis=0)
         m_i = m_new
-        j, usable, nbr = j_next, usable_next, nbr_next
 
     has_nbr = l_i > 0.0
     inv_l = tl.where(has_nbr, 1.0 / tl.where(has_nbr, l_i, 1.0), 0.0)

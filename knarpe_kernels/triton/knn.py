@@ -572,22 +572,27 @@ def sm_count(device: torch.device) -> int:
 
 
 # Splitting each query block's keys over several programs, then merging their lists (one more
-# launch): None = inside CUDA-graph captures only, by knn_split_count's heuristic (eager calls are
-# bound by the host's launch cost, session 2); an int forces that many splits (tests; 1: never).
-# The streaming step's five selections had 3-32 programs each on 132 SMs, 27 us a call (session 28).
-KNN_SPLITS = None
+# launch): 1 = never (the default); None = inside CUDA-graph captures only, by knn_split_count's
+# heuristic (eager calls are bound by the host's launch cost, session 2); an int > 1 forces that
+# many splits (tests). Off since session 29 (H200, graphed 64-agent streaming step): the heuristic's
+# splits cut the five selections from 134 to 84 us but the three merges cost 85 us (one program per
+# row block, S sequential bitonic merges), the step went 1.197 -> 1.273 ms with v15 (of which the
+# selection's part was +35 us).
+KNN_SPLITS = 1
 KNN_SPLIT_MIN_KEYS = 256  # keys per split at least (a guess: not yet timed on a GPU)
 
 
 def knn_split_count(num_tiles: int, N: int, device: torch.device):
-    """(splits, keys per split: a multiple of 32) of one selection call with ``num_tiles`` row
-    blocks; never more splits than about 2 programs per SM need."""
+    """(splits, keys per split: N unsplit, else a multiple of 32) of one selection call with
+    ``num_tiles`` row blocks; never more splits than about 2 programs per SM need."""
     want = KNN_SPLITS
     if want is None:
         if device.type != "cuda" or not torch.cuda.is_current_stream_capturing():
             return 1, N
         want = min(triton.cdiv(2 * sm_count(device), max(1, num_tiles)), max(1, N // KNN_SPLIT_MIN_KEYS))
-    want = max(1, min(int(want), triton.cdiv(N, 32)))
+    want = min(int(want), triton.cdiv(N, 32))
+    if want <= 1:
+        return 1, N
     split_len = triton.cdiv(triton.cdiv(N, want), 32) * 32
     return triton.cdiv(N, split_len), split_len
 

@@ -41,6 +41,8 @@ model, entered inside every timed call):
   train_graphed   the same step captured whole (hptr.graphs.capture_train_step, AdamW
                   capturable): replays of forward, loss, backward and optimizer step (CUDA);
                   capture_peak_mib / static_mib: the memory of the warm-up and capture
+  train_compiled  the train step with the model compiled by torch.compile (inductor, fullgraph,
+                  static shapes; AOTAutograd's backward), AdamW eager; first scene only (CUDA)
   check           (one row per scene x dtype) relative errors of both backends' offline outputs
                   against the reference backend in fp32, and stream == offline
   kernels         (first scene only) CUDA kernels launched by one eager step / forward (profiler)
@@ -86,7 +88,7 @@ ROOT = Path(__file__).resolve().parents[1]
 BACKENDS = ("triton", "reference")
 DTYPES = ("bf16", "fp32")
 INFER_MEASURES = ("offline", "offline_graphed", "stream", "stream_graphed")
-COMPILED_MEASURES = ("stream_compiled_graphed", "stream_frozen_graphed", "offline_compiled_graphed")
+COMPILED_MEASURES = ("stream_compiled_graphed", "stream_frozen_graphed", "offline_compiled_graphed", "train_compiled")
 TRAIN_MEASURES = ("train", "train_graphed")
 MEASURES = ("check",) + INFER_MEASURES + TRAIN_MEASURES + COMPILED_MEASURES + ("kernels",)
 SCENES_FULL = [(64, 1024), (128, 1024), (256, 1024), (512, 1024), (64, 4096), (128, 4096), (256, 4096),
@@ -523,7 +525,7 @@ class Worker:
                 row.setdefault("status", "ok")
         except Exception as exc:  # noqa: BLE001 - every item is caught and recorded
             oom = isinstance(exc, getattr(torch.cuda, "OutOfMemoryError", ())) or "out of memory" in str(exc)
-            refused = item["measure"] in TRAIN_MEASURES and "cannot run this call" in str(exc)
+            refused = item["measure"] in TRAIN_MEASURES + ("train_compiled",) and "cannot run this call" in str(exc)
             row.update(status="oom" if oom else ("refused" if refused else "error"), error=err_str(exc),
                        traceback=traceback.format_exc(limit=6)[-2000:])
             if refused:
@@ -689,6 +691,28 @@ class Worker:
             opt.zero_grad(set_to_none=True)
             return None
 
+        self.measure_fn(fn, row)
+        row["params_finite_after"] = all(bool(self.torch.isfinite(p).all()) for p in model.parameters())
+
+    def _m_train_compiled(self, item, row):
+        """The eager training step with the model compiled by torch.compile (inductor, fullgraph,
+        static shapes; forward and backward through AOTAutograd): what a user whose batches vary
+        in size can do instead of a CUDA graph. AdamW stays eager (foreach)."""
+        model, opt, inputs = self._train_setup(item, row, capturable=False)
+        compiled = self.torch.compile(model, fullgraph=True, dynamic=False)
+
+        def fn():
+            with self.autocast(item["dtype"]):
+                loss = _train_loss(compiled(**inputs))
+            loss.backward()
+            opt.step()
+            opt.zero_grad(set_to_none=True)
+            return None
+
+        t0 = time.perf_counter()
+        fn()  # compiles forward and backward
+        self.sync()
+        row["compile_s"] = round(time.perf_counter() - t0, 3)
         self.measure_fn(fn, row)
         row["params_finite_after"] = all(bool(self.torch.isfinite(p).all()) for p in model.parameters())
 
@@ -1192,6 +1216,11 @@ def summarize(rows: List[Dict[str, Any]]) -> Dict[str, Any]:
     target("training step <= 1/3 of the memory", tr and tr.get("memory_ratio"), TARGETS["memory_train"], "le")
     target("training step, graphed (both backends), >= 3x faster", tg and tg.get("speedup"), TARGETS["speedup_train"],
            "ge", "hptr.graphs.capture_train_step: forward, loss, backward, AdamW step as one CUDA graph")
+    tc = find("train_compiled", A=A0, M=M0)
+    target("training step, compiled (both backends), >= 3x faster", tc and tc.get("speedup"), TARGETS["speedup_train"],
+           "ge", "torch.compile of the model (inductor), forward and backward; AdamW eager")
+    target("training step, compiled, <= 1/3 of the memory", tc and tc.get("memory_ratio"), TARGETS["memory_train"],
+           "le")
 
     scaling = []
     for backend in BACKENDS:

@@ -38,9 +38,9 @@ if [ "$B" -gt 60 ]; then
 fi
 # the first training item compiles and autotunes the backward (~60 s): the bench's own budget
 # stops starting items well before the timeout
-L=$(left); B=$(cap $(( L * 45 / 100 )) 130)
+L=$(left); B=$(cap $(( L * 50 / 100 )) 200)
 if [ "$B" -gt 60 ]; then
-  timeout "$B" python benchmarks/bench_hptr.py --quick --measures train_graphed --dtypes bf16 \
+  timeout "$B" python benchmarks/bench_hptr.py --quick --measures train_graphed,train_compiled --dtypes bf16 \
     --budget-s $((B - 50)) --out "$OUT"/ht > "$OUT"/ht.log 2>&1; echo "ht rc $? left $(left)"
 fi
 L=$(left); B=$(( L - 20 ))

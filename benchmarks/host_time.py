@@ -2,7 +2,7 @@
 
     python benchmarks/host_time.py                 # KNARPE layers of the paper's cases + a tiny HPTR model
     python benchmarks/host_time.py --iters 50 --profile enhance-TL
-    python benchmarks/host_time.py --count-launches   # kernel launches of one HPTR streaming step
+    python benchmarks/host_time.py --count-launches   # kernel launches of one HPTR streaming / training step
 
 What it measures: the Python and aten work around the kernels of one eager inference call
 (argument checks, backend choice, projections, launch set-up, epilogue), which bounds how fast an
@@ -200,6 +200,53 @@ def count_step_launches(backend: str, precision: str, capture: bool, agents: int
             "weight_casts": counts["weight_casts"], "pins": len(pins)}
 
 
+def count_train_launches(backend: str, agents: int = 16, polylines: int = 64) -> Dict:
+    """Kernel launches of one fp32 HPTR training step (WOMD configuration, train mode: forward,
+    the stand-in loss, backward), counted on the CPU as :func:`count_step_launches` counts
+    (aten ops that are not views, Triton launches), forward and backward apart. The second of
+    two steps is counted (the first fills the caches); counts do not depend on the sizes.
+    Gradients start as None, as ``zero_grad()`` leaves them; the optimizer step is left out
+    (CUDA's foreach AdamW is a few launches)."""
+    import collections
+
+    import triton.runtime.interpreter as interpreter
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    import hptr
+    from benchmarks.bench_hptr import make_scene
+
+    counts: collections.Counter = collections.Counter()
+    phase = ["forward"]
+
+    class Count(TorchDispatchMode):
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            if func.namespace == "aten" and func.__name__.split(".")[0] not in _VIEW_OPS:
+                counts[phase[0] + " aten"] += 1
+            return func(*args, **(kwargs or {}))
+
+    inputs = make_scene(agents, polylines, n_tl=8, seed=0)
+    model = hptr.HPTR(backend=backend).train()
+    run = interpreter.InterpretedFunction.run
+    interpreter.InterpretedFunction.run = lambda self, *a, **k: counts.update([phase[0] + " triton"])
+    try:
+        for _ in range(2):
+            counts.clear()
+            model.zero_grad(set_to_none=True)
+            with Count():
+                phase[0] = "forward"
+                _, conf, pred = model(**inputs)
+                loss = conf.float().square().mean() + pred.float().square().mean()
+                phase[0] = "backward"
+                loss.backward()
+    finally:
+        interpreter.InterpretedFunction.run = run
+    out = {"backend": backend}
+    for ph in ("forward", "backward"):
+        out[ph] = {"aten": counts[ph + " aten"], "triton": counts[ph + " triton"],
+                   "launches": counts[ph + " aten"] + counts[ph + " triton"]}
+    return out
+
+
 def main(argv=None) -> int:
     from benchmarks import cases as C
 
@@ -209,7 +256,7 @@ def main(argv=None) -> int:
     p.add_argument("--no-hptr", action="store_true", help="only the KNARPE layers")
     p.add_argument("--count-launches", action="store_true",
                    help="only count the kernel launches of one HPTR streaming step (both backends, fp32/bf16, "
-                        "eager and as captured)")
+                        "eager and as captured) and of one fp32 training step")
     p.add_argument("--profile", default=None, metavar="CASE", choices=[c.name for c in C.CASES],
                    help="cProfile one layer case (by name)")
     args = p.parse_args(argv)
@@ -228,6 +275,14 @@ def main(argv=None) -> int:
                     r = count_step_launches(backend, precision, capture)
                     print(f"  {backend:10s} {precision:9s} {r['mode']:8s} {r['launches']:8d} {r['aten']:6d} "
                           f"{r['triton']:6d} {r['weight_casts']:12d} {r['pins']:5d}")
+        print("kernel launches of one fp32 HPTR training step, eager (forward and stand-in loss / backward):")
+        print(f"  {'backend':10s} {'forward':>8s} {'(aten':>6s} {'triton)':>8s} {'backward':>9s} {'(aten':>6s} "
+              f"{'triton)':>8s}")
+        for backend in ("triton", "reference"):
+            r = count_train_launches(backend)
+            f, b = r["forward"], r["backward"]
+            print(f"  {backend:10s} {f['launches']:8d} {f['aten']:6d} {f['triton']:8d} {b['launches']:9d} "
+                  f"{b['aten']:6d} {b['triton']:8d}")
         return 0
     rows = layer_rows(args.iters) + ([] if args.no_hptr else hptr_rows(args.iters))
     print(f"host time per eager inference call, kernels stubbed ({torch.get_num_threads()} thread(s), "

@@ -681,8 +681,9 @@ def capture_train_step(model: torch.nn.Module, optimizer: torch.optim.Optimizer,
         for batch in loader:                      # padded to the captured sizes
             loss = train(**batch)                 # static: clone it to keep it
 
-    The eager step is bound by the host (~3000 small launches for the WOMD model: ~130 ms a step
-    on the device machine of session 28, whichever backend); a replay launches none of them.
+    The eager step is bound by the host (~3000 small launches for the WOMD model: ~140-175 ms a
+    step on the device machine of session 29, whichever backend); a replay launches none of them
+    (13.0 ms for the triton backend, 18.3 for the reference, bf16, 64 agents, H200).
 
     What the capture fixes and what it does not:
 

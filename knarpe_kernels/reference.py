@@ -150,16 +150,16 @@ def to_internal_rpe_order(x: Tensor) -> Tensor:
     """Reorder the last (d_rpe) axis from the published channel order to the kernels' internal
     one (cos and sin of each angle side by side; see ``triton.attention_fwd.internal_rpe_order``).
 
-    Views and one concatenation only: no index tensor, so it traces, exports and captures as is.
+    Views, two concatenations and a stack: no index tensor, so it traces, exports and captures
+    as is; three launches forward and one (the split's cat) backward, where slices and
+    transposing copies cost ~9 on the weights of every training call.
     """
     d_rpe = x.shape[-1]
     n8, n4 = d_rpe // 8, d_rpe // 4
-
-    def interleave(t: Tensor, n: int) -> Tensor:  # [cos_0..cos_n-1, sin_0..sin_n-1] -> pairs
-        return t.unflatten(-1, (2, n)).transpose(-1, -2).flatten(-2)
-
-    return torch.cat([interleave(x[..., :n4], n8), interleave(x[..., n4:2 * n4], n8),
-                      interleave(x[..., 2 * n4:], n4)], dim=-1)
+    # published: [cos x (n8), sin x (n8), cos y (n8), sin y (n8), cos yaw (n4), sin yaw (n4)]
+    cos_x, sin_x, cos_y, sin_y, cos_yaw, sin_yaw = x.split([n8, n8, n8, n8, n4, n4], dim=-1)
+    cos, sin = torch.cat([cos_x, cos_y, cos_yaw], dim=-1), torch.cat([sin_x, sin_y, sin_yaw], dim=-1)
+    return torch.stack([cos, sin], dim=-1).flatten(-2)  # internal: (cos_i, sin_i) side by side
 
 
 def core_dropout_keep(shape, dropout_p: float, seed: Tensor, device) -> Optional[Tensor]:

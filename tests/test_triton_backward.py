@@ -9,7 +9,8 @@
 * dropout: the keep rate, and the core's gradients against a torch computation that rebuilds
   the kernel's dropout mask from the same Philox offsets;
 * the deterministic scatter against the atomic one (bitwise run-to-run only on CUDA);
-* NaN features of masked / invalid tokens never leak; double backward raises.
+* NaN features of masked / invalid tokens never leak; double backward raises;
+* a training call's backward takes each packed weight apart once (no slice per block).
 
 Every buffer the kernels must fully write starts as NaN (POISON_OUTPUTS). Seeds are fresh per
 run and printed in failure messages (KNARPE_TEST_SEED replays one).
@@ -718,3 +719,30 @@ def test_dispatch_allows_triton_with_grad():
     q = torch.randn(1, 2, 32, device=DEVICE, requires_grad=True)
     choice = kk.explain_backend(q, d_model=32, n_head=2, backend="triton", needs_grad=True)
     assert choice.chosen == "triton"
+
+
+@pytest.mark.parametrize("G", [None, 6], ids=["G1-3d", "G6"])
+def test_backward_takes_each_packed_weight_apart_once(G):
+    """Training calls split the packed weights (in_proj q / kv rows, the relative-pose weight's
+    key / value rows and its channel reorder) once each: a slice per block would cost a zero fill
+    and a copy each in the backward (``slice_backward``, as would ``select_backward`` for the 3-D
+    call's output), plus a sum per weight. Only ``rpe_bias``'s value rows are sliced."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    seed = fresh_seed()
+    scene = make_scene(seed, B=1, M=5, N=9, D=32, G=G, dtype=torch.float32)
+    module = kk.KnarpeAttention(32, 2, backend="triton").train().to(DEVICE)
+    q = scene["q"].to(DEVICE).requires_grad_()
+    ops = []
+
+    class Record(TorchDispatchMode):
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            ops.append(func.__name__.split(".")[0])
+            return func(*args, **(kwargs or {}))
+
+    out = module(q, scene["kv"].to(DEVICE), scene["q_pose"].to(DEVICE), scene["kv_pose"].to(DEVICE), 4)
+    loss = out.float().square().sum()
+    with Record():
+        loss.backward()
+    assert ops.count("slice_backward") == 1 and "select_backward" not in ops, (seed, sorted(set(ops)))
+    assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in module.parameters()), seed

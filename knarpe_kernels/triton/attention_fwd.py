@@ -1174,8 +1174,26 @@ def frequency_table(d_rpe: int, dtype: torch.dtype, device) -> torch.Tensor:
     return table
 
 
+def derived_rows(weight, tag, sections, finish, rowwise=None):
+    """``finish(i, rowwise(weight).split(sections)[i])`` for each row block i, a derived tensor
+    (cached on the weight in eager inference; ``rowwise``: a function acting on each row alone,
+    default none). While autograd tracks the weight, one split feeds them all: its backward is one
+    cat, where a slice per block would cost a zero fill and a copy each, and their sum another
+    launch (session 29: ~20 of a KNARPE call's ~60 backward ops were those)."""
+    rowwise = rowwise or (lambda t: t)
+    if tracked(weight):
+        return tuple(finish(i, rows) for i, rows in enumerate(rowwise(weight).split(sections)))
+    starts = [0]
+    for size in sections[:-1]:
+        starts.append(starts[-1] + size)
+    return tuple(derived(weight, (tag, i),
+                         lambda i=i, start=start, size=size: finish(i, rowwise(weight.narrow(0, start, size))))
+                 for i, (start, size) in enumerate(zip(starts, sections)))
+
+
 def project_inputs(q, kv, in_proj_weight, in_proj_bias, rpe_weight, n_head):
-    """The per-token GEMMs before the kernel: q_scaled, qhat (internal order), kv_proj, w_rpe."""
+    """The per-token GEMMs before the kernel: (q_scaled, qhat, kv_proj, (w_rpe_k, w_rpe_v)), the
+    last the relative-pose weight's key and value rows in the internal channel order."""
     B, M, G, D = q.shape
     H = n_head
     DH = D // H
@@ -1183,19 +1201,21 @@ def project_inputs(q, kv, in_proj_weight, in_proj_bias, rpe_weight, n_head):
     device = q.device
     cdtype = torch.get_autocast_dtype(device.type) if autocast_on(device.type) else q.dtype
     scale = 1.0 / math.sqrt(DH)
+
+    def q_scaled_then_kv(i, rows):  # 1/sqrt(d_head) folded into the q rows: one launch less per call
+        return ((rows * scale) if i == 0 else rows).to(cdtype)
+
     with torch.autocast(device.type, enabled=False):
-        # 1/sqrt(d_head) folded into the q rows of the weight: one launch less per call
-        w_q = derived(in_proj_weight, ("q_scaled", cdtype), lambda: (in_proj_weight[:D] * scale).to(cdtype))
-        w_kv = derived(in_proj_weight, ("kv", cdtype), lambda: in_proj_weight[D:].to(cdtype))
+        w_q, w_kv = derived_rows(in_proj_weight, ("q_scaled, kv", cdtype), [D, 2 * D], q_scaled_then_kv)
         b_q = b_kv = None
         if in_proj_bias is not None:
-            b_q = derived(in_proj_bias, ("q_scaled", cdtype), lambda: (in_proj_bias[:D] * scale).to(cdtype))
-            b_kv = derived(in_proj_bias, ("kv", cdtype), lambda: in_proj_bias[D:].to(cdtype))
+            b_q, b_kv = derived_rows(in_proj_bias, ("q_scaled, kv", cdtype), [D, 2 * D], q_scaled_then_kv)
         q_c = q.to(cdtype)
         q_scaled = F.linear(q_c, w_q, b_q).contiguous()  # [B, M, G, D]
         kv_proj = F.linear(kv.to(cdtype), w_kv, b_kv).contiguous()  # [B, N, 2D]
-        # internal channel order (views and one cat, no index tensor)
-        w_rpe = derived(rpe_weight, ("internal", cdtype), lambda: to_internal_rpe_order(rpe_weight).to(cdtype))
+        # internal channel order (views and one cat, no index tensor), by rows (it reorders columns)
+        w_rpe_k, w_rpe_v = derived_rows(rpe_weight, ("internal", cdtype), [D, D], lambda i, rows: rows,
+                                        rowwise=lambda w: to_internal_rpe_order(w).to(cdtype))
         inference = not tracked(q, in_proj_weight, in_proj_bias, rpe_weight)
         if cdtype in (torch.bfloat16, torch.float16) and inference:
             # inference in 16 bits: qhat straight from q with the folded weight W^k_h^T W^q_h / sqrt(d_head),
@@ -1210,7 +1230,7 @@ def project_inputs(q, kv, in_proj_weight, in_proj_bias, rpe_weight, n_head):
             qhat = F.linear(q_c, w_hat, b_hat).view(B, M, G, H, d_rpe)
         else:
             # qhat_gh = W^k_h^T q_gh: [H, B*M*G, DH] @ [H, DH, d_rpe]
-            q_heads, w_k = q_scaled.view(-1, H, DH).transpose(0, 1), w_rpe[:D].view(H, DH, d_rpe)
+            q_heads, w_k = q_scaled.view(-1, H, DH).transpose(0, 1), w_rpe_k.view(H, DH, d_rpe)
             if not inference or torch.compiler.is_compiling():
                 qhat = torch.bmm(q_heads, w_k).transpose(0, 1).reshape(B, M, G, H, d_rpe).contiguous()
             else:
@@ -1218,7 +1238,7 @@ def project_inputs(q, kv, in_proj_weight, in_proj_bias, rpe_weight, n_head):
                 qhat = torch.empty(B * M * G, H, d_rpe, dtype=q_scaled.dtype, device=device)
                 torch.bmm(q_heads, w_k, out=qhat.transpose(0, 1))
                 qhat = qhat.view(B, M, G, H, d_rpe)
-    return q_scaled, qhat, kv_proj, w_rpe
+    return q_scaled, qhat, kv_proj, (w_rpe_k, w_rpe_v)
 
 
 def _rpe_key_weight(rpe_weight, n_head, acc):
@@ -1243,7 +1263,7 @@ def _qhat_bias(in_proj_bias, rpe_weight, n_head, scale):
     return torch.bmm(b_q, _rpe_key_weight(rpe_weight, n_head, acc)).reshape(-1)
 
 
-def finish_output(z, sigma, kept, lse, w_rpe, rpe_bias, out_proj_weight, out_proj_bias, q_invalid, n_head,
+def finish_output(z, sigma, kept, lse, w_rpe_v, rpe_bias, out_proj_weight, out_proj_bias, q_invalid, n_head,
                   dropout_p: float = 0.0):
     """z + W^v_h sigma + b^v * kept -> out projection -> exact zeros for queries with no neighbour.
 
@@ -1257,13 +1277,13 @@ def finish_output(z, sigma, kept, lse, w_rpe, rpe_bias, out_proj_weight, out_pro
     H = n_head
     DH = D // H
     d_rpe = sigma.shape[-1]
-    cdtype = w_rpe.dtype
+    cdtype = w_rpe_v.dtype
     weights = (rpe_bias, out_proj_weight, out_proj_bias)
     exact_kept = dropout_p == 0.0 and not tracked(z, sigma, kept, *weights)
     with torch.autocast(z.device.type, enabled=False):
-        wv = w_rpe[D:].view(H, DH, d_rpe)
+        wv = w_rpe_v.view(H, DH, d_rpe)
         if wv.dtype != sigma.dtype:  # z, sigma accumulate in fp32 whatever the compute dtype
-            wv = derived(w_rpe, ("v", sigma.dtype), lambda: w_rpe[D:].to(sigma.dtype)).view(H, DH, d_rpe)
+            wv = derived(w_rpe_v, ("v", sigma.dtype), lambda: w_rpe_v.to(sigma.dtype)).view(H, DH, d_rpe)
         w_out = derived(out_proj_weight, ("cast", cdtype), lambda: out_proj_weight.to(cdtype))
         # z + W^v_h sigma in one batched GEMM over heads, z_all [BMG, H, DH]
         z_heads = z.view(-1, H, DH).transpose(0, 1)  # [H, BMG, DH]
@@ -1353,7 +1373,7 @@ def knarpe_attention_triton(q, kv, q_pose, kv_pose, k, in_proj_weight, in_proj_b
     """
     squeeze = q.dim() == 3
     q4 = q[:, :, None] if squeeze else q
-    q_scaled, qhat, kv_proj, w_rpe = project_inputs(q4, kv, in_proj_weight, in_proj_bias, rpe_weight, n_head)
+    q_scaled, qhat, kv_proj, (_, w_rpe_v) = project_inputs(q4, kv, in_proj_weight, in_proj_bias, rpe_weight, n_head)
     seed = ops.dropout_seed(dropout_p, q.device)
     value_weight = None  # the fused value epilogue's W^v, where it runs
     if knn is None and FUSE_SELECTION:
@@ -1372,10 +1392,10 @@ def knarpe_attention_triton(q, kv, q_pose, kv_pose, k, in_proj_weight, in_proj_b
         idx = knn[0]
         masked = knn[1] if q_invalid is None else knn[1] | q_invalid[:, :, None]
         if eager:
-            if (FUSED_VALUE_EPILOGUE and dropout_p == 0.0 and w_rpe.dtype in (torch.bfloat16, torch.float16)
+            if (FUSED_VALUE_EPILOGUE and dropout_p == 0.0 and w_rpe_v.dtype in (torch.bfloat16, torch.float16)
                     and not tracked(rpe_bias, out_proj_weight, out_proj_bias)):
                 D, d_rpe = q_scaled.shape[-1], qhat.shape[-1]
-                value_weight = w_rpe[D:].view(n_head, D // n_head, d_rpe)
+                value_weight = w_rpe_v.view(n_head, D // n_head, d_rpe)
             z, sigma, lse, kept, _, _ = attention_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx.shape[2],
                                                                knn=(idx, masked), dropout_p=dropout_p, seed=seed,
                                                                value_weight=value_weight)
@@ -1386,6 +1406,7 @@ def knarpe_attention_triton(q, kv, q_pose, kv_pose, k, in_proj_weight, in_proj_b
     if value_weight is not None:  # z is z + W^v_h sigma already (value_epilogue)
         out = project_out(z, kept, rpe_bias, out_proj_weight, out_proj_bias, n_head)
     else:
-        out = finish_output(z, sigma, kept, lse, w_rpe, rpe_bias, out_proj_weight, out_proj_bias, q_invalid, n_head,
+        out = finish_output(z, sigma, kept, lse, w_rpe_v, rpe_bias, out_proj_weight, out_proj_bias, q_invalid, n_head,
                             dropout_p)
-    return (out[:, :, 0] if squeeze else out), (idx, masked)
+    # (squeeze, not out[:, :, 0]: its backward is a view, a select's a zero fill and a copy)
+    return (out.squeeze(2) if squeeze else out), (idx, masked)

@@ -10,7 +10,8 @@
   the kernel's dropout mask from the same Philox offsets;
 * the deterministic scatter against the atomic one (bitwise run-to-run only on CUDA);
 * NaN features of masked / invalid tokens never leak; double backward raises;
-* a training call's backward takes each packed weight apart once (no slice per block).
+* a training call's backward takes each packed weight apart once (no slice per block); eager
+  training calls bypass the registered ops with the same gradients.
 
 Every buffer the kernels must fully write starts as NaN (POISON_OUTPUTS). Seeds are fresh per
 run and printed in failure messages (KNARPE_TEST_SEED replays one).
@@ -746,3 +747,32 @@ def test_backward_takes_each_packed_weight_apart_once(G):
         loss.backward()
     assert ops.count("slice_backward") == 1 and "select_backward" not in ops, (seed, sorted(set(ops)))
     assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in module.parameters()), seed
+
+
+def test_eager_training_skips_the_registered_ops_with_the_same_gradients(monkeypatch):
+    """An eager call that autograd tracks runs the core through KnarpeCore, not through
+    torch.ops.knarpe.attention_core's registered autograd (host time, perf-notes session 29);
+    the registered path (what torch.compile traces) gives the same gradients."""
+    seed = fresh_seed()
+    scene = make_scene(seed, B=2, M=5, N=11, D=32, dtype=torch.float32, kv_invalid_frac=0.2)
+    module = kk.KnarpeAttention(32, 2, backend="triton").train().to(DEVICE)
+    calls = []
+    real_core = attention_bwd.knarpe_core
+    monkeypatch.setattr(attention_bwd, "knarpe_core", lambda *a, **k: calls.append(1) or real_core(*a, **k))
+
+    def grads():
+        q = scene["q"].to(DEVICE).requires_grad_()
+        kv = scene["kv"].to(DEVICE).requires_grad_()
+        module.zero_grad(set_to_none=True)
+        out = module(q, kv, scene["q_pose"].to(DEVICE), scene["kv_pose"].to(DEVICE), 4,
+                     kv_invalid=None if scene["kv_invalid"] is None else scene["kv_invalid"].to(DEVICE))
+        _weighted_loss([out], seed).backward()
+        return [out.detach(), q.grad, kv.grad] + [p.grad for p in module.parameters()]
+
+    direct = grads()
+    assert calls == [1], seed
+    monkeypatch.setattr(attention_fwd, "_eager_plain", lambda *tensors: False)
+    registered = grads()
+    assert calls == [1], seed  # the second run went through torch.ops.knarpe
+    for a, b in zip(direct, registered):
+        assert rel_err(a, b) <= 1e-6, seed

@@ -1348,14 +1348,19 @@ def _kept_bias_weight(rpe_bias, out_proj_weight, out_proj_bias, n_head, dtype):
     return w.to(dtype)
 
 
-def _eager_inference(*tensors) -> bool:
-    """True for plain tensors that need no gradient, outside torch.compile / torch.export tracing
-    (their subclasses, e.g. FakeTensor, are not plain) and on a device that runs the kernels."""
+def _eager_plain(*tensors) -> bool:
+    """True for plain tensors outside torch.compile / torch.export tracing (their subclasses, e.g.
+    FakeTensor or functorch's wrappers, are not plain) on a device that runs the kernels: the
+    implementations can be called directly, without the registered ops' dispatch (tens of
+    microseconds per op on the host, the eager bottleneck)."""
     if torch.compiler.is_compiling():
         return False
-    if tracked(*tensors):
-        return False
     return all(type(t) is torch.Tensor for t in tensors) and ops.kernels_run_on(tensors[0])
+
+
+def _eager_inference(*tensors) -> bool:
+    """_eager_plain, and nothing to differentiate."""
+    return not tracked(*tensors) and _eager_plain(*tensors)
 
 
 def knarpe_attention_triton(q, kv, q_pose, kv_pose, k, in_proj_weight, in_proj_bias, out_proj_weight,
@@ -1383,11 +1388,14 @@ def knarpe_attention_triton(q, kv, q_pose, kv_pose, k, in_proj_weight, in_proj_b
             q_scaled, qhat, kv_proj, q_pose, kv_pose, k, knn=None, kv_invalid=kv_invalid, dist_limit=dist_limit,
             q_invalid=q_invalid, dropout_p=dropout_p, seed=seed, deterministic=deterministic)
     else:
-        # with nothing to differentiate and nothing tracing, the implementations directly, without
-        # the registered ops' dispatch (tens of microseconds per op on the host, the eager bottleneck)
-        eager = _eager_inference(q_scaled, qhat, kv_proj)
+        # with nothing tracing, the implementations directly, without the registered ops' dispatch
+        # (tens of microseconds per op on the host, the eager bottleneck); with autograd, through
+        # attention_bwd.KnarpeCore (the same forward and backward; session 29 on the CPU: an eager
+        # training call's host time 3.2 -> ~2 ms)
+        plain = _eager_plain(q_scaled, qhat, kv_proj)
+        eager = plain and not tracked(q_scaled, qhat, kv_proj)
         if knn is None:
-            select = knn_select_triton if eager else ops.knn_select_op
+            select = knn_select_triton if plain else ops.knn_select_op
             knn = select(q_pose, kv_pose, k, kv_invalid=kv_invalid, dist_limit=dist_limit)
         idx = knn[0]
         masked = knn[1] if q_invalid is None else knn[1] | q_invalid[:, :, None]
@@ -1399,6 +1407,12 @@ def knarpe_attention_triton(q, kv, q_pose, kv_pose, k, in_proj_weight, in_proj_b
             z, sigma, lse, kept, _, _ = attention_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx.shape[2],
                                                                knn=(idx, masked), dropout_p=dropout_p, seed=seed,
                                                                value_weight=value_weight)
+        elif plain:
+            from .attention_bwd import knarpe_core
+
+            z, sigma, lse, kept, _, _ = knarpe_core(q_scaled, qhat, kv_proj, q_pose.detach(), kv_pose.detach(),
+                                                    idx.shape[2], knn=(idx, masked), dropout_p=dropout_p, seed=seed,
+                                                    deterministic=deterministic)
         else:
             z, sigma, lse, kept = torch.ops.knarpe.attention_core(
                 q_scaled, qhat, kv_proj, q_pose.detach(), kv_pose.detach(), idx, masked, float(dropout_p), seed,

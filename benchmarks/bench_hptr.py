@@ -680,17 +680,23 @@ class Worker:
             row["attention_backend_with_grad"] = f"refused: {err_str(exc)}"
         return model, opt, self._inputs(item)
 
-    def _m_train(self, item, row):
+    def _m_train(self, item, row, compile: bool = False):
         model, opt, inputs = self._train_setup(item, row, capturable=False)
+        forward = self.torch.compile(model, fullgraph=True, dynamic=False) if compile else model
 
         def fn():
             with self.autocast(item["dtype"]):
-                loss = _train_loss(model(**inputs))
+                loss = _train_loss(forward(**inputs))
             loss.backward()
             opt.step()
             opt.zero_grad(set_to_none=True)
             return None
 
+        if compile:
+            t0 = time.perf_counter()
+            fn()  # compiles forward and backward
+            self.sync()
+            row["compile_s"] = round(time.perf_counter() - t0, 3)
         self.measure_fn(fn, row)
         row["params_finite_after"] = all(bool(self.torch.isfinite(p).all()) for p in model.parameters())
 
@@ -698,23 +704,7 @@ class Worker:
         """The eager training step with the model compiled by torch.compile (inductor, fullgraph,
         static shapes; forward and backward through AOTAutograd): what a user whose batches vary
         in size can do instead of a CUDA graph. AdamW stays eager (foreach)."""
-        model, opt, inputs = self._train_setup(item, row, capturable=False)
-        compiled = self.torch.compile(model, fullgraph=True, dynamic=False)
-
-        def fn():
-            with self.autocast(item["dtype"]):
-                loss = _train_loss(compiled(**inputs))
-            loss.backward()
-            opt.step()
-            opt.zero_grad(set_to_none=True)
-            return None
-
-        t0 = time.perf_counter()
-        fn()  # compiles forward and backward
-        self.sync()
-        row["compile_s"] = round(time.perf_counter() - t0, 3)
-        self.measure_fn(fn, row)
-        row["params_finite_after"] = all(bool(self.torch.isfinite(p).all()) for p in model.parameters())
+        self._m_train(item, row, compile=True)
 
     def _m_train_graphed(self, item, row):
         from hptr.graphs import capture_train_step

@@ -15,6 +15,7 @@ import os
 import pytest
 import torch
 import torch.utils._pytree as pytree
+from torch.nn.utils import parameters_to_vector
 
 import hptr
 import hptr.graphs as graphs
@@ -423,10 +424,6 @@ def _cuda_session(seed, backend, B=2, A=5, M=12):
     return model, inputs, session
 
 
-def _flat(tensors):
-    return torch.cat([t.detach().flatten() for t in tensors])
-
-
 @needs_cuda
 @pytest.mark.parametrize("backend", ["reference", "triton"])
 def test_cuda_train_step_replays_equal_eager_steps(backend):
@@ -457,8 +454,9 @@ def test_cuda_train_step_replays_equal_eager_steps(backend):
         assert rel_err(loss, want) <= 1e-4, msg
         used = [(p, q) for p, q in zip(params_g, params_e) if q.grad is not None]  # (the anchors' unused RPE MLPs)
         assert all(p.grad is not None for p, _ in used), msg
-        assert rel_err(_flat(p.grad for p, _ in used), _flat(q.grad for _, q in used)) <= 1e-4, msg
-        assert rel_err(_flat(params_g), _flat(params_e)) <= 1e-5, msg
+        grads_g = parameters_to_vector(p.grad for p, _ in used)
+        assert rel_err(grads_g, parameters_to_vector(q.grad for _, q in used)) <= 1e-4, msg
+        assert rel_err(parameters_to_vector(params_g), parameters_to_vector(params_e)) <= 1e-5, msg
         assert _params_rel_err(graphed, eager) <= 1e-3, msg
         assert all(int(opt_g.state[p]["step"]) == int(opt_e.state[q]["step"]) == step + 3 for p, q in used), msg
 

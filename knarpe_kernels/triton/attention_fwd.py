@@ -1358,11 +1358,6 @@ def _eager_plain(*tensors) -> bool:
     return all(type(t) is torch.Tensor for t in tensors) and ops.kernels_run_on(tensors[0])
 
 
-def _eager_inference(*tensors) -> bool:
-    """_eager_plain, and nothing to differentiate."""
-    return not tracked(*tensors) and _eager_plain(*tensors)
-
-
 def knarpe_attention_triton(q, kv, q_pose, kv_pose, k, in_proj_weight, in_proj_bias, out_proj_weight,
                             out_proj_bias, rpe_weight, rpe_bias, *, n_head, kv_invalid=None, q_invalid=None,
                             dist_limit=None, knn=None, dropout_p=0.0, deterministic: Optional[bool] = None):

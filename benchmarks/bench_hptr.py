@@ -3,10 +3,11 @@
     python benchmarks/bench_hptr.py --out $OUT                 # full: 64/128/256/512 agents x 1024/4096 map
     python benchmarks/bench_hptr.py --out $OUT --quick         # 64 and 256 agents, 1024 map polylines
     python benchmarks/bench_hptr.py --device cpu --quick --tiny --out /tmp/hptr-smoke   # CPU smoke test
+    python benchmarks/bench_hptr.py --scenes 64x4096,512x1024 --batch 3 --measures train,train_graphed
 
     from benchmarks.bench_hptr import run; rows = run(out_dir, quick=True)   # from another script
 
-Scenes (B = 1): map polylines of 20 nodes on a road grid (lanes both ways, road edges and
+Scenes (B = 1 unless --batch): map polylines of 20 nodes on a road grid (lanes both ways, road edges and
 crosswalks, within ~200 m for 1024 polylines, the side growing with sqrt(polylines)), a tail of
 4-12 % padding polylines and shorter polylines with padding nodes; 40 traffic lights at lane
 starts (10-40 % off); agents on the lanes (vehicles, cyclists) and edges/crosswalks
@@ -151,12 +152,18 @@ def scene_name(A: int, M: int) -> str:
 
 
 def plan(quick: bool, tiny: bool, device: str, backends: Sequence[str] = BACKENDS,
-         dtypes: Sequence[str] = DTYPES, measures: Optional[Sequence[str]] = None) -> List[Dict[str, Any]]:
+         dtypes: Sequence[str] = DTYPES, measures: Optional[Sequence[str]] = None,
+         scenes: Optional[Sequence[Tuple[int, int]]] = None, batch: int = 1) -> List[Dict[str, Any]]:
     """Items in the order they run: each scene (fewest agents and map first), bf16 before fp32,
     inference (check, then offline / stream / stream_graphed per backend) before training; the
     compiled graphed step and the kernel counts (CUDA, first scene) last. ``measures``: only
-    those (``MEASURES``)."""
-    if tiny:
+    those (``MEASURES``); ``scenes``: (agents, map polylines) pairs instead of the quick / full
+    lists; ``batch``: scenes per call (the paper trains 3 per GPU)."""
+    if batch < 1:
+        raise ValueError(f"batch must be >= 1, got {batch}")
+    if scenes is not None:
+        scenes = list(scenes)
+    elif tiny:
         scenes = SCENES_TINY_QUICK if quick else SCENES_TINY_FULL
     else:
         scenes = SCENES_QUICK if quick else SCENES_FULL
@@ -187,7 +194,9 @@ def plan(quick: bool, tiny: bool, device: str, backends: Sequence[str] = BACKEND
     for i, it in enumerate(items):
         it["item"] = i
         it["tl"] = TINY_TL if tiny else N_TL
-        it["steps"], it["nodes"], it["batch"] = N_STEPS, N_NODES, 1
+        it["steps"], it["nodes"], it["batch"] = N_STEPS, N_NODES, batch
+        if batch > 1:
+            it["scene"] += f"-B{batch}"
     return items
 
 
@@ -430,13 +439,13 @@ class Worker:
         return self._models[backend]
 
     def scene(self, item):
-        key = (item["agents"], item["map"], item["tl"])
+        key = (item["agents"], item["map"], item["tl"], item.get("batch", 1))
         if self._scene_key != key:
             self._scene = None
             self._ref32 = {}
             self._gc()
-            self._scene = make_scene(item["agents"], item["map"], n_tl=item["tl"], seed=self.seed + item["agents"]
-                                     + 7 * item["map"], device=self.device)
+            self._scene = make_scene(item["agents"], item["map"], n_tl=item["tl"], B=item.get("batch", 1),
+                                     seed=self.seed + item["agents"] + 7 * item["map"], device=self.device)
             self._scene_key = key
         return self._scene
 
@@ -698,6 +707,23 @@ class Worker:
             self.sync()
             row["compile_s"] = round(time.perf_counter() - t0, 3)
         self.measure_fn(fn, row)
+        row.update(self._profile_host("eager", fn))  # why an eager step takes what it takes
+        if self.is_cuda and not compile:  # the device time of each phase (a graph's replay hides them)
+            state = {}
+
+            def forward():
+                with self.autocast(item["dtype"]):
+                    state["loss"] = _train_loss(model(**inputs))
+
+            def backward():
+                state.pop("loss").backward()
+
+            def optimizer():
+                opt.step()
+                opt.zero_grad(set_to_none=True)
+
+            for name, call in (("forward", forward), ("backward", backward), ("optimizer", optimizer)):
+                row.update(self._profile_kernels(name, call))
         row["params_finite_after"] = all(bool(self.torch.isfinite(p).all()) for p in model.parameters())
 
     def _m_train_compiled(self, item, row):
@@ -803,11 +829,49 @@ class Worker:
                 f"{name}_top_kernels": top_kernels(kernels)}
 
 
+    def _profile_host(self, name: str, call) -> Dict:
+        """The host side of one call on an idle GPU: the time until the call returns (``host_ms``;
+        near the step's time when the host bounds it), the CUDA runtime's launches and blocking
+        calls (synchronisations, device-to-host copies) and the aten ops that take the most CPU."""
+        torch = self.torch
+        if not self.is_cuda:
+            return {}
+        from torch.profiler import ProfilerActivity, profile
+
+        try:
+            torch.cuda.synchronize()
+            t0 = time.perf_counter()
+            call()
+            host_ms = (time.perf_counter() - t0) * 1e3
+            torch.cuda.synchronize()
+            with profile(activities=[ProfilerActivity.CPU, ProfilerActivity.CUDA]) as prof:
+                call()
+                torch.cuda.synchronize()
+            runtime: Dict[str, int] = {}
+            ops: Dict[str, List[float]] = {}
+            for e in prof.events():
+                if e.device_type != torch.autograd.DeviceType.CPU:
+                    continue
+                if e.name.startswith(("cuda", "cu")) and not e.name.startswith("cudnn"):
+                    runtime[e.name] = runtime.get(e.name, 0) + 1
+                elif e.name.startswith("aten::"):
+                    ops.setdefault(e.name, []).append(float(e.self_cpu_time_total))
+        except Exception as exc:  # noqa: BLE001 - a profiler failure costs this record only
+            return {f"{name}_host_error": err_str(exc)}
+        blocking = {k: v for k, v in runtime.items() if "Synchronize" in k or "Memcpy" in k}
+        top = sorted(ops.items(), key=lambda kv: -sum(kv[1]))[:10]
+        return {f"{name}_host_ms": round(host_ms, 3),
+                f"{name}_aten_ops": sum(len(v) for v in ops.values()),
+                f"{name}_launches": sum(v for k, v in runtime.items() if "Launch" in k),
+                f"{name}_blocking_calls": blocking,
+                f"{name}_top_host_ops": [{"name": k, "calls": len(v), "self_us": round(sum(v), 1)} for k, v in top]}
+
+
 def _device_us(event) -> float:
     return float(getattr(event, "device_time_total", 0.0) or 0.0)
 
 
-def top_kernels(kernels, n: int = 12) -> List[Dict]:
+def top_kernels(kernels, n: int = 25) -> List[Dict]:
     """The kernels that take the most device time, by name: where a step's time goes."""
     by_name: Dict[str, List[float]] = {}
     for e in kernels:
@@ -854,7 +918,8 @@ def worker_main(args) -> int:
         events.write(json.dumps(obj, default=_json_default) + "\n")
         events.flush()
 
-    items = plan(args.quick, args.tiny, args.device, measures=args.measures, dtypes=args.dtypes)
+    items = plan(args.quick, args.tiny, args.device, measures=args.measures, dtypes=args.dtypes,
+                 scenes=args.scenes, batch=args.batch)
     w = Worker(args.device, args.tiny, warmup_ms=args.warmup_ms, rep_ms=args.rep_ms, seed=args.seed,
                threads=args.threads, cpu_triton=args.cpu_triton, first_scene=items[0]["scene"] if items else None)
     if args.start == 0 or args.emit_meta:
@@ -977,7 +1042,8 @@ def run(out_dir, quick: bool = False, *, device: Optional[str] = None, tiny: boo
         budget_s: Optional[float] = None, item_timeout_s: Optional[float] = None, isolate: Optional[bool] = None,
         warmup_ms: float = 25.0, rep_ms: float = 100.0, seed: int = 0, print_table: bool = True,
         threads: Optional[int] = None, cpu_triton: str = "first",
-        measures: Optional[Sequence[str]] = None, dtypes: Sequence[str] = DTYPES) -> List[Dict[str, Any]]:
+        measures: Optional[Sequence[str]] = None, dtypes: Sequence[str] = DTYPES,
+        scenes: Optional[Sequence[Tuple[int, int]]] = None, batch: int = 1) -> List[Dict[str, Any]]:
     """Run the benchmark; write ``<out_dir>/<gpu>-hptr.json``; return the rows (one per item).
 
     ``device``: "cuda" (default when available) or "cpu".
@@ -986,7 +1052,8 @@ def run(out_dir, quick: bool = False, *, device: Optional[str] = None, tiny: boo
     ``isolate`` (default: on CUDA): items run in a child process, restarted past a crash.
     CPU only: ``threads`` (torch threads; default 1 with ``tiny``), ``cpu_triton`` ("first":
     the Triton interpreter runs the first scene only, "all", "none"; needs ``tiny``).
-    ``measures``: run only those (see ``MEASURES``); ``dtypes``: among "bf16", "fp32".
+    ``measures``: run only those (see ``MEASURES``); ``dtypes``: among "bf16", "fp32";
+    ``scenes``, ``batch``: see :func:`plan`.
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -1003,15 +1070,15 @@ def run(out_dir, quick: bool = False, *, device: Optional[str] = None, tiny: boo
         isolate = cuda
     if not cuda and tiny and "triton" not in sys.modules and "TRITON_INTERPRET" not in os.environ:
         os.environ["TRITON_INTERPRET"] = "1"  # before anything imports triton (CPU smoke test of the kernels)
-    items = plan(quick, tiny, device, measures=measures, dtypes=dtypes)
-    meta = dict(started=time.strftime("%Y-%m-%d %H:%M:%S"), quick=quick, tiny=tiny, budget_s=budget_s,
+    items = plan(quick, tiny, device, measures=measures, dtypes=dtypes, scenes=scenes, batch=batch)
+    meta = dict(started=time.strftime("%Y-%m-%d %H:%M:%S"), quick=quick, tiny=tiny, batch=batch, budget_s=budget_s,
                 item_timeout_s=item_timeout_s, isolate=isolate, n_items=len(items), device_arg=device)
     res = Results(out_dir, meta, items)
     deadline = time.time() + budget_s
     log(f"{len(items)} items, budget {budget_s:.0f} s, device {device}, out {out_dir}")
     if isolate:
         _run_isolated(res, items, out_dir, device, quick, tiny, deadline, item_timeout_s, warmup_ms, rep_ms, seed,
-                      threads, cpu_triton, measures, dtypes)
+                      threads, cpu_triton, measures, dtypes, scenes, batch)
     else:
         w = Worker(device, tiny, warmup_ms=warmup_ms, rep_ms=rep_ms, seed=seed, threads=threads,
                    cpu_triton=cpu_triton, first_scene=items[0]["scene"] if items else None)
@@ -1033,7 +1100,7 @@ def run(out_dir, quick: bool = False, *, device: Optional[str] = None, tiny: boo
 
 def _run_isolated(res: Results, items, out_dir: Path, device, quick, tiny, deadline, item_timeout_s,
                   warmup_ms, rep_ms, seed, threads=None, cpu_triton="first", measures=None,
-                  dtypes=DTYPES) -> None:
+                  dtypes=DTYPES, scenes=None, batch=1) -> None:
     events_path = out_dir / EVENTS_NAME
     log_path = out_dir / LOG_NAME
     events_path.write_text("")
@@ -1047,7 +1114,8 @@ def _run_isolated(res: Results, items, out_dir: Path, device, quick, tiny, deadl
                 "--deadline", str(deadline), "--cpu-triton", cpu_triton]
         argv += ["--threads", str(threads)] if threads else []
         argv += ["--measures", ",".join(measures)] if measures is not None else []
-        argv += ["--dtypes", ",".join(dtypes)]
+        argv += ["--dtypes", ",".join(dtypes), "--batch", str(batch)]
+        argv += ["--scenes", ",".join(f"{a}x{m}" for a, m in scenes)] if scenes is not None else []
         argv += ["--quick"] * quick + ["--tiny"] * tiny + ["--emit-meta"] * (not res.meta.get("device"))
         proc, logf = _spawn(argv, log_path)
         current, t_item, progressed, killed, started = None, time.time(), False, None, False
@@ -1302,6 +1370,19 @@ def _comma_list(what: str, allowed: Sequence[str]):
 
 
 _dtype_list = _comma_list("dtypes", DTYPES)
+
+
+def _scene_list(text: str) -> List[Tuple[int, int]]:
+    """"64x4096,512x1024" -> [(64, 4096), (512, 1024)] (argparse type of --scenes)."""
+    scenes = []
+    for part in filter(None, (p.strip() for p in text.split(","))):
+        agents, sep, polylines = part.lower().partition("x")
+        if not (sep and agents.isdigit() and polylines.isdigit() and int(agents) > 0 and int(polylines) > 0):
+            raise argparse.ArgumentTypeError(f"--scenes: expected AGENTSxPOLYLINES like 64x4096, got {part!r}")
+        scenes.append((int(agents), int(polylines)))
+    if not scenes:
+        raise argparse.ArgumentTypeError("--scenes: give at least one AGENTSxPOLYLINES")
+    return scenes
 _measure_list = _comma_list("measures", MEASURES)
 
 
@@ -1329,6 +1410,9 @@ def parse_args(argv=None):
                    help=f"comma list: run only these measures (among {', '.join(MEASURES)})")
     p.add_argument("--dtypes", default=list(DTYPES), type=_dtype_list,
                    help="comma list among bf16, fp32 (default both)")
+    p.add_argument("--scenes", default=None, type=_scene_list,
+                   help="comma list of AGENTSxPOLYLINES, e.g. 64x4096,512x1024 (instead of the quick / full lists)")
+    p.add_argument("--batch", default=1, type=int, help="scenes per call (default 1; the paper trains 3 per GPU)")
     # internal: the child process
     p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--events", default=None, help=argparse.SUPPRESS)
@@ -1353,7 +1437,8 @@ def main(argv=None) -> int:
     rows = run(args.out, args.quick, device=args.device, tiny=args.tiny, budget_s=args.budget_s,
                item_timeout_s=args.item_timeout_s, isolate=False if args.in_process else (True if args.isolate else None),
                warmup_ms=args.warmup_ms, rep_ms=args.rep_ms, seed=args.seed, threads=args.threads,
-               cpu_triton=args.cpu_triton, measures=args.measures, dtypes=args.dtypes)
+               cpu_triton=args.cpu_triton, measures=args.measures, dtypes=args.dtypes, scenes=args.scenes,
+               batch=args.batch)
     bad = [r for r in rows if r["status"] in ("error", "crashed", "timeout", "mismatch")]
     return 1 if bad else 0
 

@@ -12,7 +12,8 @@
 # `git archive <commit> knarpe_kernels benchmarks hptr | tar -x -C .scratch/base`), carried to
 # the device; KNARPE_REFERENCE_DIR must name a copy of ../shared/reference there too.
 # GT_FILES / GT_K: the test files and pytest -k expression of the GPU-test part (defaults: what
-# session 29 did not reach: the CUDA tests of test_hptr_graphs.py and test_triton_knn.py).
+# session 29 did not reach: the CUDA tests of test_hptr_graphs.py and test_triton_knn.py);
+# HT_MEASURES: the training part's measures (default train,train_graphed,train_compiled).
 set -u
 TOTAL=${1:-560}
 BASE=${2:-}
@@ -40,7 +41,7 @@ fi
 # stops starting items well before the timeout
 L=$(left); B=$(cap $(( L * 50 / 100 )) 200)
 if [ "$B" -gt 60 ]; then
-  timeout "$B" python benchmarks/bench_hptr.py --quick --measures train_graphed,train_compiled --dtypes bf16 \
+  timeout "$B" python benchmarks/bench_hptr.py --quick --measures "${HT_MEASURES:-train,train_graphed,train_compiled}" --dtypes bf16 \
     --budget-s $((B - 50)) --out "$OUT"/ht > "$OUT"/ht.log 2>&1; echo "ht rc $? left $(left)"
 fi
 L=$(left); B=$(( L - 20 ))

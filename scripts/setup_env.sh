@@ -4,6 +4,9 @@
 # importable (a GPU box reuses its own CUDA torch), then pip install -e .[test] when
 # pyproject.toml or setup.py changed. Leaves VPY (the venv python), TORCH_VERSION, HAVE_CUDA.
 # Knobs: PYTHON (interpreter that creates the venv), KNARPE_VENV (default .venv).
+if [ -z "${ROOT:-}" ]; then  # run directly rather than sourced: set up the repository it lives in
+  ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+fi
 VENV="${KNARPE_VENV:-$ROOT/.venv}"
 TORCH_PIN="torch==2.13.0"
 say() { printf '[%s] %s\n' "$(basename "$0")" "$*" >&2; }

@@ -87,3 +87,25 @@ def test_gputests_phase_reads_pytest_verbose_lines(monkeypatch):
     assert found["SKIPPED"] == ["tests/test_x.py::test_b"]
     assert found["FAILED"] == ["tests/test_x.py::test_c"]
     assert found["ERROR"] == ["tests/test_x.py::test_d"]
+
+
+def test_bench_hptr_plans_chosen_scenes_and_batches():
+    """bench_hptr's --scenes / --batch: the items carry the scenes asked for, in that order, and
+    the batch (in the scene name too, so rows of different batches never share a key); bad
+    values are refused by name."""
+    import argparse
+
+    from benchmarks import bench_hptr
+
+    items = bench_hptr.plan(False, False, "cpu", measures=["train"], dtypes=["bf16"],
+                            scenes=bench_hptr._scene_list("64x4096,512x1024"), batch=3)
+    assert [(it["agents"], it["map"], it["batch"]) for it in items] == [(64, 4096, 3)] * 2 + [(512, 1024, 3)] * 2
+    assert {it["scene"] for it in items} == {"A64-M4096-B3", "A512-M1024-B3"}
+    assert [it["scene"] for it in bench_hptr.plan(True, False, "cpu", measures=["check"], dtypes=["fp32"])] == [
+        "A64-M1024", "A256-M1024"]
+    assert bench_hptr._scene_list(" 64X4096, ") == [(64, 4096)]
+    for bad in ("64", "64x", "x10", "0x10", "ax3", ","):
+        with pytest.raises(argparse.ArgumentTypeError, match="--scenes"):
+            bench_hptr._scene_list(bad)
+    with pytest.raises(ValueError, match="batch"):
+        bench_hptr.plan(True, False, "cpu", batch=0)

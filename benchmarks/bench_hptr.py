@@ -845,8 +845,8 @@ class Worker:
             host_ms = (time.perf_counter() - t0) * 1e3
             torch.cuda.synchronize()
             with profile(activities=[ProfilerActivity.CPU, ProfilerActivity.CUDA]) as prof:
-                call()
-                torch.cuda.synchronize()
+                call()  # (no synchronize inside: it would count as the call's own blocking call)
+            torch.cuda.synchronize()
             runtime: Dict[str, int] = {}
             ops: Dict[str, List[float]] = {}
             for e in prof.events():

@@ -35,7 +35,10 @@ import torch
 
 from .dispatch import may_keep_tensors
 
-_CACHE = None  # WeakIdKeyDictionary: weight -> {tag: (stamps, tensor, weakrefs of the also tensors)}
+# id(weight) -> (weakref of the weight, {tag: (stamps, tensor, weakrefs of the also tensors)}); the
+# entry goes when the weight does (a WeakIdKeyDictionary did the same at ~4 us a lookup: it builds
+# a key object every time, and an eager KNARPE call makes ~9 lookups)
+_CACHE: Optional[Dict[int, Tuple["weakref.ref", Dict]]] = None
 _ACTIVE = threading.local()  # .pins: the DerivedPins of this thread's capture, if any
 
 
@@ -53,6 +56,8 @@ def _caching_allowed(weight: torch.Tensor) -> bool:
 
 
 def _stamps(weight: torch.Tensor, also: Tuple) -> Tuple:
+    if not also:
+        return (_stamp(weight),)
     return (_stamp(weight), *(None if t is None else _stamp(t) for t in also))
 
 
@@ -63,14 +68,37 @@ def _refs(also: Tuple) -> Tuple:
 def _valid(hit, weight: torch.Tensor, also: Tuple) -> bool:
     """A cache entry (stamps, tensor, refs) made from these very tensors at their current versions
     (the refs rule out a new tensor that reuses a freed one's id and memory)."""
-    return (hit is not None and hit[0] == _stamps(weight, also)
-            and all((r is None) == (t is None) and (r is None or r() is t) for r, t in zip(hit[2], also)))
+    if hit is None or hit[0] != _stamps(weight, also):
+        return False
+    return not also or all((r is None) == (t is None) and (r is None or r() is t) for r, t in zip(hit[2], also))
+
+
+def _per_weight(weight: torch.Tensor, create: bool = False) -> Optional[Dict]:
+    """The weight's {tag: entry} of the cache (made when ``create``), or None."""
+    global _CACHE
+    if _CACHE is None:
+        if not create:
+            return None
+        _CACHE = {}
+    cache, key = _CACHE, id(weight)
+    slot = cache.get(key)
+    if slot is not None and slot[0]() is weight:
+        return slot[1]
+    if not create:
+        return None
+
+    def drop(ref, cache=cache, key=key):  # runs as the weight is freed, before its id can be reused
+        if cache.get(key, (None,))[0] is ref:
+            del cache[key]
+
+    per_weight: Dict = {}
+    cache[key] = (weakref.ref(weight, drop), per_weight)
+    return per_weight
 
 
 def _cached(weight: torch.Tensor, tag: Hashable, also: Tuple = ()) -> Optional[torch.Tensor]:
-    if _CACHE is None:
-        return None
-    hit = _CACHE.get(weight, {}).get(tag)
+    per_weight = _per_weight(weight)
+    hit = None if per_weight is None else per_weight.get(tag)
     return hit[1] if _valid(hit, weight, also) else None
 
 
@@ -79,7 +107,6 @@ def derived(weight: torch.Tensor, tag: Hashable, make: Callable[[], torch.Tensor
     """``make()`` (a tensor computed from ``weight`` and the tensors ``also`` alone, never written
     by its users), cached on the weight per tag; under :func:`pinned_for_capture` the cached
     tensor, pinned. A tensor of ``also`` (None allowed) updated in place recomputes it too."""
-    global _CACHE
     if also:  # the others' identities are part of the key (their versions are in the stamp)
         tag = (tag, *(None if t is None else id(t) for t in also))
     if not (_caching_allowed(weight) and all(t is None or _caching_allowed(t) for t in also)):
@@ -91,13 +118,7 @@ def derived(weight: torch.Tensor, tag: Hashable, make: Callable[[], torch.Tensor
                 pins.add(weight, tag, make, hit, also)
                 return hit
         return make()
-    if _CACHE is None:  # keyed by identity, dropped with the weight; never pickled with it
-        from torch.utils.weak import WeakIdKeyDictionary
-
-        _CACHE = WeakIdKeyDictionary()
-    per_weight = _CACHE.get(weight)
-    if per_weight is None:
-        per_weight = _CACHE[weight] = {}
+    per_weight = _per_weight(weight, create=True)  # by identity, dropped with the weight; never pickled
     hit = per_weight.get(tag)
     if _valid(hit, weight, also):
         return hit[1]
@@ -116,7 +137,7 @@ def clear_cache() -> None:
 
 def _restamp_cache(weight: torch.Tensor, tag: Hashable, tensor: torch.Tensor, stamp: Tuple) -> None:
     """A refreshed pin that is also the eager cache's tensor is current again: eager calls reuse it."""
-    per_weight = _CACHE.get(weight) if _CACHE is not None else None
+    per_weight = _per_weight(weight)
     if per_weight is not None and tag in per_weight and per_weight[tag][1] is tensor:
         per_weight[tag] = (stamp, tensor, per_weight[tag][2])
 

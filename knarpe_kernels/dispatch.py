@@ -110,7 +110,8 @@ def may_keep_tensors(device) -> bool:
     the graph's pool, and the graph must recompute it at replay)."""
     if torch.compiler.is_compiling():
         return False
-    return not (torch.device(device).type == "cuda" and torch.cuda.is_current_stream_capturing())
+    kind = device.type if isinstance(device, torch.device) else torch.device(device).type
+    return not (kind == "cuda" and torch.cuda.is_current_stream_capturing())
 
 
 @_constant_when_traced

@@ -362,6 +362,33 @@ def test_cached_weight_derivatives_follow_weight_changes():
         assert rel_err(m(*a64), ref(*a64)) <= 1e-10, f"seed={seed}"
 
 
+def test_derived_cache_entries_go_with_their_weight():
+    """The cache is keyed by identity: a freed weight's entry goes at once, so a new tensor that
+    reuses its id (CPython reuses them) never reads another tensor's derived copy."""
+    from knarpe_kernels import derived as D
+
+    made = []
+
+    def doubled(w):
+        made.append(1)
+        return w * 2
+
+    with torch.no_grad():
+        w = torch.ones(4)
+        D.derived(w, "doubled", lambda: doubled(w))
+        assert torch.equal(D.derived(w, "doubled", lambda: doubled(w)), torch.full((4,), 2.0))
+        assert len(made) == 1  # the second call read the cache
+        key = id(w)
+        assert key in D._CACHE
+        del w
+        assert key not in D._CACHE
+        for value in range(20):
+            v = torch.full((4,), float(value))
+            assert torch.equal(D.derived(v, "doubled", lambda: doubled(v)), torch.full((4,), 2.0 * value))
+            del v
+        assert len(made) == 21
+
+
 @pytest.mark.parametrize("precision", ["fp32", "bf16"])
 def test_pinned_derived_tensors_are_read_by_a_capture_and_refreshed_in_place(monkeypatch, precision):
     """hptr.graphs / bench capture: the weight-derived tensors of the warm-up are read, not

@@ -691,15 +691,25 @@ class Worker:
 
     def _m_train(self, item, row, compile: bool = False):
         model, opt, inputs = self._train_setup(item, row, capturable=False)
-        forward = self.torch.compile(model, fullgraph=True, dynamic=False) if compile else model
+        net = self.torch.compile(model, fullgraph=True, dynamic=False) if compile else model
+        state = {}
 
-        def fn():
+        def forward():
             with self.autocast(item["dtype"]):
-                loss = _train_loss(forward(**inputs))
-            loss.backward()
+                state["loss"] = _train_loss(net(**inputs))
+
+        def backward():
+            state.pop("loss").backward()
+
+        def optimizer():
             opt.step()
             opt.zero_grad(set_to_none=True)
-            return None
+
+        phases = (("forward", forward), ("backward", backward), ("optimizer", optimizer))
+
+        def fn():
+            for _, phase in phases:
+                phase()
 
         if compile:
             t0 = time.perf_counter()
@@ -709,21 +719,8 @@ class Worker:
         self.measure_fn(fn, row)
         row.update(self._profile_host("eager", fn))  # why an eager step takes what it takes
         if self.is_cuda and not compile:  # the device time of each phase (a graph's replay hides them)
-            state = {}
-
-            def forward():
-                with self.autocast(item["dtype"]):
-                    state["loss"] = _train_loss(model(**inputs))
-
-            def backward():
-                state.pop("loss").backward()
-
-            def optimizer():
-                opt.step()
-                opt.zero_grad(set_to_none=True)
-
-            for name, call in (("forward", forward), ("backward", backward), ("optimizer", optimizer)):
-                row.update(self._profile_kernels(name, call))
+            for name, phase in phases:
+                row.update(self._profile_kernels(name, phase))
         row["params_finite_after"] = all(bool(self.torch.isfinite(p).all()) for p in model.parameters())
 
     def _m_train_compiled(self, item, row):
@@ -827,7 +824,6 @@ class Worker:
             return {f"{name}_kernels_error": err_str(exc)}
         return {f"{name}_kernels": len(kernels), f"{name}_kernel_us": round(sum(_device_us(e) for e in kernels), 1),
                 f"{name}_top_kernels": top_kernels(kernels)}
-
 
     def _profile_host(self, name: str, call) -> Dict:
         """The host side of one call on an idle GPU: the time until the call returns (``host_ms``;
@@ -1383,6 +1379,8 @@ def _scene_list(text: str) -> List[Tuple[int, int]]:
     if not scenes:
         raise argparse.ArgumentTypeError("--scenes: give at least one AGENTSxPOLYLINES")
     return scenes
+
+
 _measure_list = _comma_list("measures", MEASURES)
 
 

@@ -44,6 +44,10 @@ model, entered inside every timed call):
                   capture_peak_mib / static_mib: the memory of the warm-up and capture
   train_compiled  the train step with the model compiled by torch.compile (inductor, fullgraph,
                   static shapes; AOTAutograd's backward), AdamW eager; first scene only (CUDA)
+  train_compiled_graphed
+                  the model compiled so (the capture's warm-up runs compile it), then the whole
+                  step captured by capture_train_step: inductor's fused elementwise work and no
+                  host; first scene only (CUDA)
   check           (one row per scene x dtype) relative errors of both backends' offline outputs
                   against the reference backend in fp32, and stream == offline
   kernels         (first scene only) CUDA kernels launched by one eager step / forward (profiler)
@@ -89,7 +93,8 @@ ROOT = Path(__file__).resolve().parents[1]
 BACKENDS = ("triton", "reference")
 DTYPES = ("bf16", "fp32")
 INFER_MEASURES = ("offline", "offline_graphed", "stream", "stream_graphed")
-COMPILED_MEASURES = ("stream_compiled_graphed", "stream_frozen_graphed", "offline_compiled_graphed", "train_compiled")
+COMPILED_MEASURES = ("stream_compiled_graphed", "stream_frozen_graphed", "offline_compiled_graphed", "train_compiled",
+                     "train_compiled_graphed")
 TRAIN_MEASURES = ("train", "train_graphed")
 MEASURES = ("check",) + INFER_MEASURES + TRAIN_MEASURES + COMPILED_MEASURES + ("kernels",)
 SCENES_FULL = [(64, 1024), (128, 1024), (256, 1024), (512, 1024), (64, 4096), (128, 4096), (256, 4096),
@@ -534,7 +539,7 @@ class Worker:
                 row.setdefault("status", "ok")
         except Exception as exc:  # noqa: BLE001 - every item is caught and recorded
             oom = isinstance(exc, getattr(torch.cuda, "OutOfMemoryError", ())) or "out of memory" in str(exc)
-            refused = item["measure"] in TRAIN_MEASURES + ("train_compiled",) and "cannot run this call" in str(exc)
+            refused = item["measure"] in TRAIN_MEASURES + ("train_compiled", "train_compiled_graphed") and "cannot run this call" in str(exc)
             row.update(status="oom" if oom else ("refused" if refused else "error"), error=err_str(exc),
                        traceback=traceback.format_exc(limit=6)[-2000:])
             if refused:
@@ -729,17 +734,19 @@ class Worker:
         in size can do instead of a CUDA graph. AdamW stays eager (foreach)."""
         self._m_train(item, row, compile=True)
 
-    def _m_train_graphed(self, item, row):
+    def _m_train_graphed(self, item, row, compile: bool = False):
         from hptr.graphs import capture_train_step
 
         torch = self.torch
         model, opt, inputs = self._train_setup(item, row, capturable=True)
+        # the compiled module shares the model's parameters, which the optimizer updates
+        net = torch.compile(model, fullgraph=True, dynamic=False) if compile else model
         torch.cuda.synchronize()
         before = torch.cuda.memory_allocated()
         torch.cuda.reset_peak_memory_stats()
         t0 = time.perf_counter()
         with self.autocast(item["dtype"]):
-            step = capture_train_step(model, opt, _train_loss, warmup=3, **inputs)
+            step = capture_train_step(net, opt, _train_loss, warmup=3, **inputs)
         torch.cuda.synchronize()
         row["capture_s"] = round(time.perf_counter() - t0, 3)
         row["capture_peak_mib"] = (torch.cuda.max_memory_allocated() - before) / 2**20
@@ -747,6 +754,9 @@ class Worker:
         self.measure_fn(step.replay, row)
         row.update(self._profile_kernels("graph", step.replay))  # where the backward's time goes
         row["params_finite_after"] = all(bool(torch.isfinite(p).all()) for p in model.parameters())
+
+    def _m_train_compiled_graphed(self, item, row):
+        self._m_train_graphed(item, row, compile=True)
 
     def _m_check(self, item, row):
         """Both backends' offline outputs vs the reference backend in fp32 on the same weights."""
@@ -1273,6 +1283,9 @@ def summarize(rows: List[Dict[str, Any]]) -> Dict[str, Any]:
     tc = find("train_compiled", A=A0, M=M0)
     target("training step, compiled (both backends), >= 3x faster", tc and tc.get("speedup"), TARGETS["speedup_train"],
            "ge", "torch.compile of the model (inductor), forward and backward; AdamW eager")
+    tcg = find("train_compiled_graphed", A=A0, M=M0)
+    target("training step, compiled and graphed (both backends), >= 3x faster", tcg and tcg.get("speedup"),
+           TARGETS["speedup_train"], "ge", "torch.compile of the model, then the whole step as one CUDA graph")
     target("training step, compiled, <= 1/3 of the memory", tc and tc.get("memory_ratio"), TARGETS["memory_train"],
            "le")
 

@@ -15,7 +15,7 @@
 #   GT_FILES / GT_K   test files and pytest -k of the GPU-test part (test_hptr_graphs.py and
 #                     test_triton_knn.py; "cuda or gpu or split")
 #   TRAIN_SCENES / TRAIN_MEASURES   the training part (64x1024,256x1024;
-#                     train,train_graphed,train_compiled)
+#                     train,train_graphed,train_compiled,train_compiled_graphed)
 #   TRAIN_SHARE       its share (percent) of the time left when it starts (55)
 #   BIG_SCENES / BIG_MEASURES   the last part (512x1024,64x4096,128x1024;
 #                     stream_graphed,offline_graphed,train_graphed)
@@ -50,7 +50,7 @@ fi
 L=$(left); B=$(( L * ${TRAIN_SHARE:-55} / 100 ))
 if [ "$B" -gt 80 ]; then
   timeout "$B" python benchmarks/bench_hptr.py --scenes "${TRAIN_SCENES:-64x1024,256x1024}" \
-    --measures "${TRAIN_MEASURES:-train,train_graphed,train_compiled}" --dtypes bf16 \
+    --measures "${TRAIN_MEASURES:-train,train_graphed,train_compiled,train_compiled_graphed}" --dtypes bf16 \
     --budget-s $((B - 50)) --out "$OUT"/ht > "$OUT"/ht.log 2>&1; echo "ht rc $? left $(left)"
 fi
 L=$(left); B=$(( L - 15 ))

@@ -10,6 +10,9 @@ Per case (the forward cases at B = 3) and precision (fp32, bf16 autocast):
     ref-eager-det        ref-eager with torch.use_deterministic_algorithms(True, warn_only=True)
     triton               backend="triton" forward + its fused backward
     triton-det           triton under use_deterministic_algorithms(True, warn_only=True)
+    ref-graph            the package's reference backend's step captured in a CUDA graph and
+                         replayed (headline cases, CUDA): device time without the host's
+    triton-graph         the triton step captured and replayed the same way
 
 One step = forward, then ``torch.autograd.grad`` of (out * g).sum() w.r.t. q, kv and every
 parameter (nothing accumulates between runs). While the Triton backward is not built the
@@ -81,12 +84,13 @@ class Step:
         self.forward = forward  # forward(q, kv) -> out
         self.g = None
         self.g_seed = g_seed
+        self.graph_safe = False  # True: no autocast weight-cast cache (casts must be the graph's)
 
     def __call__(self):
         v, dev = self.call.v, self.call.ctx.device.type
         with contextlib.ExitStack() as st:
             if v.autocast is not None:
-                st.enter_context(torch.autocast(dev, dtype=v.autocast))
+                st.enter_context(torch.autocast(dev, dtype=v.autocast, cache_enabled=not self.graph_safe))
             out = self.forward(self.q, self.kv)
         if self.g is None:
             gen = torch.Generator(device=out.device)
@@ -119,6 +123,24 @@ def _timed_step(ctx: Ctx, step: Step, det: bool = False, compile_first: bool = F
         msgs = sorted({str(w.message).split("\n")[0][:200] for w in caught})
         if msgs:
             row["warnings"] = msgs[:4]
+    return row
+
+
+def _graphed_step(ctx: Ctx, step: Step, backend: str) -> Dict:
+    """The step (forward + autograd.grad) captured as one CUDA graph and replayed; its gradients
+    are the graph's static outputs, checked against an eager step's (same inputs, same g)."""
+    from benchmarks.bench_forward import capture_graph
+
+    step.graph_safe = True
+    want = step()
+    graph = capture_graph(step)
+    got = graph.static_output
+    row: Dict = {"status": "ok", "backend": backend}
+    row.update(bench(ctx, graph.refresh_and_replay))
+    graph.refresh_and_replay()
+    sync(ctx)
+    errs = [rel_err(a, b) for a, b in zip(got, want) if a is not None and b is not None]
+    row["graph_grad_rel_err_vs_eager"] = max(errs) if errs else None
     return row
 
 
@@ -172,11 +194,19 @@ def run_backward(ctx: Ctx) -> None:
             if not ctx.quick:
                 impls.append("ref-eager-det")
             impls += ["triton", "triton-det"]
+            if case.headline and ctx.is_cuda and not ctx.args.no_graph:
+                impls += ["ref-graph", "triton-graph"]
             with tf32_state(v.tf32):
                 for impl in impls:
                     def run(impl=impl):
                         call = get_call()
                         k = case.k
+                        s = call.sc
+                        if impl == "ref-graph":
+                            step = Step(call, call.mod_ref, lambda q, kv: call.mod_ref(
+                                q, kv, s["q_pose"], s["kv_pose"], k, kv_invalid=s["kv_invalid"],
+                                q_invalid=s["q_invalid"]))
+                            return _graphed_step(ctx, step, "reference")
                         if impl.startswith("ref"):
                             pure = call.ref_pure_fn(call.mod_ref)
                             if impl == "ref-compiled":
@@ -201,6 +231,8 @@ def run_backward(ctx: Ctx) -> None:
                         s = call.sc
                         step = Step(call, call.mod_tri, lambda q, kv: call.mod_tri(
                             q, kv, s["q_pose"], s["kv_pose"], k, kv_invalid=s["kv_invalid"], q_invalid=s["q_invalid"]))
+                        if impl == "triton-graph":
+                            return _graphed_step(ctx, step, "triton")
                         row = _timed_step(ctx, step, det=impl == "triton-det")
                         if impl == "triton" and "grad_checked" not in setup:
                             setup["grad_checked"] = True

@@ -14,6 +14,8 @@ Implementations timed per case and precision variant:
     triton-preknn   backend="triton" with knn=(idx, masked) computed beforehand (a layer stack
                     reusing its neighbour lists)
     triton-graph    triton-fused captured in a CUDA graph and replayed (launch overhead removed)
+    ref-graph       ref-eager-pkg (the package's reference backend) captured and replayed the
+                    same way: the device-time comparison the eager rows' host time hides
 
 Times are medians of ``triton.testing.do_bench`` (CUDA events, L2 flushed before every run);
 memory is the growth of ``max_memory_allocated`` over the memory allocated before the call
@@ -654,7 +656,7 @@ def _forward_group(ctx: Ctx, res: Results, case: C.Case, v: Variant, compiled: s
         impls.append("ref-compiled")
     impls += ["triton-fused", "triton-preknn"]
     if case.headline and ctx.is_cuda and v.name in ("fp32", "bf16-autocast") and not ctx.args.no_graph:
-        impls.append("triton-graph")
+        impls += ["ref-graph", "triton-graph"]
     todo = [i for i in impls if not ctx.state.is_done(f"forward|{case.name}|{v.name}|{i}")]
     if not todo:
         return
@@ -690,8 +692,8 @@ def _forward_group(ctx: Ctx, res: Results, case: C.Case, v: Variant, compiled: s
 def _forward_impl(ctx: Ctx, call: Call, impl: str) -> Dict:
     if impl == "ref-compiled":
         return _forward_compiled(ctx, call)
-    if impl == "triton-graph":
-        return _forward_graph(ctx, call)
+    if impl in ("triton-graph", "ref-graph"):
+        return _forward_graph(ctx, call, "triton-fused" if impl == "triton-graph" else "ref-eager-pkg")
     extra = {}
     if impl.startswith("triton"):
         extra["backend"] = "triton"
@@ -762,9 +764,10 @@ def capture_graph(fn: Callable[[], object], warmup: int = 3) -> "torch.cuda.CUDA
     return graph
 
 
-def _forward_graph(ctx: Ctx, call: Call) -> Dict:
-    graph = capture_graph(call.impl("triton-fused", cache=False))
-    row = {"status": "ok", "backend": "triton", "derived_pins": len(graph.derived_pins)}
+def _forward_graph(ctx: Ctx, call: Call, impl: str = "triton-fused") -> Dict:
+    graph = capture_graph(call.impl(impl, cache=False))
+    row = {"status": "ok", "backend": "triton" if impl.startswith("triton") else "reference",
+           "derived_pins": len(graph.derived_pins)}
     row.update(bench(ctx, graph.refresh_and_replay))
     return row
 

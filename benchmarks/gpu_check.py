@@ -1120,6 +1120,9 @@ def forward_summary(rows: List[Dict], checks: List[Dict]) -> List[Dict]:
         eager, comp = ms("ref-eager"), ms("ref-compiled")
         t.update(ref_eager_ms=eager, ref_compiled_ms=comp, triton_ms=ms("triton-fused"),
                  triton_preknn_ms=ms("triton-preknn"), triton_graph_ms=ms("triton-graph"),
+                 ref_graph_ms=ms("ref-graph"),
+                 graph_ref_over_triton=(ms("ref-graph") / ms("triton-graph"))
+                 if ms("ref-graph") and ms("triton-graph") else None,
                  ref_pkg_ms=ms("ref-eager-pkg"), triton_basis=tri_name,
                  eager_over_triton=eager / tri if eager and tri else None,
                  compiled_over_triton=comp / tri if comp and tri else None,
@@ -1204,7 +1207,8 @@ def render_summary(out: Path, slug: str, phase_time: Dict, total_s: float) -> st
     # backward
     if bwd:
         L.append("-" * 100)
-        L.append("FWD+BWD (ms)                  variant        ref-eager  ref-comp   triton  tri-det  eager/tri  MiB ref/tri  note")
+        L.append("FWD+BWD (ms)                  variant        ref-eager  ref-comp   triton  tri-det  eager/tri  "
+                 "ref-gr  tri-gr  gr r/t  MiB ref/tri  note")
         by = {}
         for r in bwd:
             by.setdefault((r.get("case"), r.get("variant")), {})[r.get("impl")] = r
@@ -1225,7 +1229,9 @@ def render_summary(out: Path, slug: str, phase_time: Dict, total_s: float) -> st
                 if td is not None:
                     note += f", det repeat {d['triton-det'].get('bitwise_repeatable')}"
             L.append(f"  {name[:28]:28s} {vname:13s} {_f(e):>9s} {_f(cmp_):>9s} {_f(t):>8s} {_f(td):>8s} "
-                     f"{_f(e / t if e and t else None, '{:.1f}x'):>9s}  {_f(g('ref-eager', 'peak_mib'), '{:.0f}'):>5s}/"
+                     f"{_f(e / t if e and t else None, '{:.1f}x'):>9s}  {_f(g('ref-graph')):>6s}  {_f(g('triton-graph')):>6s}  "
+                     f"{_f(g('ref-graph') / g('triton-graph') if g('ref-graph') and g('triton-graph') else None, '{:.1f}x'):>6s}  "
+                     f"{_f(g('ref-eager', 'peak_mib'), '{:.0f}'):>5s}/"
                      f"{_f(g('triton', 'peak_mib'), '{:.0f}'):<5s} {note}")
 
     var = _load(out, slug, "ab")["rows"]
@@ -1264,7 +1270,7 @@ def render_summary(out: Path, slug: str, phase_time: Dict, total_s: float) -> st
         L.append("FORWARD (ms, median)  ref = dense topk + reference; tri = triton fused (p: pre-selected knn); "
                  "%floor = floor/tri")
         L.append(f"  {'case':20s} {'dtype':13s} {'ref':>7s} {'comp':>7s} {'tri':>7s} {'preknn':>7s} {'graph':>7s} "
-                 f"{'ref/tri':>7s} {'cmp/tri':>7s} {'mem x':>6s} {'%floor':>6s} {'max err':>8s}")
+                 f"{'refgr':>7s} {'ref/tri':>7s} {'cmp/tri':>7s} {'mem x':>6s} {'%floor':>6s} {'max err':>8s}")
         for t in summ:
             if not t.get("headline") and t["variant"] != "bf16-autocast":
                 continue
@@ -1278,7 +1284,8 @@ def render_summary(out: Path, slug: str, phase_time: Dict, total_s: float) -> st
                          "crashed": "CRASH"}.get(r.get("status"), "-")
             L.append(f"  {t['case'][:20]:20s} {t['variant']:13s} {_f(t.get('ref_eager_ms')):>7s} "
                      f"{_f(t.get('ref_compiled_ms')):>7s} {tri_s:>7s} {_f(t.get('triton_preknn_ms')):>7s} "
-                     f"{_f(t.get('triton_graph_ms')):>7s} {_f(t.get('eager_over_triton'), '{:.1f}x') + p:>7s} "
+                     f"{_f(t.get('triton_graph_ms')):>7s} {_f(t.get('ref_graph_ms')):>7s} "
+                     f"{_f(t.get('eager_over_triton'), '{:.1f}x') + p:>7s} "
                      f"{_f(t.get('compiled_over_triton'), '{:.1f}x') + (p if t.get('compiled_over_triton') else ''):>7s} "
                      f"{_f(t.get('mem_ratio'), '{:.1f}x'):>6s} {_f(t.get('pct_floor'), '{:.0f}%'):>6s} {err_s:>8s}")
         errs = [(t["case"], t["variant"], i, r) for t in summ for i, r in t["impl"].items()

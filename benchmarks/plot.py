@@ -171,7 +171,8 @@ def section(slug: str, run: Dict[str, Dict], docs: Path, plots: bool) -> str:
         out.append("Median ms of `triton.testing.do_bench` (L2 flushed before each run). *ref* = dense distances + "
                    "torch.topk + the reference attention; *compiled* = the same under torch.compile; *fused* = "
                    "backend triton, selection inside the kernel; *knn given* = selection passed in; *graph* = fused "
-                   "replayed from a CUDA graph. Memory = peak allocated growth during the call. Floor = max(bytes / "
+                   "replayed from a CUDA graph; *ref graph* = the package's reference backend replayed so (the device time "
+                   "without the host's). Memory = peak allocated growth during the call. Floor = max(bytes / "
                    "copy bandwidth, per-pair gathers / L2 bandwidth, sin+cos / rate, FLOPs / matmul rate) with the "
                    "ceilings above.")
         out.append("")
@@ -182,14 +183,14 @@ def section(slug: str, run: Dict[str, Dict], docs: Path, plots: bool) -> str:
             p = " (knn given)" if t.get("triton_basis") == "triton-preknn" else ""
             rows.append([t["case"], t["variant"], _f(t.get("ref_eager_ms")), _f(t.get("ref_compiled_ms")),
                          _f(t.get("triton_ms")) if t.get("triton_ms") is not None else _status(t, "triton-fused"),
-                         _f(t.get("triton_preknn_ms")), _f(t.get("triton_graph_ms")),
+                         _f(t.get("triton_preknn_ms")), _f(t.get("triton_graph_ms")), _f(t.get("ref_graph_ms")),
                          _f(t.get("eager_over_triton"), "{:.2f}×") + p, _f(t.get("compiled_over_triton"), "{:.2f}×"),
                          f"{_f(t.get('ref_eager_mib'), '{:.1f}')} / {_f(t.get('triton_mib'), '{:.1f}')}",
                          _f(t.get("floor_ms"), "{:.4f}") + (f" ({t.get('floor_bound_by')})" if t.get("floor_bound_by")
                                                            else ""),
                          _f(t.get("pct_floor"), "{:.0f}%"), _f(t.get("max_err"), "{:.1e}")])
         out.append(_md_table(["case", "precision", "ref ms", "compiled ms", "fused ms", "knn given ms", "graph ms",
-                              "ref / triton", "compiled / triton", "MiB ref / triton", "floor ms", "% of floor",
+                              "ref graph ms", "ref / triton", "compiled / triton", "MiB ref / triton", "floor ms", "% of floor",
                               "max rel err"], rows))
         out.append("")
         comp = [t for t in summ if t.get("compile_s")]
@@ -244,9 +245,11 @@ def section(slug: str, run: Dict[str, Dict], docs: Path, plots: bool) -> str:
             rows.append([name, vname, _f(g("ref-eager")), _f(g("ref-compiled")), _f(g("ref-eager-det")),
                          _f(g("triton")), _f(g("triton-det")),
                          str(det.get("bitwise_repeatable")) if det.get("status") == "ok" else "–",
+                         _f(g("ref-graph")), _f(g("triton-graph")),
                          f"{_f(g('ref-eager', 'peak_mib'), '{:.0f}')} / {_f(g('triton', 'peak_mib'), '{:.0f}')}", note])
         out.append(_md_table(["case", "precision", "ref ms", "compiled ms", "ref det. ms", "triton ms",
-                              "triton det. ms", "det. repeats bitwise", "MiB ref / triton", "note"], rows))
+                              "triton det. ms", "det. repeats bitwise", "ref graph ms", "triton graph ms",
+                              "MiB ref / triton", "note"], rows))
         out.append("")
     # plots
     if plots and summ:

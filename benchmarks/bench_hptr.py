@@ -93,7 +93,7 @@ ROOT = Path(__file__).resolve().parents[1]
 BACKENDS = ("triton", "reference")
 DTYPES = ("bf16", "fp32")
 INFER_MEASURES = ("offline", "offline_graphed", "stream", "stream_graphed")
-COMPILED_MEASURES = ("stream_compiled_graphed", "stream_frozen_graphed", "offline_compiled_graphed", "train_compiled",
+COMPILED_MEASURES = ("stream_frozen_graphed", "stream_compiled_graphed", "offline_compiled_graphed", "train_compiled",
                      "train_compiled_graphed")
 TRAIN_MEASURES = ("train", "train_graphed")
 MEASURES = ("check",) + INFER_MEASURES + TRAIN_MEASURES + COMPILED_MEASURES + ("kernels",)
@@ -925,7 +925,7 @@ def worker_main(args) -> int:
         events.flush()
 
     items = plan(args.quick, args.tiny, args.device, measures=args.measures, dtypes=args.dtypes,
-                 scenes=args.scenes, batch=args.batch)
+                 scenes=args.scenes, batch=args.batch, backends=args.backends)
     w = Worker(args.device, args.tiny, warmup_ms=args.warmup_ms, rep_ms=args.rep_ms, seed=args.seed,
                threads=args.threads, cpu_triton=args.cpu_triton, first_scene=items[0]["scene"] if items else None)
     if args.start == 0 or args.emit_meta:
@@ -1049,7 +1049,8 @@ def run(out_dir, quick: bool = False, *, device: Optional[str] = None, tiny: boo
         warmup_ms: float = 25.0, rep_ms: float = 100.0, seed: int = 0, print_table: bool = True,
         threads: Optional[int] = None, cpu_triton: str = "first",
         measures: Optional[Sequence[str]] = None, dtypes: Sequence[str] = DTYPES,
-        scenes: Optional[Sequence[Tuple[int, int]]] = None, batch: int = 1) -> List[Dict[str, Any]]:
+        scenes: Optional[Sequence[Tuple[int, int]]] = None, batch: int = 1,
+        backends: Sequence[str] = BACKENDS) -> List[Dict[str, Any]]:
     """Run the benchmark; write ``<out_dir>/<gpu>-hptr.json``; return the rows (one per item).
 
     ``device``: "cuda" (default when available) or "cpu".
@@ -1059,7 +1060,7 @@ def run(out_dir, quick: bool = False, *, device: Optional[str] = None, tiny: boo
     CPU only: ``threads`` (torch threads; default 1 with ``tiny``), ``cpu_triton`` ("first":
     the Triton interpreter runs the first scene only, "all", "none"; needs ``tiny``).
     ``measures``: run only those (see ``MEASURES``); ``dtypes``: among "bf16", "fp32";
-    ``scenes``, ``batch``: see :func:`plan`.
+    ``scenes``, ``batch``, ``backends``: see :func:`plan`.
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -1076,7 +1077,8 @@ def run(out_dir, quick: bool = False, *, device: Optional[str] = None, tiny: boo
         isolate = cuda
     if not cuda and tiny and "triton" not in sys.modules and "TRITON_INTERPRET" not in os.environ:
         os.environ["TRITON_INTERPRET"] = "1"  # before anything imports triton (CPU smoke test of the kernels)
-    items = plan(quick, tiny, device, measures=measures, dtypes=dtypes, scenes=scenes, batch=batch)
+    items = plan(quick, tiny, device, measures=measures, dtypes=dtypes, scenes=scenes, batch=batch,
+                 backends=backends)
     meta = dict(started=time.strftime("%Y-%m-%d %H:%M:%S"), quick=quick, tiny=tiny, batch=batch, budget_s=budget_s,
                 item_timeout_s=item_timeout_s, isolate=isolate, n_items=len(items), device_arg=device)
     res = Results(out_dir, meta, items)
@@ -1120,7 +1122,7 @@ def _run_isolated(res: Results, items, out_dir: Path, device, quick, tiny, deadl
                 "--deadline", str(deadline), "--cpu-triton", cpu_triton]
         argv += ["--threads", str(threads)] if threads else []
         argv += ["--measures", ",".join(measures)] if measures is not None else []
-        argv += ["--dtypes", ",".join(dtypes), "--batch", str(batch)]
+        argv += ["--dtypes", ",".join(dtypes), "--batch", str(batch), "--backends", ",".join(backends)]
         argv += ["--scenes", ",".join(f"{a}x{m}" for a, m in scenes)] if scenes is not None else []
         argv += ["--quick"] * quick + ["--tiny"] * tiny + ["--emit-meta"] * (not res.meta.get("device"))
         proc, logf = _spawn(argv, log_path)
@@ -1379,6 +1381,7 @@ def _comma_list(what: str, allowed: Sequence[str]):
 
 
 _dtype_list = _comma_list("dtypes", DTYPES)
+_backend_list = _comma_list("backends", BACKENDS)
 
 
 def _scene_list(text: str) -> List[Tuple[int, int]]:
@@ -1424,6 +1427,8 @@ def parse_args(argv=None):
     p.add_argument("--scenes", default=None, type=_scene_list,
                    help="comma list of AGENTSxPOLYLINES, e.g. 64x4096,512x1024 (instead of the quick / full lists)")
     p.add_argument("--batch", default=1, type=int, help="scenes per call (default 1; the paper trains 3 per GPU)")
+    p.add_argument("--backends", default=list(BACKENDS), type=_backend_list,
+                   help="comma list among triton, reference (default both; speedups need both)")
     # internal: the child process
     p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--events", default=None, help=argparse.SUPPRESS)
@@ -1449,7 +1454,7 @@ def main(argv=None) -> int:
                item_timeout_s=args.item_timeout_s, isolate=False if args.in_process else (True if args.isolate else None),
                warmup_ms=args.warmup_ms, rep_ms=args.rep_ms, seed=args.seed, threads=args.threads,
                cpu_triton=args.cpu_triton, measures=args.measures, dtypes=args.dtypes, scenes=args.scenes,
-               batch=args.batch)
+               batch=args.batch, backends=args.backends)
     bad = [r for r in rows if r["status"] in ("error", "crashed", "timeout", "mismatch")]
     return 1 if bad else 0
 

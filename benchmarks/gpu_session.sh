@@ -1,10 +1,10 @@
 #!/usr/bin/env bash
 # One device call for a session (docs/perf-notes.md, "Next"): the model check and the graphed
 # streaming step (beside a baseline tree's on the same card when one is given), the GPU tests a
-# previous call did not reach, the training step's profiles (eager host profile, per-phase
-# kernels, the graph's kernels), then the scenes the quick runs leave out; each part gets a share
-# of TOTAL seconds and writes straight under $OUT (a cut-off run still brings back what
-# finished), packed into $OUT/all.tgz (the device tool returns few files).
+# previous call did not reach, the compiled streaming step, the training step's profiles (eager
+# host profile, per-phase kernels, the graph's kernels), then the scenes the quick runs leave
+# out; each part gets a share of TOTAL seconds and writes straight under $OUT (a cut-off run
+# still brings back what finished), packed into $OUT/all.tgz (the device tool returns few files).
 #
 #   bash benchmarks/gpu_session.sh TOTAL_S [BASELINE_DIR]
 #
@@ -14,6 +14,8 @@
 # Knobs (defaults: what sessions 29 and 30 left unmeasured):
 #   GT_FILES / GT_K   test files and pytest -k of the GPU-test part (test_hptr_graphs.py and
 #                     test_triton_knn.py; "cuda or gpu or split")
+#   FROZEN_MEASURES   the compiled streaming steps, triton backend (stream_frozen_graphed,
+#                     stream_compiled_graphed)
 #   TRAIN_SCENES / TRAIN_MEASURES   the training part (64x1024,256x1024;
 #                     train,train_graphed,train_compiled,train_compiled_graphed)
 #   TRAIN_SHARE       its share (percent) of the time left when it starts (55)
@@ -26,7 +28,7 @@ BASE=${2:-}
 T0=$(date +%s)
 left() { echo $(( TOTAL - ($(date +%s) - T0) )); }
 cap() { local want=$1 max=$2; [ "$want" -gt "$max" ] && want=$max; echo "$want"; }
-mkdir -p "$OUT"/hn "$OUT"/ho "$OUT"/gt "$OUT"/ht "$OUT"/hb
+mkdir -p "$OUT"/hn "$OUT"/ho "$OUT"/gt "$OUT"/hf "$OUT"/ht "$OUT"/hb
 nvidia-smi > "$OUT"/smi.txt 2>&1
 if [ "$TOTAL" -ge 450 ]; then
   B=$(cap $(( TOTAL * 20 / 100 )) 110)
@@ -45,6 +47,14 @@ if [ "$B" -gt 50 ]; then
     timeout "$B" python benchmarks/gpu_check.py --out "$OUT"/gt --quick --no-compile --only gputests \
     --budget-s $((B - 10)) > "$OUT"/gt.log 2>&1; echo "gt rc $? left $(left)"
 fi
+# the streaming step compiled by inductor (with freezing: weight casts folded) and captured,
+# triton backend only: ~40 s of compilation each
+L=$(left); B=$(cap $(( L * 30 / 100 )) 100)
+if [ "$B" -gt 60 ]; then
+  timeout "$B" python benchmarks/bench_hptr.py --scenes 64x1024 --backends triton --dtypes bf16 \
+    --measures "${FROZEN_MEASURES:-stream_frozen_graphed,stream_compiled_graphed}" \
+    --budget-s $((B - 10)) --out "$OUT"/hf > "$OUT"/hf.log 2>&1; echo "hf rc $? left $(left)"
+fi
 # the first training item compiles and autotunes the backward (~60 s): the bench's own budget
 # stops starting items well before the timeout
 L=$(left); B=$(( L * ${TRAIN_SHARE:-55} / 100 ))
@@ -59,5 +69,5 @@ if [ "$B" -gt 100 ]; then
     --measures "${BIG_MEASURES:-stream_graphed,offline_graphed,train_graphed}" --dtypes bf16 \
     --budget-s $((B - 25)) --out "$OUT"/hb > "$OUT"/hb.log 2>&1; echo "hb rc $? left $(left)"
 fi
-tar czf "$OUT"/all.tgz -C "$OUT" hn ho gt ht hb hn.log ho.log gt.log ht.log hb.log smi.txt 2>/dev/null
-for f in hn ho gt ht hb; do echo "== $f"; grep -v -i warn "$OUT/$f.log" 2>/dev/null | cut -c1-200 | tail -16; done
+tar czf "$OUT"/all.tgz -C "$OUT" hn ho gt hf ht hb hn.log ho.log gt.log hf.log ht.log hb.log smi.txt 2>/dev/null
+for f in hn ho gt hf ht hb; do echo "== $f"; grep -v -i warn "$OUT/$f.log" 2>/dev/null | cut -c1-200 | tail -16; done

@@ -49,8 +49,8 @@ if [ "$B" -gt 50 ]; then
 fi
 # the streaming step compiled by inductor (with freezing: weight casts folded) and captured,
 # triton backend only: ~40 s of compilation each
-L=$(left); B=$(cap $(( L * 30 / 100 )) 100)
-if [ "$B" -gt 60 ]; then
+L=$(left); B=$(cap $(( L * 40 / 100 )) 100)
+if [ "$B" -gt 50 ]; then
   timeout "$B" python benchmarks/bench_hptr.py --scenes 64x1024 --backends triton --dtypes bf16 \
     --measures "${FROZEN_MEASURES:-stream_frozen_graphed,stream_compiled_graphed}" \
     --budget-s $((B - 10)) --out "$OUT"/hf > "$OUT"/hf.log 2>&1; echo "hf rc $? left $(left)"

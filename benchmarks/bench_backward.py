@@ -200,13 +200,15 @@ def run_backward(ctx: Ctx) -> None:
                 for impl in impls:
                     def run(impl=impl):
                         call = get_call()
-                        k = case.k
                         s = call.sc
-                        if impl == "ref-graph":
-                            step = Step(call, call.mod_ref, lambda q, kv: call.mod_ref(
-                                q, kv, s["q_pose"], s["kv_pose"], k, kv_invalid=s["kv_invalid"],
+
+                        def module_step(module):  # the package's module call (either backend)
+                            return Step(call, module, lambda q, kv: module(
+                                q, kv, s["q_pose"], s["kv_pose"], case.k, kv_invalid=s["kv_invalid"],
                                 q_invalid=s["q_invalid"]))
-                            return _graphed_step(ctx, step, "reference")
+
+                        if impl == "ref-graph":
+                            return _graphed_step(ctx, module_step(call.mod_ref), "reference")
                         if impl.startswith("ref"):
                             pure = call.ref_pure_fn(call.mod_ref)
                             if impl == "ref-compiled":
@@ -214,7 +216,6 @@ def run_backward(ctx: Ctx) -> None:
 
                                 torch._dynamo.reset()
                                 pure = torch.compile(pure, dynamic=False)
-                            s = call.sc
                             step = Step(call, call.mod_ref, lambda q, kv: pure(q, kv, s["q_pose"], s["kv_pose"],
                                                                             s["kv_invalid"], s["q_invalid"]))
                             row = _timed_step(ctx, step, det=impl.endswith("-det"),
@@ -228,9 +229,7 @@ def run_backward(ctx: Ctx) -> None:
                         avail = triton_grad_available(call)
                         if avail is not None:
                             return {"status": "unavailable", "error": avail}
-                        s = call.sc
-                        step = Step(call, call.mod_tri, lambda q, kv: call.mod_tri(
-                            q, kv, s["q_pose"], s["kv_pose"], k, kv_invalid=s["kv_invalid"], q_invalid=s["q_invalid"]))
+                        step = module_step(call.mod_tri)
                         if impl == "triton-graph":
                             return _graphed_step(ctx, step, "triton")
                         row = _timed_step(ctx, step, det=impl == "triton-det")

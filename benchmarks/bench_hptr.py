@@ -539,7 +539,7 @@ class Worker:
                 row.setdefault("status", "ok")
         except Exception as exc:  # noqa: BLE001 - every item is caught and recorded
             oom = isinstance(exc, getattr(torch.cuda, "OutOfMemoryError", ())) or "out of memory" in str(exc)
-            refused = item["measure"] in TRAIN_MEASURES + ("train_compiled", "train_compiled_graphed") and "cannot run this call" in str(exc)
+            refused = item["measure"].startswith("train") and "cannot run this call" in str(exc)
             row.update(status="oom" if oom else ("refused" if refused else "error"), error=err_str(exc),
                        traceback=traceback.format_exc(limit=6)[-2000:])
             if refused:

@@ -272,9 +272,17 @@ class Ctx:
             status = "timeout" if isinstance(exc, ItemTimeout) or "ItemTimeout" in str(exc) else "error"
             if _unavailable(exc):
                 status = "unavailable"
-            results.add({**base, "status": status, "error": err_str(exc)})
+            row = {**base, "status": status, "error": err_str(exc)}
+            root = root_cause(exc)
+            if root is not exc:  # e.g. a capture invalidated by an error inside it: that error
+                row["root_error"] = err_str(root)
+            results.add(row)
             tb = "".join(traceback.format_exception(type(exc), exc, exc.__traceback__)[-6:])
-            self.log(f"  {status}: {key}: {err_str(exc, 300)}")
+            if root is not exc:
+                tb = ("root cause:\n" + "".join(traceback.format_exception(type(root), root, root.__traceback__,
+                                                                             chain=False)[-8:]) + "then:\n" + tb)
+            self.log(f"  {status}: {key}: {err_str(exc, 300)}"
+                     + (f" (first: {err_str(root, 300)})" if root is not exc else ""))
             with open(self.log_path, "a") as f:
                 f.write(tb + "\n")
             if is_fatal_cuda(exc):
@@ -285,6 +293,19 @@ class Ctx:
         if fatal is not None:
             raise FatalCudaError(err_str(fatal))
         return value
+
+
+def root_cause(exc: BaseException) -> BaseException:
+    """The first exception of ``exc``'s chain (``raise ... from`` or raised while handling): what
+    went wrong first, e.g. inside a CUDA-graph capture whose end then reports it only as
+    'operation failed due to a previous error during capture'."""
+    seen = {id(exc)}
+    while True:
+        nxt = exc.__cause__ or exc.__context__
+        if nxt is None or id(nxt) in seen:
+            return exc
+        seen.add(id(nxt))
+        exc = nxt
 
 
 def _test_hooks(key: str) -> None:
@@ -735,22 +756,26 @@ def _forward_compiled(ctx: Ctx, call: Call) -> Dict:
 
 
 def capture_graph(fn: Callable[[], object], warmup: int = 3) -> "torch.cuda.CUDAGraph":
-    """``fn`` captured as a CUDA graph after ``warmup`` calls on a side stream (autotuning and
-    allocations happen there, not in the capture); replayed once before it is returned.
+    """``fn`` captured as a CUDA graph after ``warmup`` calls on a side stream (compilation,
+    autotuning and allocations happen there, not in the capture: both run under
+    ``knarpe_kernels.graph_mode``, so they launch the same kernels); replayed once before it is
+    returned.
 
     As ``hptr.graphs`` captures: the KNARPE weight-derived tensors are pinned, not recomputed in
     the graph; ``graph.refresh_and_replay`` is the replay a user makes (pins refreshed first)."""
     from knarpe_kernels.derived import DerivedPins, pinned_for_capture
+    from knarpe_kernels.dispatch import graph_mode
 
     stream = torch.cuda.Stream()
     stream.wait_stream(torch.cuda.current_stream())
-    with torch.cuda.stream(stream):
+    with torch.cuda.stream(stream), graph_mode():  # the capture's launch plans, compiled here
         for _ in range(warmup):
             fn()
     torch.cuda.current_stream().wait_stream(stream)
+    torch.cuda.synchronize()
     graph = torch.cuda.CUDAGraph()
     pins = DerivedPins()
-    with pinned_for_capture(pins), torch.cuda.graph(graph):
+    with graph_mode(), pinned_for_capture(pins), torch.cuda.graph(graph):
         graph.static_output = fn()  # kept with the graph, whose pool holds its memory
     graph.derived_pins = pins
 

@@ -1086,7 +1086,7 @@ def run(out_dir, quick: bool = False, *, device: Optional[str] = None, tiny: boo
     log(f"{len(items)} items, budget {budget_s:.0f} s, device {device}, out {out_dir}")
     if isolate:
         _run_isolated(res, items, out_dir, device, quick, tiny, deadline, item_timeout_s, warmup_ms, rep_ms, seed,
-                      threads, cpu_triton, measures, dtypes, scenes, batch)
+                      threads, cpu_triton, measures, dtypes, scenes, batch, backends)
     else:
         w = Worker(device, tiny, warmup_ms=warmup_ms, rep_ms=rep_ms, seed=seed, threads=threads,
                    cpu_triton=cpu_triton, first_scene=items[0]["scene"] if items else None)
@@ -1108,7 +1108,7 @@ def run(out_dir, quick: bool = False, *, device: Optional[str] = None, tiny: boo
 
 def _run_isolated(res: Results, items, out_dir: Path, device, quick, tiny, deadline, item_timeout_s,
                   warmup_ms, rep_ms, seed, threads=None, cpu_triton="first", measures=None,
-                  dtypes=DTYPES, scenes=None, batch=1) -> None:
+                  dtypes=DTYPES, scenes=None, batch=1, backends=BACKENDS) -> None:
     events_path = out_dir / EVENTS_NAME
     log_path = out_dir / LOG_NAME
     events_path.write_text("")

@@ -1292,7 +1292,7 @@ def render_summary(out: Path, slug: str, phase_time: Dict, total_s: float) -> st
                 if r.get("status") in ("error", "timeout", "crashed")]
         if errs:
             L.append(f"  {len(errs)} timing errors, e.g. " + " | ".join(
-                f"{c} {v} {i}: {str(r.get('error', ''))[:90]}" for c, v, i, r in errs[:3]))
+                f"{c} {v} {i}: {str(r.get('root_error') or r.get('error', ''))[:90]}" for c, v, i, r in errs[:3]))
         L.append("  ('!' = a correctness check failed; series-only shapes are listed for bf16-autocast only)")
     L.append("=" * 100)
     return "\n".join(L)

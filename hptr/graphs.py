@@ -68,6 +68,7 @@ import torch.utils._pytree as pytree
 from torch import Tensor
 
 from knarpe_kernels.derived import DerivedPins, pinned_for_capture
+from knarpe_kernels.dispatch import graph_mode
 
 from .model import MapEncoding
 from .stream import StreamSession
@@ -218,9 +219,11 @@ def _check_capture_device(named_tensors: Sequence[Tuple[str, Tensor]]) -> torch.
 
 @contextlib.contextmanager
 def _capture_context(autocast_dtype: Optional[torch.dtype], pins: Optional[DerivedPins] = None):
-    """no_grad, the caller's autocast policy with the weight-cast cache off, and the KNARPE
-    weight-derived tensors read from their cache and pinned (see module doc)."""
+    """no_grad, the caller's autocast policy with the weight-cast cache off, the KNARPE
+    weight-derived tensors read from their cache and pinned (see module doc), and the kernels'
+    graph launch plans (``knarpe_kernels.graph_mode``: warm-up and capture run the same kernels)."""
     with contextlib.ExitStack() as stack:
+        stack.enter_context(graph_mode())
         stack.enter_context(torch.no_grad())
         if autocast_dtype is not None:
             stack.enter_context(torch.autocast("cuda", dtype=autocast_dtype, cache_enabled=False))
@@ -632,6 +635,7 @@ class GraphedTrainStep:
         @contextlib.contextmanager
         def context():
             with contextlib.ExitStack() as stack:
+                stack.enter_context(graph_mode())  # warm-up and capture: the same kernels
                 stack.enter_context(torch.inference_mode(False))
                 stack.enter_context(torch.enable_grad())
                 if self.autocast_dtype is not None:

@@ -22,6 +22,9 @@ which no graph can follow. ``hptr.graphs`` does both for every graph it captures
         out = attn(q, kv, q_pose, kv_pose, 36)
     ...
     pins.refresh(); g.replay()
+
+(``knarpe_kernels.graph_mode()`` around the warm-up and the capture adds the graphs' launch
+plans; docs/integration.md, "CUDA graphs".)
 """
 
 from __future__ import annotations

@@ -10,11 +10,13 @@ Nothing here touches CUDA at import time.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import importlib.util
 import logging
 import os
-from typing import Dict, Optional
+import threading
+from typing import Dict, Iterator, Optional
 
 import torch
 
@@ -102,6 +104,35 @@ def triton_available() -> Optional[str]:
     if not _module_found("triton"):
         return "triton is not installed (pip install triton; on CPU it runs through its interpreter)"
     return None
+
+
+_GRAPH_MODE = threading.local()
+
+
+@contextlib.contextmanager
+def graph_mode(enabled: bool = True) -> Iterator[None]:
+    """Calls inside run the launch plans meant for CUDA graphs: neighbour lists split over
+    several programs where a call has few queries (``triton.attention_fwd.split_count``), whose
+    extra merge launch costs host time in eager calls but nothing at replay.
+
+    Enter it around both the warm-up runs and the capture (``hptr.graphs`` does): the warm-up then
+    compiles and autotunes exactly the kernels the capture records, so nothing is compiled,
+    loaded or timed while the stream captures (a module load or an autotuner's synchronisation
+    there can invalidate the capture). Without it a capture runs the eager plan, the same kernels as
+    the eager warm-up. Thread-local; results equal the eager ones to rounding (the split lists
+    are merged by log-sum-exp).
+    """
+    before = getattr(_GRAPH_MODE, "on", False)
+    _GRAPH_MODE.on = bool(enabled)
+    try:
+        yield
+    finally:
+        _GRAPH_MODE.on = before
+
+
+def graph_mode_on() -> bool:
+    """Whether this thread is inside :func:`graph_mode`."""
+    return getattr(_GRAPH_MODE, "on", False)
 
 
 def may_keep_tensors(device) -> bool:

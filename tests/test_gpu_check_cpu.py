@@ -109,3 +109,39 @@ def test_bench_hptr_plans_chosen_scenes_and_batches():
             bench_hptr._scene_list(bad)
     with pytest.raises(ValueError, match="batch"):
         bench_hptr.plan(True, False, "cpu", batch=0)
+
+
+def test_bench_hptr_isolated_children_run(tmp_path):
+    """bench_hptr's default on CUDA: every item in a child process (argv built by _run_isolated).
+    Session 32's first GPU run lost every bench_hptr part to a NameError on that path, which no
+    CPU run had taken; --isolate takes it here."""
+    out = tmp_path / "iso"
+    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_hptr.py"), "--tiny", "--device", "cpu",
+                           "--isolate", "--backends", "reference", "--measures", "offline", "--dtypes", "fp32",
+                           "--budget-s", "300", "--out", str(out)], cwd=ROOT, capture_output=True, text=True,
+                          timeout=600, env=_interpreter_env())
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    rows = json.loads(next(out.glob("*-hptr.json")).read_text())["rows"]
+    assert rows and all(r["status"] == "ok" and r["backend"] == "reference" for r in rows), rows
+
+
+def test_bench_error_rows_name_the_first_error(monkeypatch):
+    """An exception raised while another was handled (a CUDA-graph capture whose end reports only
+    'a previous error during capture') keeps the first one: root_cause walks the chain."""
+    monkeypatch.syspath_prepend(str(ROOT))
+    from benchmarks.bench_forward import root_cause
+
+    def capture():
+        try:
+            raise RuntimeError("Triton Error [CUDA]: operation not permitted when stream is capturing")
+        except RuntimeError:  # as torch.cuda.graph's __exit__ does: capture_end raises its own
+            raise RuntimeError("operation failed due to a previous error during capture")  # noqa: B904
+
+    with pytest.raises(RuntimeError) as info:
+        capture()
+    assert "not permitted" in str(root_cause(info.value))
+    plain = ValueError("x")
+    assert root_cause(plain) is plain
+    looped = ValueError("a")
+    looped.__context__ = looped
+    assert root_cause(looped) is looped

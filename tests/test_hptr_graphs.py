@@ -10,6 +10,7 @@ call. Run from the repository root: ``python -m pytest tests/test_hptr_graphs.py
 
 from __future__ import annotations
 
+import contextlib
 import os
 
 import pytest
@@ -564,3 +565,135 @@ def test_cuda_knarpe_call_replay_equals_eager(backend):
         assert rel_err(got, want) <= 1e-5, f"{backend} call {i}: {rel_err(got, want):.2e} (seed {seed})"
     with pytest.raises(ValueError, match=r"args\[0\] is on cpu but the graph was captured on cuda"):
         graphed(q.cpu(), kv, qp, kvp, 24, kv_invalid=inv, dist_limit=30.0)
+
+
+# layers with few queries and long neighbour lists, at HPTR's widths: the cases whose layer
+# captures in bench_forward / bench_backward failed on an H100 in session 32 (the capture
+# invalidated) while the eager calls and the G = 1 bf16 captures ran
+SPLIT_LAYERS = [
+    # (id, G, queries, keys, k, autocast dtype)
+    ("enhance-TL-fp32", 1, 40, 1024, 72, None),
+    ("enhance-agent-fp32", 1, 64, 1064, 144, None),
+    ("anchor-to-all-fp32", 6, 64, 1128, 360, None),
+    ("anchor-to-all-bf16", 6, 64, 1128, 360, torch.bfloat16),
+]
+
+
+def _split_scene(g, G, M, N):
+    shape_q = (1, M, G, 256) if G > 1 else (1, M, 256)
+    return (torch.randn(*shape_q, generator=g).cuda(), torch.randn(1, N, 256, generator=g).cuda(),
+            (torch.randn(1, M, 3, generator=g) * 30).cuda(), (torch.randn(1, N, 3, generator=g) * 30).cuda(),
+            (torch.rand(1, N, generator=g) < 0.05).cuda())
+
+
+def _raw_capture(fn, mode, before_capture=lambda: None):
+    """torch.cuda.graph of ``fn`` after two warm-up calls on a side stream (as torch's docs do),
+    both inside ``mode()``; returns (graph, the capture's outputs)."""
+    side = torch.cuda.Stream()
+    side.wait_stream(torch.cuda.current_stream())
+    with torch.cuda.stream(side), mode():
+        for _ in range(2):
+            fn()
+    torch.cuda.current_stream().wait_stream(side)
+    torch.cuda.synchronize()
+    graph = torch.cuda.CUDAGraph()
+    before_capture()
+    with mode(), torch.cuda.graph(graph):
+        out = fn()
+    return graph, out
+
+
+@needs_cuda
+@pytest.mark.parametrize("plans", ["graph_mode", "eager_plans"])
+@pytest.mark.parametrize("layer_id,G,M,N,k,autocast_dtype", SPLIT_LAYERS, ids=[c[0] for c in SPLIT_LAYERS])
+def test_cuda_layer_capture_with_split_lists_equals_eager(layer_id, G, M, N, k, autocast_dtype, plans, monkeypatch):
+    """A raw capture (torch.cuda.graph after an eager warm-up) runs the eager launch plans; inside
+    knarpe_kernels.graph_mode, warm-up and capture both split the lists. Either way the capture
+    holds, and replays on new inputs equal eager calls. The capture's split counts are recorded."""
+    from knarpe_kernels import graph_mode
+    from knarpe_kernels.triton import attention_fwd
+
+    seen = []
+    real = attention_fwd.split_count
+    monkeypatch.setattr(attention_fwd, "split_count", lambda *a: seen.append(real(*a)) or seen[-1])
+    seed = fresh_seed()
+    g = generator(seed)
+    attn = KnarpeAttention(256, 4, backend="triton").eval().cuda()
+    static = _split_scene(g, G, M, N)
+    mode = graph_mode if plans == "graph_mode" else contextlib.nullcontext
+
+    def call():
+        q, kv, qp, kvp, inv = static
+        with torch.no_grad(), torch.autocast("cuda", dtype=autocast_dtype or torch.bfloat16,
+                                             enabled=autocast_dtype is not None, cache_enabled=False):
+            return attn(q, kv, qp, kvp, k, kv_invalid=inv)
+
+    graph, out = _raw_capture(call, mode, before_capture=seen.clear)
+    splits = seen[0][0]
+    assert (splits > 1) == (plans == "graph_mode"), f"{layer_id} {plans}: {seen}"
+    bound = 1e-5 if autocast_dtype is None else 1e-2
+    for i in range(2):
+        for dst, src in zip(static, _split_scene(g, G, M, N)):
+            dst.copy_(src)
+        graph.replay()
+        want = call()
+        assert rel_err(out, want) <= bound, f"{layer_id} {plans} replay {i}: {rel_err(out, want):.2e} (seed {seed})"
+
+
+@needs_cuda
+@pytest.mark.parametrize("plans", ["graph_mode", "eager_plans"])
+def test_cuda_layer_training_capture_with_split_lists_equals_eager(plans):
+    """Forward and backward of a 40-query layer (k = 72, fp32) as one graph, as bench_backward's
+    triton-graph row: the gradients of the inputs and parameters equal an eager step's."""
+    from knarpe_kernels import graph_mode
+
+    seed = fresh_seed()
+    g = generator(seed)
+    attn = KnarpeAttention(256, 4, backend="triton").cuda()
+    q, kv, qp, kvp, inv = _split_scene(g, 1, 40, 1024)
+    q.requires_grad_(True)
+    kv.requires_grad_(True)
+    params = [q, kv, *attn.parameters()]
+    mode = graph_mode if plans == "graph_mode" else contextlib.nullcontext
+
+    def step():
+        out = attn(q, kv, qp, kvp, 72, kv_invalid=inv)
+        return torch.autograd.grad((out * out).sum(), params)
+
+    graph, grads = _raw_capture(step, mode)
+    graph.replay()
+    want = step()
+    for i, (a, b) in enumerate(zip(grads, want)):
+        assert rel_err(a, b) <= 1e-4, f"{plans} grad {i}: {rel_err(a, b):.2e} (seed {seed})"
+
+
+def test_capture_contexts_enter_graph_mode(eager_graphs):
+    """hptr.graphs runs the warm-up and the capture inside knarpe_kernels.graph_mode, so the
+    capture launches only kernels the warm-up compiled and tuned (inference and training)."""
+    from knarpe_kernels.dispatch import graph_mode_on
+
+    seen = []
+    attn = KnarpeAttention(32, 2, backend="reference").eval()
+    g = generator(fresh_seed())
+    q, kv = torch.randn(1, 5, 32, generator=g), torch.randn(1, 9, 32, generator=g)
+    qp, kvp = torch.randn(1, 5, 3, generator=g), torch.randn(1, 9, 3, generator=g)
+
+    def fn(*args):
+        seen.append(graph_mode_on())
+        return attn(*args, 4)
+
+    graphed = eager_graphs.capture(fn, q, kv, qp, kvp, warmup=2)
+    assert len(seen) >= 3 and all(seen) and not graph_mode_on()  # warm-up runs, capture (and replays)
+    graphed(q, kv, qp, kvp)
+    assert seen[-1] is True
+
+    seen.clear()
+    model, _ = _train_pair(fresh_seed())
+    opt = torch.optim.SGD(model.parameters(), lr=1e-2)
+
+    def loss_fn(out):
+        seen.append(graph_mode_on())
+        return _train_loss(out)
+
+    eager_graphs.capture_train_step(model, opt, loss_fn, warmup=2, **make_inputs(0))
+    assert len(seen) >= 3 and all(seen) and not graph_mode_on()

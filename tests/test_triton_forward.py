@@ -668,20 +668,25 @@ def test_autotune_off_launches_one_fixed_verified_config(monkeypatch):
         assert attention_fwd.fixed_fwd_config(dtype)["BLOCK_K"] >= 32
 
 
-def test_neighbour_lists_split_inside_cuda_graph_captures_only(monkeypatch):
-    """SPLITS = 1 (the default) keeps whole lists in eager calls; inside a CUDA-graph capture the
-    heuristic splits them (the merge's launches are paid once there). HPTR's anchor decoder on a
-    132-SM card: 64 queries x 360 neighbours -> 6 splits of 64 slots (384 programs)."""
+def test_neighbour_lists_split_inside_graph_mode_only(monkeypatch):
+    """SPLITS = 1 (the default) keeps whole lists in eager calls and in a plain capture (which
+    then launches the kernels its eager warm-up compiled); inside knarpe_kernels.graph_mode
+    (warm-up and capture of hptr.graphs) the heuristic splits them: the merge's launches are paid
+    once there. HPTR's anchor decoder on a 132-SM card: 64 queries x 360 neighbours -> 6 splits
+    of 64 slots (384 programs)."""
     cuda = torch.device("cuda")
     monkeypatch.setattr(attention_fwd, "_sm_count", lambda device: 132)
-    capturing = [False]
-    monkeypatch.setattr(torch.cuda, "is_current_stream_capturing", lambda: capturing[0])
+    monkeypatch.setattr(torch.cuda, "is_current_stream_capturing", lambda: True)  # ignored now
     assert attention_fwd.split_count(1, 64, 360, cuda) == (1, 384)
-    capturing[0] = True
-    assert attention_fwd.split_count(1, 64, 360, cuda) == (6, 64)
-    assert attention_fwd.split_count(1, 1024, 36, cuda) == (1, 32 * 2)  # enough programs: whole lists
-    assert attention_fwd.split_count(1, 64, 360, torch.device("cpu")) == (1, 384)  # the interpreter: never
-    monkeypatch.setattr(attention_fwd, "SPLIT_IN_GRAPHS", False)
+    with kk.graph_mode():
+        assert attention_fwd.split_count(1, 64, 360, cuda) == (6, 64)
+        assert attention_fwd.split_count(1, 1024, 36, cuda) == (1, 32 * 2)  # enough programs: whole lists
+        assert attention_fwd.split_count(1, 64, 360, torch.device("cpu")) == (1, 384)  # the interpreter: never
+        with kk.graph_mode(False):
+            assert attention_fwd.split_count(1, 64, 360, cuda) == (1, 384)
+        assert attention_fwd.split_count(1, 64, 360, cuda) == (6, 64)  # restored on exit
+        monkeypatch.setattr(attention_fwd, "SPLIT_IN_GRAPHS", False)
+        assert attention_fwd.split_count(1, 64, 360, cuda) == (1, 384)
     assert attention_fwd.split_count(1, 64, 360, cuda) == (1, 384)
     monkeypatch.setattr(attention_fwd, "SPLITS", 3)  # a forced count holds everywhere
     assert attention_fwd.split_count(1, 64, 360, cuda)[0] == 3

@@ -36,6 +36,7 @@ pytestmark = [
     pytest.mark.filterwarnings("ignore:invalid value encountered:RuntimeWarning"),
 ]
 
+from knarpe_kernels import graph_mode  # noqa: E402
 from knarpe_kernels.triton import knn as knn_mod  # noqa: E402
 from knarpe_kernels.triton.knn import knn_select_triton  # noqa: E402
 
@@ -210,16 +211,18 @@ def test_split_key_ranges_match_oracle(case, splits, path, gen, monkeypatch):
 
 def test_split_count_heuristic(monkeypatch):
     cpu, cuda = torch.device("cpu"), torch.device("cuda")
-    monkeypatch.setattr(torch.cuda, "is_current_stream_capturing", lambda: True)
-    assert knn_mod.knn_split_count(32, 1128, cuda) == (1, 1128)  # off by default (session 29)
-    monkeypatch.setattr(knn_mod, "KNN_SPLITS", None)
-    assert knn_mod.knn_split_count(32, 1128, cpu) == (1, 1128)  # the heuristic: in captures only
     monkeypatch.setattr(knn_mod, "sm_count", lambda device: 132)
-    # the streaming step's anchor selection (64 queries, 2 rows a block) and agents-to-map (4 a block)
-    assert knn_mod.knn_split_count(32, 1128, cuda) == (4, 288)
-    assert knn_mod.knn_split_count(16, 1064, cuda) == (4, 288)
-    assert knn_mod.knn_split_count(4, 64, cuda)[0] == 1  # few keys: one program's work
-    assert knn_mod.knn_split_count(400, 1128, cuda)[0] == 1  # enough programs already
+    with graph_mode():
+        assert knn_mod.knn_split_count(32, 1128, cuda) == (1, 1128)  # off by default (session 29)
+    monkeypatch.setattr(knn_mod, "KNN_SPLITS", None)
+    assert knn_mod.knn_split_count(32, 1128, cuda) == (1, 1128)  # the heuristic: in graph_mode only
+    with graph_mode():
+        assert knn_mod.knn_split_count(32, 1128, cpu) == (1, 1128)  # ... on CUDA
+        # the streaming step's anchor selection (64 queries, 2 rows a block) and agents-to-map (4 a block)
+        assert knn_mod.knn_split_count(32, 1128, cuda) == (4, 288)
+        assert knn_mod.knn_split_count(16, 1064, cuda) == (4, 288)
+        assert knn_mod.knn_split_count(4, 64, cuda)[0] == 1  # few keys: one program's work
+        assert knn_mod.knn_split_count(400, 1128, cuda)[0] == 1  # enough programs already
     monkeypatch.setattr(knn_mod, "KNN_SPLITS", 8)
     assert knn_mod.knn_split_count(400, 1000, cuda) == (8, 128)
     assert knn_mod.knn_split_count(400, 40, cuda) == (2, 32)  # at least 32 keys a split

@@ -40,7 +40,7 @@ from triton.runtime.errors import OutOfResources
 
 from .. import ops, reference
 from ..derived import derived, tracked
-from ..dispatch import autocast_on, autotune_on, interpreter_on, logger, may_keep_tensors
+from ..dispatch import autocast_on, autotune_on, graph_mode_on, interpreter_on, logger, may_keep_tensors
 from ..encoding import xy_frequencies
 from ..reference import to_internal_rpe_order
 
@@ -845,10 +845,14 @@ FUSE_SELECTION = False
 # Off by default in eager calls: on the H100 they are bound by launch overhead at these sizes,
 # and the merge adds launches (v2: enhance-TL 0.83 -> 1.21 ms with 3 splits); gpu_check times both.
 SPLITS: Optional[int] = 1
-# In a CUDA-graph capture (hptr.graphs, the streaming step) the host cost of the merge is paid
-# once, so SPLITS = 1 means the heuristic there. v10 (session 24): the graphed bf16 streaming step
-# on the H200 spent 2.06 of its 2.89 ms of kernel time in 10 KNARPE launches of 64-query layers
-# (64 programs on 132 SMs, each walking up to 360 neighbours alone).
+# In a CUDA graph (hptr.graphs, the streaming step) the host cost of the merge is paid once, so
+# SPLITS = 1 means the heuristic inside ``dispatch.graph_mode()``, which hptr.graphs enters for the
+# warm-up and the capture alike. (Until session 32 the heuristic keyed on the stream capturing:
+# the warm-up then ran whole lists and the capture compiled the split plan's kernels; the layer
+# captures of bench_forward failed on an H100 for every split case but the G = 1 bf16 ones; cause
+# not yet confirmed on a GPU: tests/test_hptr_graphs.py -k split_lists.) v10 (session 24): the
+# graphed bf16 streaming step on the H200 spent 2.06 of its 2.89 ms of kernel time in 10 KNARPE
+# launches of 64-query layers (64 programs on 132 SMs, each walking up to 360 neighbours alone).
 SPLIT_IN_GRAPHS = True
 # the heuristic aims at this many programs per SM (a guess: not yet timed on a GPU)
 SPLIT_PROGRAMS_PER_SM = 4
@@ -862,10 +866,10 @@ def _sm_count(device: torch.device) -> int:
 def split_count(B: int, M: int, k: int, device: torch.device) -> Tuple[int, int]:
     """(splits, slots per split) of the neighbour lists. Splits never exceed one aligned chunk
     each, and depend on B * M only through the number of programs (no autotune key changes).
-    SPLITS = 1 (the default) splits by the heuristic inside a CUDA-graph capture (SPLIT_IN_GRAPHS)."""
+    SPLITS = 1 (the default) splits by the heuristic inside ``graph_mode()`` (SPLIT_IN_GRAPHS)."""
     chunks = max(1, -(-k // SPLIT_ALIGN))
     forced = SPLITS
-    if forced == 1 and SPLIT_IN_GRAPHS and device.type == "cuda" and torch.cuda.is_current_stream_capturing():
+    if forced == 1 and SPLIT_IN_GRAPHS and device.type == "cuda" and graph_mode_on():
         forced = None
     if forced is not None:
         want = forced

@@ -83,6 +83,8 @@ import triton
 import triton.language as tl
 from triton.language.extra import libdevice
 
+from ..dispatch import graph_mode_on
+
 __all__ = [
     "knn_select_triton",
     "knn_topk_packed",
@@ -572,7 +574,7 @@ def sm_count(device: torch.device) -> int:
 
 
 # Splitting each query block's keys over several programs, then merging their lists (one more
-# launch): 1 = never (the default); None = inside CUDA-graph captures only, by knn_split_count's
+# launch): 1 = never (the default); None = inside ``dispatch.graph_mode()`` only, by knn_split_count's
 # heuristic (eager calls are bound by the host's launch cost, session 2); an int > 1 forces that
 # many splits (tests). Off since session 29 (H200, graphed 64-agent streaming step): the heuristic's
 # splits cut the five selections from 134 to 84 us but the three merges cost 85 us (one program per
@@ -587,7 +589,7 @@ def knn_split_count(num_tiles: int, N: int, device: torch.device):
     ``num_tiles`` row blocks; never more splits than about 2 programs per SM need."""
     want = KNN_SPLITS
     if want is None:
-        if device.type != "cuda" or not torch.cuda.is_current_stream_capturing():
+        if device.type != "cuda" or not graph_mode_on():
             return 1, N
         want = min(triton.cdiv(2 * sm_count(device), max(1, num_tiles)), max(1, N // KNN_SPLIT_MIN_KEYS))
     want = min(int(want), triton.cdiv(N, 32))

@@ -372,7 +372,7 @@ def _value_epilogue(splits: int):
         attention_fwd.value_epilogue(
             torch.randn(*lead, B, M, call.G, D, generator=gen), torch.randn(*lead, B, M, call.G, H, D_RPE, generator=gen),
             torch.randn(*lead, B, M, call.G, H, generator=gen), torch.rand(*lead, B, M, call.G, H, generator=gen),
-            torch.randn(H, D // H, D_RPE, generator=gen).to(dtype))
+            torch.randn(H, D // H, D_RPE, generator=gen).to(dtype), with_kept=True)  # as HPTR's layers (biases)
 
     return run
 

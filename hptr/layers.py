@@ -55,6 +55,29 @@ def linear(x: Tensor, weight: Tensor, bias: Optional[Tensor] = None) -> Tensor:
     return F.linear(x, weight, bias)
 
 
+def linear_relu(layer: nn.Module, x: Tensor) -> Tensor:
+    """``relu(layer(x))`` for a :class:`Linear` ``layer``; in inference, with a bias and no hooks,
+    one GEMM with the ReLU in its epilogue (``torch._addmm_activation``: cuBLASLt's bias + ReLU
+    epilogue on CUDA, where its conditions hold; otherwise the same GEMM then an in-place ReLU)
+    instead of a GEMM and a ReLU launch: 17 launches fewer per streaming step of the WOMD model.
+    Weights cast as :func:`linear` casts them, the input as autocast would; same values."""
+    weight, bias = layer.weight, layer.bias
+    device = x.device.type
+    if (type(layer) is not Linear or bias is None or layer._forward_hooks or layer._forward_pre_hooks
+            or tracked(x, weight, bias) or torch.compiler.is_compiling() or x.dim() < 2):
+        return F.relu(layer(x))
+    if torch.is_autocast_enabled(device) and weight.dtype == torch.float32:
+        dtype = torch.get_autocast_dtype(device)
+        weight, bias = _cast_once(weight, dtype), _cast_once(bias, dtype)
+        if x.is_floating_point() and x.dtype != dtype:
+            x = x.to(dtype)
+    if x.dtype != weight.dtype or bias.dtype != weight.dtype:
+        return F.relu(layer(x))
+    with torch.autocast(device, enabled=False):
+        out = torch._addmm_activation(bias, x.reshape(-1, x.shape[-1]), weight.t())
+    return out.view(*x.shape[:-1], weight.shape[0])
+
+
 def _cast_once(param: Optional[Tensor], dtype: torch.dtype) -> Optional[Tensor]:
     """``param.to(dtype)``, kept as a weight-derived tensor (None stays None)."""
     return None if param is None else derived(param, ("autocast", dtype), lambda: param.to(dtype))
@@ -108,13 +131,12 @@ class MLP(nn.Module):
 
     def forward(self, x: Tensor, valid: Optional[Tensor] = None) -> Tensor:
         last = len(self.linears) - 1
-        for i, linear in enumerate(self.linears):
-            x = linear(x)
-            if i < last:
-                x = F.relu(x)
+        for i, layer in enumerate(self.linears):
+            # relu(masked_fill(x, 0)) = masked_fill(relu(x), 0): the final ReLU rides on the GEMM too
+            x = linear_relu(layer, x) if i < last or self.final_relu else layer(x)
         if valid is not None:
             x = x.masked_fill(~valid[..., None], 0.0)
-        return F.relu(x) if self.final_relu else x
+        return x
 
 
 class PointNet(nn.Module):
@@ -142,8 +164,8 @@ class PointNet(nn.Module):
     def forward(self, x: Tensor, valid: Tensor) -> Tuple[Tensor, Tensor]:
         pad = ~valid[..., None]
         h = self.node_mlp(x, valid)
-        for linear in self.pool_linears:
-            f = F.relu(linear(h)).masked_fill(pad, 0.0)
+        for layer in self.pool_linears:
+            f = linear_relu(layer, h).masked_fill(pad, 0.0)
             h = torch.cat([f, f.amax(dim=2, keepdim=True).expand_as(f)], dim=-1)
         emb = h.masked_fill(pad, -math.inf).amax(dim=2)
         token_valid = valid.any(-1)
@@ -203,7 +225,7 @@ class FeedForward(nn.Module):
         self.dropout_out = nn.Dropout(dropout)
 
     def forward(self, x: Tensor) -> Tensor:
-        h = self.linear2(self.dropout_inner(F.relu(self.linear1(self.norm(x)))))
+        h = self.linear2(self.dropout_inner(linear_relu(self.linear1, self.norm(x))))
         return x + self.dropout_out(h)
 
 

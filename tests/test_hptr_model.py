@@ -590,3 +590,44 @@ def test_bad_constructor_arguments():
         hptr.HPTR(**{**SMALL, "k_map": 0})
     with pytest.raises(ValueError, match="dist_limit_agent"):
         hptr.HPTR(**{**SMALL, "dist_limit_agent": (1.0, 2.0)})
+
+
+def test_linear_relu_is_relu_of_the_layer():
+    """hptr.layers.linear_relu: one GEMM with the ReLU in its epilogue in inference, the same
+    values as relu(layer(x)) (fp32; bf16 under autocast, the weights cast once); the plain path
+    with autograd, hooks, a subclass or no bias."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    from hptr.layers import Linear, linear_relu
+
+    ops = []
+
+    class Ops(TorchDispatchMode):
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            ops.append(func.__name__.split(".")[0])
+            return func(*args, **(kwargs or {}))
+
+    g = torch.Generator().manual_seed(fresh_seed())
+    layer = Linear(24, 40)
+    x = torch.randn(3, 5, 24, generator=g)
+    with torch.no_grad():
+        want = F.relu(layer(x))
+        with Ops():
+            got = linear_relu(layer, x)
+        assert "_addmm_activation" in ops and "relu" not in ops, ops
+        assert got.shape == want.shape and torch.allclose(got, want, rtol=1e-6, atol=1e-6)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            want16 = F.relu(layer(x))
+            got16 = linear_relu(layer, x)
+        assert got16.dtype == torch.bfloat16 and rel_err(got16, want16) <= 1e-2
+    ops.clear()
+    with Ops():
+        out = linear_relu(layer, x.requires_grad_())  # training: autograd's own ops
+    assert "relu" in ops and "_addmm_activation" not in ops
+    out.sum().backward()
+    assert x.grad is not None
+    no_bias, hooked = Linear(24, 40, bias=False), Linear(24, 40)
+    hooked.register_forward_hook(lambda m, i, o: o * 2)
+    with torch.no_grad():
+        assert torch.equal(linear_relu(no_bias, x), F.relu(no_bias(x)))
+        assert torch.equal(linear_relu(hooked, x), F.relu(hooked(x)))  # the hook still runs

@@ -280,6 +280,25 @@ def test_grads_match_reference(dtype, G, fused, layout, monkeypatch):
     assert bool(masked.all(-1).any()), f"{msg} no empty query"
 
 
+@pytest.mark.parametrize("G", [None, 6], ids=["G1", "G6"])
+def test_fp64_poses_with_bf16_features_grads(G):
+    """Poses in fp64, features and weights in bf16: the backward rounds the fp64 encodings for its
+    dots through fp32, as the forward does (a direct cast was wrong under the interpreter)."""
+    seed = fresh_seed()
+    scene = make_scene(seed, B=2, M=5, N=9, D=32, G=G, dtype=torch.float64, pose_dtype=torch.float64,
+                       kv_invalid_frac=0.2)
+    scene = {n: _dev(t) for n, t in scene.items()}
+    ref, fast = _modules(32, 2, torch.bfloat16, seed)
+    knn = kk.knn_select(scene["q_pose"], scene["kv_pose"], 5, kv_invalid=scene["kv_invalid"], backend="reference")
+    q, kv = scene["q"].to(torch.bfloat16), scene["kv"].to(torch.bfloat16)
+    poses = dict(q_pose=scene["q_pose"], kv_pose=scene["kv_pose"], knn=knn)
+    out, got, _ = _grads(fast, q, kv, seed, **poses)
+    expect_out, expect, _ = _grads(ref, q.double(), kv.double(), seed, **poses)
+    assert rel_err(out, expect_out) <= TOL[torch.bfloat16], f"seed {seed}"
+    for name, g in expect.items():
+        assert rel_err(got[name], g) <= TOL[torch.bfloat16], f"seed {seed} grad {name}: {rel_err(got[name], g):.2e}"
+
+
 @pytest.mark.parametrize("d_rpe", [8, 16, 24])
 @pytest.mark.parametrize("G", [None, 6], ids=["G1_tensor_core", "G6"])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16, pytest.param(torch.float16, marks=pytest.mark.skipif(

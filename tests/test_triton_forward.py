@@ -42,10 +42,11 @@ def _modules(D, H, d_rpe, bias, dtype, seed):
 
 
 def _compare(case_id, *, B=2, M=5, N=23, D=32, H=2, G=None, k=7, d_rpe=None, dtype=torch.float32, bias=True,
-             kv_invalid_frac=0.0, q_invalid_frac=0.0, dist_limit=None, fused=True, seed=None):
+             kv_invalid_frac=0.0, q_invalid_frac=0.0, dist_limit=None, fused=True, seed=None, pose_dtype=None):
     seed = fresh_seed() if seed is None else seed
     msg = f"[{case_id} seed={seed}]"
-    pose_dtype = torch.float64 if dtype == torch.float64 else torch.float32
+    if pose_dtype is None:
+        pose_dtype = torch.float64 if dtype == torch.float64 else torch.float32
     scene = make_scene(seed, B=B, M=M, N=N, D=D, G=G, dtype=torch.float64, pose_dtype=pose_dtype,
                        kv_invalid_frac=kv_invalid_frac, q_invalid_frac=q_invalid_frac)
     ref, fast = _modules(D, H, d_rpe, bias, dtype, seed)
@@ -103,6 +104,23 @@ SWEEP = [
     ("limit_tiny_all_empty", dict(dist_limit=1e-3)),
     ("all_masks_G6", dict(G=6, kv_invalid_frac=0.3, q_invalid_frac=0.2, dist_limit="tensor", k=13)),
 ]
+
+
+FP64_POSE_CASES = [
+    ("bf16_heads", dict(dtype=torch.bfloat16)),
+    ("fp16_heads", dict(dtype=torch.float16)),
+    ("bf16_G3_tensor_core", dict(dtype=torch.bfloat16, G=3, D=64, H=4, k=9)),
+    ("fp16_G6_masks", dict(dtype=torch.float16, G=6, k=11, kv_invalid_frac=0.3, q_invalid_frac=0.2)),
+]
+
+
+@pytest.mark.parametrize("fused", [True, False], ids=["selecting", "given_knn"])
+@pytest.mark.parametrize("case_id,kwargs", FP64_POSE_CASES, ids=[c[0] for c in FP64_POSE_CASES])
+def test_fp64_poses_with_16bit_features(case_id, kwargs, fused):
+    """Poses in fp64 (the geometry stays fp64), features in 16 bits: the encodings are rounded to
+    the dots' dtype through fp32 (a direct fp64 -> bf16 cast gave rel err ~0.5 under the
+    interpreter, session 32)."""
+    _compare(case_id, pose_dtype=torch.float64, fused=fused, **kwargs)
 
 
 @pytest.mark.parametrize("selection", ["one_launch", "two_launches", "given_knn"])
@@ -211,6 +229,67 @@ def test_value_epilogue_kernel_matches_reference(case_id, kwargs, splits, monkey
     monkeypatch.setattr(attention_fwd, "value_epilogue", lambda *a: calls.append(a[0].dim()) or real(*a))
     _compare(case_id, fused=False, **{**dict(N=61, k=40), **kwargs})
     assert calls == [5 if splits > 1 else 4], calls
+
+
+KEPT_COLUMN_SHAPES = [
+    # (id, S, H, DH, dtype): H = 4 (HPTR: 4 kept columns, 4 of zeros), 3 (5 of zeros), 8 (none)
+    ("H4_bf16", 1, 4, 16, torch.bfloat16),
+    ("H4_S3_bf16", 3, 4, 16, torch.bfloat16),
+    ("H3_fp16", 2, 3, 16, torch.float16),
+    ("H8_bf16", 1, 8, 16, torch.bfloat16),
+]
+
+
+@pytest.mark.parametrize("case_id,S,H,DH,dtype", KEPT_COLUMN_SHAPES, ids=[c[0] for c in KEPT_COLUMN_SHAPES])
+def test_value_epilogue_writes_kept_columns(case_id, S, H, DH, dtype):
+    """with_kept: the same z + W^v_h sigma in the first D columns, kept (rounded) in the next H,
+    zeros up to a 16-byte row (outputs start as NaN: an unwritten pad would show)."""
+    g = torch.Generator().manual_seed(fresh_seed())
+    B, M, G, d_rpe = 2, 7, 3, 24  # 42 rows: not a multiple of the kernel's 16
+    D = H * DH
+    z, sigma = torch.randn(S, B, M, G, D, generator=g), torch.randn(S, B, M, G, H, d_rpe, generator=g)
+    lse, kept = torch.randn(S, B, M, G, H, generator=g), torch.rand(S, B, M, G, H, generator=g)
+    lse[:, 0, 0] = -math.inf  # a query with no neighbour in any split: kept 0
+    kept[:, 0, 0] = 0.0
+    wv = torch.randn(H, DH, d_rpe, generator=g).to(dtype)
+    plain, lse0, kept0 = attention_fwd.value_epilogue(z, sigma, lse, kept, wv)
+    ext, lse1, kept1 = attention_fwd.value_epilogue(z, sigma, lse, kept, wv, with_kept=True)
+    C = attention_fwd.kept_columns(H, dtype)
+    assert ext.shape == (B, M, G, D + C) and ext.dtype == dtype and (D + C) * dtype.itemsize % 16 == 0
+    assert torch.equal(ext[..., :D], plain) and torch.equal(lse1, lse0) and torch.equal(kept1, kept0)
+    # one rounding of kept (the interpreter truncates bf16 where torch rounds to nearest)
+    ulp = 2.0 ** (-7 if dtype == torch.bfloat16 else -10)
+    assert torch.allclose(ext[..., D:D + H].float(), kept0, rtol=ulp, atol=0.0)
+    assert torch.equal(ext[..., D + H:], torch.zeros_like(ext[..., D + H:]))
+    assert torch.equal(ext[0, 0, :, D:D + H], torch.zeros(G, H, dtype=dtype))
+
+
+@pytest.mark.parametrize("bias", [True, False], ids=["bias", "nobias"])
+def test_bf16_inference_call_projects_out_in_one_gemm(bias):
+    """16-bit inference: kept rides in the epilogue's extra columns, so after the kernel one GEMM
+    gives the output (no cast of kept, no K = H GEMM); the output matches the reference."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    seed = fresh_seed()
+    scene = make_scene(seed, B=2, M=5, N=30, D=32, G=1, dtype=torch.float64)
+    ref, fast = _modules(32, 2, None, bias, torch.float32, seed)
+    gemms = []
+
+    class CountGemms(TorchDispatchMode):
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            if func.__name__.split(".")[0] in ("mm", "addmm", "bmm", "baddbmm"):
+                gemms.append(func.__name__.split(".")[0])
+            return func(*args, **(kwargs or {}))
+
+    q, kv = scene["q"].float(), scene["kv"].float()
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        fast(q, kv, scene["q_pose"], scene["kv_pose"], 9)  # the derived weights, made once
+        with CountGemms():
+            got = fast(q, kv, scene["q_pose"], scene["kv_pose"], 9)
+    want = ref(scene["q"], scene["kv"], scene["q_pose"], scene["kv_pose"], 9)
+    # q, kv and qhat projections, then the output: one GEMM
+    assert len(gemms) == 4 and gemms[-1] == "mm", gemms
+    assert rel_err(got, want) <= 1e-2, f"seed {seed}"
 
 
 def test_value_epilogue_equals_the_separate_launches(monkeypatch):

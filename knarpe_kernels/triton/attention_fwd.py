@@ -99,6 +99,17 @@ def sincos(angle):
 
 
 @triton.jit
+def round_to(x, dtype: tl.constexpr):
+    """``x.to(dtype)``, through fp32 when x is fp64 and dtype narrower: the encodings of fp64 poses
+    rounded for 16-bit dots. (Session 32: the direct fp64 -> bf16 cast is wrong under the
+    interpreter, rel err ~0.5 against the reference with fp64 poses and bf16 features; fp16 was
+    right. Whether compiled kernels share it is untested: the GPU tests ran fp32 poses only.)"""
+    if x.dtype == tl.float64 and dtype != tl.float64 and dtype != tl.float32:
+        x = x.to(tl.float32)
+    return x.to(dtype)
+
+
+@triton.jit
 def cos_sin(angle):
     """(cos, sin): sincos for fp32, libdevice for fp64 (poses given in fp64 keep fp64 accuracy)."""
     if angle.dtype == tl.float64:
@@ -342,7 +353,7 @@ def heads_chunk(rho, k_tile, v_tile, q3, qhat_t, q_ptr, H: tl.constexpr, DH: tl.
     layout of k3), 4 lanes per head group held the same encoding and each computed it (sm_90
     SASS: 32 angles per thread per 8-neighbour chunk instead of 8; loop 1850 -> 1426 instructions).
     """
-    rho_c = rho.to(q_ptr.dtype.element_ty).to(ACC)  # [BLOCK_K, R_PAD]
+    rho_c = round_to(rho, q_ptr.dtype.element_ty).to(ACC)  # [BLOCK_K, R_PAD]
     k3 = tl.reshape(k_tile, (BLOCK_K, H, DH)).to(ACC)
     v3 = tl.reshape(v_tile, (BLOCK_K, H, DH)).to(ACC)
     logits = tl.sum(k3 * q3[None, :, :], axis=2) + tl.sum(rho_c[:, :, None] * qhat_t[None, :, :], axis=1)
@@ -433,7 +444,7 @@ def _knarpe_fwd_kernel(
             logits, _ = chunked_row_dots(q_ptr, qhat_ptr, q_ptr, qhat_ptr, row, kv_base, nbr, valid, rx, ry, ryaw,
                                          f_xy_ptr, r, r_g, r_h, r_ok, G, H, DH, D_RPE, U_PAD, GH_PAD, BLOCK_K,
                                          DOT_CHUNK, ACC, False)
-            rho_c = rpe_tile(rx, ry, ryaw, f_xy_ptr, D_RPE, U_PAD, BLOCK_K, qx.dtype).to(q_ptr.dtype.element_ty)
+            rho_c = round_to(rpe_tile(rx, ry, ryaw, f_xy_ptr, D_RPE, U_PAD, BLOCK_K, qx.dtype), q_ptr.dtype.element_ty)
             if not COMPACT:
                 v_tile = tl.load(kv_base + nbr[:, None] * (2 * D) + D + d[None, :],
                                  mask=valid[:, None] & d_ok[None, :], other=0.0)
@@ -441,7 +452,7 @@ def _knarpe_fwd_kernel(
             j, valid, nbr, rho = neighbour_rows(
                 start, row, K, N, pid_b, idx_ptr, masked_ptr, kv_invalid_ptr, kv_pose_base, f_xy_ptr,
                 qx, qy, qyaw, cos_q, sin_q, HAS_INVALID, D_RPE, U_PAD, BLOCK_K)
-            rho_c = rho.to(qhat.dtype)  # the dtype of the dots
+            rho_c = round_to(rho, qhat.dtype)  # the dtype of the dots
             logits = mma(qhat, tl.trans(rho_c), DOT_PRECISION, DOT_UPCAST)  # [GH_PAD, BLOCK_K]
             for hh in tl.static_range(H):  # each row keeps the product with its own head's keys
                 k_h = head_tile(kv_base, nbr, valid, hh * DH, dh, D)
@@ -450,7 +461,7 @@ def _knarpe_fwd_kernel(
             j, valid, nbr, rho, k_tile, v_tile = neighbour_chunk(
                 start, row, K, N, pid_b, idx_ptr, masked_ptr, kv_invalid_ptr, kv_base, kv_pose_base, f_xy_ptr,
                 qx, qy, qyaw, cos_q, sin_q, d, d_ok, HAS_INVALID, D, D_RPE, U_PAD, BLOCK_K)
-            rho_c = rho.to(qhat.dtype)  # the dtype of the dots
+            rho_c = round_to(rho, qhat.dtype)  # the dtype of the dots
             logits = mma(q_rows, tl.trans(k_tile), DOT_PRECISION, DOT_UPCAST)
             logits += mma(qhat, tl.trans(rho_c), DOT_PRECISION, DOT_UPCAST)  # [GH_PAD, BLOCK_K]
         logits = tl.where(valid[None, :], logits, -float("inf"))
@@ -967,16 +978,21 @@ def merge_splits_triton(z, sigma, lse, kept):
 
 @triton.jit
 def _value_epilogue_kernel(z_ptr, sigma_ptr, lse_ptr, kept_ptr, wv_ptr, z_all_ptr, lse_out_ptr, kept_out_ptr,
-                           Q, S, H: tl.constexpr, DH: tl.constexpr, D_RPE: tl.constexpr, DH_PAD: tl.constexpr,
-                           RPE_PAD: tl.constexpr, S_PAD: tl.constexpr, BLOCK_Q: tl.constexpr,
-                           UPCAST: tl.constexpr):
+                           Q, S, Z_STRIDE, H: tl.constexpr, DH: tl.constexpr, D_RPE: tl.constexpr,
+                           DH_PAD: tl.constexpr, RPE_PAD: tl.constexpr, S_PAD: tl.constexpr, BLOCK_Q: tl.constexpr,
+                           UPCAST: tl.constexpr, KEPT_COLS: tl.constexpr, KEPT_PAD_P2: tl.constexpr):
     """z_all = z + W^v_h sigma for BLOCK_Q (query, group) rows q and one head h, merging the S
     split states on the way (S = 1: none), written in the weights' dtype.
 
     The split states are those of _merge_splits_kernel (row (q, h) of z [S, Q H, DH], sigma
     [S, Q H, d_rpe], lse and kept [S, Q H]); W^v_h^T [d_rpe, DH] comes from wv (the value rows
     of the internal-order encoding weight, [H, DH, d_rpe]). The merged sigma is rounded to that
-    dtype for the tensor-core dot (fp32 accumulation), as a 16-bit GEMM of it would."""
+    dtype for the tensor-core dot (fp32 accumulation), as a 16-bit GEMM of it would.
+
+    Rows of z_all are Z_STRIDE apart. With KEPT_COLS > 0 each row also carries, after its H DH
+    columns, kept (column H DH + h, rounded to the weights' dtype) and zeros up to KEPT_COLS
+    columns (written by head 0's programs), so that one GEMM applies both the output projection
+    and the bias columns (``project_out_kept_columns``)."""
     h = tl.program_id(1)
     q = tl.program_id(0).to(tl.int64) * BLOCK_Q + tl.arange(0, BLOCK_Q)
     q_ok = q < Q
@@ -989,8 +1005,16 @@ def _value_epilogue_kernel(z_ptr, sigma_ptr, lse_ptr, kept_ptr, wv_ptr, z_all_pt
     wv_t = tl.load(wv_ptr + (h * DH + e[None, :]) * D_RPE + c[:, None], mask=(c < D_RPE)[:, None] & (e < DH)[None, :],
                    other=0.0)  # [RPE_PAD, DH_PAD]
     z_all = z_acc + mma(sig_acc.to(wv_t.dtype), wv_t, "tf32", UPCAST)  # (input_precision: fp32 operands only)
-    tl.store(z_all_ptr + r[:, None] * DH + e[None, :], z_all.to(z_all_ptr.dtype.element_ty),
+    row = z_all_ptr + q * Z_STRIDE
+    tl.store(row[:, None] + h * DH + e[None, :], z_all.to(z_all_ptr.dtype.element_ty),
              mask=q_ok[:, None] & (e < DH)[None, :])
+    if KEPT_COLS > 0:
+        # rounded to nearest even, as torch's cast of kept was (the interpreter truncates bf16 stores)
+        tl.store(row + H * DH + h, kept_acc.to(z_all_ptr.dtype.element_ty, fp_downcast_rounding="rtne"), mask=q_ok)
+        if KEPT_COLS > H:
+            p = tl.arange(0, KEPT_PAD_P2)
+            tl.store(row[:, None] + H * DH + H + p[None, :], tl.zeros((BLOCK_Q, KEPT_PAD_P2), z_all_ptr.dtype.element_ty),
+                     mask=q_ok[:, None] & (p < KEPT_COLS - H)[None, :] & (h == 0))
     tl.store(lse_out_ptr + r, lse_all, mask=q_ok)
     tl.store(kept_out_ptr + r, kept_acc, mask=q_ok)
 
@@ -1002,25 +1026,37 @@ def _value_epilogue_kernel(z_ptr, sigma_ptr, lse_ptr, kept_ptr, wv_ptr, z_all_pt
 FUSED_VALUE_EPILOGUE = True
 
 
-def value_epilogue(z, sigma, lse, kept, wv):
+def kept_columns(n_head: int, dtype: torch.dtype) -> int:
+    """Columns after z_all's D that carry kept (n_head of them) and zeros: rows stay a multiple
+    of 16 bytes, which cuBLAS's fast GEMM kernels want (H = 4 in bf16: 8 columns)."""
+    per_16_bytes = max(1, 16 // dtype.itemsize)
+    return -(-n_head // per_16_bytes) * per_16_bytes
+
+
+def value_epilogue(z, sigma, lse, kept, wv, with_kept: bool = False):
     """(z_all [B, M, G, D] in wv's dtype, lse, kept [B, M, G, H] fp32): z + W^v_h sigma of the
     attention kernel's fp32 outputs (with a leading split dimension S, or without: S = 1), wv
-    the [H, DH, d_rpe] value rows of the internal-order encoding weight, 16-bit."""
+    the [H, DH, d_rpe] value rows of the internal-order encoding weight, 16-bit.
+
+    ``with_kept``: z_all is [B, M, G, D + kept_columns(H)] instead, kept (in wv's dtype) and zeros
+    in the last columns, for :func:`project_out_kept_columns`."""
     if z.dim() == 4:
         z, sigma, lse, kept = z[None], sigma[None], lse[None], kept[None]
     z, sigma, lse, kept = z.contiguous(), sigma.contiguous(), lse.contiguous(), kept.contiguous()
     S, B, M, G, D = z.shape
     H, DH, d_rpe = wv.shape
     Q = B * M * G
-    z_all = _out((B, M, G, D), wv.dtype, z.device)
+    extra = kept_columns(H, wv.dtype) if with_kept else 0
+    z_all = _out((B, M, G, D + extra), wv.dtype, z.device)
     lse_out = _out((B, M, G, H), lse.dtype, z.device)
     kept_out = _out((B, M, G, H), kept.dtype, z.device)
     if Q:
         block_q = 16  # the dot's M
         _value_epilogue_kernel[(triton.cdiv(Q, block_q), H)](
-            z, sigma, lse, kept, wv, z_all, lse_out, kept_out, Q, S,
+            z, sigma, lse, kept, wv, z_all, lse_out, kept_out, Q, S, D + extra,
             H=H, DH=DH, D_RPE=d_rpe, DH_PAD=max(16, _next_pow2(DH)), RPE_PAD=max(32, _next_pow2(d_rpe)),
-            S_PAD=_next_pow2(S), BLOCK_Q=block_q, UPCAST=dot_upcast(wv.dtype), num_warps=4)
+            S_PAD=_next_pow2(S), BLOCK_Q=block_q, UPCAST=dot_upcast(wv.dtype), KEPT_COLS=extra,
+            KEPT_PAD_P2=_next_pow2(max(1, extra - H)), num_warps=4)
     return z_all, lse_out, kept_out
 
 
@@ -1038,7 +1074,7 @@ def seed_tensor(seed, device) -> torch.Tensor:
 
 def attention_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, k, *, knn=None, kv_invalid=None,
                            dist_limit=None, q_invalid=None, dropout_p=0.0, seed=0, fuse_selection=None,
-                           value_weight=None):
+                           value_weight=None, with_kept=False):
     """Launch the fused kernel on projected inputs.
 
     q_scaled [B, M, G, D] (q projections times 1/sqrt(d_head)), qhat [B, M, G, H, d_rpe]
@@ -1049,7 +1085,8 @@ def attention_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, k, *, knn=N
     lse and kept [B, M, G, H] (log-sum-exp of the scaled logits, -inf for a query with no
     neighbour; sum of kept weights, 1 without dropout), and the selection (idx int64, masked bool)
     with q_invalid folded into masked. With ``value_weight`` (W^v as [H, DH, d_rpe], 16-bit, for
-    inference) z comes back as z + W^v_h sigma in that dtype and sigma as None (``value_epilogue``).
+    inference) z comes back as z + W^v_h sigma in that dtype and sigma as None (``value_epilogue``;
+    ``with_kept``: with kept in extra columns).
     """
     B, M, G, D = q_scaled.shape
     H, d_rpe = qhat.shape[3], qhat.shape[4]
@@ -1134,11 +1171,11 @@ def attention_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, k, *, knn=N
                 out = torch_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, masked.view(torch.bool),
                                          dropout_p, seed_t)
                 if value_weight is not None:
-                    z_all, lse_out, kept_out = value_epilogue(*out[:4], value_weight)
+                    z_all, lse_out, kept_out = value_epilogue(*out[:4], value_weight, with_kept)
                     out = (z_all, None, lse_out, kept_out) + out[4:]
                 return out
     if value_weight is not None:
-        z, lse, kept = value_epilogue(z, sigma, lse, kept, value_weight)
+        z, lse, kept = value_epilogue(z, sigma, lse, kept, value_weight, with_kept)
         sigma = None
     elif splits > 1:
         z, sigma, lse, kept = merge_splits_triton(z, sigma, lse, kept)
@@ -1339,6 +1376,31 @@ def _contiguous_as(t: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
     return t.contiguous() if t.dtype == dtype else t.to(dtype, memory_format=torch.contiguous_format)
 
 
+def project_out_kept_columns(z_ext, rpe_bias, out_proj_weight, out_proj_bias, n_head):
+    """``project_out`` as one GEMM: z_ext [B, M, G, D + C] holds z + W^v_h sigma, then kept and
+    zeros (``value_epilogue(..., with_kept=True)``), multiplied by [W_out | kept-bias columns | 0].
+    Saves a cast of kept and a K = H GEMM per call (session 32's eager profile: 10 such GEMMs a
+    streaming step on a misaligned cuBLAS kernel, 29 us on an H100)."""
+    B, M, G, C = z_ext.shape
+    D = out_proj_weight.shape[0]
+    cdtype = z_ext.dtype
+    with torch.autocast(z_ext.device.type, enabled=False):
+        w_ext = derived(out_proj_weight, ("kept-columns", cdtype, C),
+                        lambda: _kept_columns_weight(rpe_bias, out_proj_weight, out_proj_bias, n_head, cdtype, C),
+                        also=(rpe_bias, out_proj_bias))
+        out = F.linear(z_ext.view(-1, C), w_ext)
+    return out.view(B, M, G, D)
+
+
+def _kept_columns_weight(rpe_bias, out_proj_weight, out_proj_bias, n_head, dtype, columns):
+    """[D, columns]: W_out, the kept-bias columns of ``_kept_bias_weight``, then zeros."""
+    D = out_proj_weight.shape[0]
+    w = torch.zeros(D, columns, dtype=dtype, device=out_proj_weight.device)
+    w[:, :D] = out_proj_weight.to(dtype)
+    w[:, D:D + n_head] = _kept_bias_weight(rpe_bias, out_proj_weight, out_proj_bias, n_head, dtype)
+    return w
+
+
 def _kept_bias_weight(rpe_bias, out_proj_weight, out_proj_bias, n_head, dtype):
     """[D, H]: column h is W_out[:, head h] b^v_h + b_out / H (either bias may be None)."""
     D = out_proj_weight.shape[0]
@@ -1380,6 +1442,7 @@ def knarpe_attention_triton(q, kv, q_pose, kv_pose, k, in_proj_weight, in_proj_b
     q_scaled, qhat, kv_proj, (_, w_rpe_v) = project_inputs(q4, kv, in_proj_weight, in_proj_bias, rpe_weight, n_head)
     seed = ops.dropout_seed(dropout_p, q.device)
     value_weight = None  # the fused value epilogue's W^v, where it runs
+    with_kept = False  # ... and kept rides in z's extra columns into the output GEMM
     if knn is None and FUSE_SELECTION:
         from .attention_bwd import knarpe_core
 
@@ -1403,9 +1466,10 @@ def knarpe_attention_triton(q, kv, q_pose, kv_pose, k, in_proj_weight, in_proj_b
                     and not tracked(rpe_bias, out_proj_weight, out_proj_bias)):
                 D, d_rpe = q_scaled.shape[-1], qhat.shape[-1]
                 value_weight = w_rpe_v.view(n_head, D // n_head, d_rpe)
+            with_kept = value_weight is not None and (rpe_bias is not None or out_proj_bias is not None)
             z, sigma, lse, kept, _, _ = attention_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx.shape[2],
                                                                knn=(idx, masked), dropout_p=dropout_p, seed=seed,
-                                                               value_weight=value_weight)
+                                                               value_weight=value_weight, with_kept=with_kept)
         elif plain:
             from .attention_bwd import knarpe_core
 
@@ -1416,7 +1480,9 @@ def knarpe_attention_triton(q, kv, q_pose, kv_pose, k, in_proj_weight, in_proj_b
             z, sigma, lse, kept = torch.ops.knarpe.attention_core(
                 q_scaled, qhat, kv_proj, q_pose.detach(), kv_pose.detach(), idx, masked, float(dropout_p), seed,
                 deterministic)
-    if value_weight is not None:  # z is z + W^v_h sigma already (value_epilogue)
+    if with_kept:  # z is z + W^v_h sigma, then kept columns (value_epilogue)
+        out = project_out_kept_columns(z, rpe_bias, out_proj_weight, out_proj_bias, n_head)
+    elif value_weight is not None:  # z is z + W^v_h sigma already (value_epilogue)
         out = project_out(z, kept, rpe_bias, out_proj_weight, out_proj_bias, n_head)
     else:
         out = finish_output(z, sigma, kept, lse, w_rpe_v, rpe_bias, out_proj_weight, out_proj_bias, q_invalid, n_head,

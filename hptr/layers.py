@@ -59,7 +59,7 @@ def linear_relu(layer: nn.Module, x: Tensor) -> Tensor:
     """``relu(layer(x))`` for a :class:`Linear` ``layer``; in inference, with a bias and no hooks,
     one GEMM with the ReLU in its epilogue (``torch._addmm_activation``: cuBLASLt's bias + ReLU
     epilogue on CUDA, where its conditions hold; otherwise the same GEMM then an in-place ReLU)
-    instead of a GEMM and a ReLU launch: 17 launches fewer per streaming step of the WOMD model.
+    instead of a GEMM and a ReLU launch: 15 launches fewer per streaming step of the WOMD model.
     Weights cast as :func:`linear` casts them, the input as autocast would; same values."""
     weight, bias = layer.weight, layer.bias
     device = x.device.type
@@ -71,11 +71,21 @@ def linear_relu(layer: nn.Module, x: Tensor) -> Tensor:
         weight, bias = _cast_once(weight, dtype), _cast_once(bias, dtype)
         if x.is_floating_point() and x.dtype != dtype:
             x = x.to(dtype)
-    if x.dtype != weight.dtype or bias.dtype != weight.dtype:
+    if x.dtype != weight.dtype or bias.dtype != weight.dtype or not _lt_epilogue_shape(x, weight):
         return F.relu(layer(x))
     with torch.autocast(device, enabled=False):
         out = torch._addmm_activation(bias, x.reshape(-1, x.shape[-1]), weight.t())
     return out.view(*x.shape[:-1], weight.shape[0])
+
+
+def _lt_epilogue_shape(x: Tensor, weight: Tensor) -> bool:
+    """Whether ``x @ weight.T`` is a GEMM cuBLASLt's bias + ReLU epilogue is asked to run: a
+    contiguous input and 16-byte rows on both sides (features a multiple of 8 in 16-bit, of 4 in
+    fp32). Other shapes (the WOMD inputs' 29, 38 or 5 attributes) keep the plain GEMM and ReLU,
+    the path every shape took before, rather than rely on the library's own fallbacks."""
+    per_row = 16 // x.element_size()
+    return (x.is_contiguous() and x.shape[-1] % per_row == 0 and weight.shape[0] % per_row == 0
+            and x.numel() > 0)
 
 
 def _cast_once(param: Optional[Tensor], dtype: torch.dtype) -> Optional[Tensor]:

@@ -595,7 +595,7 @@ def test_bad_constructor_arguments():
 def test_linear_relu_is_relu_of_the_layer():
     """hptr.layers.linear_relu: one GEMM with the ReLU in its epilogue in inference, the same
     values as relu(layer(x)) (fp32; bf16 under autocast, the weights cast once); the plain path
-    with autograd, hooks, a subclass or no bias."""
+    with autograd, hooks, a subclass, no bias, rows not a multiple of 16 bytes or a strided input."""
     from torch.utils._python_dispatch import TorchDispatchMode
 
     from hptr.layers import Linear, linear_relu
@@ -631,3 +631,14 @@ def test_linear_relu_is_relu_of_the_layer():
     with torch.no_grad():
         assert torch.equal(linear_relu(no_bias, x), F.relu(no_bias(x)))
         assert torch.equal(linear_relu(hooked, x), F.relu(hooked(x)))  # the hook still runs
+        # rows not a multiple of 16 bytes (WOMD's 29 agent attributes) or a strided input: the
+        # plain GEMM and ReLU, not the epilogue path
+        odd = Linear(29, 40)
+        x_odd = torch.randn(7, 29, generator=g)
+        x_strided = torch.randn(24, 7, generator=g).t()
+        for lin, inp in ((odd, x_odd), (layer, x_strided)):
+            ops.clear()
+            with Ops():
+                got = linear_relu(lin, inp)
+            assert "_addmm_activation" not in ops and "relu" in ops, ops
+            assert torch.equal(got, F.relu(lin(inp)))

@@ -129,7 +129,8 @@ class MLP(nn.Module):
     """Linear layers with ReLU in between; optionally a ReLU after the last one.
 
     ``valid`` (bool, broadcastable to the output without its last dim) zeroes padding rows
-    before the final ReLU, as the published ``MLP.forward`` does with its ``valid_mask``.
+    before the final ReLU, as the published ``MLP.forward`` does with its ``valid_mask``;
+    ``invalid``, its complement, does the same where the caller has it (no launch to negate).
     """
 
     def __init__(self, dims: Sequence[int], final_relu: bool = True) -> None:
@@ -139,13 +140,17 @@ class MLP(nn.Module):
         self.linears = nn.ModuleList(Linear(a, b) for a, b in zip(dims[:-1], dims[1:]))
         self.final_relu = final_relu
 
-    def forward(self, x: Tensor, valid: Optional[Tensor] = None) -> Tensor:
+    def forward(self, x: Tensor, valid: Optional[Tensor] = None, *, invalid: Optional[Tensor] = None) -> Tensor:
+        if valid is not None and invalid is not None:
+            raise ValueError("MLP takes valid or invalid, not both")
         last = len(self.linears) - 1
         for i, layer in enumerate(self.linears):
             # relu(masked_fill(x, 0)) = masked_fill(relu(x), 0): the final ReLU rides on the GEMM too
             x = linear_relu(layer, x) if i < last or self.final_relu else layer(x)
         if valid is not None:
-            x = x.masked_fill(~valid[..., None], 0.0)
+            invalid = ~valid
+        if invalid is not None:
+            x = x.masked_fill(invalid[..., None], 0.0)
         return x
 
 
@@ -171,15 +176,19 @@ class PointNet(nn.Module):
         self.node_mlp = MLP([in_dim, hidden_dim, hidden_dim])
         self.pool_linears = nn.ModuleList(Linear(hidden_dim, hidden_dim // 2) for _ in range(n_layer - 1))
 
-    def forward(self, x: Tensor, valid: Tensor) -> Tuple[Tensor, Tensor]:
-        pad = ~valid[..., None]
-        h = self.node_mlp(x, valid)
+    def forward(self, x: Tensor, valid: Tensor, *, with_invalid: bool = False):
+        """(emb, token_valid); ``with_invalid``: (emb, token_valid, token_invalid), the complement
+        too, for callers whose masks need it (no launch to negate it again)."""
+        invalid = ~valid
+        pad = invalid[..., None]
+        h = self.node_mlp(x, invalid=invalid)
         for layer in self.pool_linears:
             f = linear_relu(layer, h).masked_fill(pad, 0.0)
             h = torch.cat([f, f.amax(dim=2, keepdim=True).expand_as(f)], dim=-1)
         emb = h.masked_fill(pad, -math.inf).amax(dim=2)
-        token_valid = valid.any(-1)
-        return emb.masked_fill(~token_valid[..., None], 0.0), token_valid
+        token_invalid = invalid.all(-1)
+        emb = emb.masked_fill(token_invalid[..., None], 0.0)
+        return (emb, ~token_invalid, token_invalid) if with_invalid else (emb, ~token_invalid)
 
 
 class FullSelfAttention(nn.Module):
@@ -224,7 +233,14 @@ class FullSelfAttention(nn.Module):
 
 
 class FeedForward(nn.Module):
-    """Pre-LN feed-forward residual: ``x + linear2(dropout(relu(linear1(norm(x)))))``."""
+    """Pre-LN feed-forward residual: ``x + linear2(dropout(relu(linear1(norm(x)))))``.
+
+    ``accumulate=True`` says ``x`` is a temporary the caller gives up: in inference (no autograd,
+    no active dropout, no trace, x in the GEMMs' dtype) the residual sum is then written into x
+    by the second GEMM (``x += h W2^T``, beta = 1), and linear2's bias rides on a column of ones
+    that linear1 appends to h (a zero weight row with bias 1, through the ReLU): two GEMMs and no
+    add launch, the same values up to one rounding fewer.
+    """
 
     def __init__(self, d_model: int, d_ff: int, dropout: float) -> None:
         super().__init__()
@@ -234,9 +250,60 @@ class FeedForward(nn.Module):
         self.dropout_inner = nn.Dropout(dropout)
         self.dropout_out = nn.Dropout(dropout)
 
-    def forward(self, x: Tensor) -> Tensor:
+    def forward(self, x: Tensor, *, accumulate: bool = False) -> Tensor:
+        if accumulate and self._accumulates(x):
+            return self._accumulate(x)
         h = self.linear2(self.dropout_inner(linear_relu(self.linear1, self.norm(x))))
         return x + self.dropout_out(h)
+
+    def _accumulates(self, x: Tensor) -> bool:
+        l1, l2 = self.linear1, self.linear2
+        device = x.device.type
+        dtype = torch.get_autocast_dtype(device) if torch.is_autocast_enabled(device) else l1.weight.dtype
+        dropout_on = self.training and (self.dropout_inner.p > 0 or self.dropout_out.p > 0)
+        return (type(l1) is Linear and type(l2) is Linear and l1.bias is not None and l2.bias is not None
+                and not (l1._forward_hooks or l1._forward_pre_hooks or l2._forward_hooks or l2._forward_pre_hooks)
+                and not dropout_on and not torch.compiler.is_compiling() and x.dtype == dtype
+                and x.is_contiguous() and x.numel() > 0 and x.shape[-1] % (16 // x.element_size()) == 0
+                and not tracked(x, l1.weight, l1.bias, l2.weight, l2.bias, *self.norm.parameters())
+                and l1.weight.dtype in (dtype, torch.float32) and l2.weight.dtype == l1.weight.dtype)
+
+    def _accumulate(self, x: Tensor) -> Tensor:
+        dtype = x.dtype
+        w1, b1, w2 = _ones_column_weights(self.linear1, self.linear2, dtype)
+        n = self.norm(x)
+        with torch.autocast(x.device.type, enabled=False):
+            if n.dtype != dtype:
+                n = n.to(dtype)
+            h = torch._addmm_activation(b1, n.reshape(-1, n.shape[-1]), w1.t())  # [rows, d_ff | 1 | 0]
+            x.view(-1, x.shape[-1]).addmm_(h, w2.t())
+        return x
+
+
+def _ones_column_weights(linear1: nn.Module, linear2: nn.Module, dtype: torch.dtype) -> Tuple[Tensor, Tensor, Tensor]:
+    """(W1 with zero rows appended, b1 with [1, 0, ...] appended, [W2 | b2 | 0]) in ``dtype``: the
+    extra rows make relu(linear1(x)) end in a column of ones that multiplies b2 in linear2's GEMM.
+    Rows padded to 16 bytes so that both GEMMs keep aligned shapes."""
+    extra = 16 // torch.empty((), dtype=dtype).element_size()
+    w1, b1, w2, b2 = linear1.weight, linear1.bias, linear2.weight, linear2.bias
+    d_ff = w1.shape[0]
+
+    def first():
+        return torch.cat([w1.detach().to(dtype), w1.new_zeros(extra, w1.shape[1], dtype=dtype)])
+
+    def first_bias():
+        tail = b1.new_zeros(extra, dtype=dtype)
+        tail[0] = 1.0
+        return torch.cat([b1.detach().to(dtype), tail])
+
+    def second():
+        w = w2.new_zeros(w2.shape[0], d_ff + extra, dtype=dtype)
+        w[:, :d_ff] = w2.detach()
+        w[:, d_ff] = b2.detach()
+        return w
+
+    return (derived(w1, ("ones column", dtype), first), derived(b1, ("ones column", dtype), first_bias),
+            derived(w2, ("ones column", dtype), second, also=(b2,)))
 
 
 class TransformerLayer(nn.Module):
@@ -295,7 +362,7 @@ class TransformerLayer(nn.Module):
         elif self.self_attention == "full":
             x = x + self.self_dropout(self.self_attn(self.self_norm(x)))
         a = self.cross_attn(self.query_norm(x), context_normed, x_pose, context_pose, knn=context_knn)
-        x = self.ff(x + self.cross_dropout(a))
+        x = self.ff(x + self.cross_dropout(a), accumulate=True)  # the sum is a temporary
         if x_invalid is not None:
             x = x.masked_fill(x_invalid.reshape(*x_invalid.shape, *([1] * (x.dim() - 2))), 0.0)
         return x

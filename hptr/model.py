@@ -40,7 +40,7 @@ class MapEncoding:
 
     Attributes:
         emb: [B, M, D] map tokens after the intra-map encoder (0 for padding polylines).
-        valid: [B, M] bool, a polyline is valid if any of its nodes is.
+        valid: [B, M] bool, a polyline is valid if any of its nodes is; invalid: its complement.
         pose: [B, M, 3] the polylines' global poses.
         knn: map-to-map selection (idx, masked) [B, M, min(k_map, M)] of the intra-map encoder.
         context_tl, context_agent, context_anchor: ``context_norm(emb)`` of every layer of the
@@ -49,6 +49,7 @@ class MapEncoding:
 
     emb: Tensor
     valid: Tensor
+    invalid: Tensor
     pose: Tensor
     knn: Knn
     context_tl: List[Tensor]
@@ -75,10 +76,16 @@ class AgentAnchors(nn.Module):
         self.embedding = nn.Parameter(embedding * init_scale)
         self.combine = Linear(2 * d_model, d_model, bias=False)
 
-    def forward(self, agent_emb: Tensor, agent_type: Tensor, agent_valid: Tensor) -> Tensor:
+    def forward(self, agent_emb: Tensor, agent_type: Tensor, agent_valid: Optional[Tensor] = None, *,
+                agent_invalid: Optional[Tensor] = None) -> Tensor:
+        """Anchors of padding agents are 0; give ``agent_valid`` or its complement ``agent_invalid``."""
+        if (agent_valid is None) == (agent_invalid is None):
+            raise ValueError("AgentAnchors takes one of agent_valid and agent_invalid")
         anchors = torch.einsum("bat,tgd->bagd", agent_type, self.embedding)  # [B, A, G, D]
         x = self.combine(torch.cat([agent_emb[:, :, None].expand_as(anchors), anchors], dim=-1))
-        return x.masked_fill(~agent_valid[:, :, None, None], 0.0)
+        if agent_invalid is None:
+            agent_invalid = ~agent_valid
+        return x.masked_fill(agent_invalid[:, :, None, None], 0.0)
 
 
 class HPTR(nn.Module):
@@ -252,13 +259,12 @@ class HPTR(nn.Module):
         return idx, masked | q_invalid[:, :, None]
 
     def _encode_map(self, map_valid: Tensor, map_attr: Tensor, map_pose: Tensor) -> MapEncoding:
-        emb, valid = self.map_encoder(map_attr, map_valid)
-        invalid = ~valid
+        emb, valid, invalid = self.map_encoder(map_attr, map_valid, with_invalid=True)
         knn = self._select(map_pose, map_pose, self.k_map, invalid, invalid, self.dist_limit_map)
         for layer in self.intra_map:
             emb = layer(emb, map_pose, layer.context_norm(emb), map_pose, knn, x_invalid=invalid)
         return MapEncoding(
-            emb=emb, valid=valid, pose=map_pose, knn=knn,
+            emb=emb, valid=valid, invalid=invalid, pose=map_pose, knn=knn,
             context_tl=[layer.context_norm(emb) for layer in self.enhance_tl],
             context_agent=[layer.context_norm(emb) for layer in self.enhance_agent],
             context_anchor=[layer.context_norm(emb) for layer in self.anchor_decoder],
@@ -267,21 +273,20 @@ class HPTR(nn.Module):
     def _predict(self, map_enc: MapEncoding, agent_valid: Tensor, agent_type: Tensor, agent_attr: Tensor,
                  agent_pose: Tensor, tl_valid: Tensor, tl_attr: Tensor, tl_pose: Tensor
                  ) -> Tuple[Tensor, Tensor, Tensor]:
-        map_pose, map_invalid = map_enc.pose, ~map_enc.valid
+        map_pose, map_invalid = map_enc.pose, map_enc.invalid
         B, A = agent_pose.shape[:2]
 
         # traffic lights: one token per (step, light), the current step in the WOMD setting
         tl_valid, tl_attr, tl_pose = tl_valid.flatten(1, 2), tl_attr.flatten(1, 2), tl_pose.flatten(1, 2)
         tl_invalid = ~tl_valid
-        tl_emb = self.tl_encoder(tl_attr, tl_valid)
+        tl_emb = self.tl_encoder(tl_attr, invalid=tl_invalid)
         tl_self_knn = self._select(tl_pose, tl_pose, self.k_tl_self, tl_invalid, tl_invalid, self.dist_limit_tl)
         tl_map_knn = self._select(tl_pose, map_pose, self.k_tl_map, map_invalid, tl_invalid, self.dist_limit_tl)
         for layer, map_ctx in zip(self.enhance_tl, map_enc.context_tl):
             tl_emb = layer(tl_emb, tl_pose, map_ctx, map_pose, tl_map_knn, self_knn=tl_self_knn, x_invalid=tl_invalid)
 
         # agents: distance limit by type
-        agent_emb, agent_valid = self.agent_encoder(agent_attr, agent_valid)
-        agent_invalid = ~agent_valid
+        agent_emb, agent_valid, agent_invalid = self.agent_encoder(agent_attr, agent_valid, with_invalid=True)
         geometry = torch.float64 if agent_pose.dtype == torch.float64 else torch.float32
         # [B, A]; multiply-and-sum, not a matmul, so that autocast never rounds the limits
         agent_limit = (agent_type.to(geometry) * self.dist_limit_agent.to(geometry)).sum(-1)
@@ -301,14 +306,14 @@ class HPTR(nn.Module):
         all_invalid = torch.cat([mt_invalid, agent_invalid], dim=1)
         anchor_knn = self._select(agent_pose, all_pose, self.k_anchor_context, all_invalid, agent_invalid,
                                   agent_limit)
-        x = self.anchors(agent_emb, agent_type.to(agent_emb.dtype), agent_valid)  # [B, A, G, D]
+        x = self.anchors(agent_emb, agent_type.to(agent_emb.dtype), agent_invalid=agent_invalid)  # [B, A, G, D]
         for layer, map_ctx in zip(self.anchor_decoder, map_enc.context_anchor):
             ctx = torch.cat([map_ctx, layer.context_norm(tl_emb), layer.context_norm(agent_emb)], dim=1)
             x = layer(x, agent_pose, ctx, all_pose, anchor_knn)  # anchors of padding agents are not zeroed
 
-        head_valid = agent_valid[:, :, None]
-        conf = self.confidence_head(x, head_valid).squeeze(-1)
-        pred = self.trajectory_head(x, head_valid).reshape(B, A, self.n_anchors, self.n_future_steps,
+        head_invalid = agent_invalid[:, :, None]
+        conf = self.confidence_head(x, invalid=head_invalid).squeeze(-1)
+        pred = self.trajectory_head(x, invalid=head_invalid).reshape(B, A, self.n_anchors, self.n_future_steps,
                                                            self.n_pred_channels)
         return agent_valid, conf[None], pred[None]
 

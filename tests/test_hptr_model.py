@@ -592,6 +592,57 @@ def test_bad_constructor_arguments():
         hptr.HPTR(**{**SMALL, "dist_limit_agent": (1.0, 2.0)})
 
 
+def test_feed_forward_accumulates_into_its_input():
+    """FeedForward(accumulate=True) in inference: two GEMMs write x + FF(x) into x (no add, b2
+    on a column of ones), the values of the plain path (fp32; bf16 under autocast); training,
+    autograd and a strided input keep the plain path and leave x alone."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    from hptr.layers import FeedForward
+
+    ops = []
+
+    class Ops(TorchDispatchMode):
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            ops.append(func.__name__.split(".")[0])
+            return func(*args, **(kwargs or {}))
+
+    g = torch.Generator().manual_seed(fresh_seed())
+    ff = FeedForward(32, 72, dropout=0.1).eval()
+    with torch.no_grad():
+        for p in ff.parameters():
+            p.copy_(torch.randn(p.shape, generator=g) * 0.3)
+    x = torch.randn(3, 5, 32, generator=g)
+    with torch.no_grad():
+        want = ff(x)
+        tmp = x.clone()
+        with Ops():
+            got = ff(tmp, accumulate=True)
+        assert got.data_ptr() == tmp.data_ptr() and "add" not in ops and ops.count("addmm_") == 1, ops
+        assert rel_err(got, want) <= 1e-6
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            x16 = x.bfloat16()
+            want16 = ff(x16)
+            got16 = ff(x16.clone(), accumulate=True)
+        assert got16.dtype == torch.bfloat16 and rel_err(got16, want16) <= 1e-2
+        strided = x.transpose(0, 1).contiguous().transpose(0, 1)
+        before = strided.clone()
+        ops.clear()
+        with Ops():
+            out = ff(strided, accumulate=True)
+        assert "add" in ops and torch.equal(strided, before) and rel_err(out, want) <= 1e-6
+    ff.train()
+    with torch.no_grad():
+        before = x.clone()
+        ff(x, accumulate=True)  # active dropout: the plain path
+        assert torch.equal(x, before)
+    ff.eval()
+    xg = x.clone().requires_grad_()
+    out = ff(xg, accumulate=True)  # autograd: the plain path
+    out.sum().backward()
+    assert xg.grad is not None and torch.equal(xg.detach(), x)
+
+
 def test_linear_relu_is_relu_of_the_layer():
     """hptr.layers.linear_relu: one GEMM with the ReLU in its epilogue in inference, the same
     values as relu(layer(x)) (fp32; bf16 under autocast, the weights cast once); the plain path

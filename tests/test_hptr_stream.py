@@ -94,4 +94,7 @@ def test_step_traces_as_one_graph():
             dynamo.reset()
             got = torch.compile(session.step, backend="eager", fullgraph=True)(*args)
         dynamo.reset()
-    assert all(torch.equal(a, b) for a, b in zip(got, want))
+    # eager inference adds the feed-forward residual inside its GEMM (one rounding fewer), a
+    # trace leaves the sum to the compiler: equal to fp32 rounding
+    assert all(torch.equal(a, b) if not a.is_floating_point() else torch.allclose(a, b, rtol=1e-5, atol=1e-5)
+               for a, b in zip(got, want))

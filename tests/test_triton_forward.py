@@ -264,10 +264,46 @@ def test_value_epilogue_writes_kept_columns(case_id, S, H, DH, dtype):
     assert torch.equal(ext[0, 0, :, D:D + H], torch.zeros(G, H, dtype=dtype))
 
 
+QUERY_ROW_CASES = [  # (id, G, dtype): the heads kernel (G = 1), the dot kernel, its chunked fp32 dots
+    ("heads-bf16", 1, torch.bfloat16), ("heads-fp32", 1, torch.float32),
+    ("dots-G3-bf16", 3, torch.bfloat16), ("dots-G3-fp32", 3, torch.float32),
+]
+
+
+@pytest.mark.parametrize("case_id,G,dtype", QUERY_ROW_CASES, ids=[c[0] for c in QUERY_ROW_CASES])
+def test_kernels_read_q_and_qhat_as_column_ranges(case_id, G, dtype):
+    """q and q-hat as column ranges of one [B, M, G, D + gap + H d_rpe + gap] buffer (what the
+    16-bit inference projection hands over), the gaps NaN: the same outputs, bitwise, as from
+    contiguous copies; a layout the kernels cannot read in place (a transposed q) is copied."""
+    g = torch.Generator().manual_seed(fresh_seed())
+    B, M, N, H, DH, d_rpe, k = 2, 5, 19, 2, 16, 24, 7
+    D = H * DH
+    row = D + 8 + H * d_rpe + 8
+    buf = torch.full((B, M, G, row), math.nan, dtype=dtype)
+    q_scaled = buf[..., :D]
+    qhat = buf[..., D + 8:D + 8 + H * d_rpe].unflatten(-1, (H, d_rpe))
+    q_scaled.copy_(torch.randn(B, M, G, D, generator=g))
+    qhat.copy_(torch.randn(B, M, G, H, d_rpe, generator=g) * 0.1)
+    kv_proj = torch.randn(B, N, 2 * D, generator=g).to(dtype)
+    q_pose, kv_pose = torch.randn(B, M, 3, generator=g) * 4, torch.randn(B, N, 3, generator=g) * 4
+    knn = kk.knn_select(q_pose, kv_pose, k, backend="reference")
+    run = lambda qs, qh: attention_fwd.attention_core_forward(qs, qh, kv_proj, q_pose, kv_pose, k, knn=knn)[:4]
+    assert attention_fwd.query_row_strides(q_scaled, qhat)[2:] == (row, row)
+    want = run(q_scaled.contiguous(), qhat.contiguous())
+    got = run(q_scaled, qhat)
+    for name, a, b in zip(("z", "sigma", "lse", "kept"), got, want):
+        assert not a.isnan().any() and torch.equal(a, b), f"{case_id}: {name}"
+    q_t = q_scaled.contiguous().transpose(0, 1).contiguous().transpose(0, 1)  # [B, M] strides swapped
+    _, _, q_row, _ = attention_fwd.query_row_strides(q_t, qhat)
+    assert q_row == D
+    assert all(torch.equal(a, b) for a, b in zip(run(q_t, qhat), want))
+
+
 @pytest.mark.parametrize("bias", [True, False], ids=["bias", "nobias"])
 def test_bf16_inference_call_projects_out_in_one_gemm(bias):
-    """16-bit inference: kept rides in the epilogue's extra columns, so after the kernel one GEMM
-    gives the output (no cast of kept, no K = H GEMM); the output matches the reference."""
+    """16-bit inference: q and q-hat come from one GEMM, kept rides in the epilogue's extra
+    columns, so after the kernel one GEMM gives the output (no cast of kept, no K = H GEMM); the
+    output matches the reference."""
     from torch.utils._python_dispatch import TorchDispatchMode
 
     seed = fresh_seed()
@@ -287,8 +323,8 @@ def test_bf16_inference_call_projects_out_in_one_gemm(bias):
         with CountGemms():
             got = fast(q, kv, scene["q_pose"], scene["kv_pose"], 9)
     want = ref(scene["q"], scene["kv"], scene["q_pose"], scene["kv_pose"], 9)
-    # q, kv and qhat projections, then the output: one GEMM
-    assert len(gemms) == 4 and gemms[-1] == "mm", gemms
+    # [q | qhat] in one GEMM, kv in one, then the output in one
+    assert len(gemms) == 3 and gemms[-1] == "mm", gemms
     assert rel_err(got, want) <= 1e-2, f"seed {seed}"
 
 

@@ -172,7 +172,7 @@ def _bwd_query_kernel(
         # ---- recompute the normalised weights; da'_j = dz . v_j + dsigma . rho_j + dkept ----
         if DOT_CHUNK > 0:  # fp32 / fp64 "ieee" dots over DOT_CHUNK columns at a time
             s, da = chunked_row_dots(q_ptr, qhat_ptr, dz_ptr, dsigma_ptr, row, kv_base, nbr, valid, rx, ry, ryaw,
-                                     f_xy_ptr, r, r_g, r_h, live, G, H, DH, D_RPE, U_PAD, GH_PAD, BLOCK_K,
+                                     f_xy_ptr, r, r_g, r_h, live, D, H * D_RPE, G, H, DH, D_RPE, U_PAD, GH_PAD, BLOCK_K,
                                      DOT_CHUNK, ACC, True)
         elif COMPACT:
             s = mma(qhat, tl.trans(rho_c), DOT_PRECISION, DOT_UPCAST)  # [GH_PAD, BLOCK_K]
@@ -468,8 +468,9 @@ def attention_core_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, maske
         f_xy = frequency_table(d_rpe, geo, device)
         has_invalid = kv_invalid is not None
         kvi = kv_invalid.contiguous().view(torch.int8) if has_invalid else f_xy
-        # both query kernels take the same pointers and sizes
-        args = (q_scaled, qhat, kv_proj, q_pose.detach().to(geo).contiguous(), kv_pose.detach().to(geo).contiguous(),
+        # both query kernels take the same pointers and sizes; they read q and q-hat as contiguous
+        # (the forward also takes column ranges of one projection: inference only, never here)
+        args = (q_scaled.contiguous(), qhat.contiguous(), kv_proj.contiguous(), q_pose.detach().to(geo).contiguous(), kv_pose.detach().to(geo).contiguous(),
                 idx, masked.contiguous().view(torch.int8), kvi, f_xy, lse, z, sigma, kept, dz, dsigma, dkept, dlse,
                 dq, dqhat, dkv, coef, M, N, K, float(dropout_p), seed_tensor(seed, device))
         acc_tl = tl.float64 if acc == torch.float64 else tl.float32

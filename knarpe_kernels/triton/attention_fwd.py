@@ -222,16 +222,16 @@ def head_tile(kv_base, nbr, valid, col0, dh, D: tl.constexpr):
 
 
 @triton.jit
-def head_rows(r_g, r_h, ok, d, d_ok, D: tl.constexpr, DH: tl.constexpr, COMPACT: tl.constexpr):
+def head_rows(r_g, r_h, ok, d, d_ok, g_row, DH: tl.constexpr, COMPACT: tl.constexpr):
     """(offsets within one query's [G, D] block, mask) of the (group, head) rows' tiles of a
-    [G, D] tensor (q, z, dz, dq): COMPACT [GH_PAD, DH], row (g, h) = head h's columns of g; else
-    block-diagonal [GH_PAD, D_PAD], row (g, h) = all of g's columns, masked to head h's. Rows
-    where ``ok`` is False are masked."""
+    [G, D] tensor (q, z, dz, dq) whose g rows are ``g_row`` apart (D when contiguous): COMPACT
+    [GH_PAD, DH], row (g, h) = head h's columns of g; else block-diagonal [GH_PAD, D_PAD], row
+    (g, h) = all of g's columns, masked to head h's. Rows where ``ok`` is False are masked."""
     if COMPACT:
         dh = tl.arange(0, DH)
-        return r_g[:, None] * D + r_h[:, None] * DH + dh[None, :], ok[:, None]
+        return r_g[:, None] * g_row + r_h[:, None] * DH + dh[None, :], ok[:, None]
     else:
-        return r_g[:, None] * D + d[None, :], ok[:, None] & d_ok[None, :] & ((d[None, :] // DH) == r_h[:, None])
+        return r_g[:, None] * g_row + d[None, :], ok[:, None] & d_ok[None, :] & ((d[None, :] // DH) == r_h[:, None])
 
 
 @triton.jit
@@ -262,13 +262,15 @@ def mma(a, b, PRECISION: tl.constexpr, UPCAST: tl.constexpr):
 
 @triton.jit
 def chunked_row_dots(a_ptr, ahat_ptr, b_ptr, bhat_ptr, row, kv_base, nbr, valid, rx, ry, ryaw, f_xy_ptr,
-                     r, r_g, r_h, rows_ok, G: tl.constexpr, H: tl.constexpr, DH: tl.constexpr,
+                     r, r_g, r_h, rows_ok, a_row, ahat_row, G: tl.constexpr, H: tl.constexpr, DH: tl.constexpr,
                      D_RPE: tl.constexpr, U_PAD: tl.constexpr, GH_PAD: tl.constexpr, BLOCK_K: tl.constexpr,
                      CHUNK: tl.constexpr, ACC: tl.constexpr, SECOND: tl.constexpr):
     """Per (group, head) row and neighbour: a . k_j + ahat . rho_j [GH_PAD, BLOCK_K] (the logits:
     a = q, ahat = q-hat), and with SECOND also b . v_j + bhat . rho_j (the backward's da: b = dz,
     bhat = dsigma; else zeros). a, b are [G, D] per query (row (g, h) takes head h's columns),
-    ahat, bhat [G, H, d_rpe]; rows outside ``rows_ok`` read nothing and give 0.
+    ahat, bhat [G, H, d_rpe]; rows outside ``rows_ok`` read nothing and give 0. ``a_row`` and
+    ``ahat_row`` are the strides of a's and ahat's (query, group) rows (D and H d_rpe when
+    contiguous; larger when both are column ranges of one projection); b and bhat are contiguous.
 
     As "ieee" dots over CHUNK columns at a time. Triton lowers an "ieee" dot to FMAs that give
     each thread whole rows of A and columns of B over all of K, so whole-width dots (K = D = 256,
@@ -288,7 +290,7 @@ def chunked_row_dots(a_ptr, ahat_ptr, b_ptr, bhat_ptr, row, kv_base, nbr, valid,
             col = hh * DH + c0 + cc
             kv_off = nbr[:, None] * (2 * D) + col[None, :]
             k_c = tl.load(kv_base + kv_off, mask=valid[:, None], other=0.0)
-            a_c = tl.load(a_ptr + row * (G * D) + r_g[:, None] * D + col[None, :], mask=head_ok, other=0.0)
+            a_c = tl.load(a_ptr + (row * G + r_g[:, None]) * a_row + col[None, :], mask=head_ok, other=0.0)
             x += tl.dot(a_c.to(k_c.dtype), tl.trans(k_c), input_precision="ieee")
             if SECOND:
                 v_c = tl.load(kv_base + kv_off + D, mask=valid[:, None], other=0.0)
@@ -298,7 +300,8 @@ def chunked_row_dots(a_ptr, ahat_ptr, b_ptr, bhat_ptr, row, kv_base, nbr, valid,
         ch = 2 * u0 + cc
         hat_off = row * (G * H * D_RPE) + r[:, None] * D_RPE + ch[None, :]
         hat_ok = rows_ok[:, None] & (ch < D_RPE)[None, :]
-        ahat_c = tl.load(ahat_ptr + hat_off, mask=hat_ok, other=0.0)
+        ahat_off = (row * G + r_g[:, None]) * ahat_row + r_h[:, None] * D_RPE + ch[None, :]
+        ahat_c = tl.load(ahat_ptr + ahat_off, mask=hat_ok, other=0.0)
         rho_c = rpe_cols(rx, ry, ryaw, f_xy_ptr, u0, D_RPE, UC, BLOCK_K, rx.dtype).to(ahat_c.dtype)
         x += tl.dot(ahat_c, tl.trans(rho_c), input_precision="ieee")
         if SECOND:
@@ -364,7 +367,7 @@ def _knarpe_fwd_kernel(
     q_ptr, qhat_ptr, kv_ptr, q_pose_ptr, kv_pose_ptr, idx_ptr, masked_ptr,
     kv_invalid_ptr, dist_limit_ptr, f_xy_ptr,
     z_ptr, sigma_ptr, lse_ptr, asum_ptr,
-    M, N, K, dist_limit_value, dropout_p, seed_ptr, split_len,
+    M, N, K, dist_limit_value, dropout_p, seed_ptr, split_len, q_row, qhat_row,
     G: tl.constexpr, H: tl.constexpr, DH: tl.constexpr, D_PAD: tl.constexpr,
     D_RPE: tl.constexpr, U_PAD: tl.constexpr, GH_PAD: tl.constexpr, G_PAD: tl.constexpr,
     BLOCK_K: tl.constexpr, KP: tl.constexpr, BLOCK_N: tl.constexpr,
@@ -378,6 +381,7 @@ def _knarpe_fwd_kernel(
     of block-diagonal [rows, D] operands and accumulators of which 1/H is used (registers: the
     G = 6 kernel spills with the block-diagonal ones). DOT_CHUNK > 0 ("ieee" fp32 / fp64 dots,
     on the FMA units): the logits as dots over DOT_CHUNK columns at a time (chunked_row_dots).
+    q_row / qhat_row: strides of q's and q-hat's (query, group) rows (``query_row_strides``).
     """
     D: tl.constexpr = H * DH
     R_PAD: tl.constexpr = 2 * U_PAD  # padded encoding width
@@ -399,9 +403,9 @@ def _knarpe_fwd_kernel(
     if COMPACT:
         dh = tl.arange(0, DH)  # one head's columns (head_tile)
     if DOT_CHUNK == 0:  # else chunked_row_dots reads q and q-hat a chunk at a time
-        q_off, q_mask = head_rows(r_g, r_h, r_ok, d, d_ok, D, DH, COMPACT)
-        q_rows = tl.load(q_ptr + row * (G * D) + q_off, mask=q_mask, other=0.0)
-        qhat = tl.load(qhat_ptr + row * (G * H * D_RPE) + r[:, None] * D_RPE + c[None, :],
+        q_off, q_mask = head_rows(r_g, r_h, r_ok, d, d_ok, q_row, DH, COMPACT)
+        q_rows = tl.load(q_ptr + row * (G * q_row) + q_off, mask=q_mask, other=0.0)
+        qhat = tl.load(qhat_ptr + (row * G + r_g[:, None]) * qhat_row + r_h[:, None] * D_RPE + c[None, :],
                        mask=r_ok[:, None] & c_ok[None, :], other=0.0)
     qx, qy, qyaw, cos_q, sin_q = query_frame(q_pose_ptr, row)
     kv_base = kv_ptr + pid_b * N * (2 * D)
@@ -442,7 +446,8 @@ def _knarpe_fwd_kernel(
                 start, row, K, N, pid_b, idx_ptr, masked_ptr, kv_invalid_ptr, kv_pose_base,
                 qx, qy, qyaw, cos_q, sin_q, HAS_INVALID, BLOCK_K)
             logits, _ = chunked_row_dots(q_ptr, qhat_ptr, q_ptr, qhat_ptr, row, kv_base, nbr, valid, rx, ry, ryaw,
-                                         f_xy_ptr, r, r_g, r_h, r_ok, G, H, DH, D_RPE, U_PAD, GH_PAD, BLOCK_K,
+                                         f_xy_ptr, r, r_g, r_h, r_ok, q_row, qhat_row, G, H, DH, D_RPE, U_PAD,
+                                         GH_PAD, BLOCK_K,
                                          DOT_CHUNK, ACC, False)
             rho_c = round_to(rpe_tile(rx, ry, ryaw, f_xy_ptr, D_RPE, U_PAD, BLOCK_K, qx.dtype), q_ptr.dtype.element_ty)
             if not COMPACT:
@@ -502,7 +507,7 @@ def _knarpe_fwd_kernel(
 def _knarpe_fwd_heads_kernel(
     q_ptr, qhat_ptr, kv_ptr, q_pose_ptr, kv_pose_ptr, idx_ptr, masked_ptr, f_xy_ptr,
     z_ptr, sigma_ptr, lse_ptr, asum_ptr,
-    M, N, K, dropout_p, seed_ptr, split_len,
+    M, N, K, dropout_p, seed_ptr, split_len, q_row, qhat_row,
     H: tl.constexpr, DH: tl.constexpr, D_RPE: tl.constexpr, U_PAD: tl.constexpr, GH_PAD: tl.constexpr,
     BLOCK_K: tl.constexpr, DROPOUT: tl.constexpr, ACC: tl.constexpr,
 ):
@@ -529,8 +534,8 @@ def _knarpe_fwd_heads_kernel(
     d_ok = d < D
     c = tl.arange(0, R_PAD)
     c_ok = c < D_RPE
-    q3 = tl.load(q_ptr + row * D + h[:, None] * DH + dh[None, :]).to(ACC)  # [H, DH]
-    qhat_t = tl.load(qhat_ptr + row * (H * D_RPE) + h[None, :] * D_RPE + c[:, None], mask=c_ok[:, None],
+    q3 = tl.load(q_ptr + row * q_row + h[:, None] * DH + dh[None, :]).to(ACC)  # [H, DH]
+    qhat_t = tl.load(qhat_ptr + row * qhat_row + h[None, :] * D_RPE + c[:, None], mask=c_ok[:, None],
                      other=0.0).to(ACC)  # [R_PAD, H]
     qx, qy, qyaw, cos_q, sin_q = query_frame(q_pose_ptr, row)
     kv_base = kv_ptr + pid_b * N * (2 * D)
@@ -1079,7 +1084,8 @@ def attention_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, k, *, knn=N
 
     q_scaled [B, M, G, D] (q projections times 1/sqrt(d_head)), qhat [B, M, G, H, d_rpe]
     (W^k_h^T q_scaled in the internal channel order), kv_proj [B, N, 2D] (k then v), all in the
-    compute dtype and contiguous. Without ``knn`` the neighbours are selected first, by the
+    compute dtype; kv_proj contiguous, q_scaled and qhat contiguous or column ranges of one
+    projection's rows (``query_row_strides``). Without ``knn`` the neighbours are selected first, by the
     selection kernel or (``fuse_selection``, default ``FUSE_SELECTION``) inside this kernel.
     Returns (fp32, or fp64 for fp64 inputs) z [B, M, G, D] (sum a v), sigma [B, M, G, H, d_rpe] (sum a rho, internal order),
     lse and kept [B, M, G, H] (log-sum-exp of the scaled logits, -inf for a query with no
@@ -1123,6 +1129,8 @@ def attention_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, k, *, knn=N
         kvi = kv_invalid.contiguous().view(torch.int8) if has_invalid else f_xy
         KP = max(2, _next_pow2(k))  # KP = 1 spills on sm_90 (knn.py)
         cdtype = q_scaled.dtype
+        q_scaled, qhat, q_row, qhat_row = query_row_strides(q_scaled, qhat)
+        kv_proj = kv_proj.contiguous()
         q_pose_g, kv_pose_g = q_pose.detach().to(geo).contiguous(), kv_pose.detach().to(geo).contiguous()
         seed_t = seed_tensor(seed, device)
         acc_tl = tl.float64 if acc == torch.float64 else tl.float32
@@ -1135,7 +1143,7 @@ def attention_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, k, *, knn=N
             def launch():
                 kernel[(M, B, splits)](
                     q_scaled, qhat, kv_proj, q_pose_g, kv_pose_g, idx, masked.view(torch.int8), f_xy,
-                    z, sigma, lse, kept, M, N, k, float(dropout_p), seed_t, split_len,
+                    z, sigma, lse, kept, M, N, k, float(dropout_p), seed_t, split_len, q_row, qhat_row,
                     H=H, DH=D // H, D_RPE=d_rpe, U_PAD=rpe_pad(d_rpe, dots=False), GH_PAD=GH_PAD,
                     DROPOUT=dropout_p > 0.0, ACC=acc_tl, **config)
 
@@ -1148,7 +1156,7 @@ def attention_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, k, *, knn=N
                 kernel[(M, B, splits)](
                     q_scaled, qhat, kv_proj, q_pose_g, kv_pose_g, idx, masked.view(torch.int8), kvi, limit_ptr,
                     f_xy, z, sigma, lse, kept, M, N, k, limit_value, float(dropout_p), seed_t, split_len,
-                    G=G, H=H, DH=D // H, D_PAD=_next_pow2(D), D_RPE=d_rpe, U_PAD=U_PAD,
+                    q_row, qhat_row, G=G, H=H, DH=D // H, D_PAD=_next_pow2(D), D_RPE=d_rpe, U_PAD=U_PAD,
                     GH_PAD=GH_PAD, G_PAD=max(16, _next_pow2(G)), KP=KP,
                     BLOCK_N=max(KP, 16), FUSED_KNN=knn is None, HAS_INVALID=has_invalid, LIMIT_MODE=limit_mode,
                     DROPOUT=dropout_p > 0.0, DOT_PRECISION=precision,
@@ -1183,6 +1191,30 @@ def attention_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, k, *, knn=N
     if knn is None and q_invalid is not None:
         masked = masked | q_invalid[:, :, None]
     return z, sigma, lse, kept, idx, masked
+
+
+def query_row_strides(q_scaled, qhat):
+    """(q_scaled, qhat, q_row, qhat_row): the kernels read q [B, M, G, D] and q-hat
+    [B, M, G, H, d_rpe] as (query, group) rows ``q_row`` and ``qhat_row`` elements apart, each
+    row's own elements contiguous. So besides contiguous tensors they take column ranges of one
+    GEMM's output (the 16-bit inference projection writes [q | q-hat] rows in one launch); any
+    other layout is copied."""
+    D = q_scaled.shape[-1]
+
+    def rows(t, inner):
+        # the stride of the innermost of (b, m, g) that is not of size 1 (a size-1 dim's stride
+        # says nothing), and every other such dim a whole number of those rows apart
+        long_dims = [i for i in range(3) if t.shape[i] > 1]
+        row = t.stride(long_dims[-1]) if long_dims else inner
+        uniform = all(t.stride(i) == row * math.prod(t.shape[i + 1:3]) for i in long_dims)
+        if not (uniform and t[0, 0, 0].is_contiguous() and row >= inner):
+            t = t.contiguous()
+            row = inner
+        return t, row
+
+    q_scaled, q_row = rows(q_scaled, D)
+    qhat, qhat_row = rows(qhat, qhat.shape[3] * qhat.shape[4])
+    return q_scaled, qhat, q_row, qhat_row
 
 
 def torch_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, masked, dropout_p, seed_t):
@@ -1247,21 +1279,43 @@ def project_inputs(q, kv, in_proj_weight, in_proj_bias, rpe_weight, n_head):
         return ((rows * scale) if i == 0 else rows).to(cdtype)
 
     with torch.autocast(device.type, enabled=False):
-        w_q, w_kv = derived_rows(in_proj_weight, ("q_scaled, kv", cdtype), [D, 2 * D], q_scaled_then_kv)
-        b_q = b_kv = None
-        if in_proj_bias is not None:
-            b_q, b_kv = derived_rows(in_proj_bias, ("q_scaled, kv", cdtype), [D, 2 * D], q_scaled_then_kv)
+        inference = not tracked(q, in_proj_weight, in_proj_bias, rpe_weight)
+        # inference in 16 bits: qhat straight from q with the folded weight W^k_h^T W^q_h / sqrt(d_head)
+        # (its 4x FLOPs cost nothing on tensor cores; in fp32 they would, for large batches); outside
+        # a trace in the same GEMM as q: one launch writes [q_scaled | qhat] rows, which the kernels
+        # read in place (a trace keeps two GEMMs and contiguous operands for the registered ops)
+        fold_qhat = cdtype in (torch.bfloat16, torch.float16) and inference
+        one_gemm = fold_qhat and not torch.compiler.is_compiling()
         q_c = q.to(cdtype)
-        q_scaled = F.linear(q_c, w_q, b_q).contiguous()  # [B, M, G, D]
+        if one_gemm:
+            def q_and_qhat(make_hat, source):
+                return lambda: torch.cat([(source.narrow(0, 0, D) * scale).to(cdtype),
+                                          make_hat(source, rpe_weight, H, scale).to(cdtype)])
+
+            w_qq = derived(in_proj_weight, ("q_scaled, qhat", cdtype), q_and_qhat(_qhat_weight, in_proj_weight),
+                           also=(rpe_weight,))
+            b_qq = None
+            if in_proj_bias is not None:
+                b_qq = derived(in_proj_bias, ("q_scaled, qhat", cdtype), q_and_qhat(_qhat_bias, in_proj_bias),
+                               also=(rpe_weight,))
+            w_kv = derived_rows(in_proj_weight, ("q_scaled, kv", cdtype), [D, 2 * D], q_scaled_then_kv)[1]
+            b_kv = None
+            if in_proj_bias is not None:
+                b_kv = derived_rows(in_proj_bias, ("q_scaled, kv", cdtype), [D, 2 * D], q_scaled_then_kv)[1]
+            q_rows = F.linear(q_c, w_qq, b_qq)  # [B, M, G, D + H d_rpe]
+            q_scaled = q_rows[..., :D]
+            qhat = q_rows[..., D:].unflatten(-1, (H, d_rpe))
+        else:
+            w_q, w_kv = derived_rows(in_proj_weight, ("q_scaled, kv", cdtype), [D, 2 * D], q_scaled_then_kv)
+            b_q = b_kv = None
+            if in_proj_bias is not None:
+                b_q, b_kv = derived_rows(in_proj_bias, ("q_scaled, kv", cdtype), [D, 2 * D], q_scaled_then_kv)
+            q_scaled = F.linear(q_c, w_q, b_q).contiguous()  # [B, M, G, D]
         kv_proj = F.linear(kv.to(cdtype), w_kv, b_kv).contiguous()  # [B, N, 2D]
         # internal channel order (views and one cat, no index tensor), by rows (it reorders columns)
         w_rpe_k, w_rpe_v = derived_rows(rpe_weight, ("internal", cdtype), [D, D], lambda i, rows: rows,
                                         rowwise=lambda w: to_internal_rpe_order(w).to(cdtype))
-        inference = not tracked(q, in_proj_weight, in_proj_bias, rpe_weight)
-        if cdtype in (torch.bfloat16, torch.float16) and inference:
-            # inference in 16 bits: qhat straight from q with the folded weight W^k_h^T W^q_h / sqrt(d_head),
-            # one GEMM writing [B*M*G, H*d_rpe] in place of a batched GEMM and a transposing copy (its
-            # 4x FLOPs cost nothing on tensor cores; in fp32 they would, for large batches)
+        if fold_qhat and not one_gemm:
             w_hat = derived(in_proj_weight, ("qhat", cdtype), lambda: _qhat_weight(in_proj_weight, rpe_weight, H, scale)
                             .to(cdtype), also=(rpe_weight,))
             b_hat = None
@@ -1269,7 +1323,7 @@ def project_inputs(q, kv, in_proj_weight, in_proj_bias, rpe_weight, n_head):
                 b_hat = derived(in_proj_bias, ("qhat", cdtype), lambda: _qhat_bias(in_proj_bias, rpe_weight, H, scale)
                                 .to(cdtype), also=(rpe_weight,))
             qhat = F.linear(q_c, w_hat, b_hat).view(B, M, G, H, d_rpe)
-        else:
+        elif not fold_qhat:
             # qhat_gh = W^k_h^T q_gh: [H, B*M*G, DH] @ [H, DH, d_rpe]
             q_heads, w_k = q_scaled.view(-1, H, DH).transpose(0, 1), w_rpe_k.view(H, DH, d_rpe)
             if not inference or torch.compiler.is_compiling():

@@ -12,8 +12,10 @@
 # `git archive <commit> knarpe_kernels benchmarks hptr | tar -x -C .scratch/base`), carried to
 # the device; KNARPE_REFERENCE_DIR must name a copy of ../shared/reference there too.
 # Knobs (defaults: what session 32 left unmeasured or unconfirmed):
-#   GT_FILES / GT_K   test files and pytest -k of the GPU-test part (test_hptr_graphs.py;
-#                     "split_lists or graph_mode": the layer captures that failed in session 32)
+#   GT_FILES / GT_K   test files (comma list) and pytest -k of the GPU-test part
+#                     (test_hptr_graphs.py,test_triton_knn.py; "split_lists or graph_mode or
+#                     q_invalid": the layer captures that failed in session 32, v18's q_invalid
+#                     in the compiled selection kernels)
 #   LAYER_SHARE       the layer part's share (percent) of the time left when it starts (45; 0: skip)
 #   FROZEN_MEASURES   compiled streaming steps, triton backend (empty by default: session 32
 #                     measured them slower than the plain graphed step)
@@ -43,8 +45,8 @@ if [ -n "$BASE" ] && [ -d "$BASE" ]; then
 fi
 L=$(left); B=$(cap $(( L * 38 / 100 )) 200)
 if [ "$B" -gt 50 ]; then
-  KNARPE_GPU_TEST_FILES=${GT_FILES:-tests/test_hptr_graphs.py} \
-    KNARPE_GPU_TEST_K=${GT_K:-split_lists or graph_mode} \
+  KNARPE_GPU_TEST_FILES=${GT_FILES:-tests/test_hptr_graphs.py,tests/test_triton_knn.py} \
+    KNARPE_GPU_TEST_K=${GT_K:-split_lists or graph_mode or q_invalid} \
     timeout "$B" python benchmarks/gpu_check.py --out "$OUT"/gt --quick --no-compile --only gputests \
     --budget-s $((B - 10)) > "$OUT"/gt.log 2>&1; echo "gt rc $? left $(left)"
 fi

@@ -254,9 +254,8 @@ class HPTR(nn.Module):
         takes all keys, and so does a selection of that size.
         """
         k = max(1, min(k, kv_pose.shape[1]))
-        idx, masked = knn_select(q_pose, kv_pose, k, kv_invalid=kv_invalid, dist_limit=dist_limit,
-                                 backend=self._knn_backend)
-        return idx, masked | q_invalid[:, :, None]
+        return knn_select(q_pose, kv_pose, k, kv_invalid=kv_invalid, dist_limit=dist_limit, q_invalid=q_invalid,
+                          backend=self._knn_backend)
 
     def _encode_map(self, map_valid: Tensor, map_attr: Tensor, map_pose: Tensor) -> MapEncoding:
         emb, valid, invalid = self.map_encoder(map_attr, map_valid, with_invalid=True)

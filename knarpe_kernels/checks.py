@@ -87,7 +87,7 @@ def check_dist_limit(dist_limit, B: int, M: int) -> Union[None, float, Tensor]:
     return dist_limit
 
 
-def check_knn_args(q_pose, kv_pose, k, kv_invalid, dist_limit):
+def check_knn_args(q_pose, kv_pose, k, kv_invalid, dist_limit, q_invalid=None):
     """Validate the arguments of knn_select; returns (k, dist_limit normalised)."""
     check_pose("q_pose", q_pose, count_name="M")
     B, M = q_pose.shape[:2]
@@ -95,8 +95,9 @@ def check_knn_args(q_pose, kv_pose, k, kv_invalid, dist_limit):
     N = kv_pose.shape[1]
     k = check_k(k)
     check_mask("kv_invalid", kv_invalid, (B, N), "[B, N]")
+    check_mask("q_invalid", q_invalid, (B, M), "[B, M]")
     dist_limit = check_dist_limit(dist_limit, B, M)
-    check_same_device(q_pose=q_pose, kv_pose=kv_pose, kv_invalid=kv_invalid,
+    check_same_device(q_pose=q_pose, kv_pose=kv_pose, kv_invalid=kv_invalid, q_invalid=q_invalid,
                       dist_limit=dist_limit if isinstance(dist_limit, Tensor) else None)
     return k, dist_limit
 

@@ -26,27 +26,31 @@ def _triton_knn_runs_on(device: torch.device) -> bool:
 
 
 def knn_select(q_pose: Tensor, kv_pose: Tensor, k: int, *, kv_invalid: Optional[Tensor] = None,
-               dist_limit: Union[None, float, Tensor] = None, backend: str = "auto") -> Knn:
+               dist_limit: Union[None, float, Tensor] = None, q_invalid: Optional[Tensor] = None,
+               backend: str = "auto") -> Knn:
     """The k nearest valid keys of every query: ``(idx, masked)``, both ``[B, M, k]``.
 
     ``idx`` (int64) indexes the key set, sorted by ascending distance; ``masked`` (bool) marks
     slots that are empty (fewer than k valid keys, in particular when k > N: then only N slots
-    can be real) or whose key lies farther than ``dist_limit`` (a float or a [B, M] tensor).
+    can be real) or whose key lies farther than ``dist_limit`` (a float or a [B, M] tensor),
+    and every slot of a query flagged in ``q_invalid`` (bool [B, M]: padding queries).
     Masked slots hold an in-range index with no meaning (0 when empty). Keys whose distance is
     NaN/inf (non-finite poses) are never selected; a query with a non-finite pose gets only
     masked slots. On CUDA the Triton kernel runs (ties go to the lower index); elsewhere the
     reference (dense distances + torch.topk). ``backend='triton'`` on CPU tensors runs the
     kernel through the interpreter when ``TRITON_INTERPRET=1``.
     """
-    k, dist_limit = check_knn_args(q_pose, kv_pose, k, kv_invalid, dist_limit)
+    k, dist_limit = check_knn_args(q_pose, kv_pose, k, kv_invalid, dist_limit, q_invalid)
     if backend not in ("auto", "triton", "reference"):
         raise ValueError(f"backend must be 'auto', 'triton' or 'reference', got {backend!r}")
     use_triton = backend == "triton" or (backend == "auto" and _triton_knn_runs_on(q_pose.device))
     if use_triton:
         if q_pose.device.type == "cpu" and not interpreter_on():
             raise RuntimeError("backend='triton' on CPU tensors needs TRITON_INTERPRET=1")
-        return ops.knn_select_op(q_pose, kv_pose, k, kv_invalid=kv_invalid, dist_limit=dist_limit)
-    return reference.knn_select(q_pose, kv_pose, k, kv_invalid=kv_invalid, dist_limit=dist_limit)
+        return ops.knn_select_op(q_pose, kv_pose, k, kv_invalid=kv_invalid, dist_limit=dist_limit,
+                                 q_invalid=q_invalid)
+    return reference.knn_select(q_pose, kv_pose, k, kv_invalid=kv_invalid, dist_limit=dist_limit,
+                                q_invalid=q_invalid)
 
 
 def restrict_selection(knn: Knn, q_pose: Tensor, kv_pose: Tensor, kv_invalid: Optional[Tensor],

@@ -3,8 +3,9 @@
 Registered (schemas as ``torch.ops.knarpe.<name>.default._schema`` prints them):
 
 * ``knarpe::knn_select(Tensor q_pose, Tensor kv_pose, SymInt k, Tensor? kv_invalid,
-  Tensor? dist_limit, float? dist_limit_value) -> (Tensor, Tensor)`` (idx, masked):
-  the k nearest valid keys (idx int64, masked bool, [B, M, k]); not differentiable.
+  Tensor? dist_limit, float? dist_limit_value, Tensor? q_invalid=None) -> (Tensor, Tensor)``
+  (idx, masked): the k nearest valid keys (idx int64, masked bool, [B, M, k]); not
+  differentiable.
 * ``knarpe::attention_core(Tensor q_scaled, Tensor qhat, Tensor kv_proj, Tensor q_pose,
   Tensor kv_pose, Tensor idx, Tensor masked, float dropout_p, Tensor seed, bool? deterministic)
   -> (Tensor, Tensor, Tensor, Tensor)`` (z, sigma, lse, kept): the fused attention core
@@ -63,17 +64,18 @@ def acc_dtype(dtype: torch.dtype) -> torch.dtype:
 # ------------------------------------------------------------------------------------------
 @torch.library.custom_op("knarpe::knn_select", mutates_args=())
 def knn_select(q_pose: Tensor, kv_pose: Tensor, k: int, kv_invalid: Optional[Tensor],
-               dist_limit: Optional[Tensor], dist_limit_value: Optional[float]) -> Tuple[Tensor, Tensor]:
+               dist_limit: Optional[Tensor], dist_limit_value: Optional[float],
+               q_invalid: Optional[Tensor] = None) -> Tuple[Tensor, Tensor]:
     limit = dist_limit if dist_limit is not None else dist_limit_value
     if kernels_run_on(q_pose):
         from .triton.knn import knn_select_triton
 
-        return knn_select_triton(q_pose, kv_pose, k, kv_invalid=kv_invalid, dist_limit=limit)
-    return reference.knn_select(q_pose, kv_pose, k, kv_invalid=kv_invalid, dist_limit=limit)
+        return knn_select_triton(q_pose, kv_pose, k, kv_invalid=kv_invalid, dist_limit=limit, q_invalid=q_invalid)
+    return reference.knn_select(q_pose, kv_pose, k, kv_invalid=kv_invalid, dist_limit=limit, q_invalid=q_invalid)
 
 
 @knn_select.register_fake
-def _knn_select_fake(q_pose, kv_pose, k, kv_invalid, dist_limit, dist_limit_value):
+def _knn_select_fake(q_pose, kv_pose, k, kv_invalid, dist_limit, dist_limit_value, q_invalid=None):
     B, M = q_pose.shape[0], q_pose.shape[1]
     return (q_pose.new_empty((B, M, k), dtype=torch.int64), q_pose.new_empty((B, M, k), dtype=torch.bool))
 
@@ -179,12 +181,13 @@ _ZERO_SEEDS = {}
 
 
 def knn_select_op(q_pose: Tensor, kv_pose: Tensor, k: int, kv_invalid: Optional[Tensor] = None,
-                  dist_limit=None) -> Tuple[Tensor, Tensor]:
+                  dist_limit=None, q_invalid: Optional[Tensor] = None) -> Tuple[Tensor, Tensor]:
     """``torch.ops.knarpe.knn_select`` with a float-or-tensor ``dist_limit``."""
     if isinstance(dist_limit, Tensor):
-        return torch.ops.knarpe.knn_select(q_pose.detach(), kv_pose.detach(), k, kv_invalid, dist_limit, None)
+        return torch.ops.knarpe.knn_select(q_pose.detach(), kv_pose.detach(), k, kv_invalid, dist_limit, None,
+                                           q_invalid)
     return torch.ops.knarpe.knn_select(q_pose.detach(), kv_pose.detach(), k, kv_invalid, None,
-                                       None if dist_limit is None else float(dist_limit))
+                                       None if dist_limit is None else float(dist_limit), q_invalid)
 
 
 __all__ = ["NAMESPACE", "knn_select", "attention_core", "attention_core_backward", "dropout_seed", "knn_select_op",

@@ -34,12 +34,14 @@ def limit_mask(d2: Tensor, dist_limit: Union[None, float, Tensor]) -> Optional[T
 
 
 def knn_select(q_pose: Tensor, kv_pose: Tensor, k: int, kv_invalid: Optional[Tensor] = None,
-               dist_limit: Union[None, float, Tensor] = None) -> Tuple[Tensor, Tensor]:
+               dist_limit: Union[None, float, Tensor] = None, q_invalid: Optional[Tensor] = None
+               ) -> Tuple[Tensor, Tensor]:
     """Dense distances + ``torch.topk``: (idx int64 [B, M, k], masked bool [B, M, k]).
 
     Sorted by ascending distance. Ties at equal distance are broken by torch.topk (the Triton
     kernel guarantees the lower index). Slots beyond the number of valid keys are masked and
-    hold index 0; keys with a non-finite distance (NaN/inf poses) are never selected.
+    hold index 0; keys with a non-finite distance (NaN/inf poses) are never selected. Queries
+    flagged in ``q_invalid`` have every slot masked (their indices stay the selection's).
     Expects arguments already validated (see ``checks.check_knn_args``).
     """
     B, M = q_pose.shape[:2]
@@ -64,6 +66,8 @@ def knn_select(q_pose: Tensor, kv_pose: Tensor, k: int, kv_invalid: Optional[Ten
         masked_k = masked_k | beyond
     idx[..., :kk] = torch.where(masked_k, torch.zeros_like(idx_k), idx_k)
     masked[..., :kk] = masked_k
+    if q_invalid is not None:
+        masked |= q_invalid[:, :, None]
     return idx, masked
 
 

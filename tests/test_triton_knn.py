@@ -36,6 +36,7 @@ pytestmark = [
     pytest.mark.filterwarnings("ignore:invalid value encountered:RuntimeWarning"),
 ]
 
+import knarpe_kernels as kk  # noqa: E402
 from knarpe_kernels import graph_mode  # noqa: E402
 from knarpe_kernels.triton import knn as knn_mod  # noqa: E402
 from knarpe_kernels.triton.knn import knn_select_triton  # noqa: E402
@@ -207,6 +208,44 @@ def test_split_key_ranges_match_oracle(case, splits, path, gen, monkeypatch):
     lim = torch.rand(B, M, generator=gen) * 20.0 if lim_kind == "tensor" else (9.0 if lim_kind == "float" else None)
     check(q, kv, k, inv, lim, seed=gen.initial_seed())
     assert len(calls) == 1
+
+
+@pytest.mark.parametrize("splits", [1, 2], ids=["whole", "split"])
+def test_q_invalid_masks_whole_rows(splits, path, gen, monkeypatch):
+    """q_invalid (here strided): every slot of a flagged query masked, its indices and every other
+    query's selection those of the call without it; the reference agrees (whole lists and the
+    split merge)."""
+    monkeypatch.setattr(knn_mod, "KNN_SPLITS", splits)
+    B, M, N, k = 2, 37, 150, 11
+    q, kv = rand_pose(gen, B, M), rand_pose(gen, B, N)
+    inv = rand_invalid(gen, B, N)
+    q_inv = (torch.rand(M, B, generator=gen) < 0.3).t()  # [B, M], not contiguous
+    lim = torch.rand(B, M, generator=gen) * 20.0
+    dev = lambda t: t.to(DEVICE)  # noqa: E731
+    plain_idx, plain_masked = check(q, kv, k, inv, lim, seed=gen.initial_seed())
+    idx, masked = knn_select_triton(dev(q), dev(kv), k, kv_invalid=dev(inv), dist_limit=dev(lim),
+                                    q_invalid=dev(q_inv))
+    assert torch.equal(idx.cpu(), plain_idx)
+    assert torch.equal(masked.cpu(), plain_masked | q_inv[:, :, None])
+    ref_idx, ref_masked = kk.knn_select(q, kv, k, kv_invalid=inv, dist_limit=lim, q_invalid=q_inv,
+                                        backend="reference")
+    assert torch.equal(ref_masked, masked.cpu())
+    assert torch.equal(ref_idx[~ref_masked], idx.cpu()[~ref_masked])
+
+
+@pytest.mark.parametrize("q_inv,exc", [
+    (torch.zeros(2, 4, dtype=torch.uint8), TypeError),
+    (torch.zeros(2, 5, dtype=torch.bool), ValueError),
+    (torch.zeros(4, dtype=torch.bool), ValueError),
+    ([[False] * 4] * 2, TypeError),
+    (torch.zeros(2, 4, dtype=torch.bool, device="meta"), ValueError),
+], ids=["uint8", "wrong_m", "rank1", "list", "device"])
+def test_bad_q_invalid(q_inv, exc):
+    q, kv = _ok()
+    with pytest.raises(exc, match="q_invalid"):
+        knn_select_triton(q, kv, 3, q_invalid=q_inv)
+    with pytest.raises(exc, match="q_invalid"):
+        kk.knn_select(q, kv, 3, q_invalid=q_inv, backend="reference")
 
 
 def test_split_count_heuristic(monkeypatch):

@@ -1510,11 +1510,13 @@ def knarpe_attention_triton(q, kv, q_pose, kv_pose, k, in_proj_weight, in_proj_b
         # training call's host time 3.2 -> ~2 ms)
         plain = _eager_plain(q_scaled, qhat, kv_proj)
         eager = plain and not tracked(q_scaled, qhat, kv_proj)
-        if knn is None:
+        if knn is None:  # the selection masks the q_invalid rows itself
             select = knn_select_triton if plain else ops.knn_select_op
-            knn = select(q_pose, kv_pose, k, kv_invalid=kv_invalid, dist_limit=dist_limit)
-        idx = knn[0]
-        masked = knn[1] if q_invalid is None else knn[1] | q_invalid[:, :, None]
+            idx, masked = select(q_pose, kv_pose, k, kv_invalid=kv_invalid, dist_limit=dist_limit, q_invalid=q_invalid)
+            knn = (idx, masked)
+        else:
+            idx = knn[0]
+            masked = knn[1] if q_invalid is None else knn[1] | q_invalid[:, :, None]
         if eager:
             if (FUSED_VALUE_EPILOGUE and dropout_p == 0.0 and w_rpe_v.dtype in (torch.bfloat16, torch.float16)
                     and not tracked(rpe_bias, out_proj_weight, out_proj_bias)):

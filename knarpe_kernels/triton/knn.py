@@ -436,8 +436,8 @@ def _knn_select_kernel(
     stride_qb, stride_qm, stride_qc,
     stride_kb, stride_kn, stride_kc,
     stride_ib, stride_in,
-    stride_lb, stride_lm, split_len, part_ptr,
-    HAS_INVALID: tl.constexpr, LIMIT_MODE: tl.constexpr, EXACT_D2: tl.constexpr,
+    stride_lb, stride_lm, split_len, part_ptr, q_inv_ptr, stride_qib, stride_qim,
+    HAS_INVALID: tl.constexpr, LIMIT_MODE: tl.constexpr, HAS_Q_INVALID: tl.constexpr, EXACT_D2: tl.constexpr,
     BUFFERED: tl.constexpr, KP: tl.constexpr, BLOCK_M: tl.constexpr, BLOCK_N: tl.constexpr,
     CAP: tl.constexpr, SPLIT: tl.constexpr,
 ):
@@ -479,14 +479,16 @@ def _knn_select_kernel(
             tl.store(part, best, mask=row_ok[:, None])
         else:
             _store_selection(best, pid_b, offs_m, row_ok, lim_ptr, stride_lb, stride_lm, lim_value, idx_ptr,
-                             msk_ptr, M, N, K, LIMIT_MODE)
+                             msk_ptr, M, N, K, LIMIT_MODE, q_inv_ptr, stride_qib, stride_qim, HAS_Q_INVALID)
 
 
 @triton.jit
 def _store_selection(best, pid_b, offs_m, row_ok, lim_ptr, stride_lb, stride_lm, lim_value, idx_ptr, msk_ptr,
-                     M, N, K, LIMIT_MODE: tl.constexpr):
+                     M, N, K, LIMIT_MODE: tl.constexpr, q_inv_ptr, stride_qib, stride_qim,
+                     HAS_Q_INVALID: tl.constexpr):
     """Decode sorted packed lists best [BLOCK_M, KP] of rows offs_m of batch pid_b (the distance
-    limit applied) and store the first K slots into idx / masked [B, M, K]."""
+    limit applied; every slot of a query flagged in q_invalid masked) and store the first K
+    slots into idx / masked [B, M, K]."""
     BLOCK_M: tl.constexpr = best.shape[0]
     offs_c = tl.arange(0, best.shape[1])
     if LIMIT_MODE == 2:
@@ -495,6 +497,9 @@ def _store_selection(best, pid_b, offs_m, row_ok, lim_ptr, stride_lb, stride_lm,
         lim = tl.full([BLOCK_M], lim_value, tl.float32)
     lim2 = lim * tl.abs(lim)
     idx, masked = knn_decode(best, N, lim2, LIMIT_MODE != 0)
+    if HAS_Q_INVALID:
+        q_bad = tl.load(q_inv_ptr + pid_b * stride_qib + offs_m * stride_qim, mask=row_ok, other=1)
+        masked = masked | (q_bad != 0)[:, None]
     out = (pid_b * M + offs_m)[:, None] * K + offs_c[None, :]
     omask = row_ok[:, None] & (offs_c < K)[None, :]
     tl.store(idx_ptr + out, idx, mask=omask)
@@ -503,8 +508,8 @@ def _store_selection(best, pid_b, offs_m, row_ok, lim_ptr, stride_lb, stride_lm,
 
 @triton.jit
 def _knn_merge_splits_kernel(part_ptr, lim_ptr, idx_ptr, msk_ptr, M, N, K, S, lim_value, num_m_blocks, num_tiles,
-                             stride_lb, stride_lm, LIMIT_MODE: tl.constexpr, KP: tl.constexpr,
-                             BLOCK_M: tl.constexpr):
+                             stride_lb, stride_lm, q_inv_ptr, stride_qib, stride_qim, LIMIT_MODE: tl.constexpr,
+                             HAS_Q_INVALID: tl.constexpr, KP: tl.constexpr, BLOCK_M: tl.constexpr):
     """The selection of row block ``program_id(0)`` from the S per-split lists of
     _knn_select_kernel (SPLIT): each list holds its key range's K nearest, so the K smallest of
     their union are the K nearest of all keys (packed keys are distinct and order by (d2, j))."""
@@ -520,7 +525,7 @@ def _knn_merge_splits_kernel(part_ptr, lim_ptr, idx_ptr, msk_ptr, M, N, K, S, li
                        mask=row_ok[:, None], other=_PAD_KEY)
         best = knn_merge_tile(best, part, KP)
     _store_selection(best, pid_b, offs_m, row_ok, lim_ptr, stride_lb, stride_lm, lim_value, idx_ptr, msk_ptr,
-                     M, N, K, LIMIT_MODE)
+                     M, N, K, LIMIT_MODE, q_inv_ptr, stride_qib, stride_qim, HAS_Q_INVALID)
 
 
 # --------------------------------------------------------------------------
@@ -607,7 +612,7 @@ def _num_programs(device, num_tiles, num_warps):
     return min(num_tiles, sm_count(device) * per_sm)
 
 
-def _check_knn_inputs(q_pose, kv_pose, k, kv_invalid, dist_limit):
+def _check_knn_inputs(q_pose, kv_pose, k, kv_invalid, dist_limit, q_invalid=None):
     """Validate the arguments of knn_select_triton (raises TypeError/ValueError)."""
     for name, t in (("q_pose", q_pose), ("kv_pose", kv_pose)):
         if not isinstance(t, torch.Tensor):
@@ -652,13 +657,21 @@ def _check_knn_inputs(q_pose, kv_pose, k, kv_invalid, dist_limit):
         elif isinstance(dist_limit, bool) or not isinstance(dist_limit, numbers.Real):
             raise TypeError(f"dist_limit must be None, a python float or a float tensor of shape "
                             f"[B, M]=[{B}, {M}], got {type(dist_limit).__name__}")
+    if q_invalid is not None:
+        if not isinstance(q_invalid, torch.Tensor) or q_invalid.dtype != torch.bool:
+            got = q_invalid.dtype if isinstance(q_invalid, torch.Tensor) else type(q_invalid).__name__
+            raise TypeError(f"q_invalid must be None or a bool tensor of shape [B, M]=[{B}, {M}], got {got}")
+        if tuple(q_invalid.shape) != (B, M):
+            raise ValueError(f"q_invalid must have shape [B, M]=[{B}, {M}], got {tuple(q_invalid.shape)}")
+        if q_invalid.device != q_pose.device:
+            raise ValueError(f"q_invalid must be on the device of q_pose ({q_pose.device}), got {q_invalid.device}")
 
 
 def _interpreter_active() -> bool:
     return os.environ.get("TRITON_INTERPRET") == "1"
 
 
-def knn_select_triton(q_pose, kv_pose, k, kv_invalid=None, dist_limit=None):
+def knn_select_triton(q_pose, kv_pose, k, kv_invalid=None, dist_limit=None, q_invalid=None):
     """Exact k-nearest keys of every query, by planar squared distance.
 
     Args:
@@ -670,6 +683,8 @@ def knn_select_triton(q_pose, kv_pose, k, kv_invalid=None, dist_limit=None):
         dist_limit: None, a python float, or a float [B, M] tensor.  A
             selected neighbour is masked iff ``d2 > lim * |lim|`` (fp32):
             negative masks everything, +inf and NaN mask nothing.
+        q_invalid: None or bool [B, M]; every slot of a True query is masked
+            (its indices are still the selection's).
 
     Returns:
         idx int64 [B, M, k] and masked bool [B, M, k].  Unmasked slots hold
@@ -682,7 +697,7 @@ def knn_select_triton(q_pose, kv_pose, k, kv_invalid=None, dist_limit=None):
     kernel; CPU tensors need TRITON_INTERPRET=1 (set before triton and this
     module are imported).
     """
-    _check_knn_inputs(q_pose, kv_pose, k, kv_invalid, dist_limit)
+    _check_knn_inputs(q_pose, kv_pose, k, kv_invalid, dist_limit, q_invalid)
     k = int(k)
     device = q_pose.device
     if device.type == "cpu":
@@ -741,19 +756,24 @@ def knn_select_triton(q_pose, kv_pose, k, kv_invalid=None, dist_limit=None):
             # round to fp32 on the host; the kernel squares in fp32
             lim_value = float(torch.tensor(float(dist_limit), dtype=torch.float32))
 
+    if q_invalid is not None:
+        q_inv, has_q_inv, sqib, sqim = q_invalid, True, q_invalid.stride(0), q_invalid.stride(1)
+    else:
+        q_inv, has_q_inv, sqib, sqim = q_pose, False, 0, 0
     exact_d2 = device.type == "cuda" and torch.version.hip is None
     _knn_select_kernel[(nprog, splits)](
         q_pose, kv_pose, inv, lim_t, idx, masked, scratch,
         M, N, k, lim_value, num_m_blocks, num_tiles,
         q_pose.stride(0), q_pose.stride(1), q_pose.stride(2),
         kv_pose.stride(0), kv_pose.stride(1), kv_pose.stride(2),
-        sib, sin, slb, slm, split_len, parts,
-        HAS_INVALID=has_inv, LIMIT_MODE=limit_mode, EXACT_D2=exact_d2,
+        sib, sin, slb, slm, split_len, parts, q_inv, sqib, sqim,
+        HAS_INVALID=has_inv, LIMIT_MODE=limit_mode, HAS_Q_INVALID=has_q_inv, EXACT_D2=exact_d2,
         BUFFERED=buffered, KP=kp, BLOCK_M=block_m, BLOCK_N=block_n, CAP=cap, SPLIT=splits > 1,
         num_warps=num_warps,
     )
     if splits > 1:
         _knn_merge_splits_kernel[(num_tiles,)](
             parts, lim_t, idx, masked, M, N, k, splits, lim_value, num_m_blocks, num_tiles, slb, slm,
-            LIMIT_MODE=limit_mode, KP=kp, BLOCK_M=block_m, num_warps=num_warps)
+            q_inv, sqib, sqim, LIMIT_MODE=limit_mode, HAS_Q_INVALID=has_q_inv, KP=kp, BLOCK_M=block_m,
+            num_warps=num_warps)
     return idx, masked

@@ -393,6 +393,24 @@ def _knn_split(call: Call, dtype):
     _knn(call, dtype, splits=4)
 
 
+def _knn_q_invalid(call: Call, dtype):
+    from knarpe_kernels.triton import knn
+
+    _, _, _, q_pose, kv_pose, _, kv_invalid = _inputs(1, call.k, torch.float32)
+    q_invalid = torch.zeros(q_pose.shape[:2], dtype=torch.bool)
+    knn.knn_select_triton(q_pose, kv_pose, call.k, kv_invalid=kv_invalid, q_invalid=q_invalid,
+                          dist_limit=torch.full(q_pose.shape[:2], 1500.0))
+
+
+def _add_norm(call: Call, dtype):
+    """HPTR's residual add + layer norm: [64 G, D] rows (G = 6: the anchor decoder's)."""
+    from knarpe_kernels.triton import add_norm
+
+    gen = torch.Generator().manual_seed(0)
+    x, a = (torch.randn(64 * call.G, D, generator=gen).to(dtype) for _ in range(2))
+    add_norm.add_layer_norm(x, a, torch.ones(D, dtype=dtype), torch.zeros(D, dtype=dtype), 1e-5)
+
+
 CALLS = [
     Call("knn k=36", "knn", 1, 36, _knn),
     Call("knn k=72", "knn", 1, 72, _knn),
@@ -400,6 +418,9 @@ CALLS = [
     Call("knn k=360", "knn", 1, 360, _knn),
     Call("knn k=144 split", "knn", 1, 144, _knn_split),
     Call("knn k=360 split", "knn", 1, 360, _knn_split),
+    Call("knn k=36 q_invalid", "knn", 1, 36, _knn_q_invalid),
+    Call("add + layer norm", "forward", 1, 36, _add_norm),
+    Call("add + layer norm G=6", "forward", 6, 360, _add_norm),
     Call("fwd heads G=1 k=36", "forward", 1, 36, _forward(fused=False)),
     Call("fwd heads G=1 k=36 dropout", "forward", 1, 36, _forward(fused=False, dropout=0.1)),
     Call("fwd tensor-core G=1 k=36", "forward", 1, 36, _forward(fused=False, heads=False)),

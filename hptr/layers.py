@@ -116,13 +116,56 @@ class LayerNorm(nn.LayerNorm):
     def forward(self, x: Tensor) -> Tensor:
         device = x.device.type
         weight, bias = self.weight, self.bias
-        if (torch.is_autocast_enabled(device) and x.dtype == torch.get_autocast_dtype(device)
-                and x.dtype in (torch.bfloat16, torch.float16) and not tracked(x, weight, bias)
-                and not torch.compiler.is_compiling()):
+        if self._own_dtype(x):
             weight, bias = _cast_once(weight, x.dtype), _cast_once(bias, x.dtype)
             with torch.autocast(device, enabled=False):
                 return F.layer_norm(x, self.normalized_shape, weight, bias, self.eps)
         return F.layer_norm(x, self.normalized_shape, weight, bias, self.eps)
+
+    def _own_dtype(self, x: Tensor) -> bool:
+        """Whether ``x`` is normalised in its own 16-bit dtype (autocast, inference, no trace)."""
+        device = x.device.type
+        return (torch.is_autocast_enabled(device) and x.dtype == torch.get_autocast_dtype(device)
+                and x.dtype in (torch.bfloat16, torch.float16) and not tracked(x, self.weight, self.bias)
+                and not torch.compiler.is_compiling())
+
+
+FUSED_ADD_NORM = True  # add_then_norm's one-launch path where it applies (off: the two torch ops)
+
+
+def add_then_norm(x: Tensor, a: Tensor, norm: nn.Module, fused: bool = True) -> Tuple[Tensor, Tensor]:
+    """``(t, norm(t))`` with ``t = x + a``: the residual step of a pre-LN layer and the norm of the
+    next. With ``fused`` (the layer runs the Triton KNARPE backend), in inference, where the
+    Triton kernels run (CUDA, or the interpreter), one launch writes both
+    (``knarpe_kernels.triton.add_norm``): 12 launches fewer per streaming step of the WOMD model.
+    The same values up to the variance's summation order."""
+    if fused and FUSED_ADD_NORM and _add_norm_applies(x, a, norm):
+        from knarpe_kernels.triton.add_norm import add_layer_norm
+
+        weight, bias = norm.weight, norm.bias
+        if norm._own_dtype(x):
+            weight, bias = _cast_once(weight, x.dtype), _cast_once(bias, x.dtype)
+        return add_layer_norm(x, a, weight, bias, norm.eps)
+    t = x + a
+    return t, norm(t)
+
+
+def _add_norm_applies(x: Tensor, a: Tensor, norm: nn.Module) -> bool:
+    from knarpe_kernels import ops
+
+    if type(norm) is not LayerNorm or norm._forward_hooks or norm._forward_pre_hooks:
+        return False
+    if not (x.shape == a.shape and x.dtype == a.dtype and x.device == a.device and x.is_contiguous()
+            and a.is_contiguous() and x.is_floating_point() and tuple(norm.normalized_shape) == (x.shape[-1],)):
+        return False
+    if torch.compiler.is_compiling() or tracked(x, a, norm.weight, norm.bias) or not ops.kernels_run_on(x):
+        return False
+    from knarpe_kernels.triton.add_norm import MAX_D  # triton is there (kernels_run_on)
+
+    if not 0 < x.shape[-1] <= MAX_D:
+        return False
+    # the norm's output dtype must be x's: its own 16-bit path, or parameters of x's dtype
+    return norm._own_dtype(x) or all(p is None or p.dtype == x.dtype for p in (norm.weight, norm.bias))
 
 
 class MLP(nn.Module):
@@ -239,7 +282,8 @@ class FeedForward(nn.Module):
     no active dropout, no trace, x in the GEMMs' dtype) the residual sum is then written into x
     by the second GEMM (``x += h W2^T``, beta = 1), and linear2's bias rides on a column of ones
     that linear1 appends to h (a zero weight row with bias 1, through the ReLU): two GEMMs and no
-    add launch, the same values up to one rounding fewer.
+    add launch, the same values up to one rounding fewer. ``normed``: ``self.norm(x)`` when the
+    caller has it (:func:`add_then_norm`).
     """
 
     def __init__(self, d_model: int, d_ff: int, dropout: float) -> None:
@@ -250,13 +294,14 @@ class FeedForward(nn.Module):
         self.dropout_inner = nn.Dropout(dropout)
         self.dropout_out = nn.Dropout(dropout)
 
-    def forward(self, x: Tensor, *, accumulate: bool = False) -> Tensor:
-        if accumulate and self._accumulates(x):
-            return self._accumulate(x)
-        h = self.linear2(self.dropout_inner(linear_relu(self.linear1, self.norm(x))))
+    def forward(self, x: Tensor, *, accumulate: bool = False, normed: Optional[Tensor] = None) -> Tensor:
+        n = self.norm(x) if normed is None else normed
+        if accumulate and self._accumulates(x, n):
+            return self._accumulate(x, n)
+        h = self.linear2(self.dropout_inner(linear_relu(self.linear1, n)))
         return x + self.dropout_out(h)
 
-    def _accumulates(self, x: Tensor) -> bool:
+    def _accumulates(self, x: Tensor, n: Tensor) -> bool:
         l1, l2 = self.linear1, self.linear2
         device = x.device.type
         dtype = torch.get_autocast_dtype(device) if torch.is_autocast_enabled(device) else l1.weight.dtype
@@ -265,13 +310,12 @@ class FeedForward(nn.Module):
                 and not (l1._forward_hooks or l1._forward_pre_hooks or l2._forward_hooks or l2._forward_pre_hooks)
                 and not dropout_on and not torch.compiler.is_compiling() and x.dtype == dtype
                 and x.is_contiguous() and x.numel() > 0 and x.shape[-1] % (16 // x.element_size()) == 0
-                and not tracked(x, l1.weight, l1.bias, l2.weight, l2.bias, *self.norm.parameters())
+                and not tracked(x, n, l1.weight, l1.bias, l2.weight, l2.bias, *self.norm.parameters())
                 and l1.weight.dtype in (dtype, torch.float32) and l2.weight.dtype == l1.weight.dtype)
 
-    def _accumulate(self, x: Tensor) -> Tensor:
+    def _accumulate(self, x: Tensor, n: Tensor) -> Tensor:
         dtype = x.dtype
         w1, b1, w2 = _ones_column_weights(self.linear1, self.linear2, dtype)
-        n = self.norm(x)
         with torch.autocast(x.device.type, enabled=False):
             if n.dtype != dtype:
                 n = n.to(dtype)
@@ -354,15 +398,21 @@ class TransformerLayer(nn.Module):
             self_knn: (idx, masked) neighbours among the queries (``self_attention="knarpe"``).
             x_invalid: [B, M] bool; where True the layer's output is set to 0.
         """
+        # each residual sum and the norm that follows it as one step (add_then_norm)
+        fused = self.cross_attn.backend == "triton" or (self.cross_attn.backend == "auto" and x.is_cuda)
         if self.self_attention == "knarpe":
             if self_knn is None:
                 raise ValueError("self_knn is required by a layer with KNARPE self-attention")
             s = self.self_norm(x)
-            x = x + self.self_dropout(self.self_attn(s, s, x_pose, x_pose, knn=self_knn))
+            x, q = add_then_norm(x, self.self_dropout(self.self_attn(s, s, x_pose, x_pose, knn=self_knn)),
+                                 self.query_norm, fused)
         elif self.self_attention == "full":
-            x = x + self.self_dropout(self.self_attn(self.self_norm(x)))
-        a = self.cross_attn(self.query_norm(x), context_normed, x_pose, context_pose, knn=context_knn)
-        x = self.ff(x + self.cross_dropout(a), accumulate=True)  # the sum is a temporary
+            x, q = add_then_norm(x, self.self_dropout(self.self_attn(self.self_norm(x))), self.query_norm, fused)
+        else:
+            q = self.query_norm(x)
+        a = self.cross_attn(q, context_normed, x_pose, context_pose, knn=context_knn)
+        x, n = add_then_norm(x, self.cross_dropout(a), self.ff.norm, fused)
+        x = self.ff(x, accumulate=True, normed=n)  # x is the new sum, a temporary
         if x_invalid is not None:
             x = x.masked_fill(x_invalid.reshape(*x_invalid.shape, *([1] * (x.dim() - 2))), 0.0)
         return x

@@ -329,11 +329,24 @@ def _inputs(G: int, k: int, dtype, B: int = 1, M: int = 64, N: int = 1128):
     return q, qhat, kv, q_pose, kv_pose, (idx, masked), kv_invalid
 
 
-def _forward(*, fused: bool, heads: bool = True, compact: bool = False, dropout: float = 0.0):
+def _shared_rows(q, qhat, kv):
+    """q, q-hat and kv_proj as column ranges of one [B, M, G, D + H d_rpe + 2D] projection (16-bit
+    inference self-attention: keys = queries, so N = M)."""
+    B, M, G, _ = q.shape
+    rows = torch.cat([q, qhat.flatten(-2), kv[:, :M, None].expand(B, M, G, 2 * D)], dim=-1)
+    return rows[..., :D], rows[..., D:D + H * D_RPE].unflatten(-1, (H, D_RPE)), rows[:, :, 0, D + H * D_RPE:]
+
+
+def _forward(*, fused: bool, heads: bool = True, compact: bool = False, dropout: float = 0.0,
+             shared_rows: bool = False):
     def run(call: Call, dtype):
         from knarpe_kernels.triton import attention_fwd
 
         q, qhat, kv, q_pose, kv_pose, knn, kv_invalid = _inputs(call.G, call.k, dtype)
+        if shared_rows:
+            q, qhat, kv = _shared_rows(q, qhat, kv)
+            kv_pose, kv_invalid = q_pose, kv_invalid[:, :q.shape[1]]
+            knn = (knn[0] % q.shape[1], knn[1])
         limit = torch.full(q_pose.shape[:2], 1500.0)
         with kernel_knobs(dict(HEADS_KERNEL=heads, COMPACT_HEADS=compact)):
             attention_fwd.attention_core_forward(
@@ -423,6 +436,7 @@ CALLS = [
     Call("add + layer norm G=6", "forward", 6, 360, _add_norm),
     Call("fwd heads G=1 k=36", "forward", 1, 36, _forward(fused=False)),
     Call("fwd heads G=1 k=36 dropout", "forward", 1, 36, _forward(fused=False, dropout=0.1)),
+    Call("fwd heads G=1 k=36 shared rows", "forward", 1, 36, _forward(fused=False, shared_rows=True)),
     Call("fwd tensor-core G=1 k=36", "forward", 1, 36, _forward(fused=False, heads=False)),
     Call("fwd tensor-core G=6 k=360", "forward", 6, 360, _forward(fused=False)),
     Call("fwd compact G=6 k=360", "forward", 6, 360, _forward(fused=False, compact=True)),

@@ -96,7 +96,8 @@ def test_no_dot_of_the_miscompiled_shape_sm90(tmp_path):
 
 def test_heads_kernels_evaluate_each_encoding_element_once_sm90(tmp_path):
     """The G = 1 heads kernels (HPTR's 8 enhance layers of the streaming step), forward and
-    backward with and without dropout, at HPTR's shape, bf16: no local memory, and each
+    backward with and without dropout (and the forward reading shared projection rows), at
+    HPTR's shape, bf16: no local memory, and each
     encoding angle of a neighbour chunk evaluated by one thread (``compile_report.main_loop``).
     v12 had libdevice's sinf / cosf (a 32 B Payne-Hanek frame, 6369 loop instructions per
     8-neighbour chunk in bf16) in a layout where 4 lanes computed each element; v13: 1426."""
@@ -109,7 +110,8 @@ def test_heads_kernels_evaluate_each_encoding_element_once_sm90(tmp_path):
         cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-4000:]
     heads = [r for r in json.loads(out.read_text())["records"] if "heads" in r["kernel"]]
-    assert len(heads) == 5, [r["variant"] for r in heads]  # plain, dropout, deterministic (bwd)
+    # plain, dropout, shared rows (fwd: self-attention's [q | q-hat | k v]), deterministic (bwd)
+    assert len(heads) == 6, [r["variant"] for r in heads]
     for r in heads:  # (fp32, not compiled here for CI time: the same layouts, 72-96 B spilled at 4 warps)
         assert r["stack_bytes"] == 0 and r["local_bytes"] == 0, f"{r['variant']}: {r['stack_bytes']} B of stack"
         assert r["loop_angles"] == r["ideal_angles"], (

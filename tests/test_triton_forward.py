@@ -272,9 +272,10 @@ QUERY_ROW_CASES = [  # (id, G, dtype): the heads kernel (G = 1), the dot kernel,
 
 @pytest.mark.parametrize("case_id,G,dtype", QUERY_ROW_CASES, ids=[c[0] for c in QUERY_ROW_CASES])
 def test_kernels_read_q_and_qhat_as_column_ranges(case_id, G, dtype):
-    """q and q-hat as column ranges of one [B, M, G, D + gap + H d_rpe + gap] buffer (what the
-    16-bit inference projection hands over), the gaps NaN: the same outputs, bitwise, as from
-    contiguous copies; a layout the kernels cannot read in place (a transposed q) is copied."""
+    """q and q-hat as column ranges of one [B, M, G, D + gap + H d_rpe + gap] buffer, kv_proj as
+    one of a [B, N, 2D + gap] buffer (what the 16-bit inference projections hand over), the gaps
+    NaN: the same outputs, bitwise, as from contiguous copies; a layout the kernels cannot read
+    in place (a transposed q) is copied."""
     g = torch.Generator().manual_seed(fresh_seed())
     B, M, N, H, DH, d_rpe, k = 2, 5, 19, 2, 16, 24, 7
     D = H * DH
@@ -284,12 +285,16 @@ def test_kernels_read_q_and_qhat_as_column_ranges(case_id, G, dtype):
     qhat = buf[..., D + 8:D + 8 + H * d_rpe].unflatten(-1, (H, d_rpe))
     q_scaled.copy_(torch.randn(B, M, G, D, generator=g))
     qhat.copy_(torch.randn(B, M, G, H, d_rpe, generator=g) * 0.1)
-    kv_proj = torch.randn(B, N, 2 * D, generator=g).to(dtype)
+    kv_buf = torch.full((B, N, 2 * D + 24), math.nan, dtype=dtype)
+    kv_proj = kv_buf[..., 8:8 + 2 * D]
+    kv_proj.copy_(torch.randn(B, N, 2 * D, generator=g))
     q_pose, kv_pose = torch.randn(B, M, 3, generator=g) * 4, torch.randn(B, N, 3, generator=g) * 4
     knn = kk.knn_select(q_pose, kv_pose, k, backend="reference")
-    run = lambda qs, qh: attention_fwd.attention_core_forward(qs, qh, kv_proj, q_pose, kv_pose, k, knn=knn)[:4]
+    run = lambda qs, qh, kvp=kv_proj: attention_fwd.attention_core_forward(qs, qh, kvp, q_pose, kv_pose, k,
+                                                                             knn=knn)[:4]
     assert attention_fwd.query_row_strides(q_scaled, qhat)[2:] == (row, row)
-    want = run(q_scaled.contiguous(), qhat.contiguous())
+    assert attention_fwd.key_row_stride(kv_proj)[1] == 2 * D + 24
+    want = run(q_scaled.contiguous(), qhat.contiguous(), kv_proj.contiguous())
     got = run(q_scaled, qhat)
     for name, a, b in zip(("z", "sigma", "lse", "kept"), got, want):
         assert not a.isnan().any() and torch.equal(a, b), f"{case_id}: {name}"
@@ -297,6 +302,9 @@ def test_kernels_read_q_and_qhat_as_column_ranges(case_id, G, dtype):
     _, _, q_row, _ = attention_fwd.query_row_strides(q_t, qhat)
     assert q_row == D
     assert all(torch.equal(a, b) for a, b in zip(run(q_t, qhat), want))
+    kv_t = kv_proj.contiguous().transpose(0, 1).contiguous().transpose(0, 1)
+    assert attention_fwd.key_row_stride(kv_t)[1] == 2 * D
+    assert all(torch.equal(a, b) for a, b in zip(run(q_scaled, qhat, kv_t), want))
 
 
 @pytest.mark.parametrize("bias", [True, False], ids=["bias", "nobias"])
@@ -325,6 +333,17 @@ def test_bf16_inference_call_projects_out_in_one_gemm(bias):
     want = ref(scene["q"], scene["kv"], scene["q_pose"], scene["kv_pose"], 9)
     # [q | qhat] in one GEMM, kv in one, then the output in one
     assert len(gemms) == 3 and gemms[-1] == "mm", gemms
+    tokens = q[:, :, 0]  # [B, M, D]
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        fast(tokens, tokens, scene["q_pose"], scene["q_pose"], 4)
+        gemms.clear()
+        with CountGemms():
+            got_self = fast(tokens, tokens, scene["q_pose"], scene["q_pose"], 4)
+    tokens64 = scene["q"][:, :, 0]
+    want_self = ref(tokens64, tokens64, scene["q_pose"], scene["q_pose"], 4)
+    # self-attention (kv is q): [q | qhat | k v] in one GEMM, then the output
+    assert len(gemms) == 2 and gemms[-1] == "mm", gemms
+    assert rel_err(got_self, want_self) <= 1e-2, f"seed {seed}"
     assert rel_err(got, want) <= 1e-2, f"seed {seed}"
 
 

@@ -163,7 +163,7 @@ def _bwd_query_kernel(
         else:
             j, valid, nbr, rho, k_tile, v_tile = neighbour_chunk(
                 start, row, K, N, pid_b, idx_ptr, masked_ptr, kv_invalid_ptr, kv_base, kv_pose_base, f_xy_ptr,
-                qx, qy, qyaw, cos_q, sin_q, d, d_ok, HAS_INVALID, D, D_RPE, U_PAD, BLOCK_K)
+                qx, qy, qyaw, cos_q, sin_q, d, d_ok, 2 * D, HAS_INVALID, D, D_RPE, U_PAD, BLOCK_K)
             kv_off = nbr[:, None] * (2 * D) + d[None, :]
             kv_mask = valid[:, None] & d_ok[None, :]
         rho_c = round_to(rho, q_ptr.dtype.element_ty)
@@ -172,7 +172,8 @@ def _bwd_query_kernel(
         # ---- recompute the normalised weights; da'_j = dz . v_j + dsigma . rho_j + dkept ----
         if DOT_CHUNK > 0:  # fp32 / fp64 "ieee" dots over DOT_CHUNK columns at a time
             s, da = chunked_row_dots(q_ptr, qhat_ptr, dz_ptr, dsigma_ptr, row, kv_base, nbr, valid, rx, ry, ryaw,
-                                     f_xy_ptr, r, r_g, r_h, live, D, H * D_RPE, G, H, DH, D_RPE, U_PAD, GH_PAD, BLOCK_K,
+                                     f_xy_ptr, r, r_g, r_h, live, D, H * D_RPE, 2 * D, G, H, DH, D_RPE, U_PAD, GH_PAD,
+                                     BLOCK_K,
                                      DOT_CHUNK, ACC, True)
         elif COMPACT:
             s = mma(qhat, tl.trans(rho_c), DOT_PRECISION, DOT_UPCAST)  # [GH_PAD, BLOCK_K]
@@ -181,8 +182,8 @@ def _bwd_query_kernel(
                 da += mma(dsig_lo, tl.trans(rho_c), DOT_PRECISION, DOT_UPCAST)
             for hh in tl.static_range(H):  # each row keeps the products with its own head's k and v
                 own_h = (r_h == hh)[:, None]
-                k_h = head_tile(kv_base, nbr, valid, hh * DH, dh, D)
-                v_h = head_tile(kv_base, nbr, valid, D + hh * DH, dh, D)
+                k_h = head_tile(kv_base, nbr, valid, hh * DH, dh, 2 * D)
+                v_h = head_tile(kv_base, nbr, valid, D + hh * DH, dh, 2 * D)
                 s += tl.where(own_h, mma(q_bd, tl.trans(k_h), DOT_PRECISION, DOT_UPCAST), 0.0)
                 da_h = mma(dz_c, tl.trans(v_h), DOT_PRECISION, DOT_UPCAST)
                 if SPLIT_HI_LO:
@@ -212,7 +213,7 @@ def _bwd_query_kernel(
             # dq rows of head hh from that head's keys, loaded again (L1) rather than kept live
             # since the logits: keeping them is the [BLOCK_K, D] tile the compact layout avoids
             for hh in tl.static_range(H):
-                k_h = head_tile(kv_base, nbr, valid, hh * DH, dh, D)
+                k_h = head_tile(kv_base, nbr, valid, hh * DH, dh, 2 * D)
                 dq_acc += mma(tl.where((r_h == hh)[:, None], ds_c, 0.0).to(q_bd.dtype), k_h, DOT_PRECISION,
                               DOT_UPCAST)
         else:
@@ -302,7 +303,7 @@ def _bwd_heads_kernel(
     for start in range(0, K, BLOCK_K):
         j, valid, nbr, rho, k_tile, v_tile = neighbour_chunk(
             start, row, K, N, pid_b, idx_ptr, masked_ptr, kv_invalid_ptr, kv_base, kv_pose_base, f_xy_ptr,
-            qx, qy, qyaw, cos_q, sin_q, d, d_ok, HAS_INVALID, D, D_RPE, U_PAD, BLOCK_K)
+            qx, qy, qyaw, cos_q, sin_q, d, d_ok, 2 * D, HAS_INVALID, D, D_RPE, U_PAD, BLOCK_K)
         rho_c, k3, v3, s = heads_chunk(rho, k_tile, v_tile, q3, qhat, q_ptr, H, DH, BLOCK_K, ACC)  # the forward's
         j_ok = j < K
 
@@ -470,7 +471,8 @@ def attention_core_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, maske
         kvi = kv_invalid.contiguous().view(torch.int8) if has_invalid else f_xy
         # both query kernels take the same pointers and sizes; they read q and q-hat as contiguous
         # (the forward also takes column ranges of one projection: inference only, never here)
-        args = (q_scaled.contiguous(), qhat.contiguous(), kv_proj.contiguous(), q_pose.detach().to(geo).contiguous(), kv_pose.detach().to(geo).contiguous(),
+        args = (q_scaled.contiguous(), qhat.contiguous(), kv_proj.contiguous(),
+                q_pose.detach().to(geo).contiguous(), kv_pose.detach().to(geo).contiguous(),
                 idx, masked.contiguous().view(torch.int8), kvi, f_xy, lse, z, sigma, kept, dz, dsigma, dkept, dlse,
                 dq, dqhat, dkv, coef, M, N, K, float(dropout_p), seed_tensor(seed, device))
         acc_tl = tl.float64 if acc == torch.float64 else tl.float32

@@ -200,14 +200,14 @@ def neighbour_rows(start, row, K, N, pid_b, idx_ptr, masked_ptr, kv_invalid_ptr,
 
 @triton.jit
 def neighbour_chunk(start, row, K, N, pid_b, idx_ptr, masked_ptr, kv_invalid_ptr, kv_base, kv_pose_base,
-                    f_xy_ptr, qx, qy, qyaw, cos_q, sin_q, d, d_ok, HAS_INVALID: tl.constexpr, D: tl.constexpr,
-                    D_RPE: tl.constexpr, U_PAD: tl.constexpr, BLOCK_K: tl.constexpr):
-    """neighbour_rows plus the neighbours' k and v tiles [BLOCK_K, D_PAD] (zeros for invalid slots):
-    returns (j, valid, nbr, rho, k_tile, v_tile)."""
+                    f_xy_ptr, qx, qy, qyaw, cos_q, sin_q, d, d_ok, kv_row, HAS_INVALID: tl.constexpr,
+                    D: tl.constexpr, D_RPE: tl.constexpr, U_PAD: tl.constexpr, BLOCK_K: tl.constexpr):
+    """neighbour_rows plus the neighbours' k and v tiles [BLOCK_K, D_PAD] (zeros for invalid slots;
+    kv_proj rows ``kv_row`` apart, 2 D when contiguous): returns (j, valid, nbr, rho, k_tile, v_tile)."""
     j, valid, nbr, rho = neighbour_rows(start, row, K, N, pid_b, idx_ptr, masked_ptr, kv_invalid_ptr,
                                         kv_pose_base, f_xy_ptr, qx, qy, qyaw, cos_q, sin_q, HAS_INVALID,
                                         D_RPE, U_PAD, BLOCK_K)
-    kv_off = nbr[:, None] * (2 * D) + d[None, :]
+    kv_off = nbr[:, None] * kv_row + d[None, :]
     kv_mask = valid[:, None] & d_ok[None, :]
     k_tile = tl.load(kv_base + kv_off, mask=kv_mask, other=0.0)
     v_tile = tl.load(kv_base + kv_off + D, mask=kv_mask, other=0.0)
@@ -215,10 +215,11 @@ def neighbour_chunk(start, row, K, N, pid_b, idx_ptr, masked_ptr, kv_invalid_ptr
 
 
 @triton.jit
-def head_tile(kv_base, nbr, valid, col0, dh, D: tl.constexpr):
-    """Columns col0 + dh of the neighbours' kv_proj rows (row stride 2 D): [BLOCK_K, DH], zeros
-    for invalid slots. One head's k (col0 = h DH) or v (col0 = D + h DH)."""
-    return tl.load(kv_base + nbr[:, None] * (2 * D) + col0 + dh[None, :], mask=valid[:, None], other=0.0)
+def head_tile(kv_base, nbr, valid, col0, dh, kv_row):
+    """Columns col0 + dh of the neighbours' kv_proj rows (row stride ``kv_row``, 2 D when
+    contiguous): [BLOCK_K, DH], zeros for invalid slots. One head's k (col0 = h DH) or v (col0 =
+    D + h DH)."""
+    return tl.load(kv_base + nbr[:, None] * kv_row + col0 + dh[None, :], mask=valid[:, None], other=0.0)
 
 
 @triton.jit
@@ -262,7 +263,7 @@ def mma(a, b, PRECISION: tl.constexpr, UPCAST: tl.constexpr):
 
 @triton.jit
 def chunked_row_dots(a_ptr, ahat_ptr, b_ptr, bhat_ptr, row, kv_base, nbr, valid, rx, ry, ryaw, f_xy_ptr,
-                     r, r_g, r_h, rows_ok, a_row, ahat_row, G: tl.constexpr, H: tl.constexpr, DH: tl.constexpr,
+                     r, r_g, r_h, rows_ok, a_row, ahat_row, kv_row, G: tl.constexpr, H: tl.constexpr, DH: tl.constexpr,
                      D_RPE: tl.constexpr, U_PAD: tl.constexpr, GH_PAD: tl.constexpr, BLOCK_K: tl.constexpr,
                      CHUNK: tl.constexpr, ACC: tl.constexpr, SECOND: tl.constexpr):
     """Per (group, head) row and neighbour: a . k_j + ahat . rho_j [GH_PAD, BLOCK_K] (the logits:
@@ -270,7 +271,8 @@ def chunked_row_dots(a_ptr, ahat_ptr, b_ptr, bhat_ptr, row, kv_base, nbr, valid,
     bhat = dsigma; else zeros). a, b are [G, D] per query (row (g, h) takes head h's columns),
     ahat, bhat [G, H, d_rpe]; rows outside ``rows_ok`` read nothing and give 0. ``a_row`` and
     ``ahat_row`` are the strides of a's and ahat's (query, group) rows (D and H d_rpe when
-    contiguous; larger when both are column ranges of one projection); b and bhat are contiguous.
+    contiguous; larger when both are column ranges of one projection); b and bhat are contiguous;
+    ``kv_row`` the stride of kv_proj's rows (2 D when contiguous).
 
     As "ieee" dots over CHUNK columns at a time. Triton lowers an "ieee" dot to FMAs that give
     each thread whole rows of A and columns of B over all of K, so whole-width dots (K = D = 256,
@@ -288,7 +290,7 @@ def chunked_row_dots(a_ptr, ahat_ptr, b_ptr, bhat_ptr, row, kv_base, nbr, valid,
         head_ok = (rows_ok & (r_h == hh))[:, None]
         for c0 in tl.static_range(0, DH, CHUNK):
             col = hh * DH + c0 + cc
-            kv_off = nbr[:, None] * (2 * D) + col[None, :]
+            kv_off = nbr[:, None] * kv_row + col[None, :]
             k_c = tl.load(kv_base + kv_off, mask=valid[:, None], other=0.0)
             a_c = tl.load(a_ptr + (row * G + r_g[:, None]) * a_row + col[None, :], mask=head_ok, other=0.0)
             x += tl.dot(a_c.to(k_c.dtype), tl.trans(k_c), input_precision="ieee")
@@ -368,7 +370,7 @@ def _knarpe_fwd_kernel(
     kv_invalid_ptr, dist_limit_ptr, f_xy_ptr,
     z_ptr, sigma_ptr, lse_ptr, asum_ptr,
     M, N, K, dist_limit_value, dropout_p, seed_ptr, split_len, q_row, qhat_row,
-    G: tl.constexpr, H: tl.constexpr, DH: tl.constexpr, D_PAD: tl.constexpr,
+    KV_ROW: tl.constexpr, G: tl.constexpr, H: tl.constexpr, DH: tl.constexpr, D_PAD: tl.constexpr,
     D_RPE: tl.constexpr, U_PAD: tl.constexpr, GH_PAD: tl.constexpr, G_PAD: tl.constexpr,
     BLOCK_K: tl.constexpr, KP: tl.constexpr, BLOCK_N: tl.constexpr,
     FUSED_KNN: tl.constexpr, HAS_INVALID: tl.constexpr, LIMIT_MODE: tl.constexpr,
@@ -381,7 +383,9 @@ def _knarpe_fwd_kernel(
     of block-diagonal [rows, D] operands and accumulators of which 1/H is used (registers: the
     G = 6 kernel spills with the block-diagonal ones). DOT_CHUNK > 0 ("ieee" fp32 / fp64 dots,
     on the FMA units): the logits as dots over DOT_CHUNK columns at a time (chunked_row_dots).
-    q_row / qhat_row: strides of q's and q-hat's (query, group) rows (``query_row_strides``).
+    q_row / qhat_row / KV_ROW: strides of q's and q-hat's (query, group) rows and of kv_proj's
+    rows (``query_row_strides``, ``key_row_stride``; KV_ROW a constant: it scales every
+    neighbour's address in the loop).
     """
     D: tl.constexpr = H * DH
     R_PAD: tl.constexpr = 2 * U_PAD  # padded encoding width
@@ -408,7 +412,7 @@ def _knarpe_fwd_kernel(
         qhat = tl.load(qhat_ptr + (row * G + r_g[:, None]) * qhat_row + r_h[:, None] * D_RPE + c[None, :],
                        mask=r_ok[:, None] & c_ok[None, :], other=0.0)
     qx, qy, qyaw, cos_q, sin_q = query_frame(q_pose_ptr, row)
-    kv_base = kv_ptr + pid_b * N * (2 * D)
+    kv_base = kv_ptr + pid_b * N * KV_ROW
     kv_pose_base = kv_pose_ptr + pid_b * N * 3
 
     if FUSED_KNN:
@@ -446,12 +450,12 @@ def _knarpe_fwd_kernel(
                 start, row, K, N, pid_b, idx_ptr, masked_ptr, kv_invalid_ptr, kv_pose_base,
                 qx, qy, qyaw, cos_q, sin_q, HAS_INVALID, BLOCK_K)
             logits, _ = chunked_row_dots(q_ptr, qhat_ptr, q_ptr, qhat_ptr, row, kv_base, nbr, valid, rx, ry, ryaw,
-                                         f_xy_ptr, r, r_g, r_h, r_ok, q_row, qhat_row, G, H, DH, D_RPE, U_PAD,
+                                         f_xy_ptr, r, r_g, r_h, r_ok, q_row, qhat_row, KV_ROW, G, H, DH, D_RPE, U_PAD,
                                          GH_PAD, BLOCK_K,
                                          DOT_CHUNK, ACC, False)
             rho_c = round_to(rpe_tile(rx, ry, ryaw, f_xy_ptr, D_RPE, U_PAD, BLOCK_K, qx.dtype), q_ptr.dtype.element_ty)
             if not COMPACT:
-                v_tile = tl.load(kv_base + nbr[:, None] * (2 * D) + D + d[None, :],
+                v_tile = tl.load(kv_base + nbr[:, None] * KV_ROW + D + d[None, :],
                                  mask=valid[:, None] & d_ok[None, :], other=0.0)
         elif COMPACT:
             j, valid, nbr, rho = neighbour_rows(
@@ -460,12 +464,12 @@ def _knarpe_fwd_kernel(
             rho_c = round_to(rho, qhat.dtype)  # the dtype of the dots
             logits = mma(qhat, tl.trans(rho_c), DOT_PRECISION, DOT_UPCAST)  # [GH_PAD, BLOCK_K]
             for hh in tl.static_range(H):  # each row keeps the product with its own head's keys
-                k_h = head_tile(kv_base, nbr, valid, hh * DH, dh, D)
+                k_h = head_tile(kv_base, nbr, valid, hh * DH, dh, KV_ROW)
                 logits += tl.where((r_h == hh)[:, None], mma(q_rows, tl.trans(k_h), DOT_PRECISION, DOT_UPCAST), 0.0)
         else:
             j, valid, nbr, rho, k_tile, v_tile = neighbour_chunk(
                 start, row, K, N, pid_b, idx_ptr, masked_ptr, kv_invalid_ptr, kv_base, kv_pose_base, f_xy_ptr,
-                qx, qy, qyaw, cos_q, sin_q, d, d_ok, HAS_INVALID, D, D_RPE, U_PAD, BLOCK_K)
+                qx, qy, qyaw, cos_q, sin_q, d, d_ok, KV_ROW, HAS_INVALID, D, D_RPE, U_PAD, BLOCK_K)
             rho_c = round_to(rho, qhat.dtype)  # the dtype of the dots
             logits = mma(q_rows, tl.trans(k_tile), DOT_PRECISION, DOT_UPCAST)
             logits += mma(qhat, tl.trans(rho_c), DOT_PRECISION, DOT_UPCAST)  # [GH_PAD, BLOCK_K]
@@ -483,7 +487,7 @@ def _knarpe_fwd_kernel(
         acc_v = acc_v * scale[:, None]
         if COMPACT:
             for hh in tl.static_range(H):  # rows of head hh take that head's values
-                v_h = head_tile(kv_base, nbr, valid, D + hh * DH, dh, D)
+                v_h = head_tile(kv_base, nbr, valid, D + hh * DH, dh, KV_ROW)
                 p_h = tl.where((r_h == hh)[:, None], p, 0.0).to(v_h.dtype)
                 acc_v += mma(p_h, v_h, DOT_PRECISION, DOT_UPCAST)
         else:
@@ -508,8 +512,8 @@ def _knarpe_fwd_heads_kernel(
     q_ptr, qhat_ptr, kv_ptr, q_pose_ptr, kv_pose_ptr, idx_ptr, masked_ptr, f_xy_ptr,
     z_ptr, sigma_ptr, lse_ptr, asum_ptr,
     M, N, K, dropout_p, seed_ptr, split_len, q_row, qhat_row,
-    H: tl.constexpr, DH: tl.constexpr, D_RPE: tl.constexpr, U_PAD: tl.constexpr, GH_PAD: tl.constexpr,
-    BLOCK_K: tl.constexpr, DROPOUT: tl.constexpr, ACC: tl.constexpr,
+    KV_ROW: tl.constexpr, H: tl.constexpr, DH: tl.constexpr, D_RPE: tl.constexpr, U_PAD: tl.constexpr,
+    GH_PAD: tl.constexpr, BLOCK_K: tl.constexpr, DROPOUT: tl.constexpr, ACC: tl.constexpr,
 ):
     """The same core for G = 1 (one query per neighbour list), without tensor-core dots.
 
@@ -538,7 +542,7 @@ def _knarpe_fwd_heads_kernel(
     qhat_t = tl.load(qhat_ptr + row * qhat_row + h[None, :] * D_RPE + c[:, None], mask=c_ok[:, None],
                      other=0.0).to(ACC)  # [R_PAD, H]
     qx, qy, qyaw, cos_q, sin_q = query_frame(q_pose_ptr, row)
-    kv_base = kv_ptr + pid_b * N * (2 * D)
+    kv_base = kv_ptr + pid_b * N * KV_ROW
     kv_pose_base = kv_pose_ptr + pid_b * N * 3
 
     m_i = tl.full((H,), -float("inf"), ACC)
@@ -551,7 +555,7 @@ def _knarpe_fwd_heads_kernel(
     for start in range(pid_s * split_len, tl.minimum(pid_s * split_len + split_len, K), BLOCK_K):
         j, valid, nbr, rho, k_tile, v_tile = neighbour_chunk(
             start, row, K, N, pid_b, idx_ptr, masked_ptr, f_xy_ptr, kv_base, kv_pose_base, f_xy_ptr,
-            qx, qy, qyaw, cos_q, sin_q, d, d_ok, False, D, D_RPE, U_PAD, BLOCK_K)
+            qx, qy, qyaw, cos_q, sin_q, d, d_ok, KV_ROW, False, D, D_RPE, U_PAD, BLOCK_K)
         rho_c, k3, v3, logits = heads_chunk(rho, k_tile, v_tile, q3, qhat_t, q_ptr, H, DH, BLOCK_K, ACC)
         logits = tl.where(valid[:, None], logits, -float("inf"))  # [BLOCK_K, H]
 
@@ -1130,7 +1134,7 @@ def attention_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, k, *, knn=N
         KP = max(2, _next_pow2(k))  # KP = 1 spills on sm_90 (knn.py)
         cdtype = q_scaled.dtype
         q_scaled, qhat, q_row, qhat_row = query_row_strides(q_scaled, qhat)
-        kv_proj = kv_proj.contiguous()
+        kv_proj, kv_row = key_row_stride(kv_proj)
         q_pose_g, kv_pose_g = q_pose.detach().to(geo).contiguous(), kv_pose.detach().to(geo).contiguous()
         seed_t = seed_tensor(seed, device)
         acc_tl = tl.float64 if acc == torch.float64 else tl.float32
@@ -1144,7 +1148,7 @@ def attention_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, k, *, knn=N
                 kernel[(M, B, splits)](
                     q_scaled, qhat, kv_proj, q_pose_g, kv_pose_g, idx, masked.view(torch.int8), f_xy,
                     z, sigma, lse, kept, M, N, k, float(dropout_p), seed_t, split_len, q_row, qhat_row,
-                    H=H, DH=D // H, D_RPE=d_rpe, U_PAD=rpe_pad(d_rpe, dots=False), GH_PAD=GH_PAD,
+                    KV_ROW=kv_row, H=H, DH=D // H, D_RPE=d_rpe, U_PAD=rpe_pad(d_rpe, dots=False), GH_PAD=GH_PAD,
                     DROPOUT=dropout_p > 0.0, ACC=acc_tl, **config)
 
             ran_heads = launch_heads_kernel("forward", (H, D // H, d_rpe, cdtype), launch)
@@ -1156,7 +1160,7 @@ def attention_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, k, *, knn=N
                 kernel[(M, B, splits)](
                     q_scaled, qhat, kv_proj, q_pose_g, kv_pose_g, idx, masked.view(torch.int8), kvi, limit_ptr,
                     f_xy, z, sigma, lse, kept, M, N, k, limit_value, float(dropout_p), seed_t, split_len,
-                    q_row, qhat_row, G=G, H=H, DH=D // H, D_PAD=_next_pow2(D), D_RPE=d_rpe, U_PAD=U_PAD,
+                    q_row, qhat_row, KV_ROW=kv_row, G=G, H=H, DH=D // H, D_PAD=_next_pow2(D), D_RPE=d_rpe, U_PAD=U_PAD,
                     GH_PAD=GH_PAD, G_PAD=max(16, _next_pow2(G)), KP=KP,
                     BLOCK_N=max(KP, 16), FUSED_KNN=knn is None, HAS_INVALID=has_invalid, LIMIT_MODE=limit_mode,
                     DROPOUT=dropout_p > 0.0, DOT_PRECISION=precision,
@@ -1217,6 +1221,18 @@ def query_row_strides(q_scaled, qhat):
     return q_scaled, qhat, q_row, qhat_row
 
 
+def key_row_stride(kv_proj):
+    """(kv_proj, kv_row): the kernels read kv_proj [B, N, 2D] as rows ``kv_row`` elements apart
+    (2 D when contiguous; more for a column range of the projection a self-attention call shares
+    with its queries); any other layout is copied."""
+    B, N, two_d = kv_proj.shape
+    row = kv_proj.stride(1) if N > 1 else (kv_proj.stride(0) if B > 1 else two_d)
+    uniform = (kv_proj.stride(2) == 1 or two_d == 1) and (B == 1 or kv_proj.stride(0) == N * row)
+    if not (uniform and row >= two_d):
+        return kv_proj.contiguous(), two_d
+    return kv_proj, row
+
+
 def torch_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, masked, dropout_p, seed_t):
     """The core with the torch reference, for a launch no kernel variant fits: the same outputs
     as ``attention_core_forward`` given the selection, the kernels' dropout mask included."""
@@ -1264,9 +1280,11 @@ def derived_rows(weight, tag, sections, finish, rowwise=None):
                  for i, (start, size) in enumerate(zip(starts, sections)))
 
 
-def project_inputs(q, kv, in_proj_weight, in_proj_bias, rpe_weight, n_head):
+def project_inputs(q, kv, in_proj_weight, in_proj_bias, rpe_weight, n_head, kv_is_q=False):
     """The per-token GEMMs before the kernel: (q_scaled, qhat, kv_proj, (w_rpe_k, w_rpe_v)), the
-    last the relative-pose weight's key and value rows in the internal channel order."""
+    last the relative-pose weight's key and value rows in the internal channel order.
+    ``kv_is_q``: the keys are the queries themselves (self-attention, G = 1, ``kv`` the same
+    tokens): in 16-bit inference one GEMM then writes [q_scaled | qhat | k v] rows."""
     B, M, G, D = q.shape
     H = n_head
     DH = D // H
@@ -1288,30 +1306,40 @@ def project_inputs(q, kv, in_proj_weight, in_proj_bias, rpe_weight, n_head):
         one_gemm = fold_qhat and not torch.compiler.is_compiling()
         q_c = q.to(cdtype)
         if one_gemm:
-            def q_and_qhat(make_hat, source):
-                return lambda: torch.cat([(source.narrow(0, 0, D) * scale).to(cdtype),
-                                          make_hat(source, rpe_weight, H, scale).to(cdtype)])
+            with_kv = kv_is_q and G == 1 and kv.shape[:2] == q.shape[:2]
 
-            w_qq = derived(in_proj_weight, ("q_scaled, qhat", cdtype), q_and_qhat(_qhat_weight, in_proj_weight),
-                           also=(rpe_weight,))
+            def stacked(make_hat, source):  # rows [q_scaled | qhat (| k v)]
+                def make():
+                    parts = [(source.narrow(0, 0, D) * scale).to(cdtype),
+                             make_hat(source, rpe_weight, H, scale).to(cdtype)]
+                    if with_kv:
+                        parts.append(source.narrow(0, D, 2 * D).to(cdtype))
+                    return torch.cat(parts)
+                return make
+
+            tag = ("q_scaled, qhat, kv" if with_kv else "q_scaled, qhat", cdtype)
+            w_qq = derived(in_proj_weight, tag, stacked(_qhat_weight, in_proj_weight), also=(rpe_weight,))
             b_qq = None
             if in_proj_bias is not None:
-                b_qq = derived(in_proj_bias, ("q_scaled, qhat", cdtype), q_and_qhat(_qhat_bias, in_proj_bias),
-                               also=(rpe_weight,))
-            w_kv = derived_rows(in_proj_weight, ("q_scaled, kv", cdtype), [D, 2 * D], q_scaled_then_kv)[1]
-            b_kv = None
-            if in_proj_bias is not None:
-                b_kv = derived_rows(in_proj_bias, ("q_scaled, kv", cdtype), [D, 2 * D], q_scaled_then_kv)[1]
-            q_rows = F.linear(q_c, w_qq, b_qq)  # [B, M, G, D + H d_rpe]
+                b_qq = derived(in_proj_bias, tag, stacked(_qhat_bias, in_proj_bias), also=(rpe_weight,))
+            q_rows = F.linear(q_c, w_qq, b_qq)  # [B, M, G, D + H d_rpe (+ 2 D)]
             q_scaled = q_rows[..., :D]
-            qhat = q_rows[..., D:].unflatten(-1, (H, d_rpe))
+            qhat = q_rows[..., D:D + H * d_rpe].unflatten(-1, (H, d_rpe))
+            if with_kv:
+                kv_proj = q_rows[:, :, 0, D + H * d_rpe:]  # [B, N = M, 2D], rows of the same GEMM
+            else:
+                w_kv = derived_rows(in_proj_weight, ("q_scaled, kv", cdtype), [D, 2 * D], q_scaled_then_kv)[1]
+                b_kv = None
+                if in_proj_bias is not None:
+                    b_kv = derived_rows(in_proj_bias, ("q_scaled, kv", cdtype), [D, 2 * D], q_scaled_then_kv)[1]
+                kv_proj = F.linear(kv.to(cdtype), w_kv, b_kv).contiguous()  # [B, N, 2D]
         else:
             w_q, w_kv = derived_rows(in_proj_weight, ("q_scaled, kv", cdtype), [D, 2 * D], q_scaled_then_kv)
             b_q = b_kv = None
             if in_proj_bias is not None:
                 b_q, b_kv = derived_rows(in_proj_bias, ("q_scaled, kv", cdtype), [D, 2 * D], q_scaled_then_kv)
             q_scaled = F.linear(q_c, w_q, b_q).contiguous()  # [B, M, G, D]
-        kv_proj = F.linear(kv.to(cdtype), w_kv, b_kv).contiguous()  # [B, N, 2D]
+            kv_proj = F.linear(kv.to(cdtype), w_kv, b_kv).contiguous()  # [B, N, 2D]
         # internal channel order (views and one cat, no index tensor), by rows (it reorders columns)
         w_rpe_k, w_rpe_v = derived_rows(rpe_weight, ("internal", cdtype), [D, D], lambda i, rows: rows,
                                         rowwise=lambda w: to_internal_rpe_order(w).to(cdtype))
@@ -1493,7 +1521,8 @@ def knarpe_attention_triton(q, kv, q_pose, kv_pose, k, in_proj_weight, in_proj_b
     """
     squeeze = q.dim() == 3
     q4 = q[:, :, None] if squeeze else q
-    q_scaled, qhat, kv_proj, (_, w_rpe_v) = project_inputs(q4, kv, in_proj_weight, in_proj_bias, rpe_weight, n_head)
+    q_scaled, qhat, kv_proj, (_, w_rpe_v) = project_inputs(q4, kv, in_proj_weight, in_proj_bias, rpe_weight, n_head,
+                                                           kv_is_q=kv is q)
     seed = ops.dropout_seed(dropout_p, q.device)
     value_weight = None  # the fused value epilogue's W^v, where it runs
     with_kept = False  # ... and kept rides in z's extra columns into the output GEMM

@@ -308,7 +308,7 @@ def test_kernels_read_q_and_qhat_as_column_ranges(case_id, G, dtype):
 
 
 @pytest.mark.parametrize("bias", [True, False], ids=["bias", "nobias"])
-def test_bf16_inference_call_projects_out_in_one_gemm(bias):
+def test_bf16_inference_call_projects_out_in_one_gemm(bias, monkeypatch):
     """16-bit inference: q and q-hat come from one GEMM, kept rides in the epilogue's extra
     columns, so after the kernel one GEMM gives the output (no cast of kept, no K = H GEMM); the
     output matches the reference."""
@@ -344,6 +344,15 @@ def test_bf16_inference_call_projects_out_in_one_gemm(bias):
     # self-attention (kv is q): [q | qhat | k v] in one GEMM, then the output
     assert len(gemms) == 2 and gemms[-1] == "mm", gemms
     assert rel_err(got_self, want_self) <= 1e-2, f"seed {seed}"
+    # ONE_GEMM_PROJECTION off (A/B runs): a GEMM per projection, the same values
+    monkeypatch.setattr(attention_fwd, "ONE_GEMM_PROJECTION", False)
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        fast(tokens, tokens, scene["q_pose"], scene["q_pose"], 4)  # its derived weights, made once
+        gemms.clear()
+        with CountGemms():
+            apart = fast(tokens, tokens, scene["q_pose"], scene["q_pose"], 4)
+    assert len(gemms) == 4, gemms
+    assert rel_err(apart, got_self) <= 1e-2 and rel_err(apart, want_self) <= 1e-2, f"seed {seed}"
     assert rel_err(got, want) <= 1e-2, f"seed {seed}"
 
 

@@ -1280,6 +1280,11 @@ def derived_rows(weight, tag, sections, finish, rowwise=None):
                  for i, (start, size) in enumerate(zip(starts, sections)))
 
 
+# 16-bit inference projects [q_scaled | qhat] (self-attention: [q_scaled | qhat | k v]) with one GEMM
+# and the kernels read the column ranges in place (v18). False: a GEMM each, contiguous (A/B runs).
+ONE_GEMM_PROJECTION = True
+
+
 def project_inputs(q, kv, in_proj_weight, in_proj_bias, rpe_weight, n_head, kv_is_q=False):
     """The per-token GEMMs before the kernel: (q_scaled, qhat, kv_proj, (w_rpe_k, w_rpe_v)), the
     last the relative-pose weight's key and value rows in the internal channel order.
@@ -1303,7 +1308,7 @@ def project_inputs(q, kv, in_proj_weight, in_proj_bias, rpe_weight, n_head, kv_i
         # a trace in the same GEMM as q: one launch writes [q_scaled | qhat] rows, which the kernels
         # read in place (a trace keeps two GEMMs and contiguous operands for the registered ops)
         fold_qhat = cdtype in (torch.bfloat16, torch.float16) and inference
-        one_gemm = fold_qhat and not torch.compiler.is_compiling()
+        one_gemm = fold_qhat and ONE_GEMM_PROJECTION and not torch.compiler.is_compiling()
         q_c = q.to(cdtype)
         if one_gemm:
             with_kv = kv_is_q and G == 1 and kv.shape[:2] == q.shape[:2]

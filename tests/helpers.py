@@ -361,3 +361,20 @@ def knn_to_sets(idx: Tensor, masked: Tensor) -> List[List[frozenset]]:
     for ib, mb in zip(idx.tolist(), masked.tolist()):
         out.append([frozenset(j for j, mk in zip(ir, mr) if not mk) for ir, mr in zip(ib, mb)])
     return out
+
+
+def recorded_ops():
+    """A TorchDispatchMode whose ``names`` list gets the name of every aten op run under it
+    (``"addmm"``, ``"relu"``, ...): ``with recorded_ops() as ops: ...; assert "add" not in ops.names``."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    class RecordedOps(TorchDispatchMode):
+        def __init__(self):
+            super().__init__()
+            self.names: List[str] = []
+
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            self.names.append(func.__name__.split(".")[0])
+            return func(*args, **(kwargs or {}))
+
+    return RecordedOps()

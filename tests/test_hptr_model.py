@@ -24,7 +24,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 import hptr
-from helpers import fresh_seed, generator, reference_file, rel_err
+from helpers import fresh_seed, generator, recorded_ops, reference_file, rel_err
 
 REFERENCE_TXT = "hptr_published_state_dict.txt"  # helpers.reference_file finds it
 
@@ -492,8 +492,6 @@ def test_autocast_layer_norm_stays_in_16_bits_in_inference():
     """hptr's LayerNorm under autocast normalises a bf16 input in bf16 (fp32 inside) with one
     launch, within a bf16 rounding of the fp32 norm, sees in-place gamma updates, and in
     training is nn.LayerNorm under autocast (values and gradients)."""
-    from torch.utils._python_dispatch import TorchDispatchMode
-
     from hptr.layers import LayerNorm
 
     seed = fresh_seed()
@@ -504,12 +502,8 @@ def test_autocast_layer_norm_stays_in_16_bits_in_inference():
         ours.bias.copy_(0.3 * torch.randn(48, generator=g))
     plain.load_state_dict(ours.state_dict())
     x = (3 * torch.randn(7, 48, generator=g) + 1).bfloat16()
-    ops = []
-
-    class Ops(TorchDispatchMode):
-        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
-            ops.append(func.__name__.split(".")[0])
-            return func(*args, **(kwargs or {}))
+    recorder = recorded_ops()
+    ops = recorder.names
 
     def fp32_norm():
         return F.layer_norm(x.float(), (48,), ours.weight, ours.bias, ours.eps)
@@ -518,7 +512,7 @@ def test_autocast_layer_norm_stays_in_16_bits_in_inference():
         out = ours(x)
         assert out.dtype == torch.bfloat16
         assert rel_err(out, fp32_norm()) <= 1e-2, f"seed {seed}"
-        with Ops():
+        with recorder:
             ours(x)
         assert [op for op in ops if op not in ("empty", "view")] == ["native_layer_norm"], ops
         ours.weight.mul_(-2.0)
@@ -596,16 +590,10 @@ def test_feed_forward_accumulates_into_its_input():
     """FeedForward(accumulate=True) in inference: two GEMMs write x + FF(x) into x (no add, b2
     on a column of ones), the values of the plain path (fp32; bf16 under autocast); training,
     autograd and a strided input keep the plain path and leave x alone."""
-    from torch.utils._python_dispatch import TorchDispatchMode
-
     from hptr.layers import FeedForward
 
-    ops = []
-
-    class Ops(TorchDispatchMode):
-        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
-            ops.append(func.__name__.split(".")[0])
-            return func(*args, **(kwargs or {}))
+    recorder = recorded_ops()
+    ops = recorder.names
 
     g = torch.Generator().manual_seed(fresh_seed())
     ff = FeedForward(32, 72, dropout=0.1).eval()
@@ -616,7 +604,7 @@ def test_feed_forward_accumulates_into_its_input():
     with torch.no_grad():
         want = ff(x)
         tmp = x.clone()
-        with Ops():
+        with recorder:
             got = ff(tmp, accumulate=True)
         assert got.data_ptr() == tmp.data_ptr() and "add" not in ops and ops.count("addmm_") == 1, ops
         assert rel_err(got, want) <= 1e-6
@@ -628,7 +616,7 @@ def test_feed_forward_accumulates_into_its_input():
         strided = x.transpose(0, 1).contiguous().transpose(0, 1)
         before = strided.clone()
         ops.clear()
-        with Ops():
+        with recorder:
             out = ff(strided, accumulate=True)
         assert "add" in ops and torch.equal(strided, before) and rel_err(out, want) <= 1e-6
     ff.train()
@@ -647,23 +635,17 @@ def test_linear_relu_is_relu_of_the_layer():
     """hptr.layers.linear_relu: one GEMM with the ReLU in its epilogue in inference, the same
     values as relu(layer(x)) (fp32; bf16 under autocast, the weights cast once); the plain path
     with autograd, hooks, a subclass, no bias, rows not a multiple of 16 bytes or a strided input."""
-    from torch.utils._python_dispatch import TorchDispatchMode
-
     from hptr.layers import Linear, linear_relu
 
-    ops = []
-
-    class Ops(TorchDispatchMode):
-        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
-            ops.append(func.__name__.split(".")[0])
-            return func(*args, **(kwargs or {}))
+    recorder = recorded_ops()
+    ops = recorder.names
 
     g = torch.Generator().manual_seed(fresh_seed())
     layer = Linear(24, 40)
     x = torch.randn(3, 5, 24, generator=g)
     with torch.no_grad():
         want = F.relu(layer(x))
-        with Ops():
+        with recorder:
             got = linear_relu(layer, x)
         assert "_addmm_activation" in ops and "relu" not in ops, ops
         assert got.shape == want.shape and torch.allclose(got, want, rtol=1e-6, atol=1e-6)
@@ -672,7 +654,7 @@ def test_linear_relu_is_relu_of_the_layer():
             got16 = linear_relu(layer, x)
         assert got16.dtype == torch.bfloat16 and rel_err(got16, want16) <= 1e-2
     ops.clear()
-    with Ops():
+    with recorder:
         out = linear_relu(layer, x.requires_grad_())  # training: autograd's own ops
     assert "relu" in ops and "_addmm_activation" not in ops
     out.sum().backward()
@@ -689,7 +671,7 @@ def test_linear_relu_is_relu_of_the_layer():
         x_strided = torch.randn(24, 7, generator=g).t()
         for lin, inp in ((odd, x_odd), (layer, x_strided)):
             ops.clear()
-            with Ops():
+            with recorder:
                 got = linear_relu(lin, inp)
             assert "_addmm_activation" not in ops and "relu" in ops, ops
             assert torch.equal(got, F.relu(lin(inp)))

@@ -263,8 +263,8 @@ def mma(a, b, PRECISION: tl.constexpr, UPCAST: tl.constexpr):
 
 @triton.jit
 def chunked_row_dots(a_ptr, ahat_ptr, b_ptr, bhat_ptr, row, kv_base, nbr, valid, rx, ry, ryaw, f_xy_ptr,
-                     r, r_g, r_h, rows_ok, a_row, ahat_row, kv_row, G: tl.constexpr, H: tl.constexpr, DH: tl.constexpr,
-                     D_RPE: tl.constexpr, U_PAD: tl.constexpr, GH_PAD: tl.constexpr, BLOCK_K: tl.constexpr,
+                     r, r_g, r_h, rows_ok, a_row, ahat_row, kv_row, G: tl.constexpr, H: tl.constexpr,
+                     DH: tl.constexpr, D_RPE: tl.constexpr, U_PAD: tl.constexpr, GH_PAD: tl.constexpr, BLOCK_K: tl.constexpr,
                      CHUNK: tl.constexpr, ACC: tl.constexpr, SECOND: tl.constexpr):
     """Per (group, head) row and neighbour: a . k_j + ahat . rho_j [GH_PAD, BLOCK_K] (the logits:
     a = q, ahat = q-hat), and with SECOND also b . v_j + bhat . rho_j (the backward's da: b = dz,
@@ -451,8 +451,7 @@ def _knarpe_fwd_kernel(
                 qx, qy, qyaw, cos_q, sin_q, HAS_INVALID, BLOCK_K)
             logits, _ = chunked_row_dots(q_ptr, qhat_ptr, q_ptr, qhat_ptr, row, kv_base, nbr, valid, rx, ry, ryaw,
                                          f_xy_ptr, r, r_g, r_h, r_ok, q_row, qhat_row, KV_ROW, G, H, DH, D_RPE, U_PAD,
-                                         GH_PAD, BLOCK_K,
-                                         DOT_CHUNK, ACC, False)
+                                         GH_PAD, BLOCK_K, DOT_CHUNK, ACC, False)
             rho_c = round_to(rpe_tile(rx, ry, ryaw, f_xy_ptr, D_RPE, U_PAD, BLOCK_K, qx.dtype), q_ptr.dtype.element_ty)
             if not COMPACT:
                 v_tile = tl.load(kv_base + nbr[:, None] * KV_ROW + D + d[None, :],
@@ -1197,40 +1196,36 @@ def attention_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, k, *, knn=N
     return z, sigma, lse, kept, idx, masked
 
 
+def rows_apart(t, n_lead):
+    """(t, row): ``t`` as rows over its first ``n_lead`` dims, ``row`` elements apart, each row's
+    own elements contiguous: besides contiguous tensors, column ranges of one GEMM's output (the
+    16-bit inference projection writes [q | q-hat (| k v)] rows in one launch). Any other layout
+    is copied (row = the row's size)."""
+    inner = math.prod(t.shape[n_lead:])
+    if t.numel() == 0:
+        return t.contiguous(), inner
+    # the stride of the innermost leading dim not of size 1 (a size-1 dim's stride says nothing),
+    # and every other such dim a whole number of those rows apart
+    long_dims = [i for i in range(n_lead) if t.shape[i] > 1]
+    row = t.stride(long_dims[-1]) if long_dims else inner
+    uniform = all(t.stride(i) == row * math.prod(t.shape[i + 1:n_lead]) for i in long_dims)
+    if not (uniform and t[(0,) * n_lead].is_contiguous() and row >= inner):
+        return t.contiguous(), inner
+    return t, row
+
+
 def query_row_strides(q_scaled, qhat):
-    """(q_scaled, qhat, q_row, qhat_row): the kernels read q [B, M, G, D] and q-hat
-    [B, M, G, H, d_rpe] as (query, group) rows ``q_row`` and ``qhat_row`` elements apart, each
-    row's own elements contiguous. So besides contiguous tensors they take column ranges of one
-    GEMM's output (the 16-bit inference projection writes [q | q-hat] rows in one launch); any
-    other layout is copied."""
-    D = q_scaled.shape[-1]
-
-    def rows(t, inner):
-        # the stride of the innermost of (b, m, g) that is not of size 1 (a size-1 dim's stride
-        # says nothing), and every other such dim a whole number of those rows apart
-        long_dims = [i for i in range(3) if t.shape[i] > 1]
-        row = t.stride(long_dims[-1]) if long_dims else inner
-        uniform = all(t.stride(i) == row * math.prod(t.shape[i + 1:3]) for i in long_dims)
-        if not (uniform and t[0, 0, 0].is_contiguous() and row >= inner):
-            t = t.contiguous()
-            row = inner
-        return t, row
-
-    q_scaled, q_row = rows(q_scaled, D)
-    qhat, qhat_row = rows(qhat, qhat.shape[3] * qhat.shape[4])
+    """(q_scaled, qhat, q_row, qhat_row): q [B, M, G, D] and q-hat [B, M, G, H, d_rpe] as
+    (query, group) rows (``rows_apart``)."""
+    q_scaled, q_row = rows_apart(q_scaled, 3)
+    qhat, qhat_row = rows_apart(qhat, 3)
     return q_scaled, qhat, q_row, qhat_row
 
 
 def key_row_stride(kv_proj):
-    """(kv_proj, kv_row): the kernels read kv_proj [B, N, 2D] as rows ``kv_row`` elements apart
-    (2 D when contiguous; more for a column range of the projection a self-attention call shares
-    with its queries); any other layout is copied."""
-    B, N, two_d = kv_proj.shape
-    row = kv_proj.stride(1) if N > 1 else (kv_proj.stride(0) if B > 1 else two_d)
-    uniform = (kv_proj.stride(2) == 1 or two_d == 1) and (B == 1 or kv_proj.stride(0) == N * row)
-    if not (uniform and row >= two_d):
-        return kv_proj.contiguous(), two_d
-    return kv_proj, row
+    """(kv_proj, kv_row): kv_proj [B, N, 2D] as key rows (``rows_apart``; 2 D when contiguous,
+    more for the column range a self-attention call shares with its queries)."""
+    return rows_apart(kv_proj, 2)
 
 
 def torch_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, masked, dropout_p, seed_t):
@@ -1310,15 +1305,18 @@ def project_inputs(q, kv, in_proj_weight, in_proj_bias, rpe_weight, n_head, kv_i
         fold_qhat = cdtype in (torch.bfloat16, torch.float16) and inference
         one_gemm = fold_qhat and ONE_GEMM_PROJECTION and not torch.compiler.is_compiling()
         q_c = q.to(cdtype)
+        w_q, w_kv = derived_rows(in_proj_weight, ("q_scaled, kv", cdtype), [D, 2 * D], q_scaled_then_kv)
+        b_q = b_kv = None
+        if in_proj_bias is not None:
+            b_q, b_kv = derived_rows(in_proj_bias, ("q_scaled, kv", cdtype), [D, 2 * D], q_scaled_then_kv)
+        with_kv = one_gemm and kv_is_q and G == 1 and kv.shape[:2] == q.shape[:2]
         if one_gemm:
-            with_kv = kv_is_q and G == 1 and kv.shape[:2] == q.shape[:2]
-
-            def stacked(make_hat, source):  # rows [q_scaled | qhat (| k v)]
+            def stacked(make_hat, source):  # rows [q_scaled | qhat (| k v)], as q_scaled_then_kv rounds them
                 def make():
-                    parts = [(source.narrow(0, 0, D) * scale).to(cdtype),
+                    parts = [q_scaled_then_kv(0, source.narrow(0, 0, D)),
                              make_hat(source, rpe_weight, H, scale).to(cdtype)]
                     if with_kv:
-                        parts.append(source.narrow(0, D, 2 * D).to(cdtype))
+                        parts.append(q_scaled_then_kv(1, source.narrow(0, D, 2 * D)))
                     return torch.cat(parts)
                 return make
 
@@ -1330,20 +1328,11 @@ def project_inputs(q, kv, in_proj_weight, in_proj_bias, rpe_weight, n_head, kv_i
             q_rows = F.linear(q_c, w_qq, b_qq)  # [B, M, G, D + H d_rpe (+ 2 D)]
             q_scaled = q_rows[..., :D]
             qhat = q_rows[..., D:D + H * d_rpe].unflatten(-1, (H, d_rpe))
-            if with_kv:
-                kv_proj = q_rows[:, :, 0, D + H * d_rpe:]  # [B, N = M, 2D], rows of the same GEMM
-            else:
-                w_kv = derived_rows(in_proj_weight, ("q_scaled, kv", cdtype), [D, 2 * D], q_scaled_then_kv)[1]
-                b_kv = None
-                if in_proj_bias is not None:
-                    b_kv = derived_rows(in_proj_bias, ("q_scaled, kv", cdtype), [D, 2 * D], q_scaled_then_kv)[1]
-                kv_proj = F.linear(kv.to(cdtype), w_kv, b_kv).contiguous()  # [B, N, 2D]
         else:
-            w_q, w_kv = derived_rows(in_proj_weight, ("q_scaled, kv", cdtype), [D, 2 * D], q_scaled_then_kv)
-            b_q = b_kv = None
-            if in_proj_bias is not None:
-                b_q, b_kv = derived_rows(in_proj_bias, ("q_scaled, kv", cdtype), [D, 2 * D], q_scaled_then_kv)
             q_scaled = F.linear(q_c, w_q, b_q).contiguous()  # [B, M, G, D]
+        if with_kv:
+            kv_proj = q_rows[:, :, 0, D + H * d_rpe:]  # [B, N = M, 2D], rows of the same GEMM
+        else:
             kv_proj = F.linear(kv.to(cdtype), w_kv, b_kv).contiguous()  # [B, N, 2D]
         # internal channel order (views and one cat, no index tensor), by rows (it reorders columns)
         w_rpe_k, w_rpe_v = derived_rows(rpe_weight, ("internal", cdtype), [D, D], lambda i, rows: rows,

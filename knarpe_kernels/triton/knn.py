@@ -633,16 +633,7 @@ def _check_knn_inputs(q_pose, kv_pose, k, kv_invalid, dist_limit, q_invalid=None
         raise ValueError(f"k must be a positive int, got {k}")
     if k > MAX_K:
         raise ValueError(f"k must be at most {MAX_K}, got {k}")
-    if kv_invalid is not None:
-        if not isinstance(kv_invalid, torch.Tensor):
-            raise TypeError(f"kv_invalid must be None or a bool tensor of shape [B, N]=[{B}, {N}], "
-                            f"got {type(kv_invalid).__name__}")
-        if kv_invalid.dtype != torch.bool:
-            raise TypeError(f"kv_invalid must be a bool tensor of shape [B, N]=[{B}, {N}], got {kv_invalid.dtype}")
-        if tuple(kv_invalid.shape) != (B, N):
-            raise ValueError(f"kv_invalid must have shape [B, N]=[{B}, {N}], got {tuple(kv_invalid.shape)}")
-        if kv_invalid.device != q_pose.device:
-            raise ValueError(f"kv_invalid must be on the device of q_pose ({q_pose.device}), got {kv_invalid.device}")
+    _check_mask("kv_invalid", kv_invalid, (B, N), "[B, N]", q_pose.device)
     if dist_limit is not None:
         if isinstance(dist_limit, torch.Tensor):
             if dist_limit.dtype not in _FLOAT_DTYPES:
@@ -657,14 +648,22 @@ def _check_knn_inputs(q_pose, kv_pose, k, kv_invalid, dist_limit, q_invalid=None
         elif isinstance(dist_limit, bool) or not isinstance(dist_limit, numbers.Real):
             raise TypeError(f"dist_limit must be None, a python float or a float tensor of shape "
                             f"[B, M]=[{B}, {M}], got {type(dist_limit).__name__}")
-    if q_invalid is not None:
-        if not isinstance(q_invalid, torch.Tensor) or q_invalid.dtype != torch.bool:
-            got = q_invalid.dtype if isinstance(q_invalid, torch.Tensor) else type(q_invalid).__name__
-            raise TypeError(f"q_invalid must be None or a bool tensor of shape [B, M]=[{B}, {M}], got {got}")
-        if tuple(q_invalid.shape) != (B, M):
-            raise ValueError(f"q_invalid must have shape [B, M]=[{B}, {M}], got {tuple(q_invalid.shape)}")
-        if q_invalid.device != q_pose.device:
-            raise ValueError(f"q_invalid must be on the device of q_pose ({q_pose.device}), got {q_invalid.device}")
+    _check_mask("q_invalid", q_invalid, (B, M), "[B, M]", q_pose.device)
+
+
+def _check_mask(name, mask, shape, dims, device):
+    """None, or a bool tensor of ``shape`` on ``device`` (raises TypeError/ValueError)."""
+    if mask is None:
+        return
+    want = f"a bool tensor of shape {dims}=[{', '.join(map(str, shape))}]"
+    if not isinstance(mask, torch.Tensor):
+        raise TypeError(f"{name} must be None or {want}, got {type(mask).__name__}")
+    if mask.dtype != torch.bool:
+        raise TypeError(f"{name} must be {want}, got {mask.dtype}")
+    if tuple(mask.shape) != tuple(shape):
+        raise ValueError(f"{name} must have shape {dims}=[{', '.join(map(str, shape))}], got {tuple(mask.shape)}")
+    if mask.device != device:
+        raise ValueError(f"{name} must be on the device of q_pose ({device}), got {mask.device}")
 
 
 def _interpreter_active() -> bool:

@@ -38,7 +38,7 @@ model, entered inside every timed call):
                   inputs copied in every call; for both backends (batches padded to fixed sizes
                   are how a deployed model sees scenes)
   train           train mode: forward, loss = sum of conf and pred (a stand-in until a real
-                  training loss exists), backward, AdamW step (lr 1e-6), zero_grad
+                  training loss exists), backward, AdamW step (lr 1e-6; fused on CUDA), zero_grad
   train_graphed   the same step captured whole (hptr.graphs.capture_train_step, AdamW
                   capturable): replays of forward, loss, backward and optimizer step (CUDA);
                   capture_peak_mib / static_mib: the memory of the warm-up and capture
@@ -683,7 +683,13 @@ class Worker:
         training measures; records the loss note and the backend the attention picks with grad."""
         torch = self.torch
         model = copy.deepcopy(self.model(item["backend"])).train()
-        opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-6, capturable=capturable)
+        # fused on CUDA: the foreach path with capturable=True raises the bias corrections one tensor
+        # at a time (2 pow launches per parameter, 542 kernels and 1.15 ms of a graphed HPTR step
+        # on an H100, session 34), the fused kernel in a few launches; both backends get the same
+        fused = self.device.type == "cuda"
+        opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-6, capturable=capturable,
+                                fused=fused)
+        row["optimizer"] = "AdamW " + ("fused" if fused else "foreach") + (", capturable" if capturable else "")
         row["loss"] = TRAIN_LOSS_NOTE
         try:
             attn = model.intra_map[0].cross_attn

@@ -680,14 +680,16 @@ def capture_train_step(model: torch.nn.Module, optimizer: torch.optim.Optimizer,
     **example_kwargs))``, its backward and ``optimizer.step()``; each call copies a new batch of
     the same shapes in and replays it. For HPTR::
 
-        opt = torch.optim.AdamW(model.parameters(), lr=1e-4, capturable=True)
+        opt = torch.optim.AdamW(model.parameters(), lr=1e-4, capturable=True, fused=True)
         train = hptr.graphs.capture_train_step(model.train(), opt, lambda out: my_loss(out, target), **batch)
         for batch in loader:                      # padded to the captured sizes
             loss = train(**batch)                 # static: clone it to keep it
 
-    The eager step is bound by the host (~3000 small launches for the WOMD model: ~140-175 ms a
-    step on the device machine of session 29, whichever backend); a replay launches none of them
-    (13.0 ms for the triton backend, 18.3 for the reference, bf16, 64 agents, H200).
+    The eager step is bound by the host (~2300-3300 small launches for the WOMD model: 90-115 ms a
+    step on the H100 machine of session 34); a replay launches none of them (10.9 ms for the
+    triton backend, 17.8 for the reference, bf16, 64 agents, H100). ``fused=True``: the foreach
+    capturable AdamW raises its bias corrections one parameter at a time, two launches each
+    (1.7 ms of that step in the graph).
 
     What the capture fixes and what it does not:
 

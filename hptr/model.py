@@ -88,6 +88,68 @@ class AgentAnchors(nn.Module):
         return x.masked_fill(agent_invalid[:, :, None, None], 0.0)
 
 
+# The streaming step's five neighbour selections fill 40-64 programs each on a GPU of 132 SMs and
+# depend on no feature: on a side stream they overlap the encoders and the enhance-TL layers
+# (docs/perf-notes.md, v19). False runs them in line (A/B runs; the values are the same).
+SELECTIONS_ON_SIDE_STREAM = True
+_SIDE_STREAMS: Dict[torch.device, "torch.cuda.Stream"] = {}  # made at first use, never at import
+
+
+class _SideStream:
+    """Work forked from the current CUDA stream onto a side stream, awaited through events.
+
+    ``with side:`` runs its block on the side stream (after everything queued so far on the
+    current one); ``record(*tensors)`` marks a point there and keeps the tensors' memory from
+    being reused before the current stream is done with them; ``wait(point)`` makes the current
+    stream wait for it; ``join()`` waits for all of it (a capture must end with every forked
+    stream joined). In line (CPU, under torch.compile, or switched off), each of these is a no-op.
+    """
+
+    def __init__(self, main=None, side=None) -> None:
+        self.main, self.side, self._context = main, side, None
+
+    @classmethod
+    def fork(cls, device: torch.device) -> "_SideStream":
+        if not (SELECTIONS_ON_SIDE_STREAM and device.type == "cuda" and not torch.compiler.is_compiling()):
+            return cls()
+        main = torch.cuda.current_stream(device)
+        side = _SIDE_STREAMS.get(device)
+        if side is None:
+            side = _SIDE_STREAMS[device] = torch.cuda.Stream(device)
+        if side.stream_id == main.stream_id:  # streams come from a pool: the step may run on ours
+            return cls()
+        side.wait_stream(main)
+        return cls(main, side)
+
+    def __enter__(self) -> "_SideStream":
+        if self.side is not None:
+            self._context = torch.cuda.stream(self.side)
+            self._context.__enter__()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._context is not None:
+            self._context.__exit__(*exc)
+            self._context = None
+
+    def record(self, *tensors: Tensor):
+        if self.side is None:
+            return None
+        for t in tensors:
+            t.record_stream(self.main)  # made on the side stream, read on the main one
+        event = torch.cuda.Event()
+        event.record(self.side)
+        return event
+
+    def wait(self, event) -> None:
+        if event is not None:
+            self.main.wait_event(event)
+
+    def join(self) -> None:
+        if self.side is not None:
+            self.main.wait_stream(self.side)
+
+
 class HPTR(nn.Module):
     """HPTR for motion prediction; ``HPTR()`` is the paper's WOMD configuration (15,141,841 parameters).
 
@@ -278,37 +340,53 @@ class HPTR(nn.Module):
         # traffic lights: one token per (step, light), the current step in the WOMD setting
         tl_valid, tl_attr, tl_pose = tl_valid.flatten(1, 2), tl_attr.flatten(1, 2), tl_pose.flatten(1, 2)
         tl_invalid = ~tl_valid
+        # The neighbour selections need only poses and masks: on CUDA they run on a side stream
+        # while the encoders and the first layers run (_SideStream), each awaited just before use.
+        side = _SideStream.fork(agent_pose.device)
+        with side:
+            tl_self_knn = self._select(tl_pose, tl_pose, self.k_tl_self, tl_invalid, tl_invalid, self.dist_limit_tl)
+            tl_map_knn = self._select(tl_pose, map_pose, self.k_tl_map, map_invalid, tl_invalid, self.dist_limit_tl)
+            tl_ready = side.record(*tl_self_knn, *tl_map_knn)
+            # agents: distance limit by type; the token mask as PointNet makes it (a token is
+            # invalid when every history step is)
+            geometry = torch.float64 if agent_pose.dtype == torch.float64 else torch.float32
+            # [B, A]; multiply-and-sum, not a matmul, so that autocast never rounds the limits
+            agent_limit = (agent_type.to(geometry) * self.dist_limit_agent.to(geometry)).sum(-1)
+            select_invalid = ~agent_valid.any(-1)
+            mt_pose = torch.cat([map_pose, tl_pose], dim=1)
+            mt_invalid = torch.cat([map_invalid, tl_invalid], dim=1)
+            agent_self_knn = self._select(agent_pose, agent_pose, self.k_agent_self, select_invalid, select_invalid,
+                                          agent_limit)
+            agent_mt_knn = self._select(agent_pose, mt_pose, self.k_agent_context, mt_invalid, select_invalid,
+                                        agent_limit)
+            agent_ready = side.record(mt_pose, *agent_self_knn, *agent_mt_knn)
+            all_pose = torch.cat([mt_pose, agent_pose], dim=1)
+            all_invalid = torch.cat([mt_invalid, select_invalid], dim=1)
+            anchor_knn = self._select(agent_pose, all_pose, self.k_anchor_context, all_invalid, select_invalid,
+                                      agent_limit)
+            anchor_ready = side.record(all_pose, *anchor_knn)
+
+        # the encoders first (independent of each other): the selections have that long to finish
         tl_emb = self.tl_encoder(tl_attr, invalid=tl_invalid)
-        tl_self_knn = self._select(tl_pose, tl_pose, self.k_tl_self, tl_invalid, tl_invalid, self.dist_limit_tl)
-        tl_map_knn = self._select(tl_pose, map_pose, self.k_tl_map, map_invalid, tl_invalid, self.dist_limit_tl)
+        agent_emb, agent_valid, agent_invalid = self.agent_encoder(agent_attr, agent_valid, with_invalid=True)
+
+        side.wait(tl_ready)
         for layer, map_ctx in zip(self.enhance_tl, map_enc.context_tl):
             tl_emb = layer(tl_emb, tl_pose, map_ctx, map_pose, tl_map_knn, self_knn=tl_self_knn, x_invalid=tl_invalid)
 
-        # agents: distance limit by type
-        agent_emb, agent_valid, agent_invalid = self.agent_encoder(agent_attr, agent_valid, with_invalid=True)
-        geometry = torch.float64 if agent_pose.dtype == torch.float64 else torch.float32
-        # [B, A]; multiply-and-sum, not a matmul, so that autocast never rounds the limits
-        agent_limit = (agent_type.to(geometry) * self.dist_limit_agent.to(geometry)).sum(-1)
-        mt_pose = torch.cat([map_pose, tl_pose], dim=1)
-        mt_invalid = torch.cat([map_invalid, tl_invalid], dim=1)
-        agent_self_knn = self._select(agent_pose, agent_pose, self.k_agent_self, agent_invalid, agent_invalid,
-                                      agent_limit)
-        agent_mt_knn = self._select(agent_pose, mt_pose, self.k_agent_context, mt_invalid, agent_invalid,
-                                    agent_limit)
+        side.wait(agent_ready)
         for layer, map_ctx in zip(self.enhance_agent, map_enc.context_agent):
             ctx = torch.cat([map_ctx, layer.context_norm(tl_emb)], dim=1)
             agent_emb = layer(agent_emb, agent_pose, ctx, mt_pose, agent_mt_knn, self_knn=agent_self_knn,
                               x_invalid=agent_invalid)
 
         # anchors of each agent attend to all tokens through the agent's neighbours
-        all_pose = torch.cat([mt_pose, agent_pose], dim=1)
-        all_invalid = torch.cat([mt_invalid, agent_invalid], dim=1)
-        anchor_knn = self._select(agent_pose, all_pose, self.k_anchor_context, all_invalid, agent_invalid,
-                                  agent_limit)
         x = self.anchors(agent_emb, agent_type.to(agent_emb.dtype), agent_invalid=agent_invalid)  # [B, A, G, D]
+        side.wait(anchor_ready)
         for layer, map_ctx in zip(self.anchor_decoder, map_enc.context_anchor):
             ctx = torch.cat([map_ctx, layer.context_norm(tl_emb), layer.context_norm(agent_emb)], dim=1)
             x = layer(x, agent_pose, ctx, all_pose, anchor_knn)  # anchors of padding agents are not zeroed
+        side.join()
 
         head_invalid = agent_invalid[:, :, None]
         conf = self.confidence_head(x, invalid=head_invalid).squeeze(-1)

@@ -491,6 +491,40 @@ def test_cuda_step_replay_equals_eager(backend, precision):
 
 @needs_cuda
 @pytest.mark.parametrize("backend", ["reference", "triton"])
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_cuda_selections_on_side_stream_equal_in_line(backend, precision, monkeypatch):
+    """The step's neighbour selections on a side stream (hptr.model.SELECTIONS_ON_SIDE_STREAM)
+    give bitwise the in-line results, eager and graphed: the same kernels on the same inputs, so
+    any difference is a missing wait (a layer reading a selection before it is written) or
+    memory reused too early (junk allocations between the calls would show it)."""
+    seed = fresh_seed()
+    model, inputs, session = _cuda_session(seed, backend, A=9, M=40)
+
+    def autocast():
+        return torch.autocast("cuda", dtype=torch.bfloat16, enabled=precision == "bf16")
+
+    def run_both(side_stream):
+        monkeypatch.setattr(hptr.model, "SELECTIONS_ON_SIDE_STREAM", side_stream)
+        with autocast():
+            graphed = graphs.capture_step(session, {k: inputs[k] for k in STEP_KEYS})
+        out = []
+        for i in range(3):
+            new = {k: v.cuda() for k, v in _new_step_inputs({k: v.cpu() for k, v in inputs.items()}, seed + i).items()}
+            junk = torch.randn(1 << 20, device="cuda")
+            with torch.no_grad(), autocast():
+                eager = [t.clone() for t in session.step(*(new[k] for k in STEP_KEYS))]
+            del junk
+            out.append((eager, [t.clone() for t in graphed(**{k: new[k] for k in STEP_KEYS})]))
+        return out
+
+    side, in_line = run_both(True), run_both(False)
+    for i, ((eager_s, graph_s), (eager_l, graph_l)) in enumerate(zip(side, in_line)):
+        for name, a, b in [("eager", eager_s, eager_l), ("graphed", graph_s, graph_l)]:
+            assert all(torch.equal(x, y) for x, y in zip(a, b)), f"{backend} {precision} {name} call {i} (seed {seed})"
+
+
+@needs_cuda
+@pytest.mark.parametrize("backend", ["reference", "triton"])
 def test_cuda_offline_forward_replay_equals_eager(backend):
     """The whole model on a fixed-size scene as one graph (bench_hptr's offline_graphed): the map
     encoding has no host synchronisation either."""

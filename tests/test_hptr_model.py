@@ -675,3 +675,14 @@ def test_linear_relu_is_relu_of_the_layer():
                 got = linear_relu(lin, inp)
             assert "_addmm_activation" not in ops and "relu" in ops, ops
             assert torch.equal(got, F.relu(lin(inp)))
+
+
+def test_side_stream_is_in_line_off_cuda():
+    """On the CPU (and under torch.compile, or switched off) the selections' side stream is a
+    no-op: the same calls in the same order."""
+    side = hptr.model._SideStream.fork(torch.device("cpu"))
+    with side:
+        t = torch.zeros(3)
+    assert side.side is None and side.record(t) is None
+    side.wait(None)
+    side.join()

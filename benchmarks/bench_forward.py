@@ -34,6 +34,7 @@ import statistics
 import sys
 import time
 import traceback
+import weakref
 import zlib
 from pathlib import Path
 from typing import Callable, Dict, List, Optional
@@ -764,7 +765,7 @@ def capture_graph(fn: Callable[[], object], warmup: int = 3) -> "torch.cuda.CUDA
     As ``hptr.graphs`` captures: the KNARPE weight-derived tensors are pinned, not recomputed in
     the graph; ``graph.refresh_and_replay`` is the replay a user makes (pins refreshed first)."""
     from knarpe_kernels.derived import DerivedPins, pinned_for_capture
-    from knarpe_kernels.dispatch import graph_mode
+    from knarpe_kernels.dispatch import gc_paused, graph_mode
 
     stream = torch.cuda.Stream()
     stream.wait_stream(torch.cuda.current_stream())
@@ -775,13 +776,14 @@ def capture_graph(fn: Callable[[], object], warmup: int = 3) -> "torch.cuda.CUDA
     torch.cuda.synchronize()
     graph = torch.cuda.CUDAGraph()
     pins = DerivedPins()
-    with graph_mode(), pinned_for_capture(pins), torch.cuda.graph(graph):
+    with gc_paused(), graph_mode(), pinned_for_capture(pins), torch.cuda.graph(graph):
         graph.static_output = fn()  # kept with the graph, whose pool holds its memory
     graph.derived_pins = pins
+    graph_ref = weakref.ref(graph)  # no cycle: a dropped graph is freed at once, not by a later collection
 
     def refresh_and_replay():
         pins.refresh()
-        graph.replay()
+        graph_ref().replay()
 
     graph.refresh_and_replay = refresh_and_replay
     graph.replay()

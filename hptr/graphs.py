@@ -68,7 +68,7 @@ import torch.utils._pytree as pytree
 from torch import Tensor
 
 from knarpe_kernels.derived import DerivedPins, pinned_for_capture
-from knarpe_kernels.dispatch import graph_mode
+from knarpe_kernels.dispatch import gc_paused, graph_mode
 
 from .model import MapEncoding
 from .stream import StreamSession
@@ -249,7 +249,7 @@ class _CudaGraphRunner:
             torch.cuda.current_stream().wait_stream(side)
             torch.cuda.synchronize()
             graph = torch.cuda.CUDAGraph()
-            with torch.cuda.graph(graph, pool=self.pool_handle), context():
+            with gc_paused(), torch.cuda.graph(graph, pool=self.pool_handle), context():
                 out = run()
             self.graph = graph
             return out

@@ -18,13 +18,14 @@ which no graph can follow. ``hptr.graphs`` does both for every graph it captures
 ``torch.cuda.graph`` capture can too::
 
     pins = DerivedPins()
-    with pinned_for_capture(pins), torch.cuda.graph(g):
+    with gc_paused(), pinned_for_capture(pins), torch.cuda.graph(g):
         out = attn(q, kv, q_pose, kv_pose, 36)
     ...
     pins.refresh(); g.replay()
 
 (``knarpe_kernels.graph_mode()`` around the warm-up and the capture adds the graphs' launch
-plans; docs/integration.md, "CUDA graphs".)
+plans, ``knarpe_kernels.gc_paused()`` keeps Python's cycle collector out of the capture;
+docs/integration.md, "CUDA graphs".)
 """
 
 from __future__ import annotations

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import gc
 import importlib.util
 import logging
 import os
@@ -128,6 +129,28 @@ def graph_mode(enabled: bool = True) -> Iterator[None]:
         yield
     finally:
         _GRAPH_MODE.on = before
+
+
+@contextlib.contextmanager
+def gc_paused() -> Iterator[None]:
+    """Collect Python's reference cycles now, then keep the cyclic collector off until the block
+    ends. Wrap a CUDA-graph capture in it (``hptr.graphs`` does): torch's ``torch.cuda.graph`` no
+    longer collects before a capture, so a dead cycle that holds an earlier graph, its memory pool
+    or its events (a graph object referenced by its own replay closure, say) can be destroyed by a
+    collection that happens to run in the middle of the capture, and CUDA calls made from a
+    finaliser there can invalidate it. (Session 34, H100: one layer capture, made after a dozen
+    others in one process, was invalidated; alone it passed every retry. A collection
+    mid-capture is the likeliest cause found, not a confirmed one.) The collection costs
+    milliseconds to tens of milliseconds, once per capture. Nests; restores the collector's
+    state on exit."""
+    was_enabled = gc.isenabled()
+    gc.collect()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was_enabled:
+            gc.enable()
 
 
 def graph_mode_on() -> bool:

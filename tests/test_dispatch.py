@@ -226,3 +226,37 @@ def test_knarpe_log_debug_prints_the_choice():
     assert r.returncode == 0, r.stderr[-3000:]
     assert "[knarpe]" in r.stderr and "backend 'reference'" in r.stderr, r.stderr[-3000:]
     assert "triton: not used" in r.stderr, r.stderr[-3000:]
+
+
+def test_gc_paused_collects_first_then_keeps_the_collector_off():
+    """A CUDA-graph capture runs inside gc_paused: dead cycles (an earlier graph held by its own
+    replay closure) are collected before it, never by a collection in the middle of it."""
+    import gc
+    import weakref
+
+    class Node:
+        pass
+
+    node = Node()
+    node.self = node  # a dead cycle once the name goes
+    alive = weakref.ref(node)
+    del node
+    assert gc.isenabled()
+    with kk.gc_paused():
+        assert alive() is None  # collected on entry
+        assert not gc.isenabled()
+        with kk.gc_paused():
+            assert not gc.isenabled()
+        assert not gc.isenabled()  # the inner exit keeps the outer pause
+    assert gc.isenabled()
+    with pytest.raises(RuntimeError, match="inside"):
+        with kk.gc_paused():
+            raise RuntimeError("inside")
+    assert gc.isenabled()
+    gc.disable()
+    try:
+        with kk.gc_paused():
+            pass
+        assert not gc.isenabled()  # a caller's own pause is left as it was
+    finally:
+        gc.enable()

@@ -21,7 +21,7 @@ from torch.nn.utils import parameters_to_vector
 import hptr
 import hptr.graphs as graphs
 from helpers import fresh_seed, generator, rel_err
-from knarpe_kernels import KnarpeAttention
+from knarpe_kernels import KnarpeAttention, gc_paused
 from test_hptr_model import MAP_KEYS, SMALL, STEP_KEYS, make_inputs, small_model
 from test_hptr_stream import _new_step_inputs
 
@@ -632,7 +632,7 @@ def _raw_capture(fn, mode, before_capture=lambda: None):
     torch.cuda.synchronize()
     graph = torch.cuda.CUDAGraph()
     before_capture()
-    with mode(), torch.cuda.graph(graph):
+    with gc_paused(), mode(), torch.cuda.graph(graph):
         out = fn()
     return graph, out
 

@@ -635,7 +635,7 @@ def test_cuda_graph_dropout_mask_changes_per_replay():
             attn(q, kv, qp, kp, 8)
     torch.cuda.current_stream().wait_stream(s)
     graph = torch.cuda.CUDAGraph()
-    with torch.cuda.graph(graph), torch.no_grad():
+    with kk.gc_paused(), torch.cuda.graph(graph), torch.no_grad():
         static_out = attn(q, kv, qp, kp, 8)
     graph.replay()
     a = static_out.clone()

@@ -11,16 +11,16 @@
 # BASELINE_DIR: a copy of an older commit's knarpe_kernels, benchmarks and hptr (e.g.
 # `git archive <commit> knarpe_kernels benchmarks hptr | tar -x -C .scratch/base`), carried to
 # the device; KNARPE_REFERENCE_DIR must name a copy of ../shared/reference there too.
-# Knobs (defaults: what session 32 left unmeasured or unconfirmed):
+# Knobs (defaults: what session 34 left unmeasured or unconfirmed):
 #   GT_FILES / GT_K   test files (comma list) and pytest -k of the GPU-test part
-#                     (test_hptr_graphs.py,test_triton_knn.py; "split_lists or graph_mode or
-#                     q_invalid": the layer captures that failed in session 32, v18's q_invalid
-#                     in the compiled selection kernels)
-#   LAYER_SHARE       the layer part's share (percent) of the time left when it starts (45; 0: skip)
+#                     (test_hptr_graphs.py,test_ops.py; "cuda": every capture test, now inside
+#                     gc_paused, the side-stream selections, the compiled calls)
+#   LAYER_SHARE       the layer part's share (percent) of the time left when it starts (45; 0: skip;
+#                     it needs ~370 s for every row: session 34)
 #   FROZEN_MEASURES   compiled streaming steps, triton backend (empty by default: session 32
 #                     measured them slower than the plain graphed step)
 #   TRAIN_SCENES / TRAIN_MEASURES   the training part (64x1024,256x1024;
-#                     train,train_graphed,train_compiled_graphed)
+#                     train_graphed,train_compiled_graphed: the compiled one never measured)
 #   TRAIN_SHARE       its share (percent) of the time left when it starts (55)
 #   BIG_SCENES / BIG_MEASURES   the last part (512x1024,64x4096,128x1024;
 #                     stream_graphed,offline_graphed,train_graphed)
@@ -39,14 +39,14 @@ if [ "$TOTAL" -ge 450 ]; then
     --dtypes bf16 --budget-s "$B" --out "$OUT"/hn > "$OUT"/hn.log 2>&1; echo "hn rc $? left $(left)"
 fi
 if [ -n "$BASE" ] && [ -d "$BASE" ]; then
-  B=$(cap $(( TOTAL * 12 / 100 )) 70)
+  B=$(cap $(( TOTAL * 15 / 100 )) 95)  # its first item compiles the tree's kernels (~60 s, session 34)
   (cd "$BASE" && timeout $((B + 10)) python benchmarks/bench_hptr.py --quick --measures stream_graphed,kernels \
     --dtypes bf16 --budget-s "$B" --out "$OUT"/ho > "$OUT"/ho.log 2>&1); echo "ho rc $? left $(left)"
 fi
 L=$(left); B=$(cap $(( L * 38 / 100 )) 200)
 if [ "$B" -gt 50 ]; then
-  KNARPE_GPU_TEST_FILES=${GT_FILES:-tests/test_hptr_graphs.py,tests/test_triton_knn.py} \
-    KNARPE_GPU_TEST_K=${GT_K:-split_lists or graph_mode or q_invalid} \
+  KNARPE_GPU_TEST_FILES=${GT_FILES:-tests/test_hptr_graphs.py,tests/test_ops.py} \
+    KNARPE_GPU_TEST_K=${GT_K:-cuda} \
     timeout "$B" python benchmarks/gpu_check.py --out "$OUT"/gt --quick --no-compile --only gputests \
     --budget-s $((B - 10)) > "$OUT"/gt.log 2>&1; echo "gt rc $? left $(left)"
 fi
@@ -70,7 +70,7 @@ fi
 L=$(left); B=$(( L * ${TRAIN_SHARE:-55} / 100 ))
 if [ "$B" -gt 80 ]; then
   timeout "$B" python benchmarks/bench_hptr.py --scenes "${TRAIN_SCENES:-64x1024,256x1024}" \
-    --measures "${TRAIN_MEASURES:-train,train_graphed,train_compiled_graphed}" --dtypes bf16 \
+    --measures "${TRAIN_MEASURES:-train_graphed,train_compiled_graphed}" --dtypes bf16 \
     --budget-s $((B - 50)) --out "$OUT"/ht > "$OUT"/ht.log 2>&1; echo "ht rc $? left $(left)"
 fi
 L=$(left); B=$(( L - 15 ))

@@ -22,6 +22,7 @@ attention output is exactly 0, as in the published code (where their distances a
 from __future__ import annotations
 
 import dataclasses
+import threading
 from typing import Dict, List, Optional, Sequence, Tuple
 
 import torch
@@ -92,7 +93,7 @@ class AgentAnchors(nn.Module):
 # depend on no feature: on a side stream they overlap the encoders and the enhance-TL layers
 # (docs/perf-notes.md, v19). False runs them in line (A/B runs; the values are the same).
 SELECTIONS_ON_SIDE_STREAM = True
-_SIDE_STREAMS: Dict[torch.device, "torch.cuda.Stream"] = {}  # made at first use, never at import
+_SIDE_STREAMS = threading.local()  # per thread and device, made at first use (never at import)
 
 
 class _SideStream:
@@ -113,9 +114,11 @@ class _SideStream:
         if not (SELECTIONS_ON_SIDE_STREAM and device.type == "cuda" and not torch.compiler.is_compiling()):
             return cls()
         main = torch.cuda.current_stream(device)
-        side = _SIDE_STREAMS.get(device)
+        # per thread: another thread's step (or its capture) never queues work on this one's stream
+        streams = _SIDE_STREAMS.__dict__.setdefault("by_device", {})
+        side = streams.get(device)
         if side is None:
-            side = _SIDE_STREAMS[device] = torch.cuda.Stream(device)
+            side = streams[device] = torch.cuda.Stream(device)
         if side.stream_id == main.stream_id:  # streams come from a pool: the step may run on ours
             return cls()
         side.wait_stream(main)

@@ -686,3 +686,98 @@ def test_side_stream_is_in_line_off_cuda():
     assert side.side is None and side.record(t) is None
     side.wait(None)
     side.join()
+
+
+class _MadeInside(torch.overrides.TorchFunctionMode):
+    """Collects the ids of the tensors torch functions return while it is active."""
+
+    def __init__(self, made):
+        super().__init__()
+        self.made = made
+
+    def __torch_function__(self, func, types, args=(), kwargs=None):
+        out = func(*args, **(kwargs or {}))
+        for t in (out if isinstance(out, (tuple, list)) else (out,)):
+            if isinstance(t, torch.Tensor):
+                self.made.add(id(t))
+        return out
+
+
+class _RecordingSideStream(hptr.model._SideStream):
+    """A CPU stand-in for the CUDA side stream that logs what the step asks of it, and which
+    tensors its block made (those the main stream may read only once recorded and awaited)."""
+
+    def __init__(self, log):
+        super().__init__()
+        self.log, self.inside, self.made = log, False, set()
+
+    def __enter__(self):
+        self.inside = True
+        self.log.append(("enter",))
+        self._mode = _MadeInside(self.made)
+        self._mode.__enter__()
+        return self
+
+    def __exit__(self, *exc):
+        self._mode.__exit__(*exc)
+        self.inside = False
+        self.log.append(("exit",))
+
+    def record(self, *tensors):
+        point = len([e for e in self.log if e[0] == "record"])
+        self.log.append(("record", point, {id(t) for t in tensors}))
+        return point
+
+    def wait(self, point):
+        self.log.append(("wait", point))
+
+    def join(self):
+        self.log.append(("join",))
+
+
+def test_step_waits_for_each_selection_before_its_layers(monkeypatch):
+    """The order the side stream relies on, checked on the CPU: every selection runs inside the
+    side block, every tensor a layer reads from it was recorded (kept for the main stream), each
+    group is awaited before the first layer that reads it, and the step joins at the end."""
+    model = small_model(fresh_seed())
+    inputs = make_inputs(fresh_seed())
+    with torch.no_grad():
+        session = model.stream(*(inputs[k] for k in MAP_KEYS))  # the map's own selection: in line
+    log = []
+    side = _RecordingSideStream(log)
+    monkeypatch.setattr(hptr.model._SideStream, "fork", classmethod(lambda cls, device: side))
+    select = model._select
+
+    def logged_select(*args, **kwargs):
+        assert side.inside, "a selection ran outside the side stream's block"
+        out = select(*args, **kwargs)
+        log.append(("select", {id(t) for t in out}))
+        return out
+
+    monkeypatch.setattr(model, "_select", logged_select)
+    for block in ("enhance_tl", "enhance_agent", "anchor_decoder"):
+        for layer in getattr(model, block):
+            def hook(module, args, block=block):
+                # (x, pose, context, context pose, knn, ...): the side-stream tensors are the poses and knn
+                used = {id(t) for t in (args[3], *args[4]) if isinstance(t, torch.Tensor)}
+                log.append(("layer", block, used))
+            layer.register_forward_pre_hook(hook)
+    with torch.no_grad():
+        session.step(*(inputs[k] for k in STEP_KEYS))
+
+    kinds = [e[0] for e in log]
+    assert kinds[0] == "enter" and kinds[-1] == "join" and kinds.count("select") == 5
+    recorded = set().union(*(e[2] for e in log if e[0] == "record"))
+    selected = set().union(*(e[1] for e in log if e[0] == "select"))
+    assert selected <= recorded
+    waited = set()
+    first_wait = {"enhance_tl": 0, "enhance_agent": 1, "anchor_decoder": 2}
+    for e in log:
+        if e[0] == "wait":
+            waited.add(e[1])
+        if e[0] == "layer":
+            assert first_wait[e[1]] in waited, f"{e[1]} ran before its selections were awaited"
+            side_made = e[2] & (recorded | selected | side.made)
+            assert side_made <= recorded, f"{e[1]} reads a tensor the side block made but never recorded"
+            points = [r[1] for r in log if r[0] == "record" and r[2] & side_made]
+            assert all(p in waited for p in points), f"{e[1]} reads a side-stream tensor not yet awaited"

@@ -110,9 +110,13 @@ class _SideStream:
         self.main, self.side, self._context = main, side, None
 
     @classmethod
-    def fork(cls, device: torch.device) -> "_SideStream":
-        if not (SELECTIONS_ON_SIDE_STREAM and device.type == "cuda" and not torch.compiler.is_compiling()):
+    def fork(cls, like: Tensor) -> "_SideStream":
+        """A side stream of ``like``'s device; in line unless ``like`` is a plain CUDA tensor
+        outside a trace (fake and functional tensors of torch.compile / export are subclasses)."""
+        if not (SELECTIONS_ON_SIDE_STREAM and type(like) is torch.Tensor and like.is_cuda
+                and not torch.compiler.is_compiling()):
             return cls()
+        device = like.device
         main = torch.cuda.current_stream(device)
         # per thread: another thread's step (or its capture) never queues work on this one's stream
         streams = _SIDE_STREAMS.__dict__.setdefault("by_device", {})
@@ -345,7 +349,7 @@ class HPTR(nn.Module):
         tl_invalid = ~tl_valid
         # The neighbour selections need only poses and masks: on CUDA they run on a side stream
         # while the encoders and the first layers run (_SideStream), each awaited just before use.
-        side = _SideStream.fork(agent_pose.device)
+        side = _SideStream.fork(agent_pose)
         with side:
             tl_self_knn = self._select(tl_pose, tl_pose, self.k_tl_self, tl_invalid, tl_invalid, self.dist_limit_tl)
             tl_map_knn = self._select(tl_pose, map_pose, self.k_tl_map, map_invalid, tl_invalid, self.dist_limit_tl)

@@ -680,7 +680,7 @@ def test_linear_relu_is_relu_of_the_layer():
 def test_side_stream_is_in_line_off_cuda():
     """On the CPU (and under torch.compile, or switched off) the selections' side stream is a
     no-op: the same calls in the same order."""
-    side = hptr.model._SideStream.fork(torch.device("cpu"))
+    side = hptr.model._SideStream.fork(torch.zeros(2))
     with side:
         t = torch.zeros(3)
     assert side.side is None and side.record(t) is None
@@ -745,7 +745,7 @@ def test_step_waits_for_each_selection_before_its_layers(monkeypatch):
         session = model.stream(*(inputs[k] for k in MAP_KEYS))  # the map's own selection: in line
     log = []
     side = _RecordingSideStream(log)
-    monkeypatch.setattr(hptr.model._SideStream, "fork", classmethod(lambda cls, device: side))
+    monkeypatch.setattr(hptr.model._SideStream, "fork", classmethod(lambda cls, like: side))
     select = model._select
 
     def logged_select(*args, **kwargs):

@@ -93,12 +93,7 @@ def run_ab(ctx: Ctx) -> None:
                             row["attention_ms"] = bench(ctx, lambda: module(*args, knn=knn))["ms"]
                             full = lambda: module(*args, case.k, kv_invalid=scene["kv_invalid"])  # noqa: E731
                             row["call_ms"] = bench(ctx, full)["ms"]
-                            if ctx.is_cuda:
-                                graph = capture_graph(full)  # held while timed: the replay refers to it weakly
-                                row["graph_ms"] = bench(ctx, graph.refresh_and_replay)["ms"]
-                                del graph
-                            else:
-                                row["graph_ms"] = None
+                            row["graph_ms"] = bench(ctx, capture_graph(full).refresh_and_replay)["ms"] if ctx.is_cuda else None
                         if case.G > 1:  # forward + backward (the backward kernel has the same variants)
                             with torch.autocast(ctx.device.type, dtype=torch.bfloat16, enabled=dtype is not None):
                                 train = lambda: train_step(module, scene, knn)  # noqa: E731

@@ -34,7 +34,6 @@ import statistics
 import sys
 import time
 import traceback
-import weakref
 import zlib
 from pathlib import Path
 from typing import Callable, Dict, List, Optional
@@ -779,11 +778,10 @@ def capture_graph(fn: Callable[[], object], warmup: int = 3) -> "torch.cuda.CUDA
     with gc_paused(), graph_mode(), pinned_for_capture(pins), torch.cuda.graph(graph):
         graph.static_output = fn()  # kept with the graph, whose pool holds its memory
     graph.derived_pins = pins
-    graph_ref = weakref.ref(graph)  # no cycle: a dropped graph is freed at once, not by a later collection
 
     def refresh_and_replay():
         pins.refresh()
-        graph_ref().replay()
+        graph.replay()
 
     graph.refresh_and_replay = refresh_and_replay
     graph.replay()

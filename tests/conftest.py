@@ -1,12 +1,14 @@
 """Suite-wide set-up: TRITON_INTERPRET's default, the Triton interpreter memo (see
-triton_interpreter_memo.py for why it is safe), announced in pytest's header; failure messages
-printed as they happen on request."""
+triton_interpreter_memo.py for why it is safe) and its bf16 rounding fix (see
+triton_interpreter_rounding.py: fp32 -> bf16 rounds to nearest even, as on the GPU), both
+announced in pytest's header; failure messages printed as they happen on request."""
 
 import os
 
 import torch
 
 import triton_interpreter_memo
+import triton_interpreter_rounding
 
 # Where TRITON_INTERPRET is unset: the compiled kernels on a machine with a CUDA GPU, the
 # interpreter (CPU tensors) elsewhere. The kernel test modules default it to 1 when run alone;
@@ -16,11 +18,14 @@ os.environ.setdefault("TRITON_INTERPRET", "0" if torch.cuda.is_available() else 
 
 def pytest_configure(config):
     triton_interpreter_memo.install()
+    triton_interpreter_rounding.install()
 
 
 def pytest_report_header(config):
     state = "on" if triton_interpreter_memo.installed() else "off (KNARPE_PLAIN_INTERPRETER=1 or another Triton)"
-    return f"knarpe: Triton interpreter memo {state}"
+    rounding = ("to nearest even" if triton_interpreter_rounding.installed()
+                else "Triton's own (KNARPE_PLAIN_INTERPRETER=1 or another Triton)")
+    return f"knarpe: Triton interpreter memo {state}; interpreter fp32 -> bf16 rounding {rounding}"
 
 
 def pytest_runtest_logreport(report):

@@ -44,7 +44,8 @@ def test_add_layer_norm_matches_torch(case_id, lead, D, dtype, affine):
     t, n = add_norm.add_layer_norm(x, a, w, b, 1e-5)
     want_t = x + a
     assert t.dtype == n.dtype == dtype and not t.isnan().any() and not n.isnan().any(), case_id
-    # 16 bits: the interpreter truncates where torch rounds to nearest, one unit of the last place
+    # 16 bits: one unit of the last place (rounding to nearest needs half; the plain interpreter,
+    # KNARPE_PLAIN_INTERPRETER=1, truncates)
     ulp = {torch.float32: 1e-6, torch.bfloat16: 2.0 ** -7, torch.float16: 2.0 ** -10}[dtype]
     assert torch.allclose(t.double(), want_t.double(), rtol=ulp, atol=ulp), case_id
     # the norm of the sum as stored, computed in fp32 and rounded once

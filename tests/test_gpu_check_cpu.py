@@ -15,6 +15,8 @@ os.environ.setdefault("TRITON_INTERPRET", "1")  # before triton is first importe
 
 import pytest  # noqa: E402
 
+from helpers import fresh_seed  # noqa: E402
+
 pytest.importorskip("triton")
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -30,9 +32,10 @@ def _interpreter_env():
 
 def test_ab_phase_runs_and_every_variant_matches_the_reference(tmp_path):
     env = _interpreter_env()
+    seed = fresh_seed() % (1 << 24)
     cmd = [sys.executable, str(ROOT / "benchmarks" / "gpu_check.py"), "--device", "cpu", "--quick", "--only", "ab",
            "--out", str(tmp_path), "--budget-s", "400", "--rep-ms", "0", "--warmup-ms", "0",
-           "--cases", "enhance-TL,anchor-to-all B=1"]
+           "--cases", "enhance-TL,anchor-to-all B=1", "--seed", str(seed)]
     proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     (path,) = tmp_path.glob("*-ab.json")
@@ -40,12 +43,12 @@ def test_ab_phase_runs_and_every_variant_matches_the_reference(tmp_path):
     kernels = {(r["case"], r["variant"], r["kernel"]) for r in rows}
     assert len(kernels) == 12, kernels  # 2 dtypes x (G = 1: 2 kernels, G = 6: 4 variants)
     for r in rows:
-        assert r["status"] == "ok", r
+        assert r["status"] == "ok", f"--seed {seed}: {r}"
         bound = 1e-5 if r["variant"] == "fp32" else 1e-2
-        assert r["rel_err"] <= bound, r
-        assert r["dtype"] == ("torch.float32" if r["variant"] == "fp32" else "torch.bfloat16"), r
+        assert r["rel_err"] <= bound, f"--seed {seed}: {r}"
+        assert r["dtype"] == ("torch.float32" if r["variant"] == "fp32" else "torch.bfloat16"), f"--seed {seed}: {r}"
         if r["case"].startswith("anchor"):  # G = 6: forward + backward too
-            assert r["grad_rel_err"] <= (1e-4 if r["variant"] == "fp32" else 2e-2), r
+            assert r["grad_rel_err"] <= (1e-4 if r["variant"] == "fp32" else 2e-2), f"--seed {seed}: {r}"
     assert "KERNEL VARIANTS" in (tmp_path / "summary.txt").read_text()
 
 

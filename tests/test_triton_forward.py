@@ -257,7 +257,8 @@ def test_value_epilogue_writes_kept_columns(case_id, S, H, DH, dtype):
     C = attention_fwd.kept_columns(H, dtype)
     assert ext.shape == (B, M, G, D + C) and ext.dtype == dtype and (D + C) * dtype.itemsize % 16 == 0
     assert torch.equal(ext[..., :D], plain) and torch.equal(lse1, lse0) and torch.equal(kept1, kept0)
-    # one rounding of kept (the interpreter truncates bf16 where torch rounds to nearest)
+    # one rounding of kept (to nearest on the GPU and under the suite's interpreter fix; a unit of
+    # the last place allows the plain interpreter's truncation, KNARPE_PLAIN_INTERPRETER=1)
     ulp = 2.0 ** (-7 if dtype == torch.bfloat16 else -10)
     assert torch.allclose(ext[..., D:D + H].float(), kept0, rtol=ulp, atol=0.0)
     assert torch.equal(ext[..., D + H:], torch.zeros_like(ext[..., D + H:]))
@@ -400,6 +401,35 @@ def test_autocast_bf16_matches_linear_dtype_behaviour():
         linear = torch.nn.functional.linear(scene["q"], fast.out_proj_weight)
     assert out.dtype == linear.dtype == torch.bfloat16
     assert rel_err(out, expect) <= 2e-2, f"seed={seed}"
+
+
+@pytest.mark.parametrize("grad", [False, True], ids=["inference", "training"])
+@pytest.mark.parametrize("G", [None, 6], ids=["G1", "G6"])
+def test_autocast_bf16_error_is_the_reference_backends(G, grad):
+    """Under bf16 autocast the kernels are as accurate as the reference backend under the same
+    autocast, both against float64: no extra rounding of their own (the 16-bit inference path
+    rounds sigma for its value epilogue, a GEMM-sized rounding). Kernel / reference error ratio
+    over 150 seeds of each parametrisation: at most 1.09 (errors <= 6e-3); with the interpreter's
+    own truncating bf16 conversions it was ~2 (tests/triton_interpreter_rounding.py)."""
+    seed = fresh_seed()
+    D, H, k = 32, 2, 13
+    scene = make_scene(seed, B=1, M=6, N=40, D=D, G=G, dtype=torch.float32, pose_dtype=torch.float32,
+                       kv_invalid_frac=0.1)
+    params = make_params(seed, D, dtype=torch.float32)
+    fast = load_params(kk.KnarpeAttention(D, H, backend="triton"), params)
+    ref = load_params(kk.KnarpeAttention(D, H, backend="reference"), params)
+    ref64 = load_params(kk.KnarpeAttention(D, H, backend="reference").double(), params)
+    knn = kk.knn_select(scene["q_pose"], scene["kv_pose"], k, kv_invalid=scene["kv_invalid"], backend="reference")
+    poses = (scene["q_pose"], scene["kv_pose"])
+    with torch.no_grad():
+        expect = ref64(scene["q"].double(), scene["kv"].double(), *poses, knn=knn)
+    q = scene["q"].clone().requires_grad_(grad)
+    with torch.set_grad_enabled(grad), torch.autocast("cpu", dtype=torch.bfloat16):
+        got = fast(q, scene["kv"], *poses, knn=knn)
+        want = ref(q, scene["kv"], *poses, knn=knn)
+    assert got.dtype == want.dtype == torch.bfloat16
+    err, ref_err = rel_err(got.detach(), expect), rel_err(want.detach(), expect)
+    assert ref_err > 0 and err <= 1.5 * ref_err and err <= 1e-2, f"kernel {err:.2e}, reference {ref_err:.2e}, seed={seed}"
 
 
 def test_non_contiguous_inputs():

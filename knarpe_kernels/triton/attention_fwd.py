@@ -1017,7 +1017,8 @@ def _value_epilogue_kernel(z_ptr, sigma_ptr, lse_ptr, kept_ptr, wv_ptr, z_all_pt
     tl.store(row[:, None] + h * DH + e[None, :], z_all.to(z_all_ptr.dtype.element_ty),
              mask=q_ok[:, None] & (e < DH)[None, :])
     if KEPT_COLS > 0:
-        # rounded to nearest even, as torch's cast of kept was (the interpreter truncates bf16 stores)
+        # rounded to nearest even, as torch's cast of kept was (Triton 3.6's interpreter ignores the
+        # mode and truncates; the test suite makes it round, tests/triton_interpreter_rounding.py)
         tl.store(row + H * DH + h, kept_acc.to(z_all_ptr.dtype.element_ty, fp_downcast_rounding="rtne"), mask=q_ok)
         if KEPT_COLS > H:
             p = tl.arange(0, KEPT_PAD_P2)

@@ -19,7 +19,6 @@ itself (the intra-map encoder), queries go through ``query_norm`` and keys/value
 
 from __future__ import annotations
 
-import math
 from typing import Optional, Sequence, Tuple
 
 import torch
@@ -186,15 +185,29 @@ class MLP(nn.Module):
     def forward(self, x: Tensor, valid: Optional[Tensor] = None, *, invalid: Optional[Tensor] = None) -> Tensor:
         if valid is not None and invalid is not None:
             raise ValueError("MLP takes valid or invalid, not both")
-        last = len(self.linears) - 1
-        for i, layer in enumerate(self.linears):
-            # relu(masked_fill(x, 0)) = masked_fill(relu(x), 0): the final ReLU rides on the GEMM too
-            x = linear_relu(layer, x) if i < last or self.final_relu else layer(x)
         if valid is not None:
             invalid = ~valid
-        if invalid is not None:
-            x = x.masked_fill(invalid[..., None], 0.0)
-        return x
+        last = len(self.linears) - 1
+        for i, layer in enumerate(self.linears[:last]):
+            x = linear_relu(layer, x)
+        layer = self.linears[last]
+        if invalid is not None and self.final_relu:
+            return masked_relu(layer, x, invalid)
+        x = linear_relu(layer, x) if self.final_relu else layer(x)
+        return x if invalid is None else x.masked_fill(invalid[..., None], 0.0)
+
+
+def masked_relu(layer: nn.Module, x: Tensor, invalid: Tensor) -> Tensor:
+    """``relu(layer(x))`` with the rows where ``invalid`` (bool, the output's shape without its
+    last dim) set to 0. relu(masked_fill(y, 0)) = masked_fill(relu(y), 0), gradients included, so
+    the order is free. In inference the ReLU rides on the GEMM (:func:`linear_relu`), then the mask.
+    With autograd, mask first and ReLU in place: autograd then keeps one tensor, the ReLU's output
+    (the mask's backward needs only the mask), instead of the ReLU's output and the masked copy,
+    which the next layer saves as its input. For the WOMD map encoder in bf16 (1024 polylines x 20
+    nodes) that is 10 MiB less per masked node-feature tensor of 256 channels, 5 MiB per 128."""
+    if tracked(x, layer.weight, layer.bias) or torch.compiler.is_compiling():
+        return F.relu(layer(x).masked_fill(invalid[..., None], 0.0), inplace=True)
+    return linear_relu(layer, x).masked_fill(invalid[..., None], 0.0)
 
 
 class PointNet(nn.Module):
@@ -206,8 +219,22 @@ class PointNet(nn.Module):
     valid nodes only. Returns ``(emb [B, P, hidden], token_valid [B, P])`` where a polyline is
     valid if any of its nodes is, and invalid polylines have an all-zero embedding.
 
-    Intermediate pools include the zeroed padding nodes; all features are >= 0 after ReLU, so
-    that equals the max over the valid nodes whenever there is one.
+    Computed without the concatenations (same function, same gradients; fewer bytes):
+
+    * Every pool, the final one included, runs over all L nodes with the padding nodes at 0: all
+      features are >= 0 after ReLU, so that equals the max over the valid nodes whenever there is
+      one, and 0 (the all-zero embedding) for a polyline with none. The gradients are those of
+      the max over the valid nodes too: the two differ only in how a max of 0 shares its gradient
+      among ties, and every 0 entry is a ReLU output at 0 or a masked node, which pass none back.
+    * A stage after the first applies its linear to ``[f, pool(f)]`` as ``W_f f + (W_p pool(f) + b)``,
+      the second term once per polyline, broadcast over its nodes.
+    * The final max over ``[f, pool(f)]`` is ``[pool(f), pool(f)]``.
+
+    With autograd, the published form keeps every [B, P, L, hidden] concatenation (and the -inf
+    masked copy of its final max) for the backward; this one keeps the stages' [B, P, L, hidden/2]
+    ReLU outputs: for the WOMD map in bf16 (1024 polylines x 20 nodes, hidden 256) 52.7 -> 31.6
+    MiB of saved activations (CPU autocast count, benchmarks/memory_census.py).
+    A pool linear with hooks (or not our :class:`Linear`) is called on the concatenation instead.
     """
 
     def __init__(self, in_dim: int, hidden_dim: int, n_layer: int = 3) -> None:
@@ -223,15 +250,41 @@ class PointNet(nn.Module):
         """(emb, token_valid); ``with_invalid``: (emb, token_valid, token_invalid), the complement
         too, for callers whose masks need it (no launch to negate it again)."""
         invalid = ~valid
-        pad = invalid[..., None]
-        h = self.node_mlp(x, invalid=invalid)
+        f = self.node_mlp(x, invalid=invalid)  # the first stage's input: hidden channels per node
+        pooled = None
         for layer in self.pool_linears:
-            f = linear_relu(layer, h).masked_fill(pad, 0.0)
-            h = torch.cat([f, f.amax(dim=2, keepdim=True).expand_as(f)], dim=-1)
-        emb = h.masked_fill(pad, -math.inf).amax(dim=2)
+            if pooled is None:
+                f = masked_relu(layer, f, invalid)
+            elif type(layer) is Linear and not (layer._forward_hooks or layer._forward_pre_hooks):
+                f = _pool_stage(layer, f, pooled, invalid)
+            else:
+                f = masked_relu(layer, torch.cat([f, pooled.expand_as(f)], dim=-1), invalid)
+            pooled = f.amax(dim=2, keepdim=True)  # padding nodes are 0, features >= 0
+        emb = torch.cat([pooled, pooled], dim=-1).squeeze(2)
         token_invalid = invalid.all(-1)
-        emb = emb.masked_fill(token_invalid[..., None], 0.0)
         return (emb, ~token_invalid, token_invalid) if with_invalid else (emb, ~token_invalid)
+
+
+def _pool_stage(layer: nn.Module, f: Tensor, pooled: Tensor, invalid: Tensor) -> Tensor:
+    """``relu(layer([f, pooled]))`` with padding nodes at 0, for f [B, P, L, C] and pooled
+    [B, P, 1, C]: ``W_f f + (W_p pooled + b)``, the second term once per polyline."""
+    weight, bias = _compute_weights(layer.weight, layer.bias, f)
+    C = f.shape[-1]
+    y = F.linear(f, weight[:, :C])
+    y = y.add_(F.linear(pooled, weight[:, C:], bias))  # (the GEMM's backward needs no output)
+    return F.relu(y.masked_fill_(invalid[..., None], 0.0), inplace=True)
+
+
+def _compute_weights(weight: Tensor, bias: Optional[Tensor], x: Tensor) -> Tuple[Tensor, Optional[Tensor]]:
+    """The weight and bias as autocast's F.linear would use them (cast to its dtype; cast once
+    in inference, as :func:`linear` does), for callers that slice the weight first."""
+    device = x.device.type
+    if not (torch.is_autocast_enabled(device) and weight.dtype == torch.float32):
+        return weight, bias
+    dtype = torch.get_autocast_dtype(device)
+    if tracked(weight, bias) or torch.compiler.is_compiling():
+        return weight.to(dtype), (None if bias is None else bias.to(dtype))
+    return _cast_once(weight, dtype), _cast_once(bias, dtype)
 
 
 class FullSelfAttention(nn.Module):
@@ -298,8 +351,14 @@ class FeedForward(nn.Module):
         n = self.norm(x) if normed is None else normed
         if accumulate and self._accumulates(x, n):
             return self._accumulate(x, n)
-        h = self.linear2(self.dropout_inner(linear_relu(self.linear1, n)))
-        return x + self.dropout_out(h)
+        inner = self.dropout_inner
+        if (self.training and 0.0 < inner.p < 1.0 and type(inner) is nn.Dropout and not inner._forward_hooks
+                and not inner._forward_pre_hooks and not torch.compiler.is_compiling()):
+            a = self.linear1(n)
+            a = ReluDropout.apply(a, inner.p) if tracked(a) else inner(F.relu(a))
+        else:
+            a = inner(linear_relu(self.linear1, n))
+        return x + self.dropout_out(self.linear2(a))
 
     def _accumulates(self, x: Tensor, n: Tensor) -> bool:
         l1, l2 = self.linear1, self.linear2
@@ -322,6 +381,30 @@ class FeedForward(nn.Module):
             h = torch._addmm_activation(b1, n.reshape(-1, n.shape[-1]), w1.t())  # [rows, d_ff | 1 | 0]
             x.view(-1, x.shape[-1]).addmm_(h, w2.t())
         return x
+
+
+class ReluDropout(torch.autograd.Function):
+    """``dropout(relu(x), p)`` (training) that keeps only its output for the backward.
+
+    Composed from autograd's ops, the ReLU keeps its output and the dropout its mask; the next
+    linear keeps the dropout's output as its input anyway. From that output y alone:
+    d/dx = (y > 0) / (1 - p), since y > 0 exactly where the ReLU passed and the dropout kept.
+    Same values and the same random draw (one ``F.dropout`` of x's shape) as the composition,
+    the same gradients; per WOMD intra-map FFN in bf16 (1024 tokens x d_ff 1024) 3 MiB less
+    saved (the ReLU's 2 MiB output and the 1 MiB mask). Eager only: inductor plans its own
+    saved tensors, so a compiled FeedForward keeps the composition."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor, p: float) -> Tensor:
+        y = F.dropout(F.relu(x), p, training=True)
+        ctx.save_for_backward(y)
+        ctx.scale = 1.0 / (1.0 - p)
+        return y
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        (y,) = ctx.saved_tensors
+        return torch.where(y > 0, grad * ctx.scale, 0.0), None
 
 
 def _ones_column_weights(linear1: nn.Module, linear2: nn.Module, dtype: torch.dtype) -> Tuple[Tensor, Tensor, Tensor]:

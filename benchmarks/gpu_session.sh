@@ -11,7 +11,7 @@
 # BASELINE_DIR: a copy of an older commit's knarpe_kernels, benchmarks and hptr (e.g.
 # `git archive <commit> knarpe_kernels benchmarks hptr | tar -x -C .scratch/base`), carried to
 # the device; KNARPE_REFERENCE_DIR must name a copy of ../shared/reference there too.
-# Knobs (defaults: what session 34 left unmeasured or unconfirmed):
+# Knobs (defaults: what sessions 34 and 35 left unmeasured or unconfirmed):
 #   GT_FILES / GT_K   test files (comma list) and pytest -k of the GPU-test part
 #                     (test_hptr_graphs.py,test_ops.py; "cuda": every capture test, now inside
 #                     gc_paused, the side-stream selections, the compiled calls)
@@ -20,7 +20,9 @@
 #   FROZEN_MEASURES   compiled streaming steps, triton backend (empty by default: session 32
 #                     measured them slower than the plain graphed step)
 #   TRAIN_SCENES / TRAIN_MEASURES   the training part (64x1024,256x1024;
-#                     train_graphed,train_compiled_graphed: the compiled one never measured)
+#                     train,train_graphed,train_compiled_graphed: the eager row's peak memory
+#                     checks session 35's prediction (peak memory, unlike time, compares across
+#                     calls: session 34 measured 272 vs 767 MiB), the compiled one never measured)
 #   TRAIN_SHARE       its share (percent) of the time left when it starts (55)
 #   BIG_SCENES / BIG_MEASURES   the last part (512x1024,64x4096,128x1024;
 #                     stream_graphed,offline_graphed,train_graphed)
@@ -70,7 +72,7 @@ fi
 L=$(left); B=$(( L * ${TRAIN_SHARE:-55} / 100 ))
 if [ "$B" -gt 80 ]; then
   timeout "$B" python benchmarks/bench_hptr.py --scenes "${TRAIN_SCENES:-64x1024,256x1024}" \
-    --measures "${TRAIN_MEASURES:-train_graphed,train_compiled_graphed}" --dtypes bf16 \
+    --measures "${TRAIN_MEASURES:-train,train_graphed,train_compiled_graphed}" --dtypes bf16 \
     --budget-s $((B - 50)) --out "$OUT"/ht > "$OUT"/ht.log 2>&1; echo "ht rc $? left $(left)"
 fi
 L=$(left); B=$(( L - 15 ))

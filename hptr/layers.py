@@ -404,7 +404,8 @@ class ReluDropout(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad: Tensor):
         (y,) = ctx.saved_tensors
-        return torch.where(y > 0, grad * ctx.scale, 0.0), None
+        # two launches, as the composition's dropout and ReLU backwards (the same products)
+        return torch.ops.aten.threshold_backward(grad, y, 0.0).mul_(ctx.scale), None
 
 
 def _ones_column_weights(linear1: nn.Module, linear2: nn.Module, dtype: torch.dtype) -> Tuple[Tensor, Tensor, Tensor]:

@@ -187,10 +187,10 @@ class MLP(nn.Module):
             raise ValueError("MLP takes valid or invalid, not both")
         if valid is not None:
             invalid = ~valid
-        last = len(self.linears) - 1
-        for i, layer in enumerate(self.linears[:last]):
-            x = linear_relu(layer, x)
-        layer = self.linears[last]
+        linears = self.linears
+        for i in range(len(linears) - 1):
+            x = linear_relu(linears[i], x)
+        layer = linears[len(linears) - 1]
         if invalid is not None and self.final_relu:
             return masked_relu(layer, x, invalid)
         x = linear_relu(layer, x) if self.final_relu else layer(x)
@@ -232,8 +232,8 @@ class PointNet(nn.Module):
 
     With autograd, the published form keeps every [B, P, L, hidden] concatenation (and the -inf
     masked copy of its final max) for the backward; this one keeps the stages' [B, P, L, hidden/2]
-    ReLU outputs: for the WOMD map in bf16 (1024 polylines x 20 nodes, hidden 256) 52.7 -> 31.6
-    MiB of saved activations (CPU autocast count, benchmarks/memory_census.py).
+    ReLU outputs: for the WOMD map in bf16 (1024 polylines x 20 nodes, hidden 256) 72.7 -> 32.2
+    MiB of saved activations, node MLP included (CPU autocast count, benchmarks/memory_census.py).
     A pool linear with hooks (or not our :class:`Linear`) is called on the concatenation instead.
     """
 

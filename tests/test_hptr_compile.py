@@ -90,3 +90,26 @@ def test_capture_step_compile_argument_is_checked(eager_graphs):  # noqa: F811
     with pytest.raises(ValueError, match="backend 'cudagraphs' captures CUDA graphs itself"):
         eager_graphs.capture_step(session, step, compile={"backend": "cudagraphs"})
     assert not eager_graphs.capture_step(session, step, warmup=1).compiled
+
+
+def test_training_step_compiled_equals_eager():
+    """A training step of the model compiled whole (fullgraph, inductor: forward and backward
+    through AOTAutograd), one layer of each kind, dropout off so both draw nothing: every
+    parameter's gradient equals eager's within fp32 rounding. The layers' memory-saving forms
+    (PointNet's in-place masks and ReLUs, its per-polyline pool term) go through the compiler too."""
+    seed = fresh_seed()
+    torch.manual_seed(seed)
+    model = hptr.HPTR(**{**SMALL, **ONE_LAYER_EACH, "dropout": 0.0}).train()
+    inputs = make_inputs(seed)
+
+    def grads(net):
+        model.zero_grad(set_to_none=True)
+        _, conf, pred = net(**inputs)
+        (conf.sum() + pred.sum()).backward()
+        return {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
+
+    want = grads(model)
+    got = grads(torch.compile(model, fullgraph=True, dynamic=False))
+    assert got.keys() == want.keys() and len(want) > 100, f"seed {seed}"
+    worst = max(want, key=lambda n: rel_err(got[n], want[n]))
+    assert rel_err(got[worst], want[worst]) <= 1e-4, f"{worst}: {rel_err(got[worst], want[worst]):.2e}, seed {seed}"

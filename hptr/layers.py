@@ -190,7 +190,7 @@ class MLP(nn.Module):
         linears = self.linears
         for i in range(len(linears) - 1):
             x = linear_relu(linears[i], x)
-        layer = linears[len(linears) - 1]
+        layer = linears[-1]
         if invalid is not None and self.final_relu:
             return masked_relu(layer, x, invalid)
         x = linear_relu(layer, x) if self.final_relu else layer(x)
@@ -351,13 +351,13 @@ class FeedForward(nn.Module):
         n = self.norm(x) if normed is None else normed
         if accumulate and self._accumulates(x, n):
             return self._accumulate(x, n)
-        inner = self.dropout_inner
+        inner, l1 = self.dropout_inner, self.linear1
         if (self.training and 0.0 < inner.p < 1.0 and type(inner) is nn.Dropout and not inner._forward_hooks
-                and not inner._forward_pre_hooks and not torch.compiler.is_compiling()):
-            a = self.linear1(n)
-            a = ReluDropout.apply(a, inner.p) if tracked(a) else inner(F.relu(a))
+                and not inner._forward_pre_hooks and not torch.compiler.is_compiling()
+                and tracked(n, l1.weight, l1.bias)):
+            a = ReluDropout.apply(l1(n), inner.p)
         else:
-            a = inner(linear_relu(self.linear1, n))
+            a = inner(linear_relu(l1, n))
         return x + self.dropout_out(self.linear2(a))
 
     def _accumulates(self, x: Tensor, n: Tensor) -> bool:

@@ -73,6 +73,22 @@ def test_host_time_script_runs():
     assert len(rows) == 6, proc.stdout
 
 
+def test_heads_probe_script_records_every_variant(tmp_path):
+    """benchmarks/heads_probe.py (the heads kernels per layer shape: configs, atomics vs
+    coefficient stores, split backward lists) runs every kind of record on a tiny shape."""
+    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "heads_probe.py"), "--tiny", "--layers",
+                           "tiny-cross", "--splits", "2", "--out", str(tmp_path)], cwd=ROOT, env=_interpreter_env(),
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    records = json.loads((tmp_path / "heads_probe.json").read_text())["records"]
+    kinds = {r["kind"] for r in records}
+    assert {"fwd core (whole)", "fwd core (graph-split)", "bwd core (deterministic)", "bwd core (atomics, whole)",
+            "bwd core (atomics, heuristic)", "bwd core (atomics, x2)"} <= kinds, kinds
+    assert sum(k.startswith("bwd kernel atomic") for k in kinds) == sum(k.startswith("bwd kernel coef") for k in kinds) > 0
+    assert all(r["us"] > 0 for r in records)
+    assert proc.stdout.splitlines()[-1].startswith("tiny-cross"), proc.stdout[-500:]
+
+
 def test_gputests_phase_reads_pytest_verbose_lines(monkeypatch):
     """The gputests phase counts what finished from pytest -v lines, so a run stopped by its time
     share still reports which tests passed and which failed."""

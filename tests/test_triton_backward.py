@@ -428,6 +428,63 @@ def test_dropout_core_matches_masked_reference(deterministic, splits, G, layout,
         assert rel_err(a, b) <= 1e-12, f"grad {name}: {rel_err(a, b):.2e} seed={seed}"
 
 
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32, torch.bfloat16], ids=DTYPE_ID.get)
+@pytest.mark.parametrize("p", [0.0, 0.35], ids=["no_dropout", "dropout"])
+@pytest.mark.parametrize("splits", [2, 3], ids=["x2", "x3"])
+def test_backward_split_lists_match_whole_lists(splits, p, dtype, monkeypatch):
+    """G = 1 backward with each query's list walked by several programs (BACKWARD_SPLITS): dq and
+    dq-hat summed by fp32 atomics, one cast for all three gradients. k = 37 over 16-slot splits
+    (a multiple of every BLOCK_K, as SPLIT_ALIGN must be) leaves the last split short; queries with no neighbour and invalid keys included. Against the
+    same kernel on whole lists (fp32 sums in another order: fp32 1e-5; fp64 1e-12) and, in fp64,
+    the torch core with the kernel's dropout mask."""
+    if dtype == torch.float64 and not ON_CPU_INTERPRETER:
+        pytest.skip("float64 kernels: interpreter only (CPU, CI)")
+    monkeypatch.setattr(attention_fwd, "SPLIT_ALIGN", 16)
+    seed = fresh_seed()
+    k = 37
+    scene, leaves = _core_inputs(seed, dtype=dtype, B=2, M=4, N=44, D=32, H=2, G=1, k=k)
+    idx, masked = kk.knn_select(scene["q_pose"], scene["kv_pose"], k, kv_invalid=scene["kv_invalid"],
+                                backend="reference")
+    masked = masked | scene["q_invalid"][:, :, None]
+    kseed = seed % 2**31
+    grads = {}
+    for count in (1, splits):
+        monkeypatch.setattr(attention_bwd, "BACKWARD_SPLITS", count)
+        assert attention_bwd.heads_backward_splits(2, 4, k, torch.device(DEVICE))[0] == count
+        outs = attention_bwd.knarpe_core(*leaves, scene["q_pose"], scene["kv_pose"], k, knn=(idx, masked),
+                                         dropout_p=p, seed=kseed, deterministic=False)[:4]
+        grads[count] = torch.autograd.grad(_weighted_loss(outs, seed), leaves)
+    tol = {torch.float64: 1e-12, torch.float32: 1e-5, torch.bfloat16: 1e-2}[dtype]
+    for name, a, b in zip(("q_scaled", "qhat", "kv_proj"), grads[splits], grads[1]):
+        assert a.dtype == b.dtype and torch.isfinite(a).all(), f"grad {name} seed={seed}"
+        assert rel_err(a, b) <= tol, f"grad {name}: {rel_err(a, b):.2e} seed={seed}"
+    if dtype == torch.float64:
+        keep = keep_mask(2, 4, 1, 2, k, p, kseed, DEVICE) if p > 0 else None
+        ref_leaves = [t.detach().clone().requires_grad_() for t in leaves]
+        expect_outs = core_reference(*ref_leaves, scene["q_pose"], scene["kv_pose"], idx, masked, p=p, keep=keep)
+        expect = torch.autograd.grad(_weighted_loss(expect_outs, seed), ref_leaves)
+        for name, a, b in zip(("q_scaled", "qhat", "kv_proj"), grads[splits], expect):
+            assert rel_err(a, b) <= 1e-12, f"grad {name} vs torch: {rel_err(a, b):.2e} seed={seed}"
+
+
+def test_backward_split_count_rule(monkeypatch):
+    """The heuristic splits only where B * M programs leave SMs idle, never deterministic calls'
+    lists, and never on the interpreter unless forced; forced counts clip to whole chunks."""
+    cuda = torch.device("cuda")
+    monkeypatch.setattr(attention_fwd, "sm_count", lambda device: 132)
+    monkeypatch.setattr(attention_bwd, "BACKWARD_SPLITS", None)
+    assert attention_bwd.heads_backward_splits(1, 1024, 36, cuda) == (1, 36)  # intra-map: whole lists
+    assert attention_bwd.heads_backward_splits(1, 64, 144, cuda) == (5, 32)  # agents to all tokens
+    assert attention_bwd.heads_backward_splits(1, 40, 36, cuda) == (2, 32)
+    assert attention_bwd.heads_backward_splits(1, 64, 20, cuda) == (1, 20)  # one chunk: nothing to split
+    assert attention_bwd.heads_backward_splits(1, 5, 144, torch.device("cpu")) == (1, 144)
+    monkeypatch.setattr(attention_bwd, "BACKWARD_SPLITS", 3)
+    assert attention_bwd.heads_backward_splits(1, 1024, 144, cuda) == (3, 64)
+    assert attention_bwd.heads_backward_splits(1, 5, 40, torch.device("cpu")) == (2, 32)
+    monkeypatch.setattr(attention_bwd, "BACKWARD_SPLITS", 1)
+    assert attention_bwd.heads_backward_splits(1, 5, 144, cuda) == (1, 144)
+
+
 # --------------------------------------------------------------------------------------------
 # no tensor-core variant fits the GPU: the core runs through the torch reference
 # --------------------------------------------------------------------------------------------

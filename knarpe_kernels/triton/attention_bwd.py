@@ -251,19 +251,25 @@ def _bwd_heads_kernel(
     q_ptr, qhat_ptr, kv_ptr, q_pose_ptr, kv_pose_ptr, idx_ptr, masked_ptr, kv_invalid_ptr, f_xy_ptr,
     lse_ptr, z_ptr, sigma_ptr, kept_ptr, dz_ptr, dsigma_ptr, dkept_ptr, dlse_ptr,
     dq_ptr, dqhat_ptr, dkv_ptr, coef_ptr,
-    M, N, K, dropout_p, seed_ptr,
+    M, N, K, dropout_p, seed_ptr, split_len,
     H: tl.constexpr, DH: tl.constexpr, D_RPE: tl.constexpr, U_PAD: tl.constexpr, GH_PAD: tl.constexpr,
     BLOCK_K: tl.constexpr, HAS_INVALID: tl.constexpr, DROPOUT: tl.constexpr, DETERMINISTIC: tl.constexpr,
-    ACC: tl.constexpr,
+    SPLIT: tl.constexpr, ACC: tl.constexpr,
 ):
     """_bwd_query_kernel for G = 1 on the CUDA cores (see the forward's _knarpe_fwd_heads_kernel):
     rows are the H heads, every product is an fp32 [BLOCK_K, H, DH] or [BLOCK_K, H, d_rpe]
     reduction, accumulators are exactly [H, DH] and [d_rpe, H]. Same formulas, validity rules,
-    dropout offsets and outputs (atomics into dkv, or the per-pair coefficients)."""
+    dropout offsets and outputs (atomics into dkv, or the per-pair coefficients).
+
+    Program (m, b, s) walks slots s * split_len .. (s + 1) * split_len of query m's list (grid
+    axis 2; split_len a multiple of BLOCK_K, K for whole lists). SPLIT: several programs share a
+    query, so dq and dq-hat are fp32 accumulators (zeroed) that each adds its part to; Delta
+    needs only the query's own forward outputs, so every split recomputes it."""
     D: tl.constexpr = H * DH
     R_PAD: tl.constexpr = 2 * U_PAD
     pid_m = tl.program_id(0)
     pid_b = tl.program_id(1).to(tl.int64)
+    pid_s = tl.program_id(2)
     row = pid_b * M + pid_m
 
     h = tl.arange(0, H)
@@ -300,7 +306,7 @@ def _bwd_heads_kernel(
     dqhat_acc = tl.zeros((R_PAD, H), ACC)
     if DROPOUT:
         seed = tl.load(seed_ptr)
-    for start in range(0, K, BLOCK_K):
+    for start in range(pid_s * split_len, tl.minimum(pid_s * split_len + split_len, K), BLOCK_K):
         j, valid, nbr, rho, k_tile, v_tile = neighbour_chunk(
             start, row, K, N, pid_b, idx_ptr, masked_ptr, kv_invalid_ptr, kv_base, kv_pose_base, f_xy_ptr,
             qx, qy, qyaw, cos_q, sin_q, d, d_ok, 2 * D, HAS_INVALID, D, D_RPE, U_PAD, BLOCK_K)
@@ -331,8 +337,12 @@ def _bwd_heads_kernel(
             tl.atomic_add(dkv_base + kv_off, ds[:, :, None] * q3[None, :, :], mask=kv_mask, sem="relaxed")
             tl.atomic_add(dkv_base + kv_off + D, a_drop[:, :, None] * dz3[None, :, :], mask=kv_mask, sem="relaxed")
 
-    tl.store(dq_ptr + row * D + h[:, None] * DH + dh[None, :], dq_acc)
-    tl.store(dqhat_ptr + rc_off, dqhat_acc, mask=c_ok[:, None])
+    if SPLIT:
+        tl.atomic_add(dq_ptr + row * D + h[:, None] * DH + dh[None, :], dq_acc, sem="relaxed")
+        tl.atomic_add(dqhat_ptr + rc_off, dqhat_acc, mask=c_ok[:, None], sem="relaxed")
+    else:
+        tl.store(dq_ptr + row * D + h[:, None] * DH + dh[None, :], dq_acc)
+        tl.store(dqhat_ptr + rc_off, dqhat_acc, mask=c_ok[:, None])
 
 
 def _bwd_key_kernel(
@@ -398,8 +408,8 @@ _bwd_key_tuned = triton.autotune(
 _bwd_heads_jit = triton.jit(_bwd_heads_kernel)
 _bwd_heads_tuned = triton.autotune(
     configs=[triton.Config({"BLOCK_K": bk}, num_warps=w) for bk, w in ((4, 2), (8, 4), (8, 8), (16, 8))],
-    key=["H", "DH", "D_RPE", "DROPOUT", "DETERMINISTIC"],
-    reset_to_zero=["dkv_ptr"],
+    key=["H", "DH", "D_RPE", "DROPOUT", "DETERMINISTIC", "SPLIT"],
+    reset_to_zero=["dq_ptr", "dqhat_ptr", "dkv_ptr"],  # dq, dq-hat: accumulators when SPLIT
 )(_bwd_heads_jit)
 INTERPRETER_HEADS_CONFIG = dict(BLOCK_K=8, num_warps=4)
 INTERPRETER_QUERY_CONFIG = dict(BLOCK_K=16, num_warps=4)
@@ -456,14 +466,25 @@ def attention_core_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, maske
         return torch.zeros_like(like) if g is None else g.to(acc).contiguous()
 
     dz, dsigma, dlse, dkept = _grad(dz, z), _grad(dsigma, sigma), _grad(dlse, lse), _grad(dkept, kept)
-    dq = _out((B, M, G, D), cdtype, device)
-    dqhat = _out((B, M, G, H, d_rpe), cdtype, device)
-    if deterministic:
-        dkv = _out((B, N, 2 * D), acc, device)
-        coef = _out((B, M, K, 2 * G * H), acc, device)
-    else:
-        dkv = torch.zeros((B, N, 2 * D), dtype=acc, device=device)
+    use_heads = G == 1 and _is_pow2(H) and _is_pow2(D // H)
+    splits, split_len = (heads_backward_splits(B, M, K, device) if use_heads and not deterministic and B * M > 0
+                         else (1, max(K, 1)))
+    flat = None
+    if splits > 1:
+        # dq, dq-hat and dkv are all fp32 accumulators here: one zeroed buffer, one cast after
+        sizes = (B * M * D, B * M * H * d_rpe, B * N * 2 * D)
+        flat = torch.zeros(sum(sizes), dtype=acc, device=device)
+        dq, dqhat, dkv = _split_views(flat, sizes, (B, M, G, D), (B, M, G, H, d_rpe), (B, N, 2 * D))
         coef = dkv  # unused
+    else:
+        dq = _out((B, M, G, D), cdtype, device)
+        dqhat = _out((B, M, G, H, d_rpe), cdtype, device)
+        if deterministic:
+            dkv = _out((B, N, 2 * D), acc, device)
+            coef = _out((B, M, K, 2 * G * H), acc, device)
+        else:
+            dkv = torch.zeros((B, N, 2 * D), dtype=acc, device=device)
+            coef = dkv  # unused
     if B > 0 and M > 0:
         geo = torch.float64 if q_pose.dtype == torch.float64 else torch.float32
         f_xy = frequency_table(d_rpe, geo, device)
@@ -471,23 +492,32 @@ def attention_core_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, maske
         kvi = kv_invalid.contiguous().view(torch.int8) if has_invalid else f_xy
         # both query kernels take the same pointers and sizes; they read q and q-hat as contiguous
         # (the forward also takes column ranges of one projection: inference only, never here)
-        args = (q_scaled.contiguous(), qhat.contiguous(), kv_proj.contiguous(),
-                q_pose.detach().to(geo).contiguous(), kv_pose.detach().to(geo).contiguous(),
-                idx, masked.contiguous().view(torch.int8), kvi, f_xy, lse, z, sigma, kept, dz, dsigma, dkept, dlse,
-                dq, dqhat, dkv, coef, M, N, K, float(dropout_p), seed_tensor(seed, device))
+        inputs = (q_scaled.contiguous(), qhat.contiguous(), kv_proj.contiguous(),
+                  q_pose.detach().to(geo).contiguous(), kv_pose.detach().to(geo).contiguous(),
+                  idx, masked.contiguous().view(torch.int8), kvi, f_xy, lse, z, sigma, kept, dz, dsigma, dkept, dlse)
+        args = inputs + (dq, dqhat, dkv, coef, M, N, K, float(dropout_p), seed_tensor(seed, device))
         acc_tl = tl.float64 if acc == torch.float64 else tl.float32
         U_PAD, GH_PAD = attention_fwd.rpe_pad(d_rpe), attention_fwd.rows_pad(G, H, cdtype)
         ran_heads = False
-        if G == 1 and _is_pow2(H) and _is_pow2(D // H):
+        if use_heads:
             kernel, config = pick_kernel(_bwd_heads_tuned, _bwd_heads_jit, INTERPRETER_HEADS_CONFIG,
                                          dict(BLOCK_K=8, num_warps=4))
 
             def launch():
-                kernel[(M, B)](*args, H=H, DH=D // H, D_RPE=d_rpe, U_PAD=attention_fwd.rpe_pad(d_rpe, dots=False),
-                               GH_PAD=GH_PAD, HAS_INVALID=has_invalid, DROPOUT=dropout_p > 0.0,
-                               DETERMINISTIC=bool(deterministic), ACC=acc_tl, **config)
+                kernel[(M, B, splits)](
+                    *args, split_len=split_len, H=H, DH=D // H, D_RPE=d_rpe,
+                    U_PAD=attention_fwd.rpe_pad(d_rpe, dots=False), GH_PAD=GH_PAD, HAS_INVALID=has_invalid,
+                    DROPOUT=dropout_p > 0.0, DETERMINISTIC=bool(deterministic), SPLIT=splits > 1, ACC=acc_tl,
+                    **config)
 
             ran_heads = attention_fwd.launch_heads_kernel("backward", (H, D // H, d_rpe, cdtype), launch)
+        if not ran_heads and flat is not None:
+            # the heads kernel did not compile (nothing ran): the query kernel writes whole lists
+            flat = None
+            dq = _out((B, M, G, D), cdtype, device)
+            dqhat = _out((B, M, G, H, d_rpe), cdtype, device)
+            dkv = torch.zeros((B, N, 2 * D), dtype=acc, device=device)
+            args = inputs + (dq, dqhat, dkv, dkv, M, N, K, float(dropout_p), seed_tensor(seed, device))
         if not ran_heads:
             sixteen_bit = cdtype in (torch.bfloat16, torch.float16)
             kernel, config = pick_kernel(_bwd_query_tuned, _bwd_query_jit, INTERPRETER_QUERY_CONFIG,
@@ -526,7 +556,45 @@ def attention_core_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, maske
         dqhat.zero_()
     if deterministic:
         scatter_by_key(q_scaled, dz, coef, idx, masked, dkv, H)
+    if flat is not None and cdtype != acc:  # the split accumulators: one cast for all three
+        dq, dqhat, dkv = _split_views(flat.to(cdtype), sizes, dq.shape, dqhat.shape, dkv.shape)
     return dq, dqhat, dkv.to(kv_proj.dtype)
+
+
+def _split_views(flat, sizes, *shapes):
+    """Consecutive views of ``flat`` with the given element counts and shapes."""
+    out, start = [], 0
+    for size, shape in zip(sizes, shapes):
+        out.append(flat[start:start + size].view(shape))
+        start += size
+    return out
+
+
+# Splitting the backward heads kernel's neighbour lists over several programs (as the forward's
+# split plan) when B * M programs alone leave the GPU idle: HPTR's 40-light and 64-agent layers
+# walk 36-144 neighbours in 40-64 programs on 132 SMs. dq and dq-hat then become fp32 atomic
+# accumulators: the same launches (one zero fill, the kernel, one cast), so eager calls split too.
+# Never with deterministic=True (the accumulation order of dq would vary).
+#   None: the heuristic below; an int forces that many splits (tests, benchmarks); 1 disables.
+BACKWARD_SPLITS: Optional[int] = 1
+
+
+def heads_backward_splits(B: int, M: int, K: int, device: torch.device):
+    """(splits, slots per split) of the backward heads kernel: attention_fwd.split_count's rule
+    (about SPLIT_PROGRAMS_PER_SM programs per SM, splits of whole SPLIT_ALIGN chunks), in eager
+    calls and captures alike; forced counts (BACKWARD_SPLITS) hold on every device."""
+    chunks = max(1, -(-K // attention_fwd.SPLIT_ALIGN))
+    if BACKWARD_SPLITS is not None:
+        want = BACKWARD_SPLITS
+    elif device.type != "cuda":
+        want = 1  # the interpreter: splits only when forced
+    else:
+        want = -(-(attention_fwd.SPLIT_PROGRAMS_PER_SM * attention_fwd.sm_count(device)) // max(1, B * M))
+    want = max(1, min(int(want), chunks))
+    if want == 1:
+        return 1, max(K, 1)
+    split_len = -(-chunks // want) * attention_fwd.SPLIT_ALIGN
+    return -(-K // split_len), split_len
 
 
 def scatter_by_key(q_scaled, dz, coef, idx, masked, dkv, H: int) -> None:

@@ -4,10 +4,11 @@ heads-kernel calls: 1.6 ms of backward, 0.66 ms of forward on the H100, session 
     python benchmarks/heads_probe.py [--dtypes bf16,fp32] [--budget-s S] [--out DIR]    # GPU
     TRITON_INTERPRET=1 python benchmarks/heads_probe.py --tiny                           # CPU, runs once
 
-For each layer shape of the model's training step (B = 1, D = 256, H = 4, d_rpe = 256):
+For each layer shape of the model's training step (B = 1, D = 256, H = 4, d_rpe = 256; attention
+dropout 0.1 as in training unless ``--dropout`` says otherwise):
 
 * ``fwd``: the forward core (``attention_core_forward`` with a given selection), whole
-  lists and the split plan that graph mode uses;
+  lists and the split plan that graph mode uses, and the forward heads kernel alone per config;
 * ``bwd``: the backward core as the model runs it (atomics into dkv) and the deterministic one
   (coefficients, then the key-centric kernel over the transposed lists);
 * the backward core with the neighbour lists split over several programs
@@ -89,7 +90,7 @@ def timer(device, rep_ms):
     return graphed
 
 
-def heads_bwd_launch(inp, fwd, dz, dsigma, config, deterministic):
+def heads_bwd_launch(inp, fwd, dz, dsigma, config, deterministic, dropout_p=0.0):
     """The backward heads kernel alone (the launcher's arguments), one config."""
     q, qhat, kv = inp["q_scaled"], inp["qhat"], inp["kv_proj"]
     _, M, G, D = q.shape
@@ -104,28 +105,55 @@ def heads_bwd_launch(inp, fwd, dz, dsigma, config, deterministic):
     f_xy = F.frequency_table(d_rpe, torch.float32, device)
     zeros_h = torch.zeros_like(lse)
     args = (q, qhat, kv, inp["q_pose"], inp["kv_pose"], inp["idx"], inp["masked"].view(torch.int8), f_xy, f_xy,
-            lse, z, sigma, kept, dz, dsigma, zeros_h, zeros_h, dq, dqhat, dkv, coef, M, N, K, 0.0,
-            F.seed_tensor(0, device))
+            lse, z, sigma, kept, dz, dsigma, zeros_h, zeros_h, dq, dqhat, dkv, coef, M, N, K, dropout_p,
+            torch.zeros(1, dtype=torch.int64, device=device))
     bk, w = config
     kw = dict(split_len=K, H=H, DH=D // H, D_RPE=d_rpe, U_PAD=F.rpe_pad(d_rpe, dots=False),
-              GH_PAD=F.rows_pad(1, H, q.dtype), HAS_INVALID=False, DROPOUT=False, DETERMINISTIC=deterministic,
-              SPLIT=False, ACC=tl.float32, BLOCK_K=bk, num_warps=w)
+              GH_PAD=F.rows_pad(1, H, q.dtype), HAS_INVALID=False, DROPOUT=dropout_p > 0.0, DETERMINISTIC=deterministic,
+              SPLIT=False, ACC=tl.float32, MANY_PROGRAMS=F.many_programs(M, device), BLOCK_K=bk, num_warps=w)
 
     def run():
         B._bwd_heads_jit[(M, 1, 1)](*args, **kw)
     return run
 
 
-def probe_shape(name, M, N, k, calls, dtype, device, t, D, H, d_rpe, configs, split_list, records, deadline):
+def heads_fwd_launch(inp, config, dropout_p, seed):
+    """The forward heads kernel alone on whole lists (the launcher's arguments), one config."""
+    q, qhat, kv = inp["q_scaled"], inp["qhat"], inp["kv_proj"]
+    _, M, G, D = q.shape
+    H, d_rpe = qhat.shape[3], qhat.shape[4]
+    N, K = kv.shape[1], inp["idx"].shape[2]
+    device = q.device
+    z = torch.empty((1, M, 1, D), dtype=torch.float32, device=device)
+    sigma = torch.empty((1, M, 1, H, d_rpe), dtype=torch.float32, device=device)
+    lse = torch.empty((1, M, 1, H), dtype=torch.float32, device=device)
+    kept = torch.empty_like(lse)
+    f_xy = F.frequency_table(d_rpe, torch.float32, device)
+    bk, w = config
+
+    def run():
+        F._knarpe_fwd_heads_jit[(M, 1, 1)](
+            q, qhat, kv, inp["q_pose"], inp["kv_pose"], inp["idx"], inp["masked"].view(torch.int8), f_xy,
+            z, sigma, lse, kept, M, N, K, dropout_p, seed, K, D, H * d_rpe,
+            KV_ROW=2 * D, H=H, DH=D // H, D_RPE=d_rpe, U_PAD=F.rpe_pad(d_rpe, dots=False),
+            GH_PAD=F.rows_pad(1, H, q.dtype), DROPOUT=dropout_p > 0.0, ACC=tl.float32,
+            MANY_PROGRAMS=F.many_programs(M, device), BLOCK_K=bk, num_warps=w)
+    return run
+
+
+def probe_shape(name, M, N, k, calls, dtype, device, t, D, H, d_rpe, configs, split_list, records, deadline,
+                dropout_p=0.0):
     inp = make_inputs(M, N, k, dtype, device, D, H, d_rpe)
     knn = (inp["idx"], inp["masked"])
+    seed = torch.zeros(1, dtype=torch.int64, device=device)  # a tensor: a Python int is copied in, not capturable
     core = dict(q_scaled=inp["q_scaled"], qhat=inp["qhat"], kv_proj=inp["kv_proj"], q_pose=inp["q_pose"],
-                kv_pose=inp["kv_pose"])
+                kv_pose=inp["kv_pose"], seed=seed)
+    core["dropout_p"] = dropout_p
     z, sigma, lse, kept, idx, masked = F.attention_core_forward(**core, k=k, knn=knn)
     g = torch.Generator(device="cpu").manual_seed(1)
     dz = torch.randn(z.shape, generator=g).to(device)
     dsigma = torch.randn(sigma.shape, generator=g).to(device) * 0.1
-    base = dict(layer=name, M=M, N=N, k=k, calls=calls, dtype=str(dtype).replace("torch.", ""))
+    base = dict(layer=name, M=M, N=N, k=k, calls=calls, dtype=str(dtype).replace("torch.", ""), dropout_p=dropout_p)
 
     def rec(kind, us, **extra):
         records.append(dict(base, kind=kind, us=us, **extra))
@@ -141,7 +169,7 @@ def probe_shape(name, M, N, k, calls, dtype, device, t, D, H, d_rpe, configs, sp
     def bwd_call(det=False):
         return B.attention_core_backward(inp["q_scaled"], inp["qhat"], inp["kv_proj"], inp["q_pose"],
                                          inp["kv_pose"], idx, masked, lse, z, sigma, kept, dz, dsigma, None,
-                                         None, deterministic=det)
+                                         None, dropout_p=dropout_p, seed=seed, deterministic=det)
     rec("bwd core (deterministic)", t(lambda: bwd_call(True)))
     saved = B.BACKWARD_SPLITS
     try:
@@ -153,10 +181,15 @@ def probe_shape(name, M, N, k, calls, dtype, device, t, D, H, d_rpe, configs, sp
     finally:
         B.BACKWARD_SPLITS = saved
     for config in configs:
+        if time.time() > deadline:
+            return
+        rec(f"fwd kernel BK={config[0]} w={config[1]}", t(heads_fwd_launch(inp, config, dropout_p, seed)),
+            BLOCK_K=config[0], warps=config[1])
+    for config in configs:
         for det in (False, True):
             if time.time() > deadline:
                 return
-            fn = heads_bwd_launch(inp, (z, sigma, lse, kept), dz, dsigma, config, det)
+            fn = heads_bwd_launch(inp, (z, sigma, lse, kept), dz, dsigma, config, det, dropout_p)
             rec(f"bwd kernel {'coef' if det else 'atomic'} BK={config[0]} w={config[1]}", t(fn),
                 BLOCK_K=config[0], warps=config[1], atomics=not det)
 
@@ -166,6 +199,8 @@ def main(argv=None):
     p.add_argument("--dtypes", default="bf16")
     p.add_argument("--layers", default="", help="comma list of layer names (default: all)")
     p.add_argument("--splits", default="2,4", help="backward split counts to time beside whole lists")
+    p.add_argument("--dropout", type=float, default=0.1, help="attention dropout (HPTR trains with 0.1)")
+    p.add_argument("--configs", default="", help="launch configs BLOCK_K:warps, comma list (default: a sweep)")
     p.add_argument("--budget-s", type=float, default=240.0)
     p.add_argument("--rep-ms", type=float, default=30.0)
     p.add_argument("--tiny", action="store_true", help="CPU interpreter shapes (D 32, H 2, d_rpe 32)")
@@ -180,6 +215,8 @@ def main(argv=None):
     if a.layers:
         shapes = [s for s in shapes if s[0] in a.layers.split(",")]
     configs = CONFIGS[3:5] if tiny else CONFIGS
+    if a.configs:
+        configs = [tuple(int(v) for v in c.split(":")) for c in a.configs.split(",")]
     split_list = [int(s) for s in a.splits.split(",") if s]
     if a.once:
         name, M, N, k, _ = next(s for s in shapes if s[0] == a.once)
@@ -204,12 +241,14 @@ def main(argv=None):
         for shape in shapes:
             if time.time() > deadline:
                 break
-            probe_shape(*shape, DTYPES[dname], device, t, D, H, d_rpe, configs, split_list, records, deadline)
+            probe_shape(*shape, DTYPES[dname], device, t, D, H, d_rpe, configs, split_list, records, deadline,
+                        dropout_p=a.dropout)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     meta = dict(device=name, torch=torch.__version__, triton=triton.__version__, D=D, H=H, d_rpe=d_rpe)
     (out / "heads_probe.json").write_text(json.dumps(dict(meta=meta, records=records), indent=1))
-    print("\nlayer          dtype    kernel: atomic (BK,w)  coef (BK,w)        | core: fwd whole / split"
+    print(f"\ndropout {a.dropout}; kernel times: best config (BLOCK_K, warps)")
+    print("layer          dtype    fwd kernel        bwd: atomic (BK,w)  coef (BK,w)        | core: fwd whole / split"
           "   bwd whole / heuristic (splits) / best forced")
     for dname in a.dtypes.split(","):
         for shape in shapes:
@@ -220,6 +259,7 @@ def main(argv=None):
             def best(pred):
                 c = [r for r in rs if pred(r)]
                 return min(c, key=lambda r: r["us"]) if c else None
+            bf = best(lambda r: r["kind"].startswith("fwd kernel"))
             ba = best(lambda r: r["kind"].startswith("bwd kernel atomic"))
             bc = best(lambda r: r["kind"].startswith("bwd kernel coef"))
             one = {r["kind"]: r for r in rs}
@@ -234,7 +274,7 @@ def main(argv=None):
             heur = one.get("bwd core (atomics, heuristic)")
             heur_s = f"({heur['splits']})" if heur else ""
             forced_s = "-" if forced is None else f"{forced['us']:.1f} (x{forced['splits']})"
-            print(f"{shape[0]:14s} {dname:8s} {fmt(ba):22s} {fmt(bc):18s} | {us('fwd core (whole)')} / "
+            print(f"{shape[0]:14s} {dname:8s} {fmt(bf):17s} {fmt(ba):19s} {fmt(bc):18s} | {us('fwd core (whole)')} / "
                   f"{us('fwd core (graph-split)')}   {us('bwd core (atomics, whole)')} / "
                   f"{us('bwd core (atomics, heuristic)')} {heur_s} / {forced_s}")
 

@@ -468,8 +468,8 @@ def test_backward_split_lists_match_whole_lists(splits, p, dtype, monkeypatch):
 
 
 def test_backward_split_count_rule(monkeypatch):
-    """The heuristic splits only where B * M programs leave SMs idle, never deterministic calls'
-    lists, and never on the interpreter unless forced; forced counts clip to whole chunks."""
+    """The heuristic (the default) splits only where B * M programs leave SMs idle, and never on
+    the interpreter unless forced; forced counts clip to whole chunks."""
     cuda = torch.device("cuda")
     monkeypatch.setattr(attention_fwd, "sm_count", lambda device: 132)
     monkeypatch.setattr(attention_bwd, "BACKWARD_SPLITS", None)
@@ -483,6 +483,9 @@ def test_backward_split_count_rule(monkeypatch):
     assert attention_bwd.heads_backward_splits(1, 5, 40, torch.device("cpu")) == (2, 32)
     monkeypatch.setattr(attention_bwd, "BACKWARD_SPLITS", 1)
     assert attention_bwd.heads_backward_splits(1, 5, 144, cuda) == (1, 144)
+    # the heads kernels' autotune grid class: several waves of programs (a map layer) or few
+    assert attention_fwd.many_programs(1024, cuda) and attention_fwd.many_programs(528, cuda)
+    assert not attention_fwd.many_programs(64 * 5, cuda) and not attention_fwd.many_programs(4096, torch.device("cpu"))
 
 
 # --------------------------------------------------------------------------------------------

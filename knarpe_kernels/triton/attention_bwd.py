@@ -254,7 +254,7 @@ def _bwd_heads_kernel(
     M, N, K, dropout_p, seed_ptr, split_len,
     H: tl.constexpr, DH: tl.constexpr, D_RPE: tl.constexpr, U_PAD: tl.constexpr, GH_PAD: tl.constexpr,
     BLOCK_K: tl.constexpr, HAS_INVALID: tl.constexpr, DROPOUT: tl.constexpr, DETERMINISTIC: tl.constexpr,
-    SPLIT: tl.constexpr, ACC: tl.constexpr,
+    SPLIT: tl.constexpr, ACC: tl.constexpr, MANY_PROGRAMS: tl.constexpr,
 ):
     """_bwd_query_kernel for G = 1 on the CUDA cores (see the forward's _knarpe_fwd_heads_kernel):
     rows are the H heads, every product is an fp32 [BLOCK_K, H, DH] or [BLOCK_K, H, d_rpe]
@@ -264,7 +264,8 @@ def _bwd_heads_kernel(
     Program (m, b, s) walks slots s * split_len .. (s + 1) * split_len of query m's list (grid
     axis 2; split_len a multiple of BLOCK_K, K for whole lists). SPLIT: several programs share a
     query, so dq and dq-hat are fp32 accumulators (zeroed) that each adds its part to; Delta
-    needs only the query's own forward outputs, so every split recomputes it."""
+    needs only the query's own forward outputs, so every split recomputes it. MANY_PROGRAMS: the
+    autotuner's grid class (attention_fwd.many_programs), unused in the body."""
     D: tl.constexpr = H * DH
     R_PAD: tl.constexpr = 2 * U_PAD
     pid_m = tl.program_id(0)
@@ -406,9 +407,13 @@ _bwd_key_tuned = triton.autotune(
     key=["G", "H", "DH"],
 )(_bwd_key_jit)
 _bwd_heads_jit = triton.jit(_bwd_heads_kernel)
+# Per layer shape and grid class, as the forward's (session 36 on the H100, bf16: intra-map 45 us
+# at BLOCK_K = 2 on one warp against 69-256 us for the configs before; the 40- and 64-query
+# layers best at (4, 2), (8, 4) or (16, 8)).
 _bwd_heads_tuned = triton.autotune(
-    configs=[triton.Config({"BLOCK_K": bk}, num_warps=w) for bk, w in ((4, 2), (8, 4), (8, 8), (16, 8))],
-    key=["H", "DH", "D_RPE", "DROPOUT", "DETERMINISTIC", "SPLIT"],
+    configs=[triton.Config({"BLOCK_K": bk}, num_warps=w)
+             for bk, w in ((2, 1), (4, 1), (4, 2), (8, 4), (8, 8), (16, 8))],
+    key=["H", "DH", "D_RPE", "DROPOUT", "DETERMINISTIC", "SPLIT", "MANY_PROGRAMS"],
     reset_to_zero=["dq_ptr", "dqhat_ptr", "dkv_ptr"],  # dq, dq-hat: accumulators when SPLIT
 )(_bwd_heads_jit)
 INTERPRETER_HEADS_CONFIG = dict(BLOCK_K=8, num_warps=4)
@@ -500,15 +505,16 @@ def attention_core_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, maske
         U_PAD, GH_PAD = attention_fwd.rpe_pad(d_rpe), attention_fwd.rows_pad(G, H, cdtype)
         ran_heads = False
         if use_heads:
+            many = attention_fwd.many_programs(M * B * splits, device)
             kernel, config = pick_kernel(_bwd_heads_tuned, _bwd_heads_jit, INTERPRETER_HEADS_CONFIG,
-                                         dict(BLOCK_K=8, num_warps=4))
+                                         dict(BLOCK_K=2, num_warps=1) if many else dict(BLOCK_K=8, num_warps=4))
 
             def launch():
                 kernel[(M, B, splits)](
                     *args, split_len=split_len, H=H, DH=D // H, D_RPE=d_rpe,
                     U_PAD=attention_fwd.rpe_pad(d_rpe, dots=False), GH_PAD=GH_PAD, HAS_INVALID=has_invalid,
                     DROPOUT=dropout_p > 0.0, DETERMINISTIC=bool(deterministic), SPLIT=splits > 1, ACC=acc_tl,
-                    **config)
+                    MANY_PROGRAMS=many, **config)
 
             ran_heads = attention_fwd.launch_heads_kernel("backward", (H, D // H, d_rpe, cdtype), launch)
         if not ran_heads and flat is not None:
@@ -574,9 +580,11 @@ def _split_views(flat, sizes, *shapes):
 # split plan) when B * M programs alone leave the GPU idle: HPTR's 40-light and 64-agent layers
 # walk 36-144 neighbours in 40-64 programs on 132 SMs. dq and dq-hat then become fp32 atomic
 # accumulators: the same launches (one zero fill, the kernel, one cast), so eager calls split too.
-# Never with deterministic=True (the accumulation order of dq would vary).
-#   None: the heuristic below; an int forces that many splits (tests, benchmarks); 1 disables.
-BACKWARD_SPLITS: Optional[int] = 1
+# Never with deterministic=True (the accumulation order of dq would vary). H100, bf16, attention
+# dropout 0.1 (session 36, heads_probe): agents-to-all (64 x 144) 100 -> 34 us, lights-to-map
+# (40 x 72) 53 -> 30 us; the graphed HPTR training step 10.63 -> 9.69 ms with this alone.
+#   None (default): the heuristic below; an int forces that many splits (tests, benchmarks); 1 disables.
+BACKWARD_SPLITS: Optional[int] = None
 
 
 def heads_backward_splits(B: int, M: int, K: int, device: torch.device):

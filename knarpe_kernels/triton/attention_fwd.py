@@ -513,6 +513,7 @@ def _knarpe_fwd_heads_kernel(
     M, N, K, dropout_p, seed_ptr, split_len, q_row, qhat_row,
     KV_ROW: tl.constexpr, H: tl.constexpr, DH: tl.constexpr, D_RPE: tl.constexpr, U_PAD: tl.constexpr,
     GH_PAD: tl.constexpr, BLOCK_K: tl.constexpr, DROPOUT: tl.constexpr, ACC: tl.constexpr,
+    MANY_PROGRAMS: tl.constexpr,
 ):
     """The same core for G = 1 (one query per neighbour list), without tensor-core dots.
 
@@ -521,7 +522,8 @@ def _knarpe_fwd_heads_kernel(
     on padding and spills (v2: 0.8 ms for intra-map). Here the rows are the H heads, the
     products are [BLOCK_K, H, DH] and [BLOCK_K, H, d_rpe] reductions on the CUDA cores in fp32,
     and the accumulators hold exactly [H, DH] and [d_rpe, H]. H and DH are powers of two.
-    Outputs, split layout and dropout offsets are those of _knarpe_fwd_kernel.
+    Outputs, split layout and dropout offsets are those of _knarpe_fwd_kernel. MANY_PROGRAMS
+    (unused in the body) is the autotuner's grid class (``many_programs``).
     """
     D: tl.constexpr = H * DH
     R_PAD: tl.constexpr = 2 * U_PAD
@@ -582,12 +584,25 @@ def _knarpe_fwd_heads_kernel(
 
 
 _knarpe_fwd_heads_jit = triton.jit(_knarpe_fwd_heads_kernel)
+# Tuned per layer shape and grid class (few programs or several waves of them), never per M or N.
+# BLOCK_K = 2 on one warp: the fastest intra-map backward on the H100 by far (session 36,
+# heads_probe: 45 us against 129 for BLOCK_K = 8 on 4 warps; the heads kernels hold ~240
+# registers a thread, so 1-warp programs give the SM more of them in flight).
 _knarpe_fwd_heads_tuned = triton.autotune(
-    configs=[triton.Config({"BLOCK_K": bk}, num_warps=w) for bk, w in ((4, 2), (8, 4), (8, 8), (16, 4), (16, 8))],
-    key=["H", "DH", "D_RPE", "DROPOUT"],
+    configs=[triton.Config({"BLOCK_K": bk}, num_warps=w)
+             for bk, w in ((2, 1), (4, 1), (4, 2), (8, 4), (8, 8), (16, 4), (16, 8))],
+    key=["H", "DH", "D_RPE", "DROPOUT", "MANY_PROGRAMS"],
 )(_knarpe_fwd_heads_jit)
 INTERPRETER_HEADS_CONFIG = dict(BLOCK_K=8, num_warps=4)
 FIXED_HEADS_CONFIG = dict(BLOCK_K=8, num_warps=4)  # KNARPE_AUTOTUNE=0
+
+
+def many_programs(programs: int, device: torch.device) -> bool:
+    """The heads kernels' autotune grid class: True when a launch has several waves of programs
+    (at least 4 per SM), as a map layer does; False for the 40-light and 64-agent layers. The
+    best launch config differs between the two (session 36), and a key without it keeps whichever
+    class the first call tuned for."""
+    return device.type == "cuda" and programs >= 4 * sm_count(device)
 
 
 def pick_kernel(tuned, jit, interpreter_config: dict, fixed_config: dict):
@@ -1149,7 +1164,8 @@ def attention_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, k, *, knn=N
                     q_scaled, qhat, kv_proj, q_pose_g, kv_pose_g, idx, masked.view(torch.int8), f_xy,
                     z, sigma, lse, kept, M, N, k, float(dropout_p), seed_t, split_len, q_row, qhat_row,
                     KV_ROW=kv_row, H=H, DH=D // H, D_RPE=d_rpe, U_PAD=rpe_pad(d_rpe, dots=False), GH_PAD=GH_PAD,
-                    DROPOUT=dropout_p > 0.0, ACC=acc_tl, **config)
+                    DROPOUT=dropout_p > 0.0, ACC=acc_tl, MANY_PROGRAMS=many_programs(M * B * splits, device),
+                    **config)
 
             ran_heads = launch_heads_kernel("forward", (H, D // H, d_rpe, cdtype), launch)
         if not ran_heads:

@@ -69,7 +69,10 @@ if [ -n "${FROZEN_MEASURES:-}" ] && [ "$B" -gt 50 ]; then
 fi
 # the first training item compiles and autotunes the backward (~60 s): the bench's own budget
 # stops starting items well before the timeout
+# (session 36: a 96 s share ran only the first item, and the call ended 110 s early; so the
+# training part takes at least 170 s of what is left, and the last part gets the rest)
 L=$(left); B=$(( L * ${TRAIN_SHARE:-55} / 100 ))
+[ "$B" -lt 170 ] && B=$(cap 170 $(( L - 10 )))
 if [ "$B" -gt 80 ]; then
   timeout "$B" python benchmarks/bench_hptr.py --scenes "${TRAIN_SCENES:-64x1024,256x1024}" \
     --measures "${TRAIN_MEASURES:-train,train_graphed,train_compiled_graphed}" --dtypes bf16 \

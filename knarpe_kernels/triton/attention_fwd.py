@@ -585,9 +585,10 @@ def _knarpe_fwd_heads_kernel(
 
 _knarpe_fwd_heads_jit = triton.jit(_knarpe_fwd_heads_kernel)
 # Tuned per layer shape and grid class (few programs or several waves of them), never per M or N.
-# BLOCK_K = 2 on one warp: the fastest intra-map backward on the H100 by far (session 36,
-# heads_probe: 45 us against 129 for BLOCK_K = 8 on 4 warps; the heads kernels hold ~240
-# registers a thread, so 1-warp programs give the SM more of them in flight).
+# One-warp configs as in the backward, where BLOCK_K = 2 on one warp is by far the fastest
+# intra-map config (session 36). Here ptxas spills them (compile_report, sm_90: 1480 B at (2, 1),
+# 904 B at (4, 1)), and the intra-map forward's best is (4, 2) (76 us against 552 and 164). They
+# stay for the small layers' class, where they have not been timed alone (heads_probe does).
 _knarpe_fwd_heads_tuned = triton.autotune(
     configs=[triton.Config({"BLOCK_K": bk}, num_warps=w)
              for bk, w in ((2, 1), (4, 1), (4, 2), (8, 4), (8, 8), (16, 4), (16, 8))],

@@ -588,21 +588,13 @@ BACKWARD_SPLITS: Optional[int] = None
 
 
 def heads_backward_splits(B: int, M: int, K: int, device: torch.device):
-    """(splits, slots per split) of the backward heads kernel: attention_fwd.split_count's rule
-    (about SPLIT_PROGRAMS_PER_SM programs per SM, splits of whole SPLIT_ALIGN chunks), in eager
-    calls and captures alike; forced counts (BACKWARD_SPLITS) hold on every device."""
-    chunks = max(1, -(-K // attention_fwd.SPLIT_ALIGN))
-    if BACKWARD_SPLITS is not None:
-        want = BACKWARD_SPLITS
-    elif device.type != "cuda":
-        want = 1  # the interpreter: splits only when forced
-    else:
-        want = -(-(attention_fwd.SPLIT_PROGRAMS_PER_SM * attention_fwd.sm_count(device)) // max(1, B * M))
-    want = max(1, min(int(want), chunks))
-    if want == 1:
-        return 1, max(K, 1)
-    split_len = -(-chunks // want) * attention_fwd.SPLIT_ALIGN
-    return -(-K // split_len), split_len
+    """(splits, slots per split) of the backward heads kernel: the forward's rule
+    (attention_fwd.split_plan), in eager calls and captures alike; forced counts
+    (BACKWARD_SPLITS) hold on every device, the heuristic only on CUDA (the interpreter splits
+    only when forced). Whole lists are (1, K)."""
+    forced = BACKWARD_SPLITS if BACKWARD_SPLITS is not None or device.type == "cuda" else 1
+    splits, split_len = attention_fwd.split_plan(B, M, K, device, forced)
+    return (1, max(K, 1)) if splits <= 1 else (splits, split_len)
 
 
 def scatter_by_key(q_scaled, dz, coef, idx, masked, dkv, H: int) -> None:

@@ -902,10 +902,17 @@ def split_count(B: int, M: int, k: int, device: torch.device) -> Tuple[int, int]
     """(splits, slots per split) of the neighbour lists. Splits never exceed one aligned chunk
     each, and depend on B * M only through the number of programs (no autotune key changes).
     SPLITS = 1 (the default) splits by the heuristic inside ``graph_mode()`` (SPLIT_IN_GRAPHS)."""
-    chunks = max(1, -(-k // SPLIT_ALIGN))
     forced = SPLITS
     if forced == 1 and SPLIT_IN_GRAPHS and device.type == "cuda" and graph_mode_on():
         forced = None
+    return split_plan(B, M, k, device, forced)
+
+
+def split_plan(B: int, M: int, k: int, device: torch.device, forced: Optional[int]) -> Tuple[int, int]:
+    """(splits, slots per split) for ``forced`` splits, or None: about SPLIT_PROGRAMS_PER_SM
+    programs per SM over B * M queries; at most one split per aligned chunk. Shared by the
+    forward's split_count and the backward's heads_backward_splits."""
+    chunks = max(1, -(-k // SPLIT_ALIGN))
     if forced is not None:
         want = forced
     else:

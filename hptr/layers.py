@@ -46,12 +46,22 @@ def linear(x: Tensor, weight: Tensor, bias: Optional[Tensor] = None) -> Tensor:
     ``knarpe_kernels.derived.clear_cache()`` frees them. Training (autograd tracks the weight)
     and tracing keep autocast's own casts.
     """
-    device = x.device.type
-    if (torch.is_autocast_enabled(device) and weight.dtype == torch.float32 and not tracked(weight, bias)
-            and not torch.compiler.is_compiling()):
-        dtype = torch.get_autocast_dtype(device)
-        weight, bias = _cast_once(weight, dtype), _cast_once(bias, dtype)
+    cast = _inference_casts(weight, bias, x)
+    if cast is not None:
+        weight, bias = cast
     return F.linear(x, weight, bias)
+
+
+def _inference_casts(weight: Tensor, bias: Optional[Tensor], x: Tensor) -> Optional[Tuple[Tensor, Optional[Tensor]]]:
+    """(weight, bias) cast once to autocast's dtype (weight-derived tensors, :func:`linear`) where
+    autocast would cast the fp32 weight for ``x``'s device, autograd does not record it and no
+    compiler traces; None elsewhere."""
+    device = x.device.type
+    if (not torch.is_autocast_enabled(device) or weight.dtype != torch.float32 or tracked(weight, bias)
+            or torch.compiler.is_compiling()):
+        return None
+    dtype = torch.get_autocast_dtype(device)
+    return _cast_once(weight, dtype), _cast_once(bias, dtype)
 
 
 def linear_relu(layer: nn.Module, x: Tensor) -> Tensor:
@@ -65,11 +75,11 @@ def linear_relu(layer: nn.Module, x: Tensor) -> Tensor:
     if (type(layer) is not Linear or bias is None or layer._forward_hooks or layer._forward_pre_hooks
             or tracked(x, weight, bias) or torch.compiler.is_compiling() or x.dim() < 2):
         return F.relu(layer(x))
-    if torch.is_autocast_enabled(device) and weight.dtype == torch.float32:
-        dtype = torch.get_autocast_dtype(device)
-        weight, bias = _cast_once(weight, dtype), _cast_once(bias, dtype)
-        if x.is_floating_point() and x.dtype != dtype:
-            x = x.to(dtype)
+    cast = _inference_casts(weight, bias, x)
+    if cast is not None:
+        weight, bias = cast
+        if x.is_floating_point() and x.dtype != weight.dtype:
+            x = x.to(weight.dtype)
     if x.dtype != weight.dtype or bias.dtype != weight.dtype or not _lt_epilogue_shape(x, weight):
         return F.relu(layer(x))
     with torch.autocast(device, enabled=False):
@@ -278,13 +288,14 @@ def _pool_stage(layer: nn.Module, f: Tensor, pooled: Tensor, invalid: Tensor) ->
 def _compute_weights(weight: Tensor, bias: Optional[Tensor], x: Tensor) -> Tuple[Tensor, Optional[Tensor]]:
     """The weight and bias as autocast's F.linear would use them (cast to its dtype; cast once
     in inference, as :func:`linear` does), for callers that slice the weight first."""
+    cast = _inference_casts(weight, bias, x)
+    if cast is not None:
+        return cast
     device = x.device.type
     if not (torch.is_autocast_enabled(device) and weight.dtype == torch.float32):
         return weight, bias
     dtype = torch.get_autocast_dtype(device)
-    if tracked(weight, bias) or torch.compiler.is_compiling():
-        return weight.to(dtype), (None if bias is None else bias.to(dtype))
-    return _cast_once(weight, dtype), _cast_once(bias, dtype)
+    return weight.to(dtype), (None if bias is None else bias.to(dtype))
 
 
 class FullSelfAttention(nn.Module):

@@ -116,3 +116,30 @@ def test_heads_kernels_evaluate_each_encoding_element_once_sm90(tmp_path):
         assert r["stack_bytes"] == 0 and r["local_bytes"] == 0, f"{r['variant']}: {r['stack_bytes']} B of stack"
         assert r["loop_angles"] == r["ideal_angles"], (
             f"{r['variant']}: {r['loop_angles']} angles per thread per chunk, {r['ideal_angles']} needed")
+
+
+def test_forward_heads_small_configs_keep_sigma_in_registers_sm90(tmp_path):
+    """The forward heads kernel's one- and two-warp autotune configs (BLOCK_K = 2 on one warp is
+    the backward's fastest intra-map config) compile without spills, plain and with dropout, bf16.
+    Until v21 the sigma accumulator, carried as [d_rpe, H], took the layout of the online
+    softmax's rescale factor: every thread held all d_rpe rows of its head, 8 lanes the same copy,
+    and (2, 1) compiled to 72 registers + 1480 B of spills (552 us intra-map on the H100, against
+    76 us at (4, 2)); as [1, d_rpe, H] it keeps its product's layout."""
+    env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
+    env["TRITON_CACHE_DIR"] = str(tmp_path / "triton-cache")
+    out = tmp_path / "report.json"
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "compile_report.py"), "--arch", "90", "--dtypes", "bf16",
+         "--only", "fwd heads G=1 k=36", "--out", str(out)],
+        cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-4000:]
+    records = [r for r in json.loads(out.read_text())["records"] if r["kernel"] == "_knarpe_fwd_heads_kernel"
+               and "shared rows" not in r["variant"]]  # (the same loop, reading [q | q-hat | k v] rows)
+    small = [r for r in records if (r["constexprs"]["BLOCK_K"], r["num_warps"]) in ((2, 1), (4, 2))]
+    assert {(r["variant"], r["constexprs"]["BLOCK_K"]) for r in small} == {
+        (v, bk) for v in ("fwd heads G=1 k=36 bf16", "fwd heads G=1 k=36 dropout bf16") for bk in (2, 4)}, (
+        [(r["variant"], r["constexprs"]["BLOCK_K"], r["num_warps"]) for r in records])
+    for r in small:
+        where = f"{r['variant']} BLOCK_K={r['constexprs']['BLOCK_K']} warps={r['num_warps']}"
+        assert r["stack_bytes"] == 0, f"{where}: {r['stack_bytes']} B of stack ({r['registers']} registers)"
+        assert r["loop_angles"] == r["ideal_angles"], where

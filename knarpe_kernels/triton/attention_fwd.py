@@ -550,7 +550,11 @@ def _knarpe_fwd_heads_kernel(
     l_i = tl.zeros((H,), ACC)
     kept = tl.zeros((H,), ACC)
     acc_v = tl.zeros((H, DH), ACC)
-    acc_r = tl.zeros((R_PAD, H), ACC)
+    # sigma's accumulator as [1, R_PAD, H], the layout of its per-chunk product: as [R_PAD, H],
+    # Triton 3.6 carried it in the layout of the rescale factor (the logits'), each thread holding
+    # all R_PAD rows of its head and 8 lanes the same copy (sm_90: BLOCK_K = 2 on one warp 72 regs
+    # + 1480 B spilled, 1901 loop instructions; as [1, R_PAD, H]: 208 regs, no spill, 886)
+    acc_r = tl.zeros((1, R_PAD, H), ACC)
     if DROPOUT:
         seed = tl.load(seed_ptr)
     for start in range(pid_s * split_len, tl.minimum(pid_s * split_len + split_len, K), BLOCK_K):
@@ -570,13 +574,14 @@ def _knarpe_fwd_heads_kernel(
             p = tl.where(keep, p / (1.0 - dropout_p), 0.0)
         kept = kept * scale + tl.sum(p, axis=0)
         acc_v = acc_v * scale[:, None] + tl.sum(p[:, :, None] * v3, axis=0)
-        acc_r = acc_r * scale[None, :] + tl.sum(p[:, None, :] * rho_c[:, :, None], axis=0)
+        acc_r = acc_r * scale[None, None, :] + tl.sum(p[:, None, :] * rho_c[:, :, None], axis=0, keep_dims=True)
         m_i = m_new
 
     has_nbr = l_i > 0.0
     inv_l = tl.where(has_nbr, 1.0 / tl.where(has_nbr, l_i, 1.0), 0.0)
     tl.store(z_ptr + out_row * D + h[:, None] * DH + dh[None, :], acc_v * inv_l[:, None])
-    tl.store(sigma_ptr + out_row * (H * D_RPE) + h[None, :] * D_RPE + c[:, None], acc_r * inv_l[None, :],
+    sigma = tl.reshape(acc_r, (R_PAD, H)) * inv_l[None, :]
+    tl.store(sigma_ptr + out_row * (H * D_RPE) + h[None, :] * D_RPE + c[:, None], sigma,
              mask=c_ok[:, None])
     lse = tl.where(has_nbr, m_i + tl.log(tl.where(has_nbr, l_i, 1.0)), -float("inf"))
     tl.store(lse_ptr + out_row * H + h, lse)
@@ -586,9 +591,8 @@ def _knarpe_fwd_heads_kernel(
 _knarpe_fwd_heads_jit = triton.jit(_knarpe_fwd_heads_kernel)
 # Tuned per layer shape and grid class (few programs or several waves of them), never per M or N.
 # One-warp configs as in the backward, where BLOCK_K = 2 on one warp is by far the fastest
-# intra-map config (session 36). Here ptxas spills them (compile_report, sm_90: 1480 B at (2, 1),
-# 904 B at (4, 1)), and the intra-map forward's best is (4, 2) (76 us against 552 and 164). They
-# stay for the small layers' class, where they have not been timed alone (heads_probe does).
+# intra-map config (session 36). Until v21 ptxas spilled them here (the accumulator layout above;
+# 1480 B at (2, 1)) and the intra-map forward's best was (4, 2): 76 us against 552 at (2, 1).
 _knarpe_fwd_heads_tuned = triton.autotune(
     configs=[triton.Config({"BLOCK_K": bk}, num_warps=w)
              for bk, w in ((2, 1), (4, 1), (4, 2), (8, 4), (8, 8), (16, 4), (16, 8))],

@@ -112,8 +112,11 @@ def test_heads_kernels_evaluate_each_encoding_element_once_sm90(tmp_path):
     heads = [r for r in json.loads(out.read_text())["records"] if "heads" in r["kernel"]]
     # plain, dropout, shared rows (fwd: self-attention's [q | q-hat | k v]), deterministic (bwd)
     assert len(heads) == 6, [r["variant"] for r in heads]
-    for r in heads:  # (fp32, not compiled here for CI time: the same layouts, 72-96 B spilled at 4 warps)
-        assert r["stack_bytes"] == 0 and r["local_bytes"] == 0, f"{r['variant']}: {r['stack_bytes']} B of stack"
+    # (fp32, not compiled here for CI time: the same layouts, 72-96 B spilled at 4 warps). A frame
+    # of 8-16 B is ptxas trading a spilled register for occupancy (v21's forward with dropout at
+    # (8, 4): 168 registers, 3 programs an SM, 8 B); libdevice's sin / cos frame was 32 B
+    for r in heads:
+        assert r["stack_bytes"] <= 16 and r["local_bytes"] == 0, f"{r['variant']}: {r['stack_bytes']} B of stack"
         assert r["loop_angles"] == r["ideal_angles"], (
             f"{r['variant']}: {r['loop_angles']} angles per thread per chunk, {r['ideal_angles']} needed")
 
@@ -143,3 +146,26 @@ def test_forward_heads_small_configs_keep_sigma_in_registers_sm90(tmp_path):
         where = f"{r['variant']} BLOCK_K={r['constexprs']['BLOCK_K']} warps={r['num_warps']}"
         assert r["stack_bytes"] == 0, f"{where}: {r['stack_bytes']} B of stack ({r['registers']} registers)"
         assert r["loop_angles"] == r["ideal_angles"], where
+
+
+def test_tensor_core_kernels_evaluate_each_encoding_element_once_sm90(tmp_path):
+    """The G = 6 tensor-core kernels (HPTR's anchor decoder), forward and backward, bf16 at HPTR's
+    shape: each encoding angle of a neighbour chunk evaluated by one thread. The encoding tile
+    feeds two dot operand layouts (rho^T for the logits, rho for sigma / dq-hat); until v22
+    Triton 3.6 recomputed the whole chain for each (x3 on 8 warps: forward 3907 loop
+    instructions per chunk, backward 4999); ``attention_fwd.computed_once`` makes it convert one
+    tile instead (2866 and 3836)."""
+    env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
+    env["TRITON_CACHE_DIR"] = str(tmp_path / "triton-cache")
+    out = tmp_path / "report.json"
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "compile_report.py"), "--arch", "90", "--fixed", "--dtypes", "bf16",
+         "--only", "fwd tensor-core G=6,fwd compact G=6,bwd tensor-core G=6,bwd compact G=6", "--out", str(out)],
+        cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-4000:]
+    records = [r for r in json.loads(out.read_text())["records"] if r["kernel"] in ("_knarpe_fwd_kernel", "_bwd_query_kernel")]
+    assert {r["kernel"] for r in records} == {"_knarpe_fwd_kernel", "_bwd_query_kernel"}, [r["variant"] for r in records]
+    for r in records:
+        assert r["loop_angles"] == r["ideal_angles"], (
+            f"{r['variant']} (warps {r['num_warps']}): {r['loop_angles']} angles per thread per chunk, "
+            f"{r['ideal_angles']} needed")

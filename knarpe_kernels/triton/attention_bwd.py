@@ -53,7 +53,7 @@ from torch.autograd.function import once_differentiable
 from .. import reference
 from ..dispatch import autotune_on, interpreter_on
 from . import attention_fwd
-from .attention_fwd import (_is_pow2, _next_pow2, attention_core_forward, chunked_row_dots,
+from .attention_fwd import (_is_pow2, _next_pow2, attention_core_forward, chunked_row_dots, computed_once,
                             dropout_keep, frequency_table, head_rows, head_tile,
                             heads_chunk, mma, neighbour_chunk, neighbour_poses, neighbour_rows, pick_kernel,
                             prune_tile_configs, query_frame, round_to, rpe_tile, seed_tensor, store_head_rows)
@@ -166,7 +166,7 @@ def _bwd_query_kernel(
                 qx, qy, qyaw, cos_q, sin_q, d, d_ok, 2 * D, HAS_INVALID, D, D_RPE, U_PAD, BLOCK_K)
             kv_off = nbr[:, None] * (2 * D) + d[None, :]
             kv_mask = valid[:, None] & d_ok[None, :]
-        rho_c = round_to(rho, q_ptr.dtype.element_ty)
+        rho_c = round_to(computed_once(rho), q_ptr.dtype.element_ty)
         j_ok = j < K
 
         # ---- recompute the normalised weights; da'_j = dz . v_j + dsigma . rho_j + dkept ----

@@ -98,6 +98,27 @@ def sincos(angle):
     return cos_v, sin_v
 
 
+# Whether this module's kernels are compiled rather than interpreted; fixed at import, as triton.jit
+# decides it (TRITON_INTERPRET)
+KERNELS_COMPILED = tl.constexpr(not triton.knobs.runtime.interpret)
+
+
+@triton.jit
+def computed_once(x):
+    """x itself, through an identity the compiler may not duplicate (fp32 tensors, compiled kernels).
+
+    The tensor-core kernels use one encoding tile as two dot operands (rho^T for the logits, rho
+    for sigma, and in the backward for da and dq-hat as well). Triton 3.6 rematerialised the whole
+    encoding chain, pose loads and sin / cos, once per operand layout instead of converting one
+    tile through shared memory (sm_90, G = 6 forward: every angle evaluated 3 times on 8 warps,
+    3907 loop instructions per 32-neighbour chunk). An op with side effects (``is_pure=False``)
+    cannot be rematerialised, so the chain runs once and its result is converted. The
+    interpreter has no inline assembly and computes every element once anyway."""
+    if KERNELS_COMPILED and x.dtype == tl.float32:
+        x = tl.inline_asm_elementwise("mov.b32 $0, $1;", "=r,r", [x], dtype=tl.float32, is_pure=False, pack=1)
+    return x
+
+
 @triton.jit
 def round_to(x, dtype: tl.constexpr):
     """``x.to(dtype)``, through fp32 when x is fp64 and dtype narrower: the encodings of fp64 poses
@@ -460,7 +481,7 @@ def _knarpe_fwd_kernel(
             j, valid, nbr, rho = neighbour_rows(
                 start, row, K, N, pid_b, idx_ptr, masked_ptr, kv_invalid_ptr, kv_pose_base, f_xy_ptr,
                 qx, qy, qyaw, cos_q, sin_q, HAS_INVALID, D_RPE, U_PAD, BLOCK_K)
-            rho_c = round_to(rho, qhat.dtype)  # the dtype of the dots
+            rho_c = round_to(computed_once(rho), qhat.dtype)  # the dtype of the dots
             logits = mma(qhat, tl.trans(rho_c), DOT_PRECISION, DOT_UPCAST)  # [GH_PAD, BLOCK_K]
             for hh in tl.static_range(H):  # each row keeps the product with its own head's keys
                 k_h = head_tile(kv_base, nbr, valid, hh * DH, dh, KV_ROW)
@@ -469,7 +490,7 @@ def _knarpe_fwd_kernel(
             j, valid, nbr, rho, k_tile, v_tile = neighbour_chunk(
                 start, row, K, N, pid_b, idx_ptr, masked_ptr, kv_invalid_ptr, kv_base, kv_pose_base, f_xy_ptr,
                 qx, qy, qyaw, cos_q, sin_q, d, d_ok, KV_ROW, HAS_INVALID, D, D_RPE, U_PAD, BLOCK_K)
-            rho_c = round_to(rho, qhat.dtype)  # the dtype of the dots
+            rho_c = round_to(computed_once(rho), qhat.dtype)  # the dtype of the dots
             logits = mma(q_rows, tl.trans(k_tile), DOT_PRECISION, DOT_UPCAST)
             logits += mma(qhat, tl.trans(rho_c), DOT_PRECISION, DOT_UPCAST)  # [GH_PAD, BLOCK_K]
         logits = tl.where(valid[None, :], logits, -float("inf"))
@@ -599,7 +620,10 @@ _knarpe_fwd_heads_tuned = triton.autotune(
     key=["H", "DH", "D_RPE", "DROPOUT", "MANY_PROGRAMS"],
 )(_knarpe_fwd_heads_jit)
 INTERPRETER_HEADS_CONFIG = dict(BLOCK_K=8, num_warps=4)
-FIXED_HEADS_CONFIG = dict(BLOCK_K=8, num_warps=4)  # KNARPE_AUTOTUNE=0
+# KNARPE_AUTOTUNE=0: per grid class, as the backward's (session 37, H200 probe with dropout: intra-map
+# (2, 1) 32 us against 103 at (8, 4); the light layers' best is (8, 4))
+FIXED_HEADS_CONFIG = dict(BLOCK_K=8, num_warps=4)
+FIXED_HEADS_CONFIG_MANY = dict(BLOCK_K=2, num_warps=1)
 
 
 def many_programs(programs: int, device: torch.device) -> bool:
@@ -1168,16 +1192,16 @@ def attention_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, k, *, knn=N
         U_PAD, GH_PAD = rpe_pad(d_rpe), rows_pad(G, H, cdtype)
         ran_heads = False
         if knn is not None and G == 1 and _is_pow2(H) and _is_pow2(D // H):
+            many = many_programs(M * B * splits, device)
             kernel, config = pick_kernel(_knarpe_fwd_heads_tuned, _knarpe_fwd_heads_jit, INTERPRETER_HEADS_CONFIG,
-                                         FIXED_HEADS_CONFIG)
+                                         FIXED_HEADS_CONFIG_MANY if many else FIXED_HEADS_CONFIG)
 
             def launch():
                 kernel[(M, B, splits)](
                     q_scaled, qhat, kv_proj, q_pose_g, kv_pose_g, idx, masked.view(torch.int8), f_xy,
                     z, sigma, lse, kept, M, N, k, float(dropout_p), seed_t, split_len, q_row, qhat_row,
                     KV_ROW=kv_row, H=H, DH=D // H, D_RPE=d_rpe, U_PAD=rpe_pad(d_rpe, dots=False), GH_PAD=GH_PAD,
-                    DROPOUT=dropout_p > 0.0, ACC=acc_tl, MANY_PROGRAMS=many_programs(M * B * splits, device),
-                    **config)
+                    DROPOUT=dropout_p > 0.0, ACC=acc_tl, MANY_PROGRAMS=many, **config)
 
             ran_heads = launch_heads_kernel("forward", (H, D // H, d_rpe, cdtype), launch)
         if not ran_heads:

@@ -1,0 +1,52 @@
+#!/usr/bin/env bash
+# One short device call that checks a kernel change and times it beside the commit before it
+# (docs/perf-notes.md, "Next planned command"): the CUDA tests of the backward (the compiled
+# kernels' gradients against the reference), then the HPTR model's graphed training step,
+# streaming step and offline forward on this tree and on the baseline tree, same card, same call;
+# then, with the time left, the extra scenes. Each part writes straight under $OUT (a cut-off run
+# still brings back what finished), packed into $OUT/all.tgz at the end.
+#
+#   bash benchmarks/gpu_ab.sh BASELINE_DIR [TOTAL_S]
+#
+# BASELINE_DIR: `git archive <commit> knarpe_kernels benchmarks hptr | tar -x -C DIR`, carried to the
+# device (an untracked folder the tree does not ignore, e.g. under .scratch/). KNARPE_REFERENCE_DIR
+# must name a copy of ../shared/reference there too. Knobs:
+#   AB_SCENES / AB_MEASURES   the A/B rows (64x1024; train_graphed,stream_graphed,offline_graphed)
+#   GT_K                      pytest -k of the backward tests ("grads_match_reference or deterministic";
+#                             "none" skips them)
+#   EXTRA_SCENES / EXTRA_MEASURES / EXTRA_DTYPES   the last part, both backends (none by default)
+# Never edit the tree while the call may be starting: the device copies it when the machine comes
+# up (session 37 lost a call's training rows to a copy taken between two edits).
+set -u
+BASE=${1:?usage: gpu_ab.sh BASELINE_DIR [TOTAL_S]}
+TOTAL=${2:-330}
+[ -d "$BASE/knarpe_kernels" ] || { echo "gpu_ab.sh: $BASE holds no knarpe_kernels (git archive <commit> knarpe_kernels benchmarks hptr)"; exit 2; }
+T0=$(date +%s)
+el() { echo $(( $(date +%s) - T0 )); }
+left() { echo $(( TOTAL - $(el) )); }
+SCENES=${AB_SCENES:-64x1024}
+MEASURES=${AB_MEASURES:-train_graphed,stream_graphed,offline_graphed}
+mkdir -p "$OUT"/new "$OUT"/old "$OUT"/extra
+nvidia-smi --query-gpu=name,clocks.max.sm --format=csv > "$OUT"/smi.txt 2>&1
+K=${GT_K:-grads_match_reference or deterministic}
+if [ "$K" != "none" ]; then
+  TRITON_INTERPRET=0 timeout $(( TOTAL * 25 / 100 )) python -m pytest -q -p no:cacheprovider -rfE \
+    tests/test_triton_backward.py -k "$K" > "$OUT"/gt.log 2>&1
+  echo "gt rc $? t $(el)"; tail -4 "$OUT"/gt.log
+fi
+# the first item of each tree compiles and autotunes its kernels (~60-100 s on an H100 / H200)
+B=$(( $(left) * 55 / 100 ))
+timeout "$B" python benchmarks/bench_hptr.py --scenes "$SCENES" --measures "$MEASURES" --dtypes bf16 \
+  --budget-s $(( B - 10 )) --out "$OUT"/new > "$OUT"/new.log 2>&1; echo "new rc $? t $(el)"
+B=$(( $(left) - 10 ))
+[ -n "${EXTRA_SCENES:-}" ] && B=$(( $(left) * 60 / 100 ))
+(cd "$BASE" && timeout "$B" python benchmarks/bench_hptr.py --scenes "$SCENES" --measures "$MEASURES" \
+  --dtypes bf16 --backends triton --budget-s $(( B - 10 )) --out "$OUT"/old > "$OUT"/old.log 2>&1)
+echo "old rc $? t $(el)"
+if [ -n "${EXTRA_SCENES:-}" ] && [ "$(left)" -gt 40 ]; then
+  timeout $(( $(left) - 5 )) python benchmarks/bench_hptr.py --scenes "$EXTRA_SCENES" \
+    --measures "${EXTRA_MEASURES:-train_graphed}" --dtypes "${EXTRA_DTYPES:-bf16}" --budget-s $(( $(left) - 15 )) \
+    --out "$OUT"/extra > "$OUT"/extra.log 2>&1; echo "extra rc $? t $(el)"
+fi
+grep -hE "^A[0-9]" "$OUT"/new.log "$OUT"/old.log "$OUT"/extra.log 2>/dev/null
+(cd "$OUT" && tar czf /tmp/gpu_ab.tgz . && mv /tmp/gpu_ab.tgz all.tgz)

@@ -507,7 +507,7 @@ def attention_core_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, maske
         if use_heads:
             many = attention_fwd.many_programs(M * B * splits, device)
             kernel, config = pick_kernel(_bwd_heads_tuned, _bwd_heads_jit, INTERPRETER_HEADS_CONFIG,
-                                         dict(BLOCK_K=2, num_warps=1) if many else dict(BLOCK_K=8, num_warps=4))
+                                         attention_fwd.fixed_heads_config(many))
 
             def launch():
                 kernel[(M, B, splits)](

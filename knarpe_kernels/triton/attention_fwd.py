@@ -620,10 +620,14 @@ _knarpe_fwd_heads_tuned = triton.autotune(
     key=["H", "DH", "D_RPE", "DROPOUT", "MANY_PROGRAMS"],
 )(_knarpe_fwd_heads_jit)
 INTERPRETER_HEADS_CONFIG = dict(BLOCK_K=8, num_warps=4)
-# KNARPE_AUTOTUNE=0: per grid class, as the backward's (session 37, H200 probe with dropout: intra-map
-# (2, 1) 32 us against 103 at (8, 4); the light layers' best is (8, 4))
-FIXED_HEADS_CONFIG = dict(BLOCK_K=8, num_warps=4)
-FIXED_HEADS_CONFIG_MANY = dict(BLOCK_K=2, num_warps=1)
+
+
+def fixed_heads_config(many: bool) -> dict:
+    """The heads kernels' launch config with autotuning off (KNARPE_AUTOTUNE=0), forward and
+    backward alike, per grid class (``many_programs``): BLOCK_K = 2 on one warp for several waves
+    of programs (intra-map: the forward 32 us against 103 at (8, 4) on the H200, session 37; the
+    backward 45 against 129 on the H100, session 36), (8, 4) for the light and agent layers."""
+    return dict(BLOCK_K=2, num_warps=1) if many else dict(BLOCK_K=8, num_warps=4)
 
 
 def many_programs(programs: int, device: torch.device) -> bool:
@@ -1194,7 +1198,7 @@ def attention_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, k, *, knn=N
         if knn is not None and G == 1 and _is_pow2(H) and _is_pow2(D // H):
             many = many_programs(M * B * splits, device)
             kernel, config = pick_kernel(_knarpe_fwd_heads_tuned, _knarpe_fwd_heads_jit, INTERPRETER_HEADS_CONFIG,
-                                         FIXED_HEADS_CONFIG_MANY if many else FIXED_HEADS_CONFIG)
+                                         fixed_heads_config(many))
 
             def launch():
                 kernel[(M, B, splits)](

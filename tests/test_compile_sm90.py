@@ -23,6 +23,19 @@ pytest.importorskip("triton")
 
 ROOT = Path(__file__).resolve().parents[1]
 
+
+def run_compile_report(tmp_path, *args):
+    """``benchmarks/compile_report.py --arch 90 ARGS`` in a child process, without the interpreter
+    and with its own Triton cache (compile, never reuse another run's cubins): (the finished
+    process, the records of its JSON report, or None if it wrote none)."""
+    env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
+    env["TRITON_CACHE_DIR"] = str(tmp_path / "triton-cache")
+    out = tmp_path / "report.json"
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "compile_report.py"), "--arch", "90", *args, "--out", str(out)],
+        cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
+    return proc, (json.loads(out.read_text())["records"] if out.exists() else None)
+
 # (id, --only filter): two processes, so that xdist workers share the compiling. The fit tests
 # take only the fp32 G = 6 paths, whose shared memory is near the limit (129-417 KiB; bf16 needs
 # 62-152 KiB, the knn and G = 1 heads kernels 4-32 KiB): the full report (`python benchmarks/compile_report.py`,
@@ -35,15 +48,8 @@ GROUPS = [
 
 @pytest.mark.parametrize("group,only", GROUPS, ids=[g for g, _ in GROUPS])
 def test_hptr_calls_compile_and_fit_sm90(group, only, tmp_path):
-    env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
-    env["TRITON_CACHE_DIR"] = str(tmp_path / "triton-cache")  # compile, never reuse another run's cubins
-    out = tmp_path / "report.json"
-    proc = subprocess.run(
-        [sys.executable, str(ROOT / "benchmarks" / "compile_report.py"), "--arch", "90", "--fixed", "--dtypes", "fp32",
-         "--only", only, "--out", str(out)],
-        cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
+    proc, records = run_compile_report(tmp_path, "--fixed", "--dtypes", "fp32", "--only", only)
     assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-4000:]
-    records = json.loads(out.read_text())["records"]
     labels = {r["variant"] for r in records}
     assert labels, proc.stdout
     for label in labels:
@@ -75,16 +81,10 @@ def test_no_dot_of_the_miscompiled_shape_sm90(tmp_path):
     and were right on the H200); every tensor-core path, forward and backward (the one-launch
     forward runs the same attention loop after its selection: left out for CI time). bf16 only:
     fp16 compiles to the same TTGIR but for the element type (perf-notes, session 25)."""
-    env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
-    env["TRITON_CACHE_DIR"] = str(tmp_path / "triton-cache")
-    out = tmp_path / "report.json"
-    proc = subprocess.run(
-        [sys.executable, str(ROOT / "benchmarks" / "compile_report.py"), "--arch", "90", "--fixed", "--dtypes", "bf16",
-         "--shape", "64,4,16", "--only", "fwd tensor-core,fwd compact,bwd tensor-core,bwd compact,fwd value epilogue",
-         "--out", str(out)],
-        cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
-    assert out.exists(), proc.stdout[-4000:] + proc.stderr[-4000:]
-    records = json.loads(out.read_text())["records"]
+    proc, records = run_compile_report(
+        tmp_path, "--fixed", "--dtypes", "bf16", "--shape", "64,4,16",
+        "--only", "fwd tensor-core,fwd compact,bwd tensor-core,bwd compact,fwd value epilogue")
+    assert records is not None, proc.stdout[-4000:] + proc.stderr[-4000:]
     compiled = [r for r in records if not r["error"]]
     dot_kernels = ("_knarpe_fwd_kernel", "_bwd_query_kernel", "_value_epilogue_kernel")
     assert {r["kernel"] for r in compiled} >= set(dot_kernels), proc.stdout[-4000:]
@@ -101,15 +101,9 @@ def test_heads_kernels_evaluate_each_encoding_element_once_sm90(tmp_path):
     encoding angle of a neighbour chunk evaluated by one thread (``compile_report.main_loop``).
     v12 had libdevice's sinf / cosf (a 32 B Payne-Hanek frame, 6369 loop instructions per
     8-neighbour chunk in bf16) in a layout where 4 lanes computed each element; v13: 1426."""
-    env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
-    env["TRITON_CACHE_DIR"] = str(tmp_path / "triton-cache")
-    out = tmp_path / "report.json"
-    proc = subprocess.run(
-        [sys.executable, str(ROOT / "benchmarks" / "compile_report.py"), "--arch", "90", "--fixed", "--dtypes",
-         "bf16", "--only", "fwd heads,bwd heads", "--out", str(out)],
-        cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
+    proc, records = run_compile_report(tmp_path, "--fixed", "--dtypes", "bf16", "--only", "fwd heads,bwd heads")
     assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-4000:]
-    heads = [r for r in json.loads(out.read_text())["records"] if "heads" in r["kernel"]]
+    heads = [r for r in records if "heads" in r["kernel"]]
     # plain, dropout, shared rows (fwd: self-attention's [q | q-hat | k v]), deterministic (bwd)
     assert len(heads) == 6, [r["variant"] for r in heads]
     # (fp32, not compiled here for CI time: the same layouts, 72-96 B spilled at 4 warps). A frame
@@ -128,15 +122,9 @@ def test_forward_heads_small_configs_keep_sigma_in_registers_sm90(tmp_path):
     softmax's rescale factor: every thread held all d_rpe rows of its head, 8 lanes the same copy,
     and (2, 1) compiled to 72 registers + 1480 B of spills (552 us intra-map on the H100, against
     76 us at (4, 2)); as [1, d_rpe, H] it keeps its product's layout."""
-    env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
-    env["TRITON_CACHE_DIR"] = str(tmp_path / "triton-cache")
-    out = tmp_path / "report.json"
-    proc = subprocess.run(
-        [sys.executable, str(ROOT / "benchmarks" / "compile_report.py"), "--arch", "90", "--dtypes", "bf16",
-         "--only", "fwd heads G=1 k=36", "--out", str(out)],
-        cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
+    proc, records = run_compile_report(tmp_path, "--dtypes", "bf16", "--only", "fwd heads G=1 k=36")
     assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-4000:]
-    records = [r for r in json.loads(out.read_text())["records"] if r["kernel"] == "_knarpe_fwd_heads_kernel"
+    records = [r for r in records if r["kernel"] == "_knarpe_fwd_heads_kernel"
                and "shared rows" not in r["variant"]]  # (the same loop, reading [q | q-hat | k v] rows)
     small = [r for r in records if (r["constexprs"]["BLOCK_K"], r["num_warps"]) in ((2, 1), (4, 2))]
     assert {(r["variant"], r["constexprs"]["BLOCK_K"]) for r in small} == {
@@ -155,15 +143,11 @@ def test_tensor_core_kernels_evaluate_each_encoding_element_once_sm90(tmp_path):
     Triton 3.6 recomputed the whole chain for each (x3 on 8 warps: forward 3907 loop
     instructions per chunk, backward 4999); ``attention_fwd.computed_once`` makes it convert one
     tile instead (2866 and 3836)."""
-    env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
-    env["TRITON_CACHE_DIR"] = str(tmp_path / "triton-cache")
-    out = tmp_path / "report.json"
-    proc = subprocess.run(
-        [sys.executable, str(ROOT / "benchmarks" / "compile_report.py"), "--arch", "90", "--fixed", "--dtypes", "bf16",
-         "--only", "fwd tensor-core G=6,fwd compact G=6,bwd tensor-core G=6,bwd compact G=6", "--out", str(out)],
-        cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
+    proc, records = run_compile_report(
+        tmp_path, "--fixed", "--dtypes", "bf16",
+        "--only", "fwd tensor-core G=6,fwd compact G=6,bwd tensor-core G=6,bwd compact G=6")
     assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-4000:]
-    records = [r for r in json.loads(out.read_text())["records"] if r["kernel"] in ("_knarpe_fwd_kernel", "_bwd_query_kernel")]
+    records = [r for r in records if r["kernel"] in ("_knarpe_fwd_kernel", "_bwd_query_kernel")]
     assert {r["kernel"] for r in records} == {"_knarpe_fwd_kernel", "_bwd_query_kernel"}, [r["variant"] for r in records]
     for r in records:
         assert r["loop_angles"] == r["ideal_angles"], (

@@ -107,8 +107,10 @@ def plot(doc, png: Path) -> Optional[str]:
                 ax.set_xticklabels([str(a) for a in agents])
                 ax.grid(True, which="both", alpha=0.3)
                 ax.legend(fontsize=7)
-            else:
+            elif any(r["dtype"] == dtype and r["map"] == map_n for r in rows):
                 ax.text(0.5, 0.5, "no successful rows", ha="center", va="center", transform=ax.transAxes)
+            else:  # a (dtype, polylines) pair the run did not measure: no panel
+                fig.delaxes(ax)
     fig.suptitle(title(doc), fontsize=11)
     fig.tight_layout()
     png.parent.mkdir(parents=True, exist_ok=True)

@@ -15,6 +15,8 @@
 #   GT_K                      pytest -k of the backward tests ("grads_match_reference or deterministic";
 #                             "none" skips them)
 #   EXTRA_SCENES / EXTRA_MEASURES / EXTRA_DTYPES   the last part, both backends (none by default)
+#   NEW_ENV                   VAR=value assignments for the tree's A/B rows only, e.g.
+#                             KNARPE_GROUP_BACKWARD_SPLITS=1 beside a baseline that is this commit
 # Never edit the tree while the call may be starting: the device copies it when the machine comes
 # up (session 37 lost a call's training rows to a copy taken between two edits).
 set -u
@@ -36,7 +38,7 @@ if [ "$K" != "none" ]; then
 fi
 # the first item of each tree compiles and autotunes its kernels (~60-100 s on an H100 / H200)
 B=$(( $(left) * 55 / 100 ))
-timeout "$B" python benchmarks/bench_hptr.py --scenes "$SCENES" --measures "$MEASURES" --dtypes bf16 \
+env ${NEW_ENV:-} timeout "$B" python benchmarks/bench_hptr.py --scenes "$SCENES" --measures "$MEASURES" --dtypes bf16 \
   --budget-s $(( B - 10 )) --out "$OUT"/new > "$OUT"/new.log 2>&1; echo "new rc $? t $(el)"
 B=$(( $(left) - 10 ))
 [ -n "${EXTRA_SCENES:-}" ] && B=$(( $(left) * 60 / 100 ))

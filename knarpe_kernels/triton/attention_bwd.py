@@ -45,6 +45,8 @@ from __future__ import annotations
 
 from typing import Optional
 
+import os
+
 import torch
 import triton
 import triton.language as tl
@@ -73,22 +75,26 @@ def _bwd_query_kernel(
     q_ptr, qhat_ptr, kv_ptr, q_pose_ptr, kv_pose_ptr, idx_ptr, masked_ptr, kv_invalid_ptr, f_xy_ptr,
     lse_ptr, z_ptr, sigma_ptr, kept_ptr, dz_ptr, dsigma_ptr, dkept_ptr, dlse_ptr,
     dq_ptr, dqhat_ptr, dkv_ptr, coef_ptr,
-    M, N, K, dropout_p, seed_ptr,
+    M, N, K, dropout_p, seed_ptr, split_len,
     G: tl.constexpr, H: tl.constexpr, DH: tl.constexpr, D_PAD: tl.constexpr,
     D_RPE: tl.constexpr, U_PAD: tl.constexpr, GH_PAD: tl.constexpr, G_PAD: tl.constexpr,
     BLOCK_K: tl.constexpr, KP: tl.constexpr,
     HAS_INVALID: tl.constexpr, DROPOUT: tl.constexpr, DETERMINISTIC: tl.constexpr, SPLIT_HI_LO: tl.constexpr,
     DOT_PRECISION: tl.constexpr, DOT_UPCAST: tl.constexpr, ACC: tl.constexpr, COMPACT: tl.constexpr,
-    DOT_CHUNK: tl.constexpr,
+    DOT_CHUNK: tl.constexpr, SPLIT: tl.constexpr,
 ):
     """COMPACT (as the forward's): row (g, h) holds only its own head's d_head columns of q, dz,
     z and dq, and the k / v products run per head on [BLOCK_K, d_head] tiles. DOT_CHUNK > 0 (as
-    the forward's): the logits and da as dots over DOT_CHUNK columns (chunked_row_dots)."""
+    the forward's): the logits and da as dots over DOT_CHUNK columns (chunked_row_dots).
+    Program (m, b, s) walks slots s * split_len .. (s + 1) * split_len of query m's list, as the
+    heads kernel's; SPLIT: several programs share a query, so dq and dq-hat are fp32
+    accumulators (zeroed) that each adds its part to."""
     D: tl.constexpr = H * DH
     GH: tl.constexpr = G * H
     R_PAD: tl.constexpr = 2 * U_PAD
     pid_m = tl.program_id(0)
     pid_b = tl.program_id(1).to(tl.int64)
+    pid_s = tl.program_id(2)
     row = pid_b * M + pid_m  # (b, m) as one int64 index, as in the forward
 
     r = tl.arange(0, GH_PAD)  # row (g, h) = g * H + h
@@ -145,7 +151,7 @@ def _bwd_query_kernel(
     dqhat_acc = tl.zeros((GH_PAD, R_PAD), ACC)
     if DROPOUT:
         seed = tl.load(seed_ptr)  # the forward's seed tensor: the same Philox stream
-    for start in range(0, K, BLOCK_K):
+    for start in range(pid_s * split_len, tl.minimum(pid_s * split_len + split_len, K), BLOCK_K):
         # ---- the forward's chunk (the same function): selection, validity, rho, k and v ----
         if DOT_CHUNK > 0:
             j, valid, nbr, rx, ry, ryaw = neighbour_poses(
@@ -243,8 +249,11 @@ def _bwd_query_kernel(
             tl.atomic_add(dkv_base + kv_off, dk, mask=kv_mask, sem="relaxed")
             tl.atomic_add(dkv_base + kv_off + D, dv, mask=kv_mask, sem="relaxed")
 
-    store_head_rows(dq_ptr + row * (G * D), dq_acc, r_g, r_h, r_ok, d, d_ok, G, G_PAD, D, DH, ACC, COMPACT)
-    tl.store(dqhat_ptr + rc_off, dqhat_acc, mask=r_ok[:, None] & c_ok[None, :])
+    store_head_rows(dq_ptr + row * (G * D), dq_acc, r_g, r_h, r_ok, d, d_ok, G, G_PAD, D, DH, ACC, COMPACT, SPLIT)
+    if SPLIT:
+        tl.atomic_add(dqhat_ptr + rc_off, dqhat_acc, mask=r_ok[:, None] & c_ok[None, :], sem="relaxed")
+    else:
+        tl.store(dqhat_ptr + rc_off, dqhat_acc, mask=r_ok[:, None] & c_ok[None, :])
 
 
 def _bwd_heads_kernel(
@@ -399,7 +408,7 @@ _bwd_query_tuned = triton.autotune(
     configs=[triton.Config({"BLOCK_K": bk}, num_warps=w, num_stages=st)
              for bk, w, st in ((16, 8, 1), (16, 8, 2), (16, 4, 1), (16, 16, 1), (32, 8, 1))],
     key=["G", "H", "DH", "D_RPE", "KP", "DROPOUT", "DETERMINISTIC", "COMPACT", "DOT_PRECISION"],
-    reset_to_zero=["dkv_ptr"],
+    reset_to_zero=["dkv_ptr", "dq_ptr", "dqhat_ptr"],  # all three accumulate with SPLIT
     prune_configs_by={"early_config_prune": prune_tile_configs("q_ptr")},
 )(_bwd_query_jit)
 _bwd_key_tuned = triton.autotune(
@@ -472,12 +481,12 @@ def attention_core_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, maske
 
     dz, dsigma, dlse, dkept = _grad(dz, z), _grad(dsigma, sigma), _grad(dlse, lse), _grad(dkept, kept)
     use_heads = G == 1 and _is_pow2(H) and _is_pow2(D // H)
-    splits, split_len = (heads_backward_splits(B, M, K, device) if use_heads and not deterministic and B * M > 0
-                         else (1, max(K, 1)))
+    may_split = not deterministic and B * M > 0 and (use_heads or GROUP_BACKWARD_SPLITS)
+    splits, split_len = heads_backward_splits(B, M, K, device) if may_split else (1, max(K, 1))
     flat = None
     if splits > 1:
         # dq, dq-hat and dkv are all fp32 accumulators here: one zeroed buffer, one cast after
-        sizes = (B * M * D, B * M * H * d_rpe, B * N * 2 * D)
+        sizes = (B * M * G * D, B * M * G * H * d_rpe, B * N * 2 * D)
         flat = torch.zeros(sum(sizes), dtype=acc, device=device)
         dq, dqhat, dkv = _split_views(flat, sizes, (B, M, G, D), (B, M, G, H, d_rpe), (B, N, 2 * D))
         coef = dkv  # unused
@@ -517,9 +526,9 @@ def attention_core_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, maske
                     MANY_PROGRAMS=many, **config)
 
             ran_heads = attention_fwd.launch_heads_kernel("backward", (H, D // H, d_rpe, cdtype), launch)
-        if not ran_heads and flat is not None:
+        if use_heads and not ran_heads and flat is not None:
             # the heads kernel did not compile (nothing ran): the query kernel writes whole lists
-            flat = None
+            flat, splits, split_len = None, 1, max(K, 1)
             dq = _out((B, M, G, D), cdtype, device)
             dqhat = _out((B, M, G, H, d_rpe), cdtype, device)
             dkv = torch.zeros((B, N, 2 * D), dtype=acc, device=device)
@@ -530,14 +539,14 @@ def attention_core_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, maske
                                          dict(BLOCK_K=32 if sixteen_bit else 16, num_warps=8, num_stages=1))
 
             def launch_variant(compact, precision):
-                kernel[(M, B)](
-                    *args, G=G, H=H, DH=D // H, D_PAD=_next_pow2(D), D_RPE=d_rpe, U_PAD=U_PAD,
+                kernel[(M, B, splits)](
+                    *args, split_len=split_len, G=G, H=H, DH=D // H, D_PAD=_next_pow2(D), D_RPE=d_rpe, U_PAD=U_PAD,
                     GH_PAD=GH_PAD, G_PAD=max(16, _next_pow2(G)), KP=_next_pow2(K),
                     HAS_INVALID=has_invalid, DROPOUT=dropout_p > 0.0, DETERMINISTIC=bool(deterministic),
                     SPLIT_HI_LO=sixteen_bit, DOT_PRECISION=precision,
                     DOT_UPCAST=attention_fwd.dot_upcast(cdtype), ACC=acc_tl,
                     COMPACT=compact, DOT_CHUNK=attention_fwd.fma_dot_chunk(cdtype, precision, D // H),
-                    **attention_fwd.tensor_core_config(config, cdtype, precision),
+                    SPLIT=splits > 1, **attention_fwd.tensor_core_config(config, cdtype, precision),
                 )
 
             launch_key = (G, H, D // H, d_rpe, _next_pow2(K), cdtype, has_invalid, dropout_p > 0.0,
@@ -585,10 +594,16 @@ def _split_views(flat, sizes, *shapes):
 # (40 x 72) 53 -> 30 us; the graphed HPTR training step 10.63 -> 9.69 ms with this alone.
 #   None (default): the heuristic below; an int forces that many splits (tests, benchmarks); 1 disables.
 BACKWARD_SPLITS: Optional[int] = None
+# The G > 1 query kernel (HPTR's anchor decoder) splits its lists by the same rule: 64 agents are
+# 64 programs on 132 SMs, and its backward took 380 us of the H200's graphed training step over
+# two calls (session 37, v21). Off until timed against whole lists; KNARPE_GROUP_BACKWARD_SPLITS=1
+# in the environment turns it on for a process and its children (benchmarks/gpu_ab.sh's NEW_ENV).
+GROUP_BACKWARD_SPLITS = os.environ.get("KNARPE_GROUP_BACKWARD_SPLITS") == "1"
 
 
 def heads_backward_splits(B: int, M: int, K: int, device: torch.device):
-    """(splits, slots per split) of the backward heads kernel: the forward's rule
+    """(splits, slots per split) of the backward's query kernels (the heads kernel; the G > 1
+    kernel when GROUP_BACKWARD_SPLITS): the forward's rule
     (attention_fwd.split_plan), in eager calls and captures alike; forced counts
     (BACKWARD_SPLITS) hold on every device, the heuristic only on CUDA (the interpreter splits
     only when forced). Whole lists are (1, K)."""

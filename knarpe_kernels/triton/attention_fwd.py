@@ -258,19 +258,27 @@ def head_rows(r_g, r_h, ok, d, d_ok, g_row, DH: tl.constexpr, COMPACT: tl.conste
 
 @triton.jit
 def store_head_rows(ptr, acc, r_g, r_h, r_ok, d, d_ok, G: tl.constexpr, G_PAD: tl.constexpr, D: tl.constexpr,
-                    DH: tl.constexpr, ACC: tl.constexpr, COMPACT: tl.constexpr):
+                    DH: tl.constexpr, ACC: tl.constexpr, COMPACT: tl.constexpr, ADD: tl.constexpr):
     """Store per-row accumulators of a [G, D] output (z, dq) at ``ptr`` (one query's block):
     COMPACT rows go to their head's columns; block-diagonal rows keep their own head's columns
-    and the rows of one g are summed by a 0/1 selection dot (exact in ieee precision)."""
+    and the rows of one g are summed by a 0/1 selection dot (exact in ieee precision). ADD:
+    atomically add them instead (an fp32 output that several programs share)."""
     if COMPACT:
         off, mask = head_rows(r_g, r_h, r_ok, d, d_ok, D, DH, COMPACT)
-        tl.store(ptr + off, acc, mask=mask)
+        if ADD:
+            tl.atomic_add(ptr + off, acc, mask=mask, sem="relaxed")
+        else:
+            tl.store(ptr + off, acc, mask=mask)
     else:
         acc = tl.where((d[None, :] // DH) == r_h[:, None], acc, 0.0)
         g_out = tl.arange(0, G_PAD)
         pick = ((r_g[None, :] == g_out[:, None]) & r_ok[None, :]).to(ACC)  # [G_PAD, GH_PAD]
         out = tl.dot(pick, acc, input_precision="ieee")  # [G_PAD, D_PAD]
-        tl.store(ptr + g_out[:, None] * D + d[None, :], out, mask=(g_out[:, None] < G) & d_ok[None, :])
+        if ADD:
+            tl.atomic_add(ptr + g_out[:, None] * D + d[None, :], out, mask=(g_out[:, None] < G) & d_ok[None, :],
+                          sem="relaxed")
+        else:
+            tl.store(ptr + g_out[:, None] * D + d[None, :], out, mask=(g_out[:, None] < G) & d_ok[None, :])
 
 
 @triton.jit
@@ -520,7 +528,7 @@ def _knarpe_fwd_kernel(
     inv_l = tl.where(has_nbr, 1.0 / tl.where(has_nbr, l_i, 1.0), 0.0)
     acc_v = acc_v * inv_l[:, None]
     acc_r = acc_r * inv_l[:, None]
-    store_head_rows(z_ptr + out_row * (G * D), acc_v, r_g, r_h, r_ok, d, d_ok, G, G_PAD, D, DH, ACC, COMPACT)
+    store_head_rows(z_ptr + out_row * (G * D), acc_v, r_g, r_h, r_ok, d, d_ok, G, G_PAD, D, DH, ACC, COMPACT, False)
     tl.store(sigma_ptr + out_row * (G * H * D_RPE) + r[:, None] * D_RPE + c[None, :], acc_r,
              mask=r_ok[:, None] & c_ok[None, :])
     lse = tl.where(has_nbr, m_i + tl.log(tl.where(has_nbr, l_i, 1.0)), -float("inf"))

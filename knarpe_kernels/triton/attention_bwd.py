@@ -43,9 +43,8 @@ selection, lse, z, sigma, kept (no [B, M, k, *] tensor); the deterministic mode 
 
 from __future__ import annotations
 
-from typing import Optional
-
 import os
+from typing import Optional
 
 import torch
 import triton
@@ -58,7 +57,8 @@ from . import attention_fwd
 from .attention_fwd import (_is_pow2, _next_pow2, attention_core_forward, chunked_row_dots, computed_once,
                             dropout_keep, frequency_table, head_rows, head_tile,
                             heads_chunk, mma, neighbour_chunk, neighbour_poses, neighbour_rows, pick_kernel,
-                            prune_tile_configs, query_frame, round_to, rpe_tile, seed_tensor, store_head_rows)
+                            prune_tile_configs, query_frame, round_to, rpe_tile, seed_tensor, store_head_rows,
+                            store_or_add)
 
 # Tests set this: every buffer the backward kernels must fully write starts as NaN, so an
 # element a kernel fails to write shows up (the atomic accumulator always starts at zero).
@@ -250,10 +250,7 @@ def _bwd_query_kernel(
             tl.atomic_add(dkv_base + kv_off + D, dv, mask=kv_mask, sem="relaxed")
 
     store_head_rows(dq_ptr + row * (G * D), dq_acc, r_g, r_h, r_ok, d, d_ok, G, G_PAD, D, DH, ACC, COMPACT, SPLIT)
-    if SPLIT:
-        tl.atomic_add(dqhat_ptr + rc_off, dqhat_acc, mask=r_ok[:, None] & c_ok[None, :], sem="relaxed")
-    else:
-        tl.store(dqhat_ptr + rc_off, dqhat_acc, mask=r_ok[:, None] & c_ok[None, :])
+    store_or_add(dqhat_ptr + rc_off, dqhat_acc, r_ok[:, None] & c_ok[None, :], SPLIT)
 
 
 def _bwd_heads_kernel(
@@ -347,12 +344,8 @@ def _bwd_heads_kernel(
             tl.atomic_add(dkv_base + kv_off, ds[:, :, None] * q3[None, :, :], mask=kv_mask, sem="relaxed")
             tl.atomic_add(dkv_base + kv_off + D, a_drop[:, :, None] * dz3[None, :, :], mask=kv_mask, sem="relaxed")
 
-    if SPLIT:
-        tl.atomic_add(dq_ptr + row * D + h[:, None] * DH + dh[None, :], dq_acc, sem="relaxed")
-        tl.atomic_add(dqhat_ptr + rc_off, dqhat_acc, mask=c_ok[:, None], sem="relaxed")
-    else:
-        tl.store(dq_ptr + row * D + h[:, None] * DH + dh[None, :], dq_acc)
-        tl.store(dqhat_ptr + rc_off, dqhat_acc, mask=c_ok[:, None])
+    store_or_add(dq_ptr + row * D + h[:, None] * DH + dh[None, :], dq_acc, None, SPLIT)
+    store_or_add(dqhat_ptr + rc_off, dqhat_acc, c_ok[:, None], SPLIT)
 
 
 def _bwd_key_kernel(

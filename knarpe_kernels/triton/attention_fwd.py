@@ -257,28 +257,31 @@ def head_rows(r_g, r_h, ok, d, d_ok, g_row, DH: tl.constexpr, COMPACT: tl.conste
 
 
 @triton.jit
+def store_or_add(ptr, value, mask, ADD: tl.constexpr):
+    """``tl.store``, or with ADD a relaxed ``tl.atomic_add``: an fp32 output that several programs
+    share (the split neighbour lists' dq and dq-hat)."""
+    if ADD:
+        tl.atomic_add(ptr, value, mask=mask, sem="relaxed")
+    else:
+        tl.store(ptr, value, mask=mask)
+
+
+@triton.jit
 def store_head_rows(ptr, acc, r_g, r_h, r_ok, d, d_ok, G: tl.constexpr, G_PAD: tl.constexpr, D: tl.constexpr,
                     DH: tl.constexpr, ACC: tl.constexpr, COMPACT: tl.constexpr, ADD: tl.constexpr):
     """Store per-row accumulators of a [G, D] output (z, dq) at ``ptr`` (one query's block):
     COMPACT rows go to their head's columns; block-diagonal rows keep their own head's columns
     and the rows of one g are summed by a 0/1 selection dot (exact in ieee precision). ADD:
-    atomically add them instead (an fp32 output that several programs share)."""
+    atomically add them instead (``store_or_add``)."""
     if COMPACT:
         off, mask = head_rows(r_g, r_h, r_ok, d, d_ok, D, DH, COMPACT)
-        if ADD:
-            tl.atomic_add(ptr + off, acc, mask=mask, sem="relaxed")
-        else:
-            tl.store(ptr + off, acc, mask=mask)
+        store_or_add(ptr + off, acc, mask, ADD)
     else:
         acc = tl.where((d[None, :] // DH) == r_h[:, None], acc, 0.0)
         g_out = tl.arange(0, G_PAD)
         pick = ((r_g[None, :] == g_out[:, None]) & r_ok[None, :]).to(ACC)  # [G_PAD, GH_PAD]
         out = tl.dot(pick, acc, input_precision="ieee")  # [G_PAD, D_PAD]
-        if ADD:
-            tl.atomic_add(ptr + g_out[:, None] * D + d[None, :], out, mask=(g_out[:, None] < G) & d_ok[None, :],
-                          sem="relaxed")
-        else:
-            tl.store(ptr + g_out[:, None] * D + d[None, :], out, mask=(g_out[:, None] < G) & d_ok[None, :])
+        store_or_add(ptr + g_out[:, None] * D + d[None, :], out, (g_out[:, None] < G) & d_ok[None, :], ADD)
 
 
 @triton.jit

@@ -104,7 +104,7 @@ def make_call(case, backend: str, dtype: torch.dtype, backward: bool, device: st
 
 
 def measure(call: Callable[[], object], iters: int) -> Dict[str, float]:
-    for _ in range(5):
+    for _ in range(min(5, iters)):  # compiles, autotunes, fills the caches
         call()
     sync()
     t0 = time.perf_counter()
@@ -140,7 +140,8 @@ def main(argv=None) -> int:
     p.add_argument("--profile-lines", type=int, default=40)
     p.add_argument("--out", default=os.environ.get("OUT", "."))
     p.add_argument("--smoke", action="store_true",
-                   help="tiny shapes on the CPU through the interpreter (checks the script, times nothing real)")
+                   help="tiny shapes on the CPU through the interpreter (checks the script, times nothing real; "
+                        "the interpreter bypasses Triton's launch path, so it counts no launch)")
     args = p.parse_args(argv)
     if not args.smoke and not torch.cuda.is_available():
         p.error("needs a CUDA device (on a CPU, benchmarks/host_time.py measures the host work; --smoke checks the script)")
@@ -160,7 +161,7 @@ def main(argv=None) -> int:
                 rows.append(row)
                 if backend == "triton":
                     profiles.append(f"==== {case.name} {row['pass']} {args.dtype} triton\n"
-                                    + profile_text(call, max(5, args.iters // 5), args.profile_lines))
+                                    + profile_text(call, max(1, args.iters // 5), args.profile_lines))
     meta = {"device": torch.cuda.get_device_name() if device == "cuda" else "cpu (interpreter smoke run)", "torch": torch.__version__,
             "triton": __import__("triton").__version__, "cpu": _cpu_name()}
     (out / "eager-host.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=1))

@@ -103,6 +103,21 @@ def test_heads_probe_script_records_every_variant(tmp_path):
     assert proc.stdout.splitlines()[-1].startswith("tiny-cross"), proc.stdout[-500:]
 
 
+def test_group_probe_script_records_every_variant(tmp_path):
+    """benchmarks/group_probe.py (the G = 6 anchor cores per layout and list split) runs every kind
+    of record on a tiny shape through the interpreter."""
+    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "group_probe.py"), "--tiny", "--out", str(tmp_path)],
+                          cwd=ROOT, env=_interpreter_env(), capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    records = json.loads((tmp_path / "group_probe.json").read_text())["records"]
+    kinds = {r["kind"] for r in records}
+    forward = {f"fwd core p={p} {layout} ({plan})" for p in ("0", "0.1") for layout in ("block", "compact")
+               for plan in ("whole", "graph-split")}
+    backward = {f"bwd core p=0.1 {layout} ({split})" for layout in ("block", "compact") for split in ("whole", "v23 split")}
+    assert forward | backward | {"bwd core p=0.1 deterministic"} == kinds, kinds
+    assert all(r["us"] > 0 and r["G"] == 6 for r in records)
+
+
 def test_gputests_phase_reads_pytest_verbose_lines(monkeypatch):
     """The gputests phase counts what finished from pytest -v lines, so a run stopped by its time
     share still reports which tests passed and which failed."""

@@ -1,0 +1,171 @@
+"""The G = 6 anchor-decoder cores alone, per layout and list split (kernel time, no host time).
+
+    python benchmarks/group_probe.py [--agents 64,512] [--dtypes bf16,fp32] [--out DIR]     # GPU
+    TRITON_INTERPRET=1 python benchmarks/group_probe.py --tiny                               # CPU, runs once
+
+HPTR's anchor decoder attends from 6 anchors per agent to all tokens (k = 360, G = 6): at 512
+agents its two layers took 1035 us of the 2.67 ms graphed offline forward and 1213 + 1508 us of the
+12.8 ms training step (H200, v21). The whole-model A/B (bench_hptr on two trees) costs ~100 s of
+device time a tree; this times the same kernels in one process, each variant beside the others:
+
+* the forward core (``attention_core_forward`` with a given selection): whole lists and graph
+  mode's split plan, each in the block-diagonal and in the compact layout
+  (``attention_fwd.COMPACT_HEADS``), without dropout (inference) and with ``--dropout`` (training);
+* the backward core with atomics (as the model runs it), whole lists and, where the tree has it,
+  lists split by v23's rule (``attention_bwd.GROUP_BACKWARD_SPLITS``), each layout; and the
+  deterministic backward (whole lists, the default layout).
+
+Each time is the median of ``triton.testing.do_bench_cudagraph`` in microseconds (benchmarks/
+heads_probe.py's timer). It uses only the launchers' module flags, so the same file also runs in an
+older tree's copy (``cp benchmarks/group_probe.py BASE/benchmarks/``; flags it lacks are skipped):
+that is how a kernel change is timed beside its baseline. Records go to DIR/group_probe.json, a
+table last.
+"""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import torch  # noqa: E402
+import triton  # noqa: E402
+
+from knarpe_kernels import dispatch  # noqa: E402
+from knarpe_kernels.triton import attention_bwd as B  # noqa: E402
+from knarpe_kernels.triton import attention_fwd as F  # noqa: E402
+
+DTYPES = {"bf16": torch.bfloat16, "fp32": torch.float32}
+G, K, MAP, LIGHTS = 6, 360, 1024, 40  # anchors per agent, neighbours, map polylines, traffic lights
+
+
+def make_inputs(agents, dtype, device, D, H, d_rpe, n_map=MAP, n_tl=LIGHTS, k=K, seed=0):
+    """Core inputs of one anchor-to-all layer: queries are the agents (the last tokens of kv), each
+    with G anchor rows; the selection is each agent's k nearest tokens (fewer: the rest masked)."""
+    g = torch.Generator(device="cpu").manual_seed(seed)
+    N = n_map + n_tl + agents
+    side = 100.0 * math.sqrt(max(N, 1) / 1024)
+    kv_pose = torch.cat([(torch.rand(1, N, 2, generator=g) - 0.5) * side,
+                         (torch.rand(1, N, 1, generator=g) - 0.5) * 2 * math.pi], -1)
+    q_pose = kv_pose[:, N - agents:].clone()
+    q_scaled = torch.randn(1, agents, G, D, generator=g) / math.sqrt(D // H)
+    qhat = torch.randn(1, agents, G, H, d_rpe, generator=g) / math.sqrt(d_rpe)
+    kv_proj = torch.randn(1, N, 2 * D, generator=g)
+    d2 = ((q_pose[:, :, None, :2] - kv_pose[:, None, :, :2]) ** 2).sum(-1)
+    kk = min(k, N)
+    idx = d2.topk(kk, dim=-1, largest=False).indices
+    if kk < k:
+        idx = torch.cat([idx, torch.zeros(1, agents, k - kk, dtype=idx.dtype)], -1)
+    masked = torch.zeros(1, agents, k, dtype=torch.bool)
+    masked[..., kk:] = True
+    to = dict(device=device)
+    return dict(q_scaled=q_scaled.to(dtype).to(**to), qhat=qhat.to(dtype).to(**to),
+                kv_proj=kv_proj.to(dtype).to(**to), q_pose=q_pose.to(**to), kv_pose=kv_pose.to(**to),
+                idx=idx.to(**to), masked=masked.to(**to))
+
+
+@contextlib.contextmanager
+def flags(module, **values):
+    """Set module-level switches for a block (a flag the module lacks: skipped by the caller)."""
+    saved = {name: getattr(module, name) for name in values}
+    for name, value in values.items():
+        setattr(module, name, value)
+    try:
+        yield
+    finally:
+        for name, value in saved.items():
+            setattr(module, name, value)
+
+
+def probe(agents, dtype, device, t, D, H, d_rpe, dropout_p, records, deadline, k=K, n_map=MAP, n_tl=LIGHTS):
+    inp = make_inputs(agents, dtype, device, D, H, d_rpe, n_map=n_map, n_tl=n_tl, k=k)
+    knn = (inp["idx"], inp["masked"])
+    seed = torch.zeros(1, dtype=torch.int64, device=device)  # a tensor: capturable
+    core = dict(q_scaled=inp["q_scaled"], qhat=inp["qhat"], kv_proj=inp["kv_proj"], q_pose=inp["q_pose"],
+                kv_pose=inp["kv_pose"], seed=seed)
+    base = dict(agents=agents, N=inp["kv_proj"].shape[1], k=k, G=G, dtype=str(dtype).replace("torch.", ""))
+    layouts = ("block", "compact") if F.compact_possible(D, H) else ("block",)
+    has_group_splits = hasattr(B, "GROUP_BACKWARD_SPLITS")
+
+    def rec(kind, us, **extra):
+        records.append(dict(base, kind=kind, us=us, **extra))
+        print(f"  A{agents:<4d} {base['dtype']:8s} {kind:44s} {us:9.1f} us  {extra if extra else ''}", flush=True)
+
+    for p in sorted({0.0, dropout_p}):
+        for layout in layouts:
+            with flags(F, COMPACT_HEADS=layout == "compact"):
+                for plan in ("whole", "graph-split"):
+                    if time.time() > deadline:
+                        return
+
+                    def fwd_call(plan=plan, p=p):
+                        with (dispatch.graph_mode() if plan == "graph-split" else contextlib.nullcontext()):
+                            return F.attention_core_forward(**core, k=k, knn=knn, dropout_p=p)
+                    splits = F.split_count(1, agents, k, device)[0] if plan != "whole" else 1
+                    rec(f"fwd core p={p:g} {layout} ({plan})", t(fwd_call), splits=splits, dropout_p=p, layout=layout)
+    z, sigma, lse, kept, idx, masked = F.attention_core_forward(**core, k=k, knn=knn, dropout_p=dropout_p)
+    gen = torch.Generator(device="cpu").manual_seed(1)
+    dz = torch.randn(z.shape, generator=gen).to(device)
+    dsigma = torch.randn(sigma.shape, generator=gen).to(device) * 0.1
+
+    def bwd_call(det=False):
+        return B.attention_core_backward(inp["q_scaled"], inp["qhat"], inp["kv_proj"], inp["q_pose"],
+                                         inp["kv_pose"], idx, masked, lse, z, sigma, kept, dz, dsigma, None, None,
+                                         dropout_p=dropout_p, seed=seed, deterministic=det)
+    for layout in layouts:
+        for split in ((False, True) if has_group_splits else (False,)):
+            if time.time() > deadline:
+                return
+            switches = dict(COMPACT_HEADS=layout == "compact")
+            with flags(F, **switches), (flags(B, GROUP_BACKWARD_SPLITS=split) if has_group_splits
+                                        else contextlib.nullcontext()):
+                splits = B.heads_backward_splits(1, agents, k, device)[0] if split else 1
+                rec(f"bwd core p={dropout_p:g} {layout} ({'v23 split' if split else 'whole'})", t(bwd_call),
+                    splits=splits, dropout_p=dropout_p, layout=layout)
+    if time.time() < deadline:
+        rec(f"bwd core p={dropout_p:g} deterministic", t(lambda: bwd_call(True)), dropout_p=dropout_p)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--agents", default="64,512", help="comma list of agent counts (N = 1064 + agents)")
+    p.add_argument("--dtypes", default="bf16")
+    p.add_argument("--dropout", type=float, default=0.1, help="attention dropout of the training rows")
+    p.add_argument("--budget-s", type=float, default=150.0)
+    p.add_argument("--rep-ms", type=float, default=30.0)
+    p.add_argument("--tiny", action="store_true", help="CPU interpreter shapes (D 32, H 2, d_rpe 32, k 21)")
+    p.add_argument("--out", default=os.environ.get("OUT", "."))
+    a = p.parse_args(argv)
+    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    tiny = a.tiny or device.type != "cuda"
+    D, H, d_rpe = (32, 2, 32) if tiny else (256, 4, 256)
+    sizes = dict(k=21, n_map=30, n_tl=3) if tiny else {}
+    agents = [5] if tiny else [int(v) for v in a.agents.split(",") if v]
+    from heads_probe import timer  # noqa: E402  (benchmarks/ is on sys.path as this script's folder)
+
+    t = timer(device, a.rep_ms)
+    deadline = time.time() + a.budget_s
+    records = []
+    name = torch.cuda.get_device_name() if device.type == "cuda" else "cpu (interpreter)"
+    print(f"group_probe: {name} | torch {torch.__version__} | triton {triton.__version__}", flush=True)
+    for dname in a.dtypes.split(","):
+        for count in agents:
+            if time.time() > deadline:
+                break
+            probe(count, DTYPES[dname], device, t, D, H, d_rpe, a.dropout, records, deadline, **sizes)
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    meta = dict(device=name, torch=torch.__version__, triton=triton.__version__, D=D, H=H, d_rpe=d_rpe, G=G)
+    (out / "group_probe.json").write_text(json.dumps(dict(meta=meta, records=records), indent=1))
+    print(f"\nG = {G} cores, us (median of a CUDA graph's replays); dropout {a.dropout} for the training rows")
+    for r in records:
+        print(f"A{r['agents']:<4d} {r['dtype']:5s} {r['kind']:44s} {r['us']:9.1f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -17,7 +17,8 @@ device time a tree; this times the same kernels in one process, each variant bes
 
 Each time is the median of ``triton.testing.do_bench_cudagraph`` in microseconds (benchmarks/
 heads_probe.py's timer). It uses only the launchers' module flags, so the same file also runs in an
-older tree's copy (``cp benchmarks/group_probe.py BASE/benchmarks/``; flags it lacks are skipped):
+older tree's copy (``cp benchmarks/group_probe.py benchmarks/heads_probe.py BASE/benchmarks/``,
+heads_probe for its input and timer helpers; flags the older launchers lack are skipped):
 that is how a kernel change is timed beside its baseline. Records go to DIR/group_probe.json, a
 table last.
 """
@@ -26,7 +27,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
-import math
 import os
 import sys
 import time
@@ -40,33 +40,19 @@ from knarpe_kernels import dispatch  # noqa: E402
 from knarpe_kernels.triton import attention_bwd as B  # noqa: E402
 from knarpe_kernels.triton import attention_fwd as F  # noqa: E402
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # heads_probe beside this file
+from heads_probe import core_inputs, scene_poses, timer  # noqa: E402
+
 DTYPES = {"bf16": torch.bfloat16, "fp32": torch.float32}
 G, K, MAP, LIGHTS = 6, 360, 1024, 40  # anchors per agent, neighbours, map polylines, traffic lights
 
 
 def make_inputs(agents, dtype, device, D, H, d_rpe, n_map=MAP, n_tl=LIGHTS, k=K, seed=0):
     """Core inputs of one anchor-to-all layer: queries are the agents (the last tokens of kv), each
-    with G anchor rows; the selection is each agent's k nearest tokens (fewer: the rest masked)."""
+    with G anchor rows, and each agent's k nearest tokens its selection (heads_probe's helpers)."""
     g = torch.Generator(device="cpu").manual_seed(seed)
-    N = n_map + n_tl + agents
-    side = 100.0 * math.sqrt(max(N, 1) / 1024)
-    kv_pose = torch.cat([(torch.rand(1, N, 2, generator=g) - 0.5) * side,
-                         (torch.rand(1, N, 1, generator=g) - 0.5) * 2 * math.pi], -1)
-    q_pose = kv_pose[:, N - agents:].clone()
-    q_scaled = torch.randn(1, agents, G, D, generator=g) / math.sqrt(D // H)
-    qhat = torch.randn(1, agents, G, H, d_rpe, generator=g) / math.sqrt(d_rpe)
-    kv_proj = torch.randn(1, N, 2 * D, generator=g)
-    d2 = ((q_pose[:, :, None, :2] - kv_pose[:, None, :, :2]) ** 2).sum(-1)
-    kk = min(k, N)
-    idx = d2.topk(kk, dim=-1, largest=False).indices
-    if kk < k:
-        idx = torch.cat([idx, torch.zeros(1, agents, k - kk, dtype=idx.dtype)], -1)
-    masked = torch.zeros(1, agents, k, dtype=torch.bool)
-    masked[..., kk:] = True
-    to = dict(device=device)
-    return dict(q_scaled=q_scaled.to(dtype).to(**to), qhat=qhat.to(dtype).to(**to),
-                kv_proj=kv_proj.to(dtype).to(**to), q_pose=q_pose.to(**to), kv_pose=kv_pose.to(**to),
-                idx=idx.to(**to), masked=masked.to(**to))
+    kv_pose = scene_poses(n_map + n_tl + agents, g)
+    return core_inputs(kv_pose[:, -agents:].clone(), kv_pose, k, G, dtype, device, D, H, d_rpe, g)
 
 
 @contextlib.contextmanager
@@ -146,8 +132,6 @@ def main(argv=None):
     D, H, d_rpe = (32, 2, 32) if tiny else (256, 4, 256)
     sizes = dict(k=21, n_map=30, n_tl=3) if tiny else {}
     agents = [5] if tiny else [int(v) for v in a.agents.split(",") if v]
-    from heads_probe import timer  # noqa: E402  (benchmarks/ is on sys.path as this script's folder)
-
     t = timer(device, a.rep_ms)
     deadline = time.time() + a.budget_s
     records = []

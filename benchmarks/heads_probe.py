@@ -51,16 +51,19 @@ CONFIGS = [(2, 1), (2, 2), (4, 2), (4, 4), (8, 4), (8, 8), (16, 4), (16, 8), (32
 DTYPES = {"bf16": torch.bfloat16, "fp32": torch.float32}
 
 
-def make_inputs(M, N, k, dtype, device, D, H, d_rpe, seed=0):
-    """A layer's core inputs with a real selection (nearest keys on a random scene)."""
-    g = torch.Generator(device="cpu").manual_seed(seed)
+def scene_poses(N, g):
+    """[1, N, 3] key poses spread over a square whose side grows with sqrt(N) (1024 keys: 100 m)."""
     side = 100.0 * math.sqrt(max(N, 1) / 1024)
-    kv_pose = torch.cat([(torch.rand(1, N, 2, generator=g) - 0.5) * side,
-                         (torch.rand(1, N, 1, generator=g) - 0.5) * 2 * math.pi], -1)
-    q_pose = kv_pose[:, :M].clone() if M <= N else torch.cat([kv_pose, kv_pose[:, : M - N]], 1)
-    q_pose = q_pose + 0.01 * torch.randn(q_pose.shape, generator=g)
-    q_scaled = torch.randn(1, M, 1, D, generator=g) / math.sqrt(D // H)
-    qhat = torch.randn(1, M, 1, H, d_rpe, generator=g) / math.sqrt(d_rpe)
+    return torch.cat([(torch.rand(1, N, 2, generator=g) - 0.5) * side,
+                      (torch.rand(1, N, 1, generator=g) - 0.5) * 2 * math.pi], -1)
+
+
+def core_inputs(q_pose, kv_pose, k, G, dtype, device, D, H, d_rpe, g):
+    """The core's inputs for these poses (random features from ``g``) with a real selection: each
+    query's k nearest keys (fewer keys than k: the rest masked)."""
+    M, N = q_pose.shape[1], kv_pose.shape[1]
+    q_scaled = torch.randn(1, M, G, D, generator=g) / math.sqrt(D // H)
+    qhat = torch.randn(1, M, G, H, d_rpe, generator=g) / math.sqrt(d_rpe)
     kv_proj = torch.randn(1, N, 2 * D, generator=g)
     d2 = ((q_pose[:, :, None, :2] - kv_pose[:, None, :, :2]) ** 2).sum(-1)
     kk = min(k, N)
@@ -72,6 +75,15 @@ def make_inputs(M, N, k, dtype, device, D, H, d_rpe, seed=0):
     to = dict(device=device)
     return dict(q_scaled=q_scaled.to(dtype).to(**to), qhat=qhat.to(dtype).to(**to), kv_proj=kv_proj.to(dtype).to(**to),
                 q_pose=q_pose.to(**to), kv_pose=kv_pose.to(**to), idx=idx.to(**to), masked=masked.to(**to))
+
+
+def make_inputs(M, N, k, dtype, device, D, H, d_rpe, seed=0):
+    """A G = 1 layer's core inputs: queries next to the first M keys, a real selection."""
+    g = torch.Generator(device="cpu").manual_seed(seed)
+    kv_pose = scene_poses(N, g)
+    q_pose = kv_pose[:, :M].clone() if M <= N else torch.cat([kv_pose, kv_pose[:, : M - N]], 1)
+    q_pose = q_pose + 0.01 * torch.randn(q_pose.shape, generator=g)
+    return core_inputs(q_pose, kv_pose, k, 1, dtype, device, D, H, d_rpe, g)
 
 
 def timer(device, rep_ms):

@@ -92,7 +92,8 @@ def probe(agents, dtype, device, t, D, H, d_rpe, dropout_p, records, deadline, k
                     def fwd_call(plan=plan, p=p):
                         with (dispatch.graph_mode() if plan == "graph-split" else contextlib.nullcontext()):
                             return F.attention_core_forward(**core, k=k, knn=knn, dropout_p=p)
-                    splits = F.split_count(1, agents, k, device)[0] if plan != "whole" else 1
+                    with (dispatch.graph_mode() if plan == "graph-split" else contextlib.nullcontext()):
+                        splits = F.split_count(1, agents, k, device)[0]
                     rec(f"fwd core p={p:g} {layout} ({plan})", t(fwd_call), splits=splits, dropout_p=p, layout=layout)
     z, sigma, lse, kept, idx, masked = F.attention_core_forward(**core, k=k, knn=knn, dropout_p=dropout_p)
     gen = torch.Generator(device="cpu").manual_seed(1)

@@ -95,10 +95,12 @@ def timer(device, rep_ms):
         return once
 
     def graphed(fn):
+        # no graph_mode() here: it switches on the forward's split plan, so a "whole lists" call
+        # would split in the capture (sessions 36-37's "fwd core (whole)" rows of the small layers
+        # were split plans); a call that wants the graphs' plan enters graph_mode() itself
         fn()  # compile / autotune outside the capture
         torch.cuda.synchronize()
-        with dispatch.graph_mode():
-            return triton.testing.do_bench_cudagraph(fn, rep=rep_ms) * 1e3
+        return triton.testing.do_bench_cudagraph(fn, rep=rep_ms) * 1e3
     return graphed
 
 
@@ -177,7 +179,11 @@ def probe_shape(name, M, N, k, calls, dtype, device, t, D, H, d_rpe, configs, sp
                 return F.attention_core_forward(**core, k=k, knn=knn)
             with dispatch.graph_mode():
                 return F.attention_core_forward(**core, k=k, knn=knn)
-        rec(f"fwd core ({plan})", t(fwd_call), splits=F.split_count(1, M, k, device)[0] if plan != "whole" else 1)
+        splits = 1
+        if plan != "whole":
+            with dispatch.graph_mode():  # the plan graph_mode() gives (outside it: 1)
+                splits = F.split_count(1, M, k, device)[0]
+        rec(f"fwd core ({plan})", t(fwd_call), splits=splits)
     def bwd_call(det=False):
         return B.attention_core_backward(inp["q_scaled"], inp["qhat"], inp["kv_proj"], inp["q_pose"],
                                          inp["kv_pose"], idx, masked, lse, z, sigma, kept, dz, dsigma, None,

@@ -193,3 +193,35 @@ def test_bench_error_rows_name_the_first_error(monkeypatch):
     looped = ValueError("a")
     looped.__context__ = looped
     assert root_cause(looped) is looped
+
+
+def test_gpu_ab_script_runs_every_part_in_order(tmp_path):
+    """benchmarks/gpu_ab.sh (one device call: tests, G = 6 probe on both trees, whole-model A/B,
+    extra scenes, eager host profile) with every knob set, its commands stubbed: each part runs
+    once, in order, in the right tree, the probe files are copied into the baseline, and no part
+    gets a non-positive budget."""
+    bin_dir, out, base = tmp_path / "bin", tmp_path / "out", tmp_path / "base"
+    bin_dir.mkdir()
+    (base / "knarpe_kernels").mkdir(parents=True)
+    (base / "benchmarks").mkdir()
+    log = tmp_path / "calls.txt"
+    (bin_dir / "python").write_text(f'#!/bin/bash\necho "$(basename "$PWD") $*" >> {log}\n')
+    (bin_dir / "nvidia-smi").write_text("#!/bin/bash\necho stub-gpu\n")
+    for f in bin_dir.iterdir():
+        f.chmod(0o755)
+    env = dict(os.environ, PATH=f"{bin_dir}{os.pathsep}{os.environ['PATH']}", OUT=str(out), PROBE_AGENTS="64,512",
+               EAGER_HOST="1", EXTRA_SCENES="512x1024", NEW_ENV="KNARPE_GROUP_BACKWARD_SPLITS=1")
+    proc = subprocess.run(["bash", str(ROOT / "benchmarks" / "gpu_ab.sh"), str(base), "575"], cwd=ROOT, env=env,
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    calls = log.read_text().splitlines()
+    parts = [("pytest", ROOT.name), ("group_probe.py", ROOT.name), ("group_probe.py", "base"),
+             ("bench_hptr.py", ROOT.name), ("bench_hptr.py", "base"), ("bench_hptr.py --scenes 512x1024", ROOT.name),
+             ("eager_host.py", ROOT.name)]
+    assert len(calls) == len(parts), calls
+    for call, (what, tree) in zip(calls, parts):
+        assert call.startswith(tree + " ") and what in call, (call, what, tree)
+        budgets = [int(v) for k, v in zip(call.split(), call.split()[1:]) if k == "--budget-s"]
+        assert all(b > 0 for b in budgets), call
+    assert {p.name for p in (base / "benchmarks").iterdir()} == {"group_probe.py", "heads_probe.py"}
+    assert (out / "all.tgz").is_file()

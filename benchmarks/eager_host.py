@@ -131,7 +131,10 @@ def profile_text(call: Callable[[], object], iters: int, lines: int) -> str:
 
 
 def main(argv=None) -> int:
+    import triton
+
     from benchmarks import cases as C
+    from benchmarks.demo import cpu_model
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--cases", default="intra-map B=1,enhance-TL,anchor-to-all B=1")
@@ -144,7 +147,8 @@ def main(argv=None) -> int:
                         "the interpreter bypasses Triton's launch path, so it counts no launch)")
     args = p.parse_args(argv)
     if not args.smoke and not torch.cuda.is_available():
-        p.error("needs a CUDA device (on a CPU, benchmarks/host_time.py measures the host work; --smoke checks the script)")
+        p.error("needs a CUDA device (on a CPU, benchmarks/host_time.py measures the host work; "
+                "--smoke checks the script)")
     device = "cpu" if args.smoke else "cuda"
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -162,8 +166,8 @@ def main(argv=None) -> int:
                 if backend == "triton":
                     profiles.append(f"==== {case.name} {row['pass']} {args.dtype} triton\n"
                                     + profile_text(call, max(1, args.iters // 5), args.profile_lines))
-    meta = {"device": torch.cuda.get_device_name() if device == "cuda" else "cpu (interpreter smoke run)", "torch": torch.__version__,
-            "triton": __import__("triton").__version__, "cpu": _cpu_name()}
+    meta = {"device": torch.cuda.get_device_name() if device == "cuda" else "cpu (interpreter smoke run)",
+            "torch": torch.__version__, "triton": triton.__version__, "cpu": cpu_model()}
     (out / "eager-host.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=1))
     (out / "eager-host-profiles.txt").write_text("\n".join(profiles))
     print(f"eager host time per call ({meta['device']}, {meta['cpu']}):")
@@ -173,16 +177,6 @@ def main(argv=None) -> int:
         print(f"  {r['case']:20s} {r['pass']:17s} {r['backend']:10s} {r['host_us']:8.0f} {r['synced_us']:9.0f} "
               f"{r['triton_launch_us']:16.0f} {r['triton_launches']:8.1f}")
     return 0
-
-
-def _cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return "unknown CPU"
 
 
 if __name__ == "__main__":

@@ -108,9 +108,8 @@ def probe(agents, dtype, device, t, D, H, d_rpe, dropout_p, records, deadline, k
         for split in ((False, True) if has_group_splits else (False,)):
             if time.time() > deadline:
                 return
-            switches = dict(COMPACT_HEADS=layout == "compact")
-            with flags(F, **switches), (flags(B, GROUP_BACKWARD_SPLITS=split) if has_group_splits
-                                        else contextlib.nullcontext()):
+            with flags(F, COMPACT_HEADS=layout == "compact"), (flags(B, GROUP_BACKWARD_SPLITS=split)
+                                                                 if has_group_splits else contextlib.nullcontext()):
                 splits = B.heads_backward_splits(1, agents, k, device)[0] if split else 1
                 rec(f"bwd core p={dropout_p:g} {layout} ({'v23 split' if split else 'whole'})", t(bwd_call),
                     splits=splits, dropout_p=dropout_p, layout=layout)

@@ -248,6 +248,8 @@ def attention_core_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, maske
     Same formulas as the fused backward (triton/attention_bwd.py): with a' = alpha c,
     da' = dz . v + dsigma . rho + dkept, Delta = dz . z + dsigma . sigma + dkept kept - dlse,
     ds = alpha (c da' - Delta); dq = sum ds k, dqhat = sum ds rho, dk, dv scattered per key.
+    ``sigma`` None: ``z`` holds z + W^v_h sigma and ``dsigma`` is W^v_h^T dz (the value product's
+    chain rule), so Delta = dz . z + dkept kept - dlse needs no sigma.
     Dropout: ``keep`` (the forward's mask) if given, else ``core_dropout_keep`` from ``seed``.
     """
     B, M = q_scaled.shape[:2]
@@ -287,7 +289,7 @@ def core_backward_pairs(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, masked, l
     def _g(g, like):
         return torch.zeros_like(like, dtype=acc) if g is None else g.to(acc)
 
-    dz, dsigma, dlse, dkept = _g(dz, z), _g(dsigma, sigma), _g(dlse, lse), _g(dkept, kept)
+    dz, dsigma, dlse, dkept = _g(dz, z), _g(dsigma, qhat), _g(dlse, lse), _g(dkept, kept)
     dz, dsigma = torch.where(live[..., None].repeat_interleave(dh, -1).reshape(B, M, G, D), dz, 0.0), \
         torch.where(live[..., None], dsigma, 0.0)
     dz_h = dz.reshape(B, M, G, H, dh)
@@ -302,8 +304,9 @@ def core_backward_pairs(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, masked, l
     else:
         a_drop = alpha
     zz = torch.where(live[..., None].repeat_interleave(dh, -1).reshape(B, M, G, D), z.to(acc), 0.0)
-    delta = ((dz * zz).reshape(B, M, G, H, dh).sum(-1) + (dsigma * torch.where(live[..., None], sigma.to(acc), 0.0)).sum(-1)
-             + dkept * torch.where(live, kept.to(acc), 0.0) - dlse)
+    delta = (dz * zz).reshape(B, M, G, H, dh).sum(-1) + dkept * torch.where(live, kept.to(acc), 0.0) - dlse
+    if sigma is not None:  # None: z is z + W^v_h sigma already (dsigma = W^v_h^T dz, see the docstring)
+        delta = delta + (dsigma * torch.where(live[..., None], sigma.to(acc), 0.0)).sum(-1)
     ds = alpha * (da - delta[..., None])  # [B, M, G, H, K]
     dq = torch.einsum("bmghk,bmkhd->bmghd", ds, key).reshape(B, M, G, D)
     dqhat = torch.einsum("bmghk,bmkc->bmghc", ds, rho)

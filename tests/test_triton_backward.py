@@ -199,6 +199,64 @@ def test_gradcheck_core_dropout_fixed_seed(deterministic):
                                     leaves, fast_mode=True), f"seed={seed}"
 
 
+@pytest.mark.parametrize("p", [0.0, 0.3], ids=["no_dropout", "dropout"])
+@pytest.mark.parametrize("deterministic", [False, True], ids=["atomic", "deterministic"])
+@pytest.mark.parametrize("layout", LAYOUTS)
+@pytest.mark.parametrize("G", [1, 6], ids=["G1", "G6"])
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32, torch.bfloat16], ids=DTYPE_ID.get)
+def test_core_value_node_matches_core_then_value_product(dtype, G, layout, deterministic, p, monkeypatch):
+    """KnarpeCoreValue (the core and y = z + W^v_h sigma in one node, whose kernels take Delta =
+    dy . y + dkept kept without reading sigma, SIGMA_DELTA=False) against KnarpeCore followed by
+    the value product in autograd (the kernels' Delta from z and sigma): y, lse, kept and every
+    gradient, W^v's included, with and without attention dropout; in 16-bit dtypes only W^v's
+    gradient sees sigma rounded."""
+    if dtype == torch.float64 and not ON_CPU_INTERPRETER:
+        pytest.skip("float64 kernels: interpreter only")
+    _use_layout(layout, monkeypatch)
+    seed = fresh_seed()
+    H, D, k = 2, 32, 5
+    scene, leaves = _core_inputs(seed, dtype=dtype, B=2, M=5, N=9, D=D, H=H, G=G, k=k)
+    idx, masked = kk.knn_select(scene["q_pose"], scene["kv_pose"], k, kv_invalid=scene["kv_invalid"],
+                                backend="reference")
+    masked = masked | scene["q_invalid"][:, :, None]
+    acc = torch.float64 if dtype == torch.float64 else torch.float32
+    d_rpe = leaves[1].shape[-1]
+    wv = torch.randn(H, D // H, d_rpe, generator=generator(seed + 2), dtype=torch.float64).to(DEVICE, acc)
+    wv.requires_grad_()
+    poses = (scene["q_pose"], scene["kv_pose"])
+    dropout_seed = seed % 2**31  # the same mask in both
+
+    def core_then_product(qs, qh, kvp, w):
+        z, sigma, lse, kept, _, _ = attention_bwd.knarpe_core(qs, qh, kvp, *poses, k, knn=(idx, masked),
+                                                              dropout_p=p, seed=dropout_seed, deterministic=deterministic)
+        y = torch.baddbmm(z.view(-1, H, D // H).transpose(0, 1), sigma.view(-1, H, d_rpe).transpose(0, 1),
+                          w.transpose(1, 2)).transpose(0, 1).reshape(z.shape)
+        return y, lse, kept
+
+    def one_node(qs, qh, kvp, w):
+        return attention_bwd.KnarpeCoreValue.apply(qs, qh, kvp, *poses, idx, masked, w, p, dropout_seed,
+                                                   deterministic)
+
+    results = []
+    for fn in (core_then_product, one_node):
+        inputs = [t.detach().clone().requires_grad_() for t in leaves + [wv]]
+        outs = fn(*inputs)
+        grads = torch.autograd.grad(_weighted_loss(list(outs), seed), inputs)
+        results.append(([o.detach() for o in outs], grads))
+    (outs_a, grads_a), (outs_b, grads_b) = results
+    for name, a, b in zip(("y", "lse", "kept"), outs_a, outs_b):  # lse -inf: queries with no neighbour
+        assert torch.equal(torch.isfinite(a), torch.isfinite(b)), f"{name} seed={seed}"
+        assert rel_err(torch.where(torch.isfinite(b), b, 0.0), torch.where(torch.isfinite(a), a, 0.0)) <= 1e-6, \
+            f"{name} seed={seed}"
+    # bf16: the gradients come out rounded to bf16, so an fp32 difference in Delta can flip a
+    # rounding (one ulp, 2^-8, of an element)
+    bounds = {torch.float64: 1e-10, torch.float32: 1e-5, torch.bfloat16: 1e-3}
+    for name, a, b in zip(("q_scaled", "qhat", "kv_proj"), grads_a[:3], grads_b[:3]):
+        assert not torch.isnan(b).any() and rel_err(b, a) <= bounds[dtype], f"{name} seed={seed}"
+    wv_bound = 1e-2 if dtype == torch.bfloat16 else bounds[dtype]  # sigma kept in bf16 for dW^v only
+    assert rel_err(grads_b[3], grads_a[3]) <= wv_bound, f"W^v seed={seed}"
+
+
 # --------------------------------------------------------------------------------------------
 # against the reference backend's autograd
 # --------------------------------------------------------------------------------------------
@@ -846,15 +904,17 @@ def test_backward_takes_each_packed_weight_apart_once(G):
 
 
 def test_eager_training_skips_the_registered_ops_with_the_same_gradients(monkeypatch):
-    """An eager call that autograd tracks runs the core through KnarpeCore, not through
-    torch.ops.knarpe.attention_core's registered autograd (host time, perf-notes session 29);
-    the registered path (what torch.compile traces) gives the same gradients."""
+    """An eager call that autograd tracks runs the core and the value product through
+    KnarpeCoreValue, not through torch.ops.knarpe.attention_core's registered autograd (host
+    time, perf-notes session 29; memory, session 39); the registered path (what torch.compile
+    traces) gives the same gradients."""
     seed = fresh_seed()
     scene = make_scene(seed, B=2, M=5, N=11, D=32, dtype=torch.float32, kv_invalid_frac=0.2)
     module = kk.KnarpeAttention(32, 2, backend="triton").train().to(DEVICE)
     calls = []
-    real_core = attention_bwd.knarpe_core
-    monkeypatch.setattr(attention_bwd, "knarpe_core", lambda *a, **k: calls.append(1) or real_core(*a, **k))
+    real_apply = attention_bwd.KnarpeCoreValue.apply
+    monkeypatch.setattr(attention_bwd.KnarpeCoreValue, "apply",
+                        lambda *a, **k: calls.append(1) or real_apply(*a, **k))
 
     def grads():
         q = scene["q"].to(DEVICE).requires_grad_()

@@ -81,7 +81,7 @@ def _bwd_query_kernel(
     BLOCK_K: tl.constexpr, KP: tl.constexpr,
     HAS_INVALID: tl.constexpr, DROPOUT: tl.constexpr, DETERMINISTIC: tl.constexpr, SPLIT_HI_LO: tl.constexpr,
     DOT_PRECISION: tl.constexpr, DOT_UPCAST: tl.constexpr, ACC: tl.constexpr, COMPACT: tl.constexpr,
-    DOT_CHUNK: tl.constexpr, SPLIT: tl.constexpr,
+    DOT_CHUNK: tl.constexpr, SPLIT: tl.constexpr, SIGMA_DELTA: tl.constexpr,
 ):
     """COMPACT (as the forward's): row (g, h) holds only its own head's d_head columns of q, dz,
     z and dq, and the k / v products run per head on [BLOCK_K, d_head] tiles. DOT_CHUNK > 0 (as
@@ -124,12 +124,14 @@ def _bwd_query_kernel(
     if DOT_CHUNK == 0:  # else chunked_row_dots reads q-hat a chunk at a time
         qhat = tl.load(qhat_ptr + rc_off, mask=rc_mask, other=0.0)
     dsig = tl.load(dsigma_ptr + rc_off, mask=rc_mask, other=0.0).to(ACC)
-    sig = tl.load(sigma_ptr + rc_off, mask=rc_mask, other=0.0).to(ACC)
     dkept = tl.load(dkept_ptr + row * GH + r, mask=live, other=0.0).to(ACC)
     kept = tl.load(kept_ptr + row * GH + r, mask=live, other=0.0).to(ACC)
     dlse = tl.load(dlse_ptr + row * GH + r, mask=live, other=0.0).to(ACC)
     # Delta = sum_j a'_j da'_j from the forward's outputs; dlse enters with the opposite sign
-    delta = tl.sum(dz_bd * z_bd, axis=1) + tl.sum(dsig * sig, axis=1) + dkept * kept - dlse
+    delta = tl.sum(dz_bd * z_bd, axis=1) + dkept * kept - dlse
+    if SIGMA_DELTA:  # else z is z + W^v_h sigma, whose dz . z holds the dsigma . sigma term
+        sig = tl.load(sigma_ptr + rc_off, mask=rc_mask, other=0.0).to(ACC)
+        delta += tl.sum(dsig * sig, axis=1)
     # dot operands in the compute dtype. da' = dz . v + dsigma . rho is followed by the
     # cancellation da' - Delta with Delta taken in fp32: for 16-bit dtypes dz and dsigma go in as
     # hi + lo pairs (two dots each, ~16 mantissa bits), else their rounding dominates the error
@@ -260,7 +262,7 @@ def _bwd_heads_kernel(
     M, N, K, dropout_p, seed_ptr, split_len,
     H: tl.constexpr, DH: tl.constexpr, D_RPE: tl.constexpr, U_PAD: tl.constexpr, GH_PAD: tl.constexpr,
     BLOCK_K: tl.constexpr, HAS_INVALID: tl.constexpr, DROPOUT: tl.constexpr, DETERMINISTIC: tl.constexpr,
-    SPLIT: tl.constexpr, ACC: tl.constexpr, MANY_PROGRAMS: tl.constexpr,
+    SPLIT: tl.constexpr, ACC: tl.constexpr, MANY_PROGRAMS: tl.constexpr, SIGMA_DELTA: tl.constexpr,
 ):
     """_bwd_query_kernel for G = 1 on the CUDA cores (see the forward's _knarpe_fwd_heads_kernel):
     rows are the H heads, every product is an fp32 [BLOCK_K, H, DH] or [BLOCK_K, H, d_rpe]
@@ -298,11 +300,13 @@ def _bwd_heads_kernel(
     rc_mask = live[None, :] & c_ok[:, None]
     qhat = tl.load(qhat_ptr + rc_off, mask=rc_mask, other=0.0).to(ACC)
     dsig = tl.load(dsigma_ptr + rc_off, mask=rc_mask, other=0.0).to(ACC)
-    sig = tl.load(sigma_ptr + rc_off, mask=rc_mask, other=0.0).to(ACC)
     dkept = tl.load(dkept_ptr + row * H + h, mask=live, other=0.0).to(ACC)
     kept = tl.load(kept_ptr + row * H + h, mask=live, other=0.0).to(ACC)
     dlse = tl.load(dlse_ptr + row * H + h, mask=live, other=0.0).to(ACC)
-    delta = tl.sum(dz3 * z3, axis=1) + tl.sum(dsig * sig, axis=0) + dkept * kept - dlse  # [H]
+    delta = tl.sum(dz3 * z3, axis=1) + dkept * kept - dlse  # [H]
+    if SIGMA_DELTA:  # as the query kernel's
+        sig = tl.load(sigma_ptr + rc_off, mask=rc_mask, other=0.0).to(ACC)
+        delta += tl.sum(dsig * sig, axis=0)
 
     qx, qy, qyaw, cos_q, sin_q = query_frame(q_pose_ptr, row)
     kv_base = kv_ptr + pid_b * N * (2 * D)
@@ -459,7 +463,9 @@ def attention_core_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, maske
 
     ``masked`` is the selection the forward attended over (bool [B, M, K]); ``kv_invalid`` is
     given only when the forward applied it itself (the fused-KNN path). Upstream gradients may
-    be None (zero).
+    be None (zero). ``sigma`` None: ``z`` is z + W^v_h sigma and ``dsigma`` W^v_h^T dz (the
+    value product's chain rule, ``KnarpeCoreValue``), so Delta = dz . z + dkept kept - dlse and
+    the kernels never read sigma.
     """
     B, M, G, D = q_scaled.shape
     H, d_rpe = qhat.shape[3], qhat.shape[4]
@@ -470,9 +476,12 @@ def attention_core_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, maske
     cdtype = q_scaled.dtype
 
     def _grad(g, like):
-        return torch.zeros_like(like) if g is None else g.to(acc).contiguous()
+        return torch.zeros_like(like, dtype=acc) if g is None else g.to(acc).contiguous()
 
-    dz, dsigma, dlse, dkept = _grad(dz, z), _grad(dsigma, sigma), _grad(dlse, lse), _grad(dkept, kept)
+    sigma_delta = sigma is not None
+    dz, dsigma, dlse, dkept = _grad(dz, z), _grad(dsigma, qhat), _grad(dlse, lse), _grad(dkept, kept)
+    if not sigma_delta:
+        sigma = z  # never read (SIGMA_DELTA=False)
     use_heads = G == 1 and _is_pow2(H) and _is_pow2(D // H)
     may_split = not deterministic and B * M > 0 and (use_heads or GROUP_BACKWARD_SPLITS)
     splits, split_len = heads_backward_splits(B, M, K, device) if may_split else (1, max(K, 1))
@@ -516,7 +525,7 @@ def attention_core_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, maske
                     *args, split_len=split_len, H=H, DH=D // H, D_RPE=d_rpe,
                     U_PAD=attention_fwd.rpe_pad(d_rpe, dots=False), GH_PAD=GH_PAD, HAS_INVALID=has_invalid,
                     DROPOUT=dropout_p > 0.0, DETERMINISTIC=bool(deterministic), SPLIT=splits > 1, ACC=acc_tl,
-                    MANY_PROGRAMS=many, **config)
+                    MANY_PROGRAMS=many, SIGMA_DELTA=sigma_delta, **config)
 
             ran_heads = attention_fwd.launch_heads_kernel("backward", (H, D // H, d_rpe, cdtype), launch)
         if use_heads and not ran_heads and flat is not None:
@@ -539,11 +548,12 @@ def attention_core_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, maske
                     SPLIT_HI_LO=sixteen_bit, DOT_PRECISION=precision,
                     DOT_UPCAST=attention_fwd.dot_upcast(cdtype), ACC=acc_tl,
                     COMPACT=compact, DOT_CHUNK=attention_fwd.fma_dot_chunk(cdtype, precision, D // H),
-                    SPLIT=splits > 1, **attention_fwd.tensor_core_config(config, cdtype, precision),
+                    SPLIT=splits > 1, SIGMA_DELTA=sigma_delta,
+                    **attention_fwd.tensor_core_config(config, cdtype, precision),
                 )
 
             launch_key = (G, H, D // H, d_rpe, _next_pow2(K), cdtype, has_invalid, dropout_p > 0.0,
-                          bool(deterministic), autotune_on(), device)
+                          bool(deterministic), sigma_delta, autotune_on(), device)
             why_torch = None  # why this call's core backward runs through the torch reference
             if cdtype == torch.float16 and not interpreter_on() and not FP16_TENSOR_CORE_BACKWARD:
                 why_torch = RuntimeError("the fp16 tensor-core backward kernel gave wrong gradients on the H200 "
@@ -556,8 +566,9 @@ def attention_core_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, maske
                     why_torch = exc
             if why_torch is not None:
                 attention_fwd.warn_torch_core("backward", launch_key, why_torch)
-                return torch_core_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, masked, lse, z, sigma,
-                                           kept, dz, dsigma, dlse, dkept, kv_invalid=kv_invalid, dropout_p=dropout_p,
+                return torch_core_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, masked, lse, z,
+                                           sigma if sigma_delta else None, kept, dz, dsigma, dlse, dkept,
+                                           kv_invalid=kv_invalid, dropout_p=dropout_p,
                                            seed=seed, deterministic=deterministic)
     else:
         dq.zero_()
@@ -698,6 +709,62 @@ class KnarpeCore(torch.autograd.Function):
         need = ctx.needs_input_grad
         return (dq if need[0] else None, dqhat if need[1] else None, dkv if need[2] else None,
                 None, None, None, None, None, None, None, None, None, None, None)
+
+
+class KnarpeCoreValue(torch.autograd.Function):
+    """The attention core over a given selection followed by the value product
+    y = z + W^v_h sigma_h (``finish_output``'s first step) as one node: eager training's path.
+
+    forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, masked, wv, dropout_p, seed,
+    deterministic) -> (y [B, M, G, D], lse, kept), wv [H, d_head, d_rpe] in the accumulation dtype.
+    Differentiable w.r.t. q_scaled, qhat, kv_proj and wv.
+
+    Why one node: with y saved, the backward's Delta = dz . z + dsigma . sigma + dkept kept
+    becomes dy . y + dkept kept (dsigma = W^v_h^T dy), so the kernels need no sigma, and sigma is
+    kept only for dW^v = sum_rows dy sigma^T: in 16-bit compute dtypes it is saved rounded to
+    that dtype (dW^v's inputs are then as exact as the reference's 16-bit products; Delta's
+    precision is untouched). And dsigma is written in sigma's own layout (baddbmm's autograd
+    hands it back head-major, which the core then copied). Intra-map B = 3, bf16, one training
+    call (benchmarks/layer_memory.py, CPU trace): peak 75.7 -> ~58 MiB.
+    """
+
+    @staticmethod
+    def forward(ctx, q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, masked, wv, dropout_p, seed, deterministic):
+        z, sigma, lse, kept, _, _ = attention_core_forward(
+            q_scaled, qhat, kv_proj, q_pose, kv_pose, idx.shape[2], knn=(idx, masked), dropout_p=dropout_p, seed=seed)
+        H, DH, d_rpe = wv.shape
+        # y in z's buffer: the GEMM writes z's [rows, H, d_head] layout through strides
+        z.view(-1, H, DH).transpose(0, 1).baddbmm_(sigma.view(-1, H, d_rpe).transpose(0, 1), wv.transpose(1, 2))
+        sixteen_bit = q_scaled.dtype in (torch.bfloat16, torch.float16)
+        sigma_kept = sigma.to(q_scaled.dtype) if sixteen_bit else sigma
+        ctx.set_materialize_grads(False)
+        ctx.save_for_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, masked, lse, z, sigma_kept, kept, wv)
+        ctx.dropout_p, ctx.seed, ctx.deterministic = float(dropout_p), seed, deterministic
+        return z, lse, kept
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, dy, dlse, dkept):
+        q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, masked, lse, y, sigma, kept, wv = ctx.saved_tensors
+        need = ctx.needs_input_grad
+        H, DH, d_rpe = wv.shape
+        acc = y.dtype
+        dy = torch.zeros_like(y) if dy is None else dy.to(acc)
+        dy_heads = dy.reshape(-1, H, DH).transpose(0, 1)  # [H, rows, d_head]
+        dq = dqhat = dkv = dwv = None
+        if need[7]:  # first: its fp32 copy of sigma is gone before the core's buffers exist
+            dwv = torch.bmm(dy_heads.transpose(1, 2), sigma.view(-1, H, d_rpe).transpose(0, 1).to(acc))
+        if any(need[:3]):
+            dsigma = torch.empty(sigma.shape, dtype=acc, device=y.device)
+            torch.bmm(dy_heads, wv.to(acc), out=dsigma.view(-1, H, d_rpe).transpose(0, 1))
+            det = ctx.deterministic
+            if det is None:
+                det = torch.are_deterministic_algorithms_enabled()
+            dq, dqhat, dkv = attention_core_backward(
+                q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, masked, lse, y, None, kept, dy, dsigma, dlse, dkept,
+                dropout_p=ctx.dropout_p, seed=ctx.seed, deterministic=bool(det))
+        return (dq if need[0] else None, dqhat if need[1] else None, dkv if need[2] else None,
+                None, None, None, None, dwv, None, None, None)
 
 
 def knarpe_core(q_scaled, qhat, kv_proj, q_pose, kv_pose, k, *, knn=None, kv_invalid=None, dist_limit=None,

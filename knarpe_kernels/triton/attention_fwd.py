@@ -1448,9 +1448,19 @@ def _qhat_bias(in_proj_bias, rpe_weight, n_head, scale):
     return torch.bmm(b_q, _rpe_key_weight(rpe_weight, n_head, acc)).reshape(-1)
 
 
+def value_weight_acc(w_rpe_v, acc: torch.dtype, n_head: int) -> torch.Tensor:
+    """W^v_h as [H, d_head, d_rpe] in the accumulation dtype of z and sigma (fp32 whatever the
+    compute dtype, fp64 for fp64): the value product's weight."""
+    D, d_rpe = w_rpe_v.shape
+    if w_rpe_v.dtype != acc:
+        w_rpe_v = derived(w_rpe_v, ("v", acc), lambda: w_rpe_v.to(acc))
+    return w_rpe_v.view(n_head, D // n_head, d_rpe)
+
+
 def finish_output(z, sigma, kept, lse, w_rpe_v, rpe_bias, out_proj_weight, out_proj_bias, q_invalid, n_head,
                   dropout_p: float = 0.0):
     """z + W^v_h sigma + b^v * kept -> out projection -> exact zeros for queries with no neighbour.
+    ``sigma`` None: z is z + W^v_h sigma already (``attention_bwd.KnarpeCoreValue``).
 
     Without dropout and without autograd, ``kept`` is 1 (to rounding) for a query with a
     neighbour and exactly 0 for one without, so both biases ride on it in one small GEMM,
@@ -1461,19 +1471,19 @@ def finish_output(z, sigma, kept, lse, w_rpe_v, rpe_bias, out_proj_weight, out_p
     B, M, G, D = z.shape
     H = n_head
     DH = D // H
-    d_rpe = sigma.shape[-1]
     cdtype = w_rpe_v.dtype
     weights = (rpe_bias, out_proj_weight, out_proj_bias)
     exact_kept = dropout_p == 0.0 and not tracked(z, sigma, kept, *weights)
     with torch.autocast(z.device.type, enabled=False):
-        wv = w_rpe_v.view(H, DH, d_rpe)
-        if wv.dtype != sigma.dtype:  # z, sigma accumulate in fp32 whatever the compute dtype
-            wv = derived(w_rpe_v, ("v", sigma.dtype), lambda: w_rpe_v.to(sigma.dtype)).view(H, DH, d_rpe)
         w_out = derived(out_proj_weight, ("cast", cdtype), lambda: out_proj_weight.to(cdtype))
-        # z + W^v_h sigma in one batched GEMM over heads, z_all [BMG, H, DH]
-        z_heads = z.view(-1, H, DH).transpose(0, 1)  # [H, BMG, DH]
-        sigma_heads = sigma.view(-1, H, d_rpe).transpose(0, 1)
-        if exact_kept and not torch.compiler.is_compiling():
+        if sigma is not None:  # z + W^v_h sigma in one batched GEMM over heads, z_all [BMG, H, DH]
+            d_rpe = sigma.shape[-1]
+            wv = value_weight_acc(w_rpe_v, sigma.dtype, H)
+            z_heads = z.view(-1, H, DH).transpose(0, 1)  # [H, BMG, DH]
+            sigma_heads = sigma.view(-1, H, d_rpe).transpose(0, 1)
+        if sigma is None:  # z holds it already (KnarpeCoreValue)
+            z_all = z.view(-1, H, DH)
+        elif exact_kept and not torch.compiler.is_compiling():
             # in place (z is this call's own untracked buffer): the GEMM writes z's layout through
             # strides, so z_all is contiguous and fp32 needs no transposing copy below, 16-bit one
             # cast. (Inductor cannot lower the strided in-place GEMM; it fuses the copy instead.)
@@ -1485,7 +1495,7 @@ def finish_output(z, sigma, kept, lse, w_rpe_v, rpe_bias, out_proj_weight, out_p
             return project_out(_contiguous_as(z_all, cdtype).view(B, M, G, D), kept, rpe_bias, out_proj_weight,
                                out_proj_bias, H)
         if rpe_bias is not None:
-            z_all = torch.addcmul(z_all, rpe_bias[D:].to(sigma.dtype).view(H, DH), kept.view(-1, H, 1))
+            z_all = torch.addcmul(z_all, rpe_bias[D:].to(z.dtype).view(H, DH), kept.view(-1, H, 1))
         b_out = None
         if out_proj_bias is not None:
             b_out = derived(out_proj_bias, ("cast", cdtype), lambda: out_proj_bias.to(cdtype))
@@ -1618,11 +1628,13 @@ def knarpe_attention_triton(q, kv, q_pose, kv_pose, k, in_proj_weight, in_proj_b
                                                                knn=(idx, masked), dropout_p=dropout_p, seed=seed,
                                                                value_weight=value_weight, with_kept=with_kept)
         elif plain:
-            from .attention_bwd import knarpe_core
+            from .attention_bwd import KnarpeCoreValue
 
-            z, sigma, lse, kept, _, _ = knarpe_core(q_scaled, qhat, kv_proj, q_pose.detach(), kv_pose.detach(),
-                                                    idx.shape[2], knn=(idx, masked), dropout_p=dropout_p, seed=seed,
-                                                    deterministic=deterministic)
+            # the core and the value product as one node: its backward needs no sigma (see there)
+            wv = value_weight_acc(w_rpe_v, ops.acc_dtype(q_scaled.dtype), n_head)
+            z, lse, kept = KnarpeCoreValue.apply(q_scaled, qhat, kv_proj, q_pose.detach(), kv_pose.detach(), idx,
+                                                 masked, wv, dropout_p, seed, deterministic)
+            sigma = None  # z is z + W^v_h sigma
         else:
             z, sigma, lse, kept = torch.ops.knarpe.attention_core(
                 q_scaled, qhat, kv_proj, q_pose.detach(), kv_pose.detach(), idx, masked, float(dropout_p), seed,

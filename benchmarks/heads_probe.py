@@ -125,6 +125,8 @@ def heads_bwd_launch(inp, fwd, dz, dsigma, config, deterministic, dropout_p=0.0)
     kw = dict(split_len=K, H=H, DH=D // H, D_RPE=d_rpe, U_PAD=F.rpe_pad(d_rpe, dots=False),
               GH_PAD=F.rows_pad(1, H, q.dtype), HAS_INVALID=False, DROPOUT=dropout_p > 0.0, DETERMINISTIC=deterministic,
               SPLIT=False, ACC=tl.float32, MANY_PROGRAMS=F.many_programs(M, device), BLOCK_K=bk, num_warps=w)
+    if "SIGMA_DELTA" in B._bwd_heads_jit.arg_names:  # v24 on (an older tree's copy has no such flag)
+        kw["SIGMA_DELTA"] = True
 
     def run():
         B._bwd_heads_jit[(M, 1, 1)](*args, **kw)

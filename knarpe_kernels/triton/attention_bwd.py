@@ -38,7 +38,9 @@ For 16-bit compute dtypes dz and dsigma enter the da' dots as hi + lo bf16/fp16 
 followed by the cancellation da' - Delta, and single-rounded operands doubled the error of dq.
 Everything saved for backward is a forward input or output: q_scaled, qhat, kv_proj, poses, the
 selection, lse, z, sigma, kept (no [B, M, k, *] tensor); the deterministic mode allocates
-2*G*H floats per pair for one backward call, plus the int64 CSR (2 per pair).
+2*G*H floats per pair for one backward call, plus the int64 CSR (2 per pair). Eager training
+(``KnarpeCoreValue``: the core and y = z + W^v_h sigma as one node) saves y in place of z, and
+sigma, which its kernels then never read (``SIGMA_DELTA=False``), in the compute dtype for dW^v.
 """
 
 from __future__ import annotations

@@ -8,21 +8,23 @@ saves. Tensors alive before the call (inputs, parameters, the output gradient) a
 ``bench_backward``'s ``peak_mib`` leaves them out.
 
 The interpreter is slow at the forward issue's shapes, so the layer runs at two small token
-counts with the same op sequence; every op's live bytes are linear in the number of tokens, and
-the peak at the full size is the largest of the extrapolated values:
+counts with the same op sequence; every op's live bytes are linear in the number of tokens (the
+reference's dense KNN distances, tokens^2, are freed before its peak), and the peak at the full
+size is the largest of the extrapolated values:
 
     python -m benchmarks.layer_memory                        # intra-map B = 3 at 1024 tokens, bf16
     python -m benchmarks.layer_memory --dtype fp32 --top 20  # the 20 largest tensors at the peak
+    python -m benchmarks.layer_memory --cuda                 # on a GPU, at full size: measured and traced
 
-Checked against the H100 (bench_backward, bf16 intra-map B = 3, session 34): reference 617 MiB
-measured, this tool's extrapolation in docs/perf-notes.md.
+Checked against session 34's H100 runs of bench_backward (intra-map B = 3): reference bf16 617
+MiB measured, 620 traced; triton bf16 76 / 75.7, fp32 95 / 95.4 (docs/perf-notes.md, "Session 39").
 """
 
 from __future__ import annotations
 
 import argparse
-import gc
 import dataclasses
+import gc
 import os
 import sys
 import traceback
@@ -165,6 +167,8 @@ def main(argv=None) -> None:
     parser.add_argument("--cuda", action="store_true",
                         help="on the GPU at full size instead: max_memory_allocated and the trace")
     args = parser.parse_args(argv)
+    if args.cuda and not torch.cuda.is_available():
+        parser.error("--cuda needs a CUDA device (without it the trace runs on the CPU)")
     if args.cuda:  # at full size: the caching allocator's peak and this trace's, side by side
         full = layer_case(args.case, args.tokens)
         for backend in args.backend.split(","):

@@ -663,6 +663,12 @@ def torch_core_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, masked, l
     return dq, dqhat, dkv.to(kv_proj.dtype)
 
 
+def _deterministic_now(deterministic: Optional[bool]) -> bool:
+    """A forward's ``deterministic`` at backward time: None follows
+    ``torch.are_deterministic_algorithms_enabled()`` then, as eager autograd reads it."""
+    return torch.are_deterministic_algorithms_enabled() if deterministic is None else bool(deterministic)
+
+
 class KnarpeCore(torch.autograd.Function):
     """The attention core with its fused backward.
 
@@ -702,12 +708,10 @@ class KnarpeCore(torch.autograd.Function):
     @once_differentiable
     def backward(ctx, dz, dsigma, dlse, dkept, _didx, _dmasked):
         q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, masked, lse, z, sigma, kept, kv_invalid = ctx.saved_tensors
-        det = ctx.deterministic
-        if det is None:
-            det = torch.are_deterministic_algorithms_enabled()
         dq, dqhat, dkv = attention_core_backward(
             q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, masked, lse, z, sigma, kept, dz, dsigma, dlse, dkept,
-            kv_invalid=kv_invalid, dropout_p=ctx.dropout_p, seed=ctx.seed, deterministic=bool(det))
+            kv_invalid=kv_invalid, dropout_p=ctx.dropout_p, seed=ctx.seed,
+            deterministic=_deterministic_now(ctx.deterministic))
         need = ctx.needs_input_grad
         return (dq if need[0] else None, dqhat if need[1] else None, dkv if need[2] else None,
                 None, None, None, None, None, None, None, None, None, None, None)
@@ -734,9 +738,7 @@ class KnarpeCoreValue(torch.autograd.Function):
     def forward(ctx, q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, masked, wv, dropout_p, seed, deterministic):
         z, sigma, lse, kept, _, _ = attention_core_forward(
             q_scaled, qhat, kv_proj, q_pose, kv_pose, idx.shape[2], knn=(idx, masked), dropout_p=dropout_p, seed=seed)
-        H, DH, d_rpe = wv.shape
-        # y in z's buffer: the GEMM writes z's [rows, H, d_head] layout through strides
-        z.view(-1, H, DH).transpose(0, 1).baddbmm_(sigma.view(-1, H, d_rpe).transpose(0, 1), wv.transpose(1, 2))
+        attention_fwd.value_product(z, sigma, wv, in_place=True)  # y in z's buffer
         sixteen_bit = q_scaled.dtype in (torch.bfloat16, torch.float16)
         sigma_kept = sigma.to(q_scaled.dtype) if sixteen_bit else sigma
         ctx.set_materialize_grads(False)
@@ -759,12 +761,9 @@ class KnarpeCoreValue(torch.autograd.Function):
         if any(need[:3]):
             dsigma = torch.empty(sigma.shape, dtype=acc, device=y.device)
             torch.bmm(dy_heads, wv.to(acc), out=dsigma.view(-1, H, d_rpe).transpose(0, 1))
-            det = ctx.deterministic
-            if det is None:
-                det = torch.are_deterministic_algorithms_enabled()
             dq, dqhat, dkv = attention_core_backward(
                 q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, masked, lse, y, None, kept, dy, dsigma, dlse, dkept,
-                dropout_p=ctx.dropout_p, seed=ctx.seed, deterministic=bool(det))
+                dropout_p=ctx.dropout_p, seed=ctx.seed, deterministic=_deterministic_now(ctx.deterministic))
         return (dq if need[0] else None, dqhat if need[1] else None, dkv if need[2] else None,
                 None, None, None, None, dwv, None, None, None)
 

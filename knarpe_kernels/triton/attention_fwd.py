@@ -1457,6 +1457,18 @@ def value_weight_acc(w_rpe_v, acc: torch.dtype, n_head: int) -> torch.Tensor:
     return w_rpe_v.view(n_head, D // n_head, d_rpe)
 
 
+def value_product(z, sigma, wv, in_place: bool = False) -> torch.Tensor:
+    """z + W^v_h sigma_h per head in one batched GEMM over heads: [rows, H, d_head], a strided
+    view (z [..., D], sigma [..., H, d_rpe], wv [H, d_head, d_rpe]). ``in_place``: into z's
+    buffer, the GEMM writing z's layout through strides."""
+    H, DH, d_rpe = wv.shape
+    z_heads = z.view(-1, H, DH).transpose(0, 1)  # [H, rows, DH]
+    sigma_heads = sigma.view(-1, H, d_rpe).transpose(0, 1)
+    if in_place:
+        return z_heads.baddbmm_(sigma_heads, wv.transpose(1, 2)).transpose(0, 1)
+    return torch.baddbmm(z_heads, sigma_heads, wv.transpose(1, 2)).transpose(0, 1)
+
+
 def finish_output(z, sigma, kept, lse, w_rpe_v, rpe_bias, out_proj_weight, out_proj_bias, q_invalid, n_head,
                   dropout_p: float = 0.0):
     """z + W^v_h sigma + b^v * kept -> out projection -> exact zeros for queries with no neighbour.
@@ -1476,20 +1488,14 @@ def finish_output(z, sigma, kept, lse, w_rpe_v, rpe_bias, out_proj_weight, out_p
     exact_kept = dropout_p == 0.0 and not tracked(z, sigma, kept, *weights)
     with torch.autocast(z.device.type, enabled=False):
         w_out = derived(out_proj_weight, ("cast", cdtype), lambda: out_proj_weight.to(cdtype))
-        if sigma is not None:  # z + W^v_h sigma in one batched GEMM over heads, z_all [BMG, H, DH]
-            d_rpe = sigma.shape[-1]
-            wv = value_weight_acc(w_rpe_v, sigma.dtype, H)
-            z_heads = z.view(-1, H, DH).transpose(0, 1)  # [H, BMG, DH]
-            sigma_heads = sigma.view(-1, H, d_rpe).transpose(0, 1)
-        if sigma is None:  # z holds it already (KnarpeCoreValue)
+        if sigma is None:  # z holds z + W^v_h sigma already (KnarpeCoreValue)
             z_all = z.view(-1, H, DH)
-        elif exact_kept and not torch.compiler.is_compiling():
-            # in place (z is this call's own untracked buffer): the GEMM writes z's layout through
-            # strides, so z_all is contiguous and fp32 needs no transposing copy below, 16-bit one
-            # cast. (Inductor cannot lower the strided in-place GEMM; it fuses the copy instead.)
-            z_all = z_heads.baddbmm_(sigma_heads, wv.transpose(1, 2)).transpose(0, 1)
         else:
-            z_all = torch.baddbmm(z_heads, sigma_heads, wv.transpose(1, 2)).transpose(0, 1)  # strided
+            # in place where z is this call's own untracked buffer: z_all is then contiguous and fp32
+            # needs no transposing copy below, 16-bit one cast. (Inductor cannot lower the strided
+            # in-place GEMM; it fuses the copy instead.)
+            z_all = value_product(z, sigma, value_weight_acc(w_rpe_v, sigma.dtype, H),
+                                  in_place=exact_kept and not torch.compiler.is_compiling())
         if exact_kept:
             # the transposition (if any) and the cast in one copy
             return project_out(_contiguous_as(z_all, cdtype).view(B, M, G, D), kept, rpe_bias, out_proj_weight,

@@ -487,18 +487,21 @@ def test_dropout_core_matches_masked_reference(deterministic, splits, G, layout,
 
 
 def _check_split_lists_match_whole_lists(splits, p, dtype, G, M, monkeypatch):
-    """The backward with each query's 37 slots walked by ``splits`` programs (BACKWARD_SPLITS;
-    16-slot splits, a multiple of every BLOCK_K as SPLIT_ALIGN must be, so the last is short):
+    """The backward with each query's k slots walked by ``splits`` programs (BACKWARD_SPLITS;
+    splits of SPLIT_ALIGN slots, the largest BLOCK_K the device's launches may use: 16 on the
+    interpreter with k = 37, 32 on CUDA, where the 16-bit and tf32 dots run 32-slot chunks, with
+    k = 70; so the last split is short):
     dq and dq-hat summed by fp32 atomics, one cast for all three gradients. Against the same
     kernel on whole lists (fp32 sums in another order: fp32 1e-5; fp64 1e-12) and, in fp64, the
     torch core with the kernel's dropout mask; queries with no neighbour and invalid keys
     included."""
     if dtype == torch.float64 and not ON_CPU_INTERPRETER:
         pytest.skip("float64 kernels: interpreter only (CPU, CI)")
-    monkeypatch.setattr(attention_fwd, "SPLIT_ALIGN", 16)
+    align = attention_fwd.split_block_multiple(torch.device(DEVICE))
+    monkeypatch.setattr(attention_fwd, "SPLIT_ALIGN", align)
     seed = fresh_seed()
-    k = 37
-    scene, leaves = _core_inputs(seed, dtype=dtype, B=2, M=M, N=44, D=32, H=2, G=G, k=k)
+    k = 37 if align == 16 else 70
+    scene, leaves = _core_inputs(seed, dtype=dtype, B=2, M=M, N=k + 7, D=32, H=2, G=G, k=k)
     idx, masked = kk.knn_select(scene["q_pose"], scene["kv_pose"], k, kv_invalid=scene["kv_invalid"],
                                 backend="reference")
     masked = masked | scene["q_invalid"][:, :, None]
@@ -561,6 +564,13 @@ def test_backward_split_count_rule(monkeypatch):
     # the heads kernels' autotune grid class: several waves of programs (a map layer) or few
     assert attention_fwd.many_programs(1024, cuda) and attention_fwd.many_programs(528, cuda)
     assert not attention_fwd.many_programs(64 * 5, cuda) and not attention_fwd.many_programs(4096, torch.device("cpu"))
+    # splits shorter than a launch's chunk would overlap (each walks BLOCK_K slots from its start):
+    # 16-slot splits pass on the interpreter (BLOCK_K <= 16), and are refused on CUDA (up to 32)
+    monkeypatch.setattr(attention_fwd, "SPLIT_ALIGN", 16)
+    monkeypatch.setattr(attention_bwd, "BACKWARD_SPLITS", 3)
+    assert attention_bwd.heads_backward_splits(1, 5, 40, torch.device("cpu")) == (3, 16)
+    with pytest.raises(RuntimeError, match="SPLIT_ALIGN = 16 is not a multiple of 32"):
+        attention_bwd.heads_backward_splits(1, 5, 40, cuda)
 
 
 # --------------------------------------------------------------------------------------------

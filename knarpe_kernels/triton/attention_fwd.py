@@ -937,6 +937,15 @@ SPLIT_PROGRAMS_PER_SM = 4
 SPLIT_ALIGN = 32  # split length multiple of every BLOCK_K of the autotune configs
 
 
+def split_block_multiple(device: torch.device) -> int:
+    """The largest BLOCK_K a split launch on ``device`` may run with, which SPLIT_ALIGN must be a
+    multiple of: each program walks BLOCK_K-slot chunks from its split's start, masked only at the
+    list's end, so a chunk longer than the split would also walk the next split's slots. 32 on
+    CUDA (the tensor-core kernels' configs, and tensor_core_config's raise to 32 for 16-bit and
+    tf32 dots), 16 on the interpreter (its fixed configs)."""
+    return 32 if device.type == "cuda" else 16
+
+
 def _sm_count(device: torch.device) -> int:
     return sm_count(device) if device.type == "cuda" else 1  # the interpreter: splits only when forced
 
@@ -962,7 +971,12 @@ def split_plan(B: int, M: int, k: int, device: torch.device, forced: Optional[in
         want = -(-(SPLIT_PROGRAMS_PER_SM * _sm_count(device)) // max(1, B * M))
     want = max(1, min(int(want), chunks))
     split_len = -(-chunks // want) * SPLIT_ALIGN
-    return -(-k // split_len), split_len
+    splits = -(-k // split_len)
+    if splits > 1 and SPLIT_ALIGN % split_block_multiple(device):
+        raise RuntimeError(f"attention_fwd.SPLIT_ALIGN = {SPLIT_ALIGN} is not a multiple of "
+                           f"{split_block_multiple(device)}, the largest BLOCK_K a split launch on {device.type} may "
+                           "use: the splits would overlap")
+    return splits, split_len
 
 
 def merge_splits(z, sigma, lse, kept):

@@ -14,7 +14,9 @@ leaves out what a real launch costs. This script measures it where it happens:
   ``Autotuner.run`` around it), counted by wrapping both;
 - the cProfile table (by own time) of the triton backend's calls.
 
-Forward (no grad) and forward + backward (the sum of the output) for each case, both backends.
+Forward (no grad) and forward + backward (the sum of the output) for each case, both backends;
+forward + backward also with ``attention_fwd.LAYER_NODE`` off ("triton-autograd-layer": v24's
+eager training path, the projections through autograd), in the same process.
 Results as JSON under ``--out`` (``eager-host.json``) and the profiles as text beside it.
 """
 
@@ -135,6 +137,7 @@ def main(argv=None) -> int:
 
     from benchmarks import cases as C
     from benchmarks.demo import cpu_model
+    from knarpe_kernels.triton import attention_fwd
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--cases", default="intra-map B=1,enhance-TL,anchor-to-all B=1")
@@ -158,23 +161,29 @@ def main(argv=None) -> int:
         if args.smoke:
             case = C.tiny(case)
         for backward in (False, True):
-            for backend in ("triton", "reference"):
-                call = make_call(case, backend, DTYPES[args.dtype], backward, device)
+            # forward + backward also as v24 ran it (LAYER_NODE off: the projections and the output GEMM
+            # through autograd around KnarpeCoreValue), beside the layer node, in this process
+            variants = ("triton", "triton-autograd-layer", "reference") if backward else ("triton", "reference")
+            for backend in variants:
+                attention_fwd.LAYER_NODE = backend != "triton-autograd-layer"
+                call = make_call(case, "triton" if backend.startswith("triton") else backend, DTYPES[args.dtype],
+                                 backward, device)
                 row = {"case": case.name, "dtype": args.dtype, "backend": backend,
                        "pass": "forward+backward" if backward else "forward", **measure(call, args.iters)}
                 rows.append(row)
-                if backend == "triton":
-                    profiles.append(f"==== {case.name} {row['pass']} {args.dtype} triton\n"
+                if backend.startswith("triton"):
+                    profiles.append(f"==== {case.name} {row['pass']} {args.dtype} {backend}\n"
                                     + profile_text(call, max(1, args.iters // 5), args.profile_lines))
+            attention_fwd.LAYER_NODE = True
     meta = {"device": torch.cuda.get_device_name() if device == "cuda" else "cpu (interpreter smoke run)",
             "torch": torch.__version__, "triton": triton.__version__, "cpu": cpu_model()}
     (out / "eager-host.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=1))
     (out / "eager-host-profiles.txt").write_text("\n".join(profiles))
     print(f"eager host time per call ({meta['device']}, {meta['cpu']}):")
-    print(f"  {'case':20s} {'pass':17s} {'backend':10s} {'host us':>8s} {'synced us':>9s} {'in triton launch':>16s} "
+    print(f"  {'case':20s} {'pass':17s} {'backend':21s} {'host us':>8s} {'synced us':>9s} {'in triton launch':>16s} "
           f"{'launches':>8s}")
     for r in rows:
-        print(f"  {r['case']:20s} {r['pass']:17s} {r['backend']:10s} {r['host_us']:8.0f} {r['synced_us']:9.0f} "
+        print(f"  {r['case']:20s} {r['pass']:17s} {r['backend']:21s} {r['host_us']:8.0f} {r['synced_us']:9.0f} "
               f"{r['triton_launch_us']:16.0f} {r['triton_launches']:8.1f}")
     return 0
 

@@ -13,6 +13,7 @@
 # device (an untracked folder the tree does not ignore, e.g. under .scratch/). KNARPE_REFERENCE_DIR
 # must name a copy of ../shared/reference there too. Knobs:
 #   AB_SCENES / AB_MEASURES   the A/B rows (64x1024; train_graphed,stream_graphed,offline_graphed)
+#   AB_MIN_S                  the least the tree's A/B rows get (220 s: their first items compile and autotune)
 #   GT_K                      pytest -k of the backward tests ("grads_match_reference or deterministic";
 #                             "none" skips them)
 #   EXTRA_SCENES / EXTRA_MEASURES / EXTRA_DTYPES   the last part, both backends (none by default)
@@ -53,8 +54,12 @@ if [ -n "${PROBE_AGENTS:-}" ]; then
 fi
 RESERVE=0
 [ "${EAGER_HOST:-0}" = "1" ] && RESERVE=${EAGER_S:-60}
-# the first item of each tree compiles and autotunes its kernels (~60-100 s on an H100 / H200)
+# the first item of each tree compiles and autotunes its kernels (~60-100 s on an H100 / H200), and
+# its first training item the backward's (as long again): the tree's rows get at least AB_MIN_S
+# (default 220; session 40's 124 s share lost both training rows)
 B=$(( ($(left) - RESERVE) * 55 / 100 ))
+MIN=${AB_MIN_S:-220}
+[ "$B" -lt "$MIN" ] && B=$(( $(left) - RESERVE < MIN ? $(left) - RESERVE : MIN ))
 env ${NEW_ENV:-} timeout "$B" python benchmarks/bench_hptr.py --scenes "$SCENES" --measures "$MEASURES" --dtypes bf16 \
   --budget-s $(( B - 10 )) --out "$OUT"/new > "$OUT"/new.log 2>&1; echo "new rc $? t $(el)"
 B=$(( $(left) - RESERVE - 10 ))

@@ -1,7 +1,7 @@
 """benchmarks/layer_memory.py, the CPU trace of a layer's training-call peak: its extrapolation
 holds, the fused path keeps a fraction of the reference's bytes, and the triton backend's
-training call keeps no fp32 sigma past the forward (KnarpeCoreValue keeps it in the compute
-dtype) and never copies dsigma."""
+training call keeps no fp32 sigma past the forward (KnarpeLayer, as KnarpeCoreValue before it, keeps
+it in the compute dtype) and never copies dsigma."""
 
 from __future__ import annotations
 
@@ -40,7 +40,8 @@ def test_triton_training_call_keeps_little_and_no_fp32_sigma():
     assert peak * 3 < ref_peak, (peak, ref_peak)
     case = L.layer_case(CASE, small[1])
     labels = [label for _, label in L.trace_call(case, "triton", "bf16", keep={at}).snapshots[at]]
-    rows_by_encoding = f"[{case.B}, {small[1]}, 1, {case.H}, {case.d_rpe}]"
-    kept = [label for label in labels if label.startswith("forward") and rows_by_encoding in label]
+    # (rows, H, d_rpe) tensors, by query ([B, M, 1, ...]) or flat ([B M, ...]: the layer node's q-hat)
+    shapes = (f"[{case.B}, {small[1]}, 1, {case.H}, {case.d_rpe}]", f"[{case.B * small[1]}, {case.H}, {case.d_rpe}]")
+    kept = [label for label in labels if label.startswith("forward") and any(s in label for s in shapes)]
     assert len(kept) == 2 and all("bfloat16" in label for label in kept), labels
-    assert not any(label.startswith("backward clone") and rows_by_encoding in label for label in labels), labels
+    assert not any(label.startswith("backward clone") and any(s in label for s in shapes) for label in labels), labels

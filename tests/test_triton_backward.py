@@ -886,14 +886,17 @@ def test_dispatch_allows_triton_with_grad():
     assert choice.chosen == "triton"
 
 
+@pytest.mark.parametrize("layer_node", [True, False], ids=["layer_node", "autograd_layer"])
 @pytest.mark.parametrize("G", [None, 6], ids=["G1-3d", "G6"])
-def test_backward_takes_each_packed_weight_apart_once(G):
+def test_backward_takes_each_packed_weight_apart_once(G, layer_node, monkeypatch):
     """Training calls split the packed weights (in_proj q / kv rows, the relative-pose weight's
     key / value rows and its channel reorder) once each: a slice per block would cost a zero fill
     and a copy each in the backward (``slice_backward``, as would ``select_backward`` for the 3-D
-    call's output), plus a sum per weight. Only ``rpe_bias``'s value rows are sliced."""
+    call's output), plus a sum per weight. Through autograd (LAYER_NODE off) only ``rpe_bias``'s
+    value rows are sliced; the layer node (KnarpeLayer) writes every gradient whole."""
     from torch.utils._python_dispatch import TorchDispatchMode
 
+    monkeypatch.setattr(attention_fwd, "LAYER_NODE", layer_node)
     seed = fresh_seed()
     scene = make_scene(seed, B=1, M=5, N=9, D=32, G=G, dtype=torch.float32)
     module = kk.KnarpeAttention(32, 2, backend="triton").train().to(DEVICE)
@@ -909,36 +912,50 @@ def test_backward_takes_each_packed_weight_apart_once(G):
     loss = out.float().square().sum()
     with Record():
         loss.backward()
-    assert ops.count("slice_backward") == 1 and "select_backward" not in ops, (seed, sorted(set(ops)))
+    assert ops.count("slice_backward") == (0 if layer_node else 1) and "select_backward" not in ops, \
+        (seed, sorted(set(ops)))
     assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in module.parameters()), seed
 
 
-def test_eager_training_skips_the_registered_ops_with_the_same_gradients(monkeypatch):
-    """An eager call that autograd tracks runs the core and the value product through
-    KnarpeCoreValue, not through torch.ops.knarpe.attention_core's registered autograd (host
-    time, perf-notes session 29; memory, session 39); the registered path (what torch.compile
-    traces) gives the same gradients."""
+@pytest.mark.parametrize("p", [0.0, 0.25], ids=["no_dropout", "dropout"])
+@pytest.mark.parametrize("G", [None, 3], ids=["G1", "G3"])
+def test_eager_training_paths_give_the_same_gradients(G, p, monkeypatch):
+    """An eager call that autograd tracks runs the whole layer as one node, KnarpeLayer (host
+    time, perf-notes session 40); with LAYER_NODE off, the projections and the output GEMM run
+    through autograd around KnarpeCoreValue (memory, session 39); outside eager (what
+    torch.compile traces), torch.ops.knarpe.attention_core's registered autograd. All three
+    compute the same outputs and gradients (the same dropout mask for the same seed)."""
     seed = fresh_seed()
-    scene = make_scene(seed, B=2, M=5, N=11, D=32, dtype=torch.float32, kv_invalid_frac=0.2)
-    module = kk.KnarpeAttention(32, 2, backend="triton").train().to(DEVICE)
-    calls = []
-    real_apply = attention_bwd.KnarpeCoreValue.apply
-    monkeypatch.setattr(attention_bwd.KnarpeCoreValue, "apply",
-                        lambda *a, **k: calls.append(1) or real_apply(*a, **k))
+    scene = make_scene(seed, B=2, M=5, N=11, D=32, G=G, dtype=torch.float32, kv_invalid_frac=0.2,
+                       q_invalid_frac=0.2)
+    module = kk.KnarpeAttention(32, 2, backend="triton", dropout=p).train().to(DEVICE)
+    from knarpe_kernels.triton import attention_layer
+
+    calls = {"layer": 0, "core_value": 0}
+    for name, owner in (("layer", attention_layer.KnarpeLayer), ("core_value", attention_bwd.KnarpeCoreValue)):
+        real_apply = owner.apply
+        monkeypatch.setattr(owner, "apply", lambda *a, _real=real_apply, _name=name, **k:
+                            calls.__setitem__(_name, calls[_name] + 1) or _real(*a, **k))
 
     def grads():
         q = scene["q"].to(DEVICE).requires_grad_()
         kv = scene["kv"].to(DEVICE).requires_grad_()
         module.zero_grad(set_to_none=True)
+        torch.manual_seed(seed)  # the dropout seed tensor is drawn from it
         out = module(q, kv, scene["q_pose"].to(DEVICE), scene["kv_pose"].to(DEVICE), 4,
-                     kv_invalid=None if scene["kv_invalid"] is None else scene["kv_invalid"].to(DEVICE))
+                     kv_invalid=scene["kv_invalid"].to(DEVICE), q_invalid=scene["q_invalid"].to(DEVICE))
         _weighted_loss([out], seed).backward()
         return [out.detach(), q.grad, kv.grad] + [p.grad for p in module.parameters()]
 
-    direct = grads()
-    assert calls == [1], seed
+    layer = grads()
+    assert calls == {"layer": 1, "core_value": 0}, seed
+    monkeypatch.setattr(attention_fwd, "LAYER_NODE", False)
+    autograd_layer = grads()
+    assert calls == {"layer": 1, "core_value": 1}, seed
     monkeypatch.setattr(attention_fwd, "_eager_plain", lambda *tensors: False)
     registered = grads()
-    assert calls == [1], seed  # the second run went through torch.ops.knarpe
-    for a, b in zip(direct, registered):
-        assert rel_err(a, b) <= 1e-6, seed
+    assert calls == {"layer": 1, "core_value": 1}, seed  # through torch.ops.knarpe
+    for name, a, b, c in zip(["out", "q", "kv"] + [n for n, _ in module.named_parameters()], layer, autograd_layer,
+                             registered):
+        assert torch.isfinite(a).all(), (name, seed)
+        assert rel_err(a, c) <= 1e-6 and rel_err(b, c) <= 1e-6, (name, rel_err(a, c), rel_err(b, c), seed)

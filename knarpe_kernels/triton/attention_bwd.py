@@ -40,7 +40,9 @@ Everything saved for backward is a forward input or output: q_scaled, qhat, kv_p
 selection, lse, z, sigma, kept (no [B, M, k, *] tensor); the deterministic mode allocates
 2*G*H floats per pair for one backward call, plus the int64 CSR (2 per pair). Eager training
 (``KnarpeCoreValue``: the core and y = z + W^v_h sigma as one node) saves y in place of z, and
-sigma, which its kernels then never read (``SIGMA_DELTA=False``), in the compute dtype for dW^v.
+sigma, which its kernels then never read (``SIGMA_DELTA=False``), in the compute dtype for dW^v;
+so does ``attention_layer.KnarpeLayer``, the whole layer's eager training node built on the same
+functions (v25).
 """
 
 from __future__ import annotations

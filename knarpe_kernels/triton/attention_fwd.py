@@ -29,6 +29,7 @@ over it in the same launch.
 from __future__ import annotations
 
 import math
+import os
 from typing import Optional, Tuple
 
 import torch
@@ -1598,6 +1599,24 @@ def _eager_plain(*tensors) -> bool:
     return all(type(t) is torch.Tensor for t in tensors) and ops.kernels_run_on(tensors[0])
 
 
+# Eager training calls run the whole layer as one autograd node (attention_layer.KnarpeLayer, v25:
+# on the CPU -19 to -27 % host time a call against the ~45 nodes autograd otherwise records; the H100
+# machine's per-node cost is higher, session 40); False, or KNARPE_LAYER_NODE=0 in the environment
+# (a process and its children: benchmarks/gpu_ab.sh's NEW_ENV), runs the projections and the
+# output GEMM through autograd around the KnarpeCoreValue node (v24).
+LAYER_NODE = os.environ.get("KNARPE_LAYER_NODE", "1") != "0"
+
+
+def _layer_node_fits(q4, kv, weights) -> bool:
+    """Whether this call is eager training on plain tensors (parameters included) on a device that
+    runs the kernels: KnarpeLayer's case."""
+    if torch.compiler.is_compiling() or not (type(q4) is torch.Tensor and type(kv) is torch.Tensor):
+        return False
+    if not all(w is None or type(w) in (torch.Tensor, torch.nn.Parameter) for w in weights):
+        return False
+    return tracked(q4, kv, *weights) and ops.kernels_run_on(q4)
+
+
 def knarpe_attention_triton(q, kv, q_pose, kv_pose, k, in_proj_weight, in_proj_bias, out_proj_weight,
                             out_proj_bias, rpe_weight, rpe_bias, *, n_head, kv_invalid=None, q_invalid=None,
                             dist_limit=None, knn=None, dropout_p=0.0, deterministic: Optional[bool] = None):
@@ -1613,6 +1632,22 @@ def knarpe_attention_triton(q, kv, q_pose, kv_pose, k, in_proj_weight, in_proj_b
     """
     squeeze = q.dim() == 3
     q4 = q[:, :, None] if squeeze else q
+    weights = (in_proj_weight, in_proj_bias, out_proj_weight, out_proj_bias, rpe_weight, rpe_bias)
+    if LAYER_NODE and not (knn is None and FUSE_SELECTION) and _layer_node_fits(q4, kv, weights):
+        # eager training: the whole layer as one autograd node (attention_layer.KnarpeLayer)
+        from .attention_layer import knarpe_layer
+
+        if knn is None:  # the selection masks the q_invalid rows itself
+            idx, masked = knn_select_triton(q_pose, kv_pose, k, kv_invalid=kv_invalid, dist_limit=dist_limit,
+                                            q_invalid=q_invalid)
+        else:
+            idx = knn[0]
+            masked = knn[1] if q_invalid is None else knn[1] | q_invalid[:, :, None]
+        device = q.device
+        cdtype = torch.get_autocast_dtype(device.type) if autocast_on(device.type) else q.dtype
+        out = knarpe_layer(q4, kv, q_pose, kv_pose, idx, masked, q_invalid, *weights, n_head, cdtype, dropout_p,
+                           ops.dropout_seed(dropout_p, device), deterministic)
+        return (out.squeeze(2) if squeeze else out), (idx, masked)
     q_scaled, qhat, kv_proj, (_, w_rpe_v) = project_inputs(q4, kv, in_proj_weight, in_proj_bias, rpe_weight, n_head,
                                                            kv_is_q=kv is q)
     seed = ops.dropout_seed(dropout_p, q.device)

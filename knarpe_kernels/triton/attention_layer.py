@@ -89,9 +89,9 @@ class KnarpeLayer(torch.autograd.Function):
             torch.bmm(q_scaled.view(R, H, DH).transpose(0, 1), w_k, out=qhat.transpose(0, 1))
             q_scaled, qhat = q_scaled.view(B, M, G, D), qhat.view(B, M, G, H, d_rpe)
             kv_proj = kv_proj.view(B, N, 2 * D)
-            z, sigma, lse, kept, _, _ = attention_fwd.attention_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, K,
-                                                               knn=(idx, masked), dropout_p=dropout_p, seed=seed)
-            y = attention_fwd.value_product(z, sigma, wv, in_place=True)  # [R, H, DH] view of z's buffer (z is y now)
+            z, sigma, lse, kept, _, _ = attention_fwd.attention_core_forward(
+                q_scaled, qhat, kv_proj, q_pose, kv_pose, K, knn=(idx, masked), dropout_p=dropout_p, seed=seed)
+            y = attention_fwd.value_product(z, sigma, wv, in_place=True)  # [R, H, DH], in z's buffer (z is y now)
             b_v = None
             if rpe_bias is not None:
                 b_v = rpe_bias[D:].to(acc).view(H, DH)

@@ -75,16 +75,18 @@ def test_host_time_script_runs():
 
 def test_eager_host_script_writes_a_row_per_case_pass_and_backend(tmp_path):
     """benchmarks/eager_host.py (an eager call's host time on the GPU machine) runs end to end
-    on the CPU through the interpreter (--smoke): both passes, both backends, and the profiles."""
+    on the CPU through the interpreter (--smoke): both passes, both backends, v24's eager training
+    path beside the layer node (forward + backward), and the profiles."""
     proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "eager_host.py"), "--smoke", "--cases", "enhance-TL",
                            "--dtype", "fp32", "--iters", "1", "--out", str(tmp_path)], cwd=ROOT, env=_interpreter_env(),
                           capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     rows = json.loads((tmp_path / "eager-host.json").read_text())["rows"]
     assert {(r["pass"], r["backend"]) for r in rows} == {(p, b) for p in ("forward", "forward+backward")
-                                                         for b in ("triton", "reference")}
+                                                         for b in ("triton", "reference")} | {
+        ("forward+backward", "triton-autograd-layer")}
     assert all(r["host_us"] > 0 and r["synced_us"] >= r["host_us"] for r in rows)
-    assert (tmp_path / "eager-host-profiles.txt").read_text().count("==== enhance-TL") == 2
+    assert (tmp_path / "eager-host-profiles.txt").read_text().count("==== enhance-TL") == 3
 
 
 def test_heads_probe_script_records_every_variant(tmp_path):

@@ -721,7 +721,9 @@ class KnarpeCore(torch.autograd.Function):
 
 class KnarpeCoreValue(torch.autograd.Function):
     """The attention core over a given selection followed by the value product
-    y = z + W^v_h sigma_h (``finish_output``'s first step) as one node: eager training's path.
+    y = z + W^v_h sigma_h (``finish_output``'s first step) as one node: eager training's path
+    with ``attention_fwd.LAYER_NODE`` off (``attention_layer.KnarpeLayer``, the default, runs the
+    same two halves, ``core_value_forward`` and ``core_value_backward``, inside its own node).
 
     forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, masked, wv, dropout_p, seed,
     deterministic) -> (y [B, M, G, D], lse, kept), wv [H, d_head, d_rpe] in the accumulation dtype.
@@ -738,36 +740,58 @@ class KnarpeCoreValue(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, masked, wv, dropout_p, seed, deterministic):
-        z, sigma, lse, kept, _, _ = attention_core_forward(
-            q_scaled, qhat, kv_proj, q_pose, kv_pose, idx.shape[2], knn=(idx, masked), dropout_p=dropout_p, seed=seed)
-        attention_fwd.value_product(z, sigma, wv, in_place=True)  # y in z's buffer
-        sixteen_bit = q_scaled.dtype in (torch.bfloat16, torch.float16)
-        sigma_kept = sigma.to(q_scaled.dtype) if sixteen_bit else sigma
+        y, sigma_kept, lse, kept = core_value_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, masked, wv,
+                                                      dropout_p, seed)
         ctx.set_materialize_grads(False)
-        ctx.save_for_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, masked, lse, z, sigma_kept, kept, wv)
+        ctx.save_for_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, masked, lse, y, sigma_kept, kept, wv)
         ctx.dropout_p, ctx.seed, ctx.deterministic = float(dropout_p), seed, deterministic
-        return z, lse, kept
+        return y, lse, kept
 
     @staticmethod
     @once_differentiable
     def backward(ctx, dy, dlse, dkept):
         q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, masked, lse, y, sigma, kept, wv = ctx.saved_tensors
         need = ctx.needs_input_grad
-        H, DH, d_rpe = wv.shape
-        acc = y.dtype
-        dy = torch.zeros_like(y) if dy is None else dy.to(acc)
-        dy_heads = dy.reshape(-1, H, DH).transpose(0, 1)  # [H, rows, d_head]
-        dq = dqhat = dkv = dwv = None
-        if need[7]:  # first: its fp32 copy of sigma is gone before the core's buffers exist
-            dwv = torch.bmm(dy_heads.transpose(1, 2), sigma.view(-1, H, d_rpe).transpose(0, 1).to(acc))
-        if any(need[:3]):
-            dsigma = torch.empty(sigma.shape, dtype=acc, device=y.device)
-            torch.bmm(dy_heads, wv.to(acc), out=dsigma.view(-1, H, d_rpe).transpose(0, 1))
-            dq, dqhat, dkv = attention_core_backward(
-                q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, masked, lse, y, None, kept, dy, dsigma, dlse, dkept,
-                dropout_p=ctx.dropout_p, seed=ctx.seed, deterministic=_deterministic_now(ctx.deterministic))
+        dy = torch.zeros_like(y) if dy is None else dy.to(y.dtype)
+        dq, dqhat, dkv, dwv = core_value_backward(
+            q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, masked, lse, y, sigma, kept, wv, dy, dlse, dkept,
+            need_wv=need[7], need_core=any(need[:3]), dropout_p=ctx.dropout_p, seed=ctx.seed,
+            deterministic=ctx.deterministic)
         return (dq if need[0] else None, dqhat if need[1] else None, dkv if need[2] else None,
                 None, None, None, None, dwv, None, None, None)
+
+
+def core_value_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, masked, wv, dropout_p, seed):
+    """The core over a given selection, then y = z + W^v_h sigma_h into z's buffer (wv [H, d_head,
+    d_rpe] in the accumulation dtype): (y [B, M, G, D], sigma as the backward keeps it (rounded to
+    the compute dtype when that is 16-bit), lse, kept). KnarpeCoreValue's and KnarpeLayer's."""
+    z, sigma, lse, kept, _, _ = attention_core_forward(
+        q_scaled, qhat, kv_proj, q_pose, kv_pose, idx.shape[2], knn=(idx, masked), dropout_p=dropout_p, seed=seed)
+    attention_fwd.value_product(z, sigma, wv, in_place=True)  # y in z's buffer
+    sixteen_bit = q_scaled.dtype in (torch.bfloat16, torch.float16)
+    return z, (sigma.to(q_scaled.dtype) if sixteen_bit else sigma), lse, kept
+
+
+def core_value_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, masked, lse, y, sigma, kept, wv, dy, dlse,
+                        dkept, *, need_wv: bool, need_core: bool, dropout_p: float, seed, deterministic):
+    """(dq_scaled, dqhat, dkv_proj, dW^v) of ``core_value_forward`` for dy [B, M, G, D] in the
+    accumulation dtype (None where not needed): dW^v = sum_rows dy sigma^T first (sigma's 16-bit
+    copy upcast only for it, gone before the core's buffers exist), then dsigma = W^v_h^T dy written
+    in sigma's own layout, and the core's kernels with Delta = dy . y + dkept kept (no sigma read).
+    ``deterministic`` as the forward got it (None: the global switch now)."""
+    H, DH, d_rpe = wv.shape
+    acc = y.dtype
+    dy_heads = dy.reshape(-1, H, DH).transpose(0, 1)  # [H, rows, d_head]
+    dq = dqhat = dkv = dwv = None
+    if need_wv:
+        dwv = torch.bmm(dy_heads.transpose(1, 2), sigma.view(-1, H, d_rpe).transpose(0, 1).to(acc))
+    if need_core:
+        dsigma = torch.empty(sigma.shape, dtype=acc, device=y.device)
+        torch.bmm(dy_heads, wv.to(acc), out=dsigma.view(-1, H, d_rpe).transpose(0, 1))
+        dq, dqhat, dkv = attention_core_backward(
+            q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, masked, lse, y, None, kept, dy, dsigma, dlse, dkept,
+            dropout_p=dropout_p, seed=seed, deterministic=_deterministic_now(deterministic))
+    return dq, dqhat, dkv, dwv
 
 
 def knarpe_core(q_scaled, qhat, kv_proj, q_pose, kv_pose, k, *, knn=None, kv_invalid=None, dist_limit=None,

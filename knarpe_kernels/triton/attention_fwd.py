@@ -41,7 +41,7 @@ from triton.runtime.errors import OutOfResources
 
 from .. import ops, reference
 from ..derived import derived, tracked
-from ..dispatch import autocast_on, autotune_on, graph_mode_on, interpreter_on, logger, may_keep_tensors
+from ..dispatch import autotune_on, compute_dtype, graph_mode_on, interpreter_on, logger, may_keep_tensors
 from ..encoding import xy_frequencies
 from ..reference import to_internal_rpe_order
 
@@ -1373,7 +1373,7 @@ def project_inputs(q, kv, in_proj_weight, in_proj_bias, rpe_weight, n_head, kv_i
     DH = D // H
     d_rpe = rpe_weight.shape[1]
     device = q.device
-    cdtype = torch.get_autocast_dtype(device.type) if autocast_on(device.type) else q.dtype
+    cdtype = compute_dtype(q)
     scale = 1.0 / math.sqrt(DH)
 
     def q_scaled_then_kv(i, rows):  # 1/sqrt(d_head) folded into the q rows: one launch less per call
@@ -1610,11 +1610,16 @@ LAYER_NODE = os.environ.get("KNARPE_LAYER_NODE", "1") != "0"
 def _layer_node_fits(q4, kv, weights) -> bool:
     """Whether this call is eager training on plain tensors (parameters included) on a device that
     runs the kernels: KnarpeLayer's case."""
-    if torch.compiler.is_compiling() or not (type(q4) is torch.Tensor and type(kv) is torch.Tensor):
-        return False
-    if not all(w is None or type(w) in (torch.Tensor, torch.nn.Parameter) for w in weights):
-        return False
-    return tracked(q4, kv, *weights) and ops.kernels_run_on(q4)
+    return (_eager_plain(q4, kv) and all(w is None or type(w) in (torch.Tensor, torch.nn.Parameter) for w in weights)
+            and tracked(q4, kv, *weights))
+
+
+def _call_selection(select, q_pose, kv_pose, k, knn, kv_invalid, dist_limit, q_invalid):
+    """(idx, masked) of a call: ``select``'s (which masks the q_invalid rows itself), or the given
+    ``knn`` with the q_invalid rows masked."""
+    if knn is None:
+        return select(q_pose, kv_pose, k, kv_invalid=kv_invalid, dist_limit=dist_limit, q_invalid=q_invalid)
+    return knn[0], (knn[1] if q_invalid is None else knn[1] | q_invalid[:, :, None])
 
 
 def knarpe_attention_triton(q, kv, q_pose, kv_pose, k, in_proj_weight, in_proj_bias, out_proj_weight,
@@ -1637,16 +1642,9 @@ def knarpe_attention_triton(q, kv, q_pose, kv_pose, k, in_proj_weight, in_proj_b
         # eager training: the whole layer as one autograd node (attention_layer.KnarpeLayer)
         from .attention_layer import knarpe_layer
 
-        if knn is None:  # the selection masks the q_invalid rows itself
-            idx, masked = knn_select_triton(q_pose, kv_pose, k, kv_invalid=kv_invalid, dist_limit=dist_limit,
-                                            q_invalid=q_invalid)
-        else:
-            idx = knn[0]
-            masked = knn[1] if q_invalid is None else knn[1] | q_invalid[:, :, None]
-        device = q.device
-        cdtype = torch.get_autocast_dtype(device.type) if autocast_on(device.type) else q.dtype
-        out = knarpe_layer(q4, kv, q_pose, kv_pose, idx, masked, q_invalid, *weights, n_head, cdtype, dropout_p,
-                           ops.dropout_seed(dropout_p, device), deterministic)
+        idx, masked = _call_selection(knn_select_triton, q_pose, kv_pose, k, knn, kv_invalid, dist_limit, q_invalid)
+        out = knarpe_layer(q4, kv, q_pose, kv_pose, idx, masked, q_invalid, *weights, n_head, compute_dtype(q),
+                           dropout_p, ops.dropout_seed(dropout_p, q.device), deterministic)
         return (out.squeeze(2) if squeeze else out), (idx, masked)
     q_scaled, qhat, kv_proj, (_, w_rpe_v) = project_inputs(q4, kv, in_proj_weight, in_proj_bias, rpe_weight, n_head,
                                                            kv_is_q=kv is q)
@@ -1666,13 +1664,8 @@ def knarpe_attention_triton(q, kv, q_pose, kv_pose, k, in_proj_weight, in_proj_b
         # training call's host time 3.2 -> ~2 ms)
         plain = _eager_plain(q_scaled, qhat, kv_proj)
         eager = plain and not tracked(q_scaled, qhat, kv_proj)
-        if knn is None:  # the selection masks the q_invalid rows itself
-            select = knn_select_triton if plain else ops.knn_select_op
-            idx, masked = select(q_pose, kv_pose, k, kv_invalid=kv_invalid, dist_limit=dist_limit, q_invalid=q_invalid)
-            knn = (idx, masked)
-        else:
-            idx = knn[0]
-            masked = knn[1] if q_invalid is None else knn[1] | q_invalid[:, :, None]
+        idx, masked = _call_selection(knn_select_triton if plain else ops.knn_select_op, q_pose, kv_pose, k, knn,
+                                      kv_invalid, dist_limit, q_invalid)
         if eager:
             if (FUSED_VALUE_EPILOGUE and dropout_p == 0.0 and w_rpe_v.dtype in (torch.bfloat16, torch.float16)
                     and not tracked(rpe_bias, out_proj_weight, out_proj_bias)):

@@ -32,8 +32,8 @@ from typing import Dict, Optional, Tuple
 import torch
 from torch.autograd.function import once_differentiable
 
-from .. import reference
-from . import attention_bwd, attention_fwd  # (module attributes: tests and probes patch them)
+from .. import ops, reference
+from . import attention_bwd  # (a module attribute: tests patch what it calls)
 
 # the published -> internal channel order of the encoding as an index (and its inverse), per
 # (d_rpe, device): one gather per weight and call instead of reference.to_internal_rpe_order's
@@ -51,6 +51,14 @@ def internal_order(d_rpe: int, device: torch.device) -> Tuple[torch.Tensor, torc
     return hit
 
 
+def _output_gemm_input(y, b_v, kept, cdtype) -> torch.Tensor:
+    """t = y + b^v_h kept_h in the compute dtype, [rows, D] contiguous (y [B, M, G, D], b_v [H, d_head]
+    or None, kept [B, M, G, H]): the output GEMM's input, made by the forward and again by the backward."""
+    D = y.shape[-1]
+    t = y if b_v is None else torch.addcmul(y.view(-1, *b_v.shape), b_v, kept.view(-1, b_v.shape[0], 1))
+    return t.to(cdtype, memory_format=torch.contiguous_format).view(-1, D)
+
+
 class KnarpeLayer(torch.autograd.Function):
     """forward(q [B, M, G, D], kv [B, N, D], q_pose, kv_pose, idx, masked, q_invalid, in_proj_weight,
     in_proj_bias, out_proj_weight, out_proj_bias, rpe_weight, rpe_bias, n_head, cdtype, dropout_p,
@@ -63,10 +71,10 @@ class KnarpeLayer(torch.autograd.Function):
     def forward(ctx, q, kv, q_pose, kv_pose, idx, masked, q_invalid, in_proj_weight, in_proj_bias, out_proj_weight,
                 out_proj_bias, rpe_weight, rpe_bias, n_head, cdtype, dropout_p, seed, deterministic):
         B, M, G, D = q.shape
-        N, K = kv.shape[1], idx.shape[2]
+        N = kv.shape[1]
         H, DH, d_rpe = n_head, D // n_head, rpe_weight.shape[1]
         R = B * M * G
-        acc = torch.float64 if cdtype == torch.float64 else torch.float32
+        acc = ops.acc_dtype(cdtype)
         scale = 1.0 / math.sqrt(DH)
         device = q.device
         with torch.autocast(device.type, enabled=False):
@@ -89,16 +97,10 @@ class KnarpeLayer(torch.autograd.Function):
             torch.bmm(q_scaled.view(R, H, DH).transpose(0, 1), w_k, out=qhat.transpose(0, 1))
             q_scaled, qhat = q_scaled.view(B, M, G, D), qhat.view(B, M, G, H, d_rpe)
             kv_proj = kv_proj.view(B, N, 2 * D)
-            z, sigma, lse, kept, _, _ = attention_fwd.attention_core_forward(
-                q_scaled, qhat, kv_proj, q_pose, kv_pose, K, knn=(idx, masked), dropout_p=dropout_p, seed=seed)
-            y = attention_fwd.value_product(z, sigma, wv, in_place=True)  # [R, H, DH], in z's buffer (z is y now)
-            b_v = None
-            if rpe_bias is not None:
-                b_v = rpe_bias[D:].to(acc).view(H, DH)
-                t = torch.addcmul(y, b_v, kept.view(R, H, 1))
-            else:
-                t = y
-            t_c = t.to(cdtype, memory_format=torch.contiguous_format).view(R, D)
+            y, sigma, lse, kept = attention_bwd.core_value_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx,
+                                                                   masked, wv, dropout_p, seed)
+            b_v = None if rpe_bias is None else rpe_bias[D:].to(acc).view(H, DH)
+            t_c = _output_gemm_input(y, b_v, kept, cdtype)
             w_out = out_proj_weight.to(cdtype)
             if out_proj_bias is not None:
                 out = torch.addmm(out_proj_bias.to(cdtype), t_c, w_out.t())
@@ -115,9 +117,8 @@ class KnarpeLayer(torch.autograd.Function):
         # GEMM's input t_c is not kept: the backward recomputes it from y and kept for dW_out and
         # drops it before the core's buffers exist (keeping it: +1.5 MiB at the bf16 intra-map
         # B = 3 peak, +3 MiB in fp32; benchmarks/layer_memory.py)
-        sixteen_bit = cdtype in (torch.bfloat16, torch.float16)
-        ctx.save_for_backward(q_c, kv_c, w_in, w_out, q_pose, kv_pose, idx, masked, q_scaled, qhat, kv_proj, lse, z,
-                              sigma.to(cdtype) if sixteen_bit else sigma, kept, w_k, wv, b_v, empty)
+        ctx.save_for_backward(q_c, kv_c, w_in, w_out, q_pose, kv_pose, idx, masked, q_scaled, qhat, kv_proj, lse, y,
+                              sigma, kept, w_k, wv, b_v, empty)
         ctx.sizes = (B, M, G, D, N, H, DH, d_rpe, scale, acc, cdtype)
         ctx.dropout_p, ctx.seed, ctx.deterministic = float(dropout_p), seed, deterministic
         ctx.dtypes = (q.dtype, kv.dtype, in_proj_weight.dtype, None if in_proj_bias is None else in_proj_bias.dtype,
@@ -142,37 +143,23 @@ class KnarpeLayer(torch.autograd.Function):
         with torch.autocast(dout.device.type, enabled=False):
             dout = dout.to(cdtype).masked_fill(empty[:, :, None, None], 0.0).reshape(R, D)
             if need[9]:  # the output GEMM's input, recomputed as the forward made it
-                t = y.view(R, H, DH) if b_v is None else torch.addcmul(y.view(R, H, DH), b_v, kept.view(R, H, 1))
-                t_c = t.to(cdtype, memory_format=torch.contiguous_format).view(R, D)
-                grads[9] = torch.mm(dout.t(), t_c).to(w_out_dtype)
-                del t, t_c
+                grads[9] = torch.mm(dout.t(), _output_gemm_input(y, b_v, kept, cdtype)).to(w_out_dtype)
             if need[10] and has_out_bias:
                 grads[10] = dout.sum(0).to(w_out_dtype)
-            dy = torch.mm(dout, w_out).to(acc).view(R, H, DH)  # dt = dy (y and t differ by b^v kept)
+            dy = torch.mm(dout, w_out).to(acc)  # [R, D]; dt = dy (y and t differ by b^v kept)
             del dout
             dkept = db_v = None
             if b_v is not None:
-                dy_heads = dy.transpose(0, 1)  # [H, R, DH]
+                dy_heads = dy.view(R, H, DH).transpose(0, 1)  # [H, R, DH]
                 dkept = torch.bmm(dy_heads, b_v.unsqueeze(-1)).view(H, R).t().reshape(B, M, G, H)
                 if need[12]:
                     db_v = torch.bmm(kept.view(R, H).t().unsqueeze(1), dy_heads).view(D)
-            # the value product: dW^v first (sigma's 16-bit copy upcast transiently), then
-            # dsigma = W^v_h^T dy in sigma's own layout; the core's Delta reads y, not sigma
-            dy_heads = dy.transpose(0, 1)
-            dwv = None
-            if need[11]:
-                dwv = torch.bmm(dy_heads.transpose(1, 2), sigma.view(R, H, d_rpe).transpose(0, 1).to(acc))
-            del sigma
-            dq_s = dqhat = dkv_p = None
-            if any(need[i] for i in (0, 1, 7, 8, 11)):
-                dsigma = torch.empty(R, H, d_rpe, dtype=acc, device=dy.device)
-                torch.bmm(dy_heads, wv, out=dsigma.transpose(0, 1))
-                dq_s, dqhat, dkv_p = attention_bwd.attention_core_backward(
-                    q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, masked, lse, y, None, kept, dy.view(B, M, G, D),
-                    dsigma.view(B, M, G, H, d_rpe), None, dkept, dropout_p=ctx.dropout_p, seed=ctx.seed,
-                    deterministic=attention_bwd._deterministic_now(ctx.deterministic))
-                del dsigma
-            del dy, dy_heads
+                del dy_heads
+            dq_s, dqhat, dkv_p, dwv = attention_bwd.core_value_backward(
+                q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, masked, lse, y, sigma, kept, wv, dy.view(B, M, G, D),
+                None, dkept, need_wv=need[11], need_core=any(need[i] for i in (0, 1, 7, 8, 11)),
+                dropout_p=ctx.dropout_p, seed=ctx.seed, deterministic=ctx.deterministic)
+            del dy, sigma
             dw_k = None
             if dq_s is not None:
                 dqhat_heads = dqhat.view(R, H, d_rpe).transpose(0, 1)  # [H, R, d_rpe]

@@ -156,6 +156,7 @@ def main(argv=None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     rows, profiles = [], []
+    layer_node = attention_fwd.LAYER_NODE  # restored after the rows that set it
     for name in args.cases.split(","):
         case = C.find_case(name.strip())
         if args.smoke:
@@ -174,7 +175,7 @@ def main(argv=None) -> int:
                 if backend.startswith("triton"):
                     profiles.append(f"==== {case.name} {row['pass']} {args.dtype} {backend}\n"
                                     + profile_text(call, max(1, args.iters // 5), args.profile_lines))
-            attention_fwd.LAYER_NODE = True
+            attention_fwd.LAYER_NODE = layer_node
     meta = {"device": torch.cuda.get_device_name() if device == "cuda" else "cpu (interpreter smoke run)",
             "torch": torch.__version__, "triton": triton.__version__, "cpu": cpu_model()}
     (out / "eager-host.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=1))

@@ -3,7 +3,8 @@
     python -m benchmarks.plot                         # every run found under benchmarks/results/
     python -m benchmarks.plot --results OUT [OUT2 ...] [--docs docs]
 
-For each device (the slug of the JSON file names) the newest run is rendered: device,
+For each device (the ``slug`` in each file's meta) and each kind of table, the newest file of
+that kind is rendered (a table from an older run than the section's header says so): device,
 versions, date, the ceilings measured in the same run, the correctness summary, forward / KNN /
 forward+backward tables, and plots (time and memory vs number of queries for the reference
 eager / compiled and the Triton paths). Only numbers from the JSON are written: nothing
@@ -39,7 +40,9 @@ IMPL_STYLE = {  # label, colour, marker
 # loading
 # --------------------------------------------------------------------------------------------
 def find_runs(paths: List[Path]) -> Dict[str, Dict[str, Dict]]:
-    """slug -> kind -> {"meta", "rows", (env: "ceilings"), "path"} (newest run per slug)."""
+    """device slug -> kind -> {"meta", "rows", (env: "ceilings"), "path"}: for each device and each
+    kind, the newest file of that kind (by its run's date), so a later partial run (e.g. forward and
+    backward only) replaces those tables and leaves the others to the run that last measured them."""
     files: List[Path] = []
     for p in paths:
         if p.is_file() and p.suffix == ".json":
@@ -47,27 +50,37 @@ def find_runs(paths: List[Path]) -> Dict[str, Dict[str, Dict]]:
         elif p.is_dir():
             files += sorted(p.rglob("*.json"))
     runs: Dict[str, Dict[str, Dict]] = {}
-    stamps: Dict[str, str] = {}
-    by_dir: Dict[tuple, Dict[str, Dict]] = {}
     for f in files:
         name = f.name[:-5]
         kind = next((k for k in KINDS if name.endswith("-" + k)), None)
         if kind is None:
             continue
-        slug = name[: -len(kind) - 1]
         try:
             data = json.loads(f.read_text())
         except Exception as exc:  # noqa: BLE001
             print(f"skipping {f}: {exc}", file=sys.stderr)
             continue
+        if not isinstance(data, dict) or not isinstance(data.get("meta"), dict) or not data["meta"].get("slug"):
+            continue  # not a GPU-check phase file (a GPU test run's "...-gputests-knn.json", bench_hptr's check)
         data["path"] = str(f)
-        by_dir.setdefault((str(f.parent), slug), {})[kind] = data
-    for (folder, slug), kinds in by_dir.items():
-        meta = (kinds.get("env") or next(iter(kinds.values())))["meta"]
-        stamp = str(meta.get("date_utc", ""))
-        if slug not in runs or stamp > stamps[slug]:
-            runs[slug], stamps[slug] = kinds, stamp
+        device = data["meta"].get("slug") or name[: -len(kind) - 1]
+        have = runs.setdefault(device, {}).get(kind)
+        if have is None or _stamp(data) > _stamp(have):
+            runs[device][kind] = data
     return runs
+
+
+def _stamp(data: Dict) -> str:
+    return str(data.get("meta", {}).get("date_utc", ""))
+
+
+def _run_line(data: Dict, header_meta: Dict) -> List[str]:
+    """A "measured in" line for a table whose run is not the one named at the top of the section."""
+    meta = data.get("meta", {})
+    if not data or meta.get("date_utc") == header_meta.get("date_utc"):
+        return []
+    return [f"From an earlier run: {meta.get('date_utc')}, commit {meta.get('git_head')}, "
+            f"`{Path(data.get('path', '')).name}`.", ""]
 
 
 def _num(x) -> Optional[float]:
@@ -129,6 +142,7 @@ def section(slug: str, run: Dict[str, Dict], docs: Path, plots: bool) -> str:
         grads = [c for c in check if c.get("kind") == "grad-check"]
         out.append("### Correctness")
         out.append("")
+        out += _run_line(run.get("check", {}), meta)
         out.append("Triton vs the reference in float64 on the same inputs and neighbour selection, rel err = "
                    "‖out − ref‖ / ‖ref‖ (bounds: fp32 1e-5, tf32 3e-4, bf16 1e-2; NaN fails); neighbour sets "
                    "vs the dense reference selection (ties at the k-th distance told apart).")
@@ -148,9 +162,9 @@ def section(slug: str, run: Dict[str, Dict], docs: Path, plots: bool) -> str:
             out.append("")
         n_exact = sum(1 for s in sets if s.get("pass"))
         ties = sum(int(s.get("n_ties") or 0) for s in sets)
-        out.append(f"Neighbour sets: {n_exact} of {len(sets)} comparisons exact ({ties} tie queries)."
-                   + (f" Gradients: {sum(1 for g in grads if g.get('pass'))} of {len(grads)} within bounds."
-                      if grads else ""))
+        out.append(" ".join(
+            ([f"Neighbour sets: {n_exact} of {len(sets)} comparisons exact ({ties} tie queries)."] if sets else [])
+            + ([f"Gradients: {sum(1 for g in grads if g.get('pass'))} of {len(grads)} within bounds."] if grads else [])))
         fails = [c for c in att + sets + grads if c.get("pass") is False]
         if fails:
             out.append("")
@@ -168,6 +182,7 @@ def section(slug: str, run: Dict[str, Dict], docs: Path, plots: bool) -> str:
     if summ:
         out.append("### Forward (one layer, inference)")
         out.append("")
+        out += _run_line(run.get("forward", {}), meta)
         out.append("Median ms of `triton.testing.do_bench` (L2 flushed before each run). *ref* = dense distances + "
                    "torch.topk + the reference attention; *compiled* = the same under torch.compile; *fused* = "
                    "backend triton, selection inside the kernel; *knn given* = selection passed in; *graph* = fused "
@@ -202,6 +217,7 @@ def section(slug: str, run: Dict[str, Dict], docs: Path, plots: bool) -> str:
     if knn:
         out.append("### Neighbour selection alone")
         out.append("")
+        out += _run_line(run.get("knn", {}), meta)
         rows = []
         by: Dict[str, Dict[str, Dict]] = {}
         for r in knn:
@@ -226,6 +242,7 @@ def section(slug: str, run: Dict[str, Dict], docs: Path, plots: bool) -> str:
     if bwd:
         out.append("### Forward + backward (one layer, training step)")
         out.append("")
+        out += _run_line(run.get("backward", {}), meta)
         rows = []
         by2: Dict[tuple, Dict[str, Dict]] = {}
         for r in bwd:

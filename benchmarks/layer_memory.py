@@ -1,4 +1,6 @@
-"""Peak memory of one KNARPE layer's training call (forward + autograd.grad), traced on any device.
+"""Peak memory of one KNARPE layer's training call (forward + autograd.grad) or inference call
+(``--inference``: a no-grad forward, what the forward issue's memory column measures), traced on
+any device.
 
 A ``TorchDispatchMode`` sees every tensor an op returns and watches its storage with a weak
 reference; after each op it sums the storages still alive. That is what the GPU caching
@@ -15,6 +17,7 @@ size is the largest of the extrapolated values:
     python -m benchmarks.layer_memory                        # intra-map B = 3 at 1024 tokens, bf16
     python -m benchmarks.layer_memory --dtype fp32 --top 20  # the 20 largest tensors at the peak
     python -m benchmarks.layer_memory --cuda                 # on a GPU, at full size: measured and traced
+    python -m benchmarks.layer_memory --inference --case "intra-map B=1" --dtype fp32
 
 Checked against session 34's H100 runs of bench_backward (intra-map B = 3): reference bf16 617
 MiB measured, 620 traced; triton bf16 76 / 75.7, fp32 95 / 95.4 (docs/perf-notes.md, "Session 39").
@@ -100,9 +103,11 @@ def layer_case(name: str, tokens: int) -> C.Case:
 
 
 def trace_call(case: C.Case, backend: str, dtype: str, keep: Optional[set] = None, seed: int = 0,
-               collect: Optional[bool] = None, device: str = "cpu", measure: bool = False):
-    """One training call of the layer (after a warm-up call), traced; ``measure`` (CUDA): the
-    caching allocator's peak of the same call instead, MiB above what was allocated before."""
+               collect: Optional[bool] = None, device: str = "cpu", measure: bool = False,
+               training: bool = True):
+    """One training call of the layer (after a warm-up call), or with ``training=False`` one no-grad
+    forward, traced; ``measure`` (CUDA): the caching allocator's peak of the same call instead, MiB
+    above what was allocated before."""
     scene = C.make_scene(case, device, seed=seed + 3)
     module = C.make_module(case, device, seed=seed + 1, backend=backend).train()
     kv = scene["kv"].detach().clone().requires_grad_(True)
@@ -112,22 +117,23 @@ def trace_call(case: C.Case, backend: str, dtype: str, keep: Optional[set] = Non
     g = g.to(torch.bfloat16 if half else torch.float32)
 
     def forward():
-        with torch.autocast(device, dtype=torch.bfloat16, enabled=half):
+        with torch.autocast(device, dtype=torch.bfloat16, enabled=half), torch.set_grad_enabled(training):
             return module(kv, kv, scene["q_pose"], scene["kv_pose"], case.k, kv_invalid=scene["kv_invalid"],
                           q_invalid=scene["q_invalid"])
 
+    def call():
+        out = forward()
+        return (out, torch.autograd.grad(out, leaves, g)) if training else out
+
     g = g.to(device)
-    out = forward()
-    torch.autograd.grad(out, leaves, g)
-    del out
+    call()  # warm-up: compilation, autotuning, the module's caches (its result freed at once)
     if measure:
         torch.cuda.synchronize()
         base = torch.cuda.memory_allocated()
         torch.cuda.reset_peak_memory_stats()
-        out = forward()
-        grads = torch.autograd.grad(out, leaves, g)
+        result = call()
         torch.cuda.synchronize()
-        del out, grads
+        del result
         return (torch.cuda.max_memory_allocated() - base) / 2**20
     if collect is None:  # only the interpreter's launches leave cycles behind (LiveBytes)
         collect = backend == "triton" and device == "cpu"
@@ -137,17 +143,20 @@ def trace_call(case: C.Case, backend: str, dtype: str, keep: Optional[set] = Non
     try:
         with mode:
             out = forward()
-            mode.phase = "backward"
-            grads = torch.autograd.grad(out, leaves, g)
-            del out, grads
+            if training:
+                mode.phase = "backward"
+                grads = torch.autograd.grad(out, leaves, g)
+                del grads
+            del out
     finally:
         gc.unfreeze()
     return mode
 
 
-def extrapolated_peak(case_name: str, backend: str, dtype: str, tokens: int, small: Tuple[int, int]):
+def extrapolated_peak(case_name: str, backend: str, dtype: str, tokens: int, small: Tuple[int, int],
+                      training: bool = True):
     """(peak MiB at ``tokens``, op index, the two traces): live bytes extrapolated op by op."""
-    a, b = (trace_call(layer_case(case_name, n), backend, dtype) for n in small)
+    a, b = (trace_call(layer_case(case_name, n), backend, dtype, training=training) for n in small)
     if a.ops != b.ops:
         raise RuntimeError(f"the op sequences at {small[0]} and {small[1]} tokens differ: cannot extrapolate")
     scale = (tokens - small[0]) / (small[1] - small[0])
@@ -164,6 +173,7 @@ def main(argv=None) -> None:
     parser.add_argument("--backend", default="reference,triton")
     parser.add_argument("--dtype", default="bf16", choices=["bf16", "fp32"])
     parser.add_argument("--top", type=int, default=12, help="largest tensors listed at the peak")
+    parser.add_argument("--inference", action="store_true", help="a no-grad forward instead of a training call")
     parser.add_argument("--cuda", action="store_true",
                         help="on the GPU at full size instead: max_memory_allocated and the trace")
     args = parser.parse_args(argv)
@@ -172,8 +182,8 @@ def main(argv=None) -> None:
     if args.cuda:  # at full size: the caching allocator's peak and this trace's, side by side
         full = layer_case(args.case, args.tokens)
         for backend in args.backend.split(","):
-            measured = trace_call(full, backend, args.dtype, device="cuda", measure=True)
-            traced = trace_call(full, backend, args.dtype, device="cuda")
+            measured = trace_call(full, backend, args.dtype, device="cuda", measure=True, training=not args.inference)
+            traced = trace_call(full, backend, args.dtype, device="cuda", training=not args.inference)
             peak = max(traced.timeline)
             print(f"{args.case} at {args.tokens} tokens, {backend}, {args.dtype} on {torch.cuda.get_device_name()}: "
                   f"max_memory_allocated {measured:.1f} MiB, traced {peak / 2**20:.1f} MiB "
@@ -183,12 +193,14 @@ def main(argv=None) -> None:
         os.environ.setdefault("TRITON_INTERPRET", "1")  # read when the kernels are first imported
     small = tuple(int(n) for n in args.small.split(","))
     for backend in args.backend.split(","):
-        peak, at, a, b = extrapolated_peak(args.case, backend, args.dtype, args.tokens, small)
+        peak, at, a, b = extrapolated_peak(args.case, backend, args.dtype, args.tokens, small,
+                                           training=not args.inference)
         print(f"{args.case} at {args.tokens} tokens, {backend}, {args.dtype}: peak {peak:.1f} MiB "
               f"(after op {at}: {a.ops[at]}; {a.timeline[at] / 2**20:.2f} / {b.timeline[at] / 2**20:.2f} MiB "
               f"at {small[0]} / {small[1]} tokens)")
         if args.top:
-            traced = trace_call(layer_case(args.case, small[1]), backend, args.dtype, keep={at})
+            traced = trace_call(layer_case(args.case, small[1]), backend, args.dtype, keep={at},
+                                training=not args.inference)
             for nbytes, label in traced.snapshots[at][:args.top]:
                 per = nbytes * args.tokens / small[1] / 2**20
                 print(f"  {nbytes / 2**20:7.3f} MiB at {small[1]} tokens (~{per:6.1f} if per token)  {label}")

@@ -96,6 +96,25 @@ def check_weights(d_model: int, n_head: int, in_proj_weight, in_proj_bias, out_p
     return d_rpe
 
 
+def _zero_padding(q: Tensor, kv: Tensor, q_invalid: Optional[Tensor], kv_invalid: Optional[Tensor],
+                  cast_to: Optional[torch.dtype]) -> Tuple[Tensor, Tensor]:
+    """(q, kv) with the rows of padded tokens zeroed (new tensors where a mask is given), cast to
+    ``cast_to`` first if it is not None. Self-attention with one mask (``q is kv`` and ``q_invalid
+    is kv_invalid``) makes one tensor and returns it twice, so the backend still sees ``q is kv``
+    (one projection GEMM for both) and the call keeps one copy instead of two."""
+
+    def zeroed(x: Tensor, invalid: Optional[Tensor]) -> Tensor:
+        if cast_to is not None and x.dtype != cast_to:
+            x = x.to(cast_to)  # a fresh tensor: zeroed in place
+            return x if invalid is None else x.masked_fill_(invalid.view(*invalid.shape, *([1] * (x.dim() - 2))), 0.0)
+        return x if invalid is None else x.masked_fill(invalid.view(*invalid.shape, *([1] * (x.dim() - 2))), 0.0)
+
+    if q is kv and q_invalid is kv_invalid:
+        q = kv = zeroed(kv, kv_invalid)
+        return q, kv
+    return zeroed(q, q_invalid), zeroed(kv, kv_invalid)
+
+
 def knarpe_attention(
     q: Tensor, kv: Tensor, q_pose: Tensor, kv_pose: Tensor, k: Optional[int] = None, *,
     in_proj_weight: Tensor, in_proj_bias: Optional[Tensor], out_proj_weight: Tensor,
@@ -132,11 +151,11 @@ def knarpe_attention(
     p = dropout_p if training else 0.0
     if knn is not None and (kv_invalid is not None or dist_limit is not None):
         knn = restrict_selection(knn, q_pose, kv_pose, kv_invalid, dist_limit)
-    # padding may hold NaN features: zero them so that no 0 * NaN reaches outputs or gradients
-    if kv_invalid is not None:
-        kv = kv.masked_fill(kv_invalid[..., None], 0.0)
-    if q_invalid is not None:
-        q = q.masked_fill(q_invalid.view(*q_invalid.shape, *([1] * (q.dim() - 2))), 0.0)
+    # padding may hold NaN features: zero them so that no 0 * NaN reaches outputs or gradients.
+    # A triton inference call under autocast casts first and zeroes its own copy in place: no
+    # full-precision copy lives through the call (the forward's peak memory)
+    cast_to = dtype if choice.chosen == "triton" and not needs_grad and dtype != q.dtype else None
+    q, kv = _zero_padding(q, kv, q_invalid, kv_invalid, cast_to)
 
     if choice.chosen == "triton":
         from .triton.attention_fwd import knarpe_attention_triton

@@ -403,6 +403,35 @@ def test_autocast_bf16_matches_linear_dtype_behaviour():
     assert rel_err(out, expect) <= 2e-2, f"seed={seed}"
 
 
+@pytest.mark.parametrize("autocast", [False, True], ids=["plain", "autocast"])
+def test_self_attention_with_one_mask_and_nan_padding(autocast):
+    """Self-attention (q is kv) with one mask for queries and keys: the triton inference call
+    zeroes one copy of the tokens (cast first and zeroed in place under autocast) and leaves the
+    caller's tensor as it was; the result is the one from separately zeroed, pre-cast inputs, and
+    padded queries give exactly 0."""
+    seed = fresh_seed()
+    D, H, k = 32, 2, 5
+    scene = make_scene(seed, B=2, M=9, N=9, D=D, dtype=torch.float32, pose_dtype=torch.float32)
+    invalid = torch.zeros(2, 9, dtype=torch.bool)
+    invalid[0, 3] = invalid[1, 0] = invalid[1, 8] = True
+    tokens = scene["q"].masked_fill(invalid[..., None], math.nan)
+    kept = tokens.clone()
+    pose = scene["q_pose"]
+    params = make_params(seed, D, dtype=torch.float32)
+    fast = load_params(kk.KnarpeAttention(D, H, backend="triton"), params)
+    dtype = torch.bfloat16 if autocast else torch.float32
+    clean = tokens.masked_fill(invalid[..., None], 0.0).to(dtype)
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
+        got = fast(tokens, tokens, pose, pose, k, q_invalid=invalid, kv_invalid=invalid)
+        want = fast(clean, clean.clone(), pose, pose, k, q_invalid=invalid, kv_invalid=invalid)
+    assert got.dtype == dtype
+    assert torch.equal(tokens.isnan(), kept.isnan()) and torch.equal(tokens.nan_to_num(), kept.nan_to_num()), \
+        "the caller's tokens were modified"
+    assert torch.isfinite(got).all(), f"seed={seed}"
+    assert torch.equal(got[invalid], torch.zeros_like(got[invalid])), f"seed={seed}"
+    assert torch.equal(got, want), f"max diff {(got - want).abs().max():.2e}, seed={seed}"
+
+
 @pytest.mark.parametrize("grad", [False, True], ids=["inference", "training"])
 @pytest.mark.parametrize("G", [None, 6], ids=["G1", "G6"])
 def test_autocast_bf16_error_is_the_reference_backends(G, grad):

@@ -1199,7 +1199,11 @@ def attention_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, k, *, knn=N
     splits, split_len = split_count(B, M, k, device) if knn is not None else (1, max(k, 1))
     lead = (splits,) if splits > 1 else ()
     z = _out(lead + (B, M, G, D), acc, device)
-    sigma = _out(lead + (B, M, G, H, d_rpe), acc, device)
+    # with the value epilogue and whole lists, sigma only feeds the epilogue's 16-bit dot, which
+    # rounds it to value_weight's dtype first (its split merge is then a product by exactly 1):
+    # stored in that dtype, the same result from half the bytes (the inference call's peak)
+    sigma_dtype = value_weight.dtype if value_weight is not None and splits == 1 else acc
+    sigma = _out(lead + (B, M, G, H, d_rpe), sigma_dtype, device)
     lse = _out(lead + (B, M, G, H), acc, device)
     kept = _out(lead + (B, M, G, H), acc, device)
     if M > 0 and B > 0:
@@ -1687,6 +1691,7 @@ def knarpe_attention_triton(q, kv, q_pose, kv_pose, k, in_proj_weight, in_proj_b
             z, sigma, lse, kept = torch.ops.knarpe.attention_core(
                 q_scaled, qhat, kv_proj, q_pose.detach(), kv_pose.detach(), idx, masked, float(dropout_p), seed,
                 deterministic)
+    del q_scaled, qhat, kv_proj  # (eager inference: freed before the output GEMMs, the call's peak)
     if with_kept:  # z is z + W^v_h sigma, then kept columns (value_epilogue)
         out = project_out_kept_columns(z, rpe_bias, out_proj_weight, out_proj_bias, n_head)
     elif value_weight is not None:  # z is z + W^v_h sigma already (value_epilogue)

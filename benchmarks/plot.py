@@ -33,6 +33,9 @@ IMPL_STYLE = {  # label, colour, marker
     "ref-compiled": ("reference torch.compile", "tab:orange", "s"),
     "triton-fused": ("triton fused (knn inside)", "tab:blue", "^"),
     "triton-preknn": ("triton, knn given", "tab:cyan", "v"),
+    # one CUDA-graph replay each: what the kernels cost without the host's launch path
+    "ref-graph": ("reference, CUDA graph", "tab:brown", "D"),
+    "triton-graph": ("triton fused, CUDA graph", "tab:green", "P"),
 }
 
 
@@ -339,11 +342,11 @@ def make_plots(slug: str, summ: List[Dict], docs: Path) -> List[str]:
         any_data = False
         for ax, vname in zip(axes, ("bf16-autocast", "fp32")):
             rows = [t for t in heads if t["variant"] == vname]
-            width = 0.2
+            width = 0.8 / len(IMPL_STYLE)
             for i, (impl, (label, colour, _)) in enumerate(IMPL_STYLE.items()):
                 vals = [_num((t["impl"].get(impl) or {}).get("ms")) if (t["impl"].get(impl) or {}).get("status") == "ok"
                         else None for t in rows]
-                xs = [j + (i - 1.5) * width for j in range(len(rows))]
+                xs = [j + (i - (len(IMPL_STYLE) - 1) / 2) * width for j in range(len(rows))]
                 ok = [(x, v) for x, v in zip(xs, vals) if v]
                 if ok:
                     any_data = True

@@ -2,6 +2,8 @@
 
 import json
 
+import pytest
+
 from benchmarks import plot
 
 
@@ -36,3 +38,14 @@ def test_newest_file_of_each_kind_wins_and_older_tables_say_so(tmp_path):
     knn_part = text.split("### Neighbour selection alone", 1)[1]
     assert knn_part.lstrip().startswith("From an earlier run: 2026-01-01T00:00:00Z, commit aaa")
     assert "From an earlier run" not in text.split("### Neighbour selection alone", 1)[0]
+
+
+def test_plots_draw_the_graph_replays(tmp_path):
+    """The CUDA-graph rows (the kernels' time without the host) are plotted beside the eager ones."""
+    pytest.importorskip("matplotlib")
+    row = {"case": "intra-map B=1", "variant": "bf16-autocast", "headline": True, "series": "map", "M": 1024, "B": 1,
+           "impl": {"triton-graph": {"status": "ok", "ms": 0.1}, "ref-graph": {"status": "ok", "ms": 0.6}}}
+    assert {"ref-graph", "triton-graph"} <= set(plot.IMPL_STYLE)
+    names = plot.make_plots("some-gpu", [row], tmp_path)
+    assert names == ["bench-some-gpu-time.png", "bench-some-gpu-cases.png"]
+    assert all((tmp_path / n).stat().st_size > 0 for n in names)

@@ -606,6 +606,9 @@ class Worker:
         """Capture make_graph() (its time and static memory into row), time replays of
         graphed(**args), compare one replay with eager(**args); returns (replayed, eager) outputs."""
         torch = self.torch
+        # torch.cuda.graph empties the allocator's cache on entry: empty it first, or blocks cached
+        # by the rows before would show as a negative growth of the reserved memory
+        self._gc()
         alloc0, res0 = self.mem_now()
         t0 = time.perf_counter()
         with self.autocast(item["dtype"]):

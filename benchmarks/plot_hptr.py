@@ -188,7 +188,11 @@ def markdown(doc, png: Optional[Path], md_path: Path) -> str:
             out.append(f"| {r['scene']} | {r['dtype']} | {r['backend']} | {_f(r.get('capture_s'), '.2f')} | "
                        f"{_f(r.get('static_mib'), '.1f')} | {_f(r.get('static_reserved_mib'), '.1f')} | "
                        f"{_f(r.get('graphed_equals_eager'))} | {_f(err, '.1e')} |")
-        out.append("")
+        out += ["", "The triton rows are not bitwise the eager step because a captured call splits each "
+                "neighbour list over several programs (`attention_fwd.SPLIT_IN_GRAPHS`: more programs for "
+                "the GPU, partial softmax states merged after), a different summation order: its error is "
+                "that of one rounding chain (fp32 ~1e-6, bf16 ~1e-2), while the reference backend replays "
+                "the same kernels as its eager step.", ""]
     checks = [r for r in rows if r["measure"] == "check" and r.get("status") not in ("skipped",)]
     if checks:
         out += ["Correctness (offline outputs vs the reference backend in fp32, same weights; "

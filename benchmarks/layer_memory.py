@@ -18,6 +18,10 @@ size is the largest of the extrapolated values:
     python -m benchmarks.layer_memory --dtype fp32 --top 20  # the 20 largest tensors at the peak
     python -m benchmarks.layer_memory --cuda                 # on a GPU, at full size: measured and traced
     python -m benchmarks.layer_memory --inference --case "intra-map B=1" --dtype fp32
+    python -m benchmarks.layer_memory --inference --case "enhance-TL"   # traced once, at full size
+
+The cases whose queries are not the keys (enhance-TL, enhance-agent, anchor-to-all, many agents)
+have few queries: they are traced once at full size, ``--tokens`` and ``--small`` aside.
 
 Checked against session 34's H100 runs of bench_backward (intra-map B = 3): reference bf16 617
 MiB measured, 620 traced; triton bf16 76 / 75.7, fp32 95 / 95.4 (docs/perf-notes.md, "Session 39").
@@ -95,11 +99,20 @@ class LiveBytes(TorchDispatchMode):
 
 
 def layer_case(name: str, tokens: int) -> C.Case:
-    """The forward issue's case ``name`` with ``tokens`` queries (and keys, for self-attention)."""
-    case = next(c for c in C.CASES if c.name == name)
+    """The forward issue's case ``name``: a self-attention case with ``tokens`` queries and keys;
+    the others (a few queries attending to the scene's tokens) as they are, at full size."""
+    case = next((c for c in C.CASES if c.name == name), None)
+    if case is None:
+        raise ValueError(f"case: expected one of {[c.name for c in C.CASES]}, got {name!r}")
     if case.q_kind == "self":
         return dataclasses.replace(case, M=tokens, N=tokens, n_map=tokens, n_tl=0, n_agent=0)
-    raise ValueError(f"{name}: only self-attention cases scale their token count here")
+    return case
+
+
+def scales(name: str) -> bool:
+    """Whether the CPU trace runs the case at two small token counts and extrapolates (the
+    self-attention cases) or once at full size (the others: their queries are few)."""
+    return layer_case(name, 2).q_kind == "self"
 
 
 def trace_call(case: C.Case, backend: str, dtype: str, keep: Optional[set] = None, seed: int = 0,
@@ -111,14 +124,15 @@ def trace_call(case: C.Case, backend: str, dtype: str, keep: Optional[set] = Non
     scene = C.make_scene(case, device, seed=seed + 3)
     module = C.make_module(case, device, seed=seed + 1, backend=backend).train()
     kv = scene["kv"].detach().clone().requires_grad_(True)
-    leaves = [kv] + list(module.parameters())
+    q = kv if scene["q"] is scene["kv"] else scene["q"].detach().clone().requires_grad_(True)
+    leaves = ([kv] if q is kv else [q, kv]) + list(module.parameters())
     half = dtype == "bf16"
-    g = torch.randn(scene["kv"].shape[:2] + (case.D,), generator=torch.Generator().manual_seed(seed))
+    g = torch.randn(q.shape, generator=torch.Generator().manual_seed(seed))
     g = g.to(torch.bfloat16 if half else torch.float32)
 
     def forward():
         with torch.autocast(device, dtype=torch.bfloat16, enabled=half), torch.set_grad_enabled(training):
-            return module(kv, kv, scene["q_pose"], scene["kv_pose"], case.k, kv_invalid=scene["kv_invalid"],
+            return module(q, kv, scene["q_pose"], scene["kv_pose"], case.k, kv_invalid=scene["kv_invalid"],
                           q_invalid=scene["q_invalid"])
 
     def call():
@@ -192,6 +206,19 @@ def main(argv=None) -> None:
     if "triton" in args.backend:
         os.environ.setdefault("TRITON_INTERPRET", "1")  # read when the kernels are first imported
     small = tuple(int(n) for n in args.small.split(","))
+    if not scales(args.case):  # a cross-attention case: one trace at full size
+        for backend in args.backend.split(","):
+            full = layer_case(args.case, args.tokens)
+            traced = trace_call(full, backend, args.dtype, training=not args.inference)
+            peak = max(traced.timeline)
+            at = traced.timeline.index(peak)
+            print(f"{args.case} ({full.shape_str()}), {backend}, {args.dtype}: peak {peak / 2**20:.2f} MiB "
+                  f"(after op {at}: {traced.ops[at]})")
+            if args.top:
+                kept = trace_call(full, backend, args.dtype, keep={at}, training=not args.inference)
+                for nbytes, label in kept.snapshots[at][:args.top]:
+                    print(f"  {nbytes / 2**20:7.3f} MiB  {label}")
+        return
     for backend in args.backend.split(","):
         peak, at, a, b = extrapolated_peak(args.case, backend, args.dtype, args.tokens, small,
                                            training=not args.inference)

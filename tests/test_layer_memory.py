@@ -45,3 +45,33 @@ def test_triton_training_call_keeps_little_and_no_fp32_sigma():
     kept = [label for label in labels if label.startswith("forward") and any(s in label for s in shapes)]
     assert len(kept) == 2 and all("bfloat16" in label for label in kept), labels
     assert not any(label.startswith("backward clone") and any(s in label for s in shapes) for label in labels), labels
+
+
+@pytest.mark.skipif(not ON_INTERPRETER, reason="the triton backend on CPU tensors needs TRITON_INTERPRET=1")
+def test_triton_inference_call_keeps_one_16_bit_copy_of_the_tokens():
+    """A no-grad self-attention call under bf16 autocast with one padding mask (v26): at no op is
+    an fp32 copy of the tokens or an fp32 sigma alive, and at most one bf16 copy of the tokens
+    (zeroed once for q and kv), which is gone before the output projection."""
+    tokens = 12
+    case = L.layer_case("intra-map B=1", tokens)
+    ops = L.trace_call(case, "triton", "bf16", training=False).ops
+    traced = L.trace_call(case, "triton", "bf16", keep=set(range(len(ops))), training=False)
+    token_shape, sigma_shape = f"[1, {tokens}, {case.D}]", f"[1, {tokens}, 1, {case.H}, {case.d_rpe}]"
+    copies_alive = []
+    for at in range(len(ops)):
+        labels = [label for _, label in traced.snapshots[at]]
+        assert not any(f"{token_shape} float32" in label for label in labels), (ops[at], labels)
+        assert not any(f"{sigma_shape} float32" in label for label in labels), (ops[at], labels)
+        copies_alive.append(sum(f"{token_shape} bfloat16" in label for label in labels))
+    assert max(copies_alive) == 1, copies_alive
+    assert copies_alive[-1] == 0, "the tokens' copy outlived the call"
+    last_use = max(i for i, n in enumerate(copies_alive) if n)
+    assert any("mm" in op for op in ops[last_use + 1:]), "the copy was alive at the output projection"
+
+
+def test_cross_attention_cases_are_traced_at_full_size():
+    full = L.layer_case("enhance-TL", 64)
+    assert (full.M, full.N, full.k) == (40, 1024, 72) and not L.scales("enhance-TL")
+    assert L.layer_case("intra-map B=3", 64).N == 64 and L.scales("intra-map B=3")
+    with pytest.raises(ValueError, match="case: expected one of"):
+        L.layer_case("no such case", 64)

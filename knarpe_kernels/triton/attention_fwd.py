@@ -1628,8 +1628,11 @@ def _call_selection(select, q_pose, kv_pose, k, knn, kv_invalid, dist_limit, q_i
 
 def knarpe_attention_triton(q, kv, q_pose, kv_pose, k, in_proj_weight, in_proj_bias, out_proj_weight,
                             out_proj_bias, rpe_weight, rpe_bias, *, n_head, kv_invalid=None, q_invalid=None,
-                            dist_limit=None, knn=None, dropout_p=0.0, deterministic: Optional[bool] = None):
-    """Fused KNARPE attention; returns (out, (idx, masked)). Arguments are validated upstream.
+                            dist_limit=None, knn=None, dropout_p=0.0, deterministic: Optional[bool] = None,
+                            cast_to: Optional[torch.dtype] = None):
+    """Fused KNARPE attention; returns (out, (idx, masked)). Arguments are validated upstream;
+    the rows of padded tokens are zeroed here (``functional.zero_padding``, after a cast to
+    ``cast_to`` if given), and the zeroed copies are released after the input projections.
 
     The selection and the core run as the registered ops ``knarpe::knn_select`` and
     ``knarpe::attention_core`` (knarpe_kernels/ops.py), everything around them is plain torch, so
@@ -1639,6 +1642,9 @@ def knarpe_attention_triton(q, kv, q_pose, kv_pose, k, in_proj_weight, in_proj_b
     ``torch.are_deterministic_algorithms_enabled()`` at backward time). With ``FUSE_SELECTION``
     (and no ``knn``) the one-launch path of ``attention_bwd.KnarpeCore`` runs instead (eager only).
     """
+    from ..functional import zero_padding
+
+    q, kv = zero_padding(q, kv, q_invalid, kv_invalid, cast_to)
     squeeze = q.dim() == 3
     q4 = q[:, :, None] if squeeze else q
     weights = (in_proj_weight, in_proj_bias, out_proj_weight, out_proj_bias, rpe_weight, rpe_bias)
@@ -1653,6 +1659,7 @@ def knarpe_attention_triton(q, kv, q_pose, kv_pose, k, in_proj_weight, in_proj_b
     q_scaled, qhat, kv_proj, (_, w_rpe_v) = project_inputs(q4, kv, in_proj_weight, in_proj_bias, rpe_weight, n_head,
                                                            kv_is_q=kv is q)
     seed = ops.dropout_seed(dropout_p, q.device)
+    del q, q4, kv  # (the zeroed copies, where there are: not needed past the projections)
     value_weight = None  # the fused value epilogue's W^v, where it runs
     with_kept = False  # ... and kept rides in z's extra columns into the output GEMM
     if knn is None and FUSE_SELECTION:

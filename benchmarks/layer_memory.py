@@ -207,8 +207,8 @@ def main(argv=None) -> None:
         os.environ.setdefault("TRITON_INTERPRET", "1")  # read when the kernels are first imported
     small = tuple(int(n) for n in args.small.split(","))
     if not scales(args.case):  # a cross-attention case: one trace at full size
+        full = layer_case(args.case, args.tokens)
         for backend in args.backend.split(","):
-            full = layer_case(args.case, args.tokens)
             traced = trace_call(full, backend, args.dtype, training=not args.inference)
             peak = max(traced.timeline)
             at = traced.timeline.index(peak)

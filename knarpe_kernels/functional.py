@@ -96,26 +96,6 @@ def check_weights(d_model: int, n_head: int, in_proj_weight, in_proj_bias, out_p
     return d_rpe
 
 
-def zero_padding(q: Tensor, kv: Tensor, q_invalid: Optional[Tensor], kv_invalid: Optional[Tensor],
-                 cast_to: Optional[torch.dtype] = None) -> Tuple[Tensor, Tensor]:
-    """(q, kv) with the rows of padded tokens zeroed (new tensors where a mask is given), cast to
-    ``cast_to`` first if it is not None: padding may hold NaN features, and no 0 * NaN may reach
-    outputs or gradients. Self-attention with one mask (``q is kv`` and ``q_invalid is
-    kv_invalid``) makes one tensor and returns it twice, so the backend still sees ``q is kv`` (one
-    projection GEMM for both) and the call keeps one copy instead of two."""
-
-    def zeroed(x: Tensor, invalid: Optional[Tensor]) -> Tensor:
-        if cast_to is not None and x.dtype != cast_to:
-            x = x.to(cast_to)  # a fresh tensor: zeroed in place
-            return x if invalid is None else x.masked_fill_(invalid.view(*invalid.shape, *([1] * (x.dim() - 2))), 0.0)
-        return x if invalid is None else x.masked_fill(invalid.view(*invalid.shape, *([1] * (x.dim() - 2))), 0.0)
-
-    if q is kv and q_invalid is kv_invalid:
-        q = kv = zeroed(kv, kv_invalid)
-        return q, kv
-    return zeroed(q, q_invalid), zeroed(kv, kv_invalid)
-
-
 def knarpe_attention(
     q: Tensor, kv: Tensor, q_pose: Tensor, kv_pose: Tensor, k: Optional[int] = None, *,
     in_proj_weight: Tensor, in_proj_bias: Optional[Tensor], out_proj_weight: Tensor,
@@ -155,15 +135,16 @@ def knarpe_attention(
     if choice.chosen == "triton":
         from .triton.attention_fwd import knarpe_attention_triton
 
-        # the backend zeroes the padding itself (zero_padding), so its copies are referenced only
-        # there and die after the input projections; an inference call under autocast casts first
-        # and zeroes its own cast in place: no full-precision copy lives through the call
+        # the backend zeroes the padding itself (reference.zero_padding), so its copies are
+        # referenced only there and die after the input projections; an inference call under
+        # autocast casts first and zeroes its own cast in place: no full-precision copy lives
+        # through the call
         cast_to = dtype if not needs_grad and dtype != q.dtype else None
         out, knn = knarpe_attention_triton(
             q, kv, q_pose, kv_pose, k, *weights, n_head=n_head, kv_invalid=kv_invalid, q_invalid=q_invalid,
             dist_limit=dist_limit, knn=knn, dropout_p=p, deterministic=deterministic, cast_to=cast_to)
     else:
-        q, kv = zero_padding(q, kv, q_invalid, kv_invalid)
+        q, kv = reference.zero_padding(q, kv, q_invalid, kv_invalid)
         if knn is None:
             knn = knn_select(q_pose, kv_pose, k, kv_invalid=kv_invalid, dist_limit=dist_limit,
                              backend="reference" if choice.chosen == "reference" else "auto")

@@ -147,6 +147,29 @@ def knarpe_attention(
     return out[:, :, 0] if squeeze else out
 
 
+def zero_padding(q: Tensor, kv: Tensor, q_invalid: Optional[Tensor], kv_invalid: Optional[Tensor],
+                 cast_to: Optional[torch.dtype] = None) -> Tuple[Tensor, Tensor]:
+    """(q, kv) with the rows of padded tokens zeroed (new tensors where a mask is given), cast to
+    ``cast_to`` first if it is not None: padding may hold NaN features, and no 0 * NaN may reach
+    outputs or gradients (every backend's inputs). Self-attention with one mask (``q is kv`` and
+    ``q_invalid is kv_invalid``) makes one tensor and returns it twice, so the backend still sees
+    ``q is kv`` (one projection GEMM for both) and the call keeps one copy instead of two."""
+
+    def zeroed(x: Tensor, invalid: Optional[Tensor]) -> Tensor:
+        fresh = cast_to is not None and x.dtype != cast_to
+        if fresh:
+            x = x.to(cast_to)
+        if invalid is None:
+            return x
+        rows = invalid.view(*invalid.shape, *([1] * (x.dim() - 2)))
+        return x.masked_fill_(rows, 0.0) if fresh else x.masked_fill(rows, 0.0)  # (never the caller's tensor)
+
+    if q is kv and q_invalid is kv_invalid:
+        q = kv = zeroed(kv, kv_invalid)
+        return q, kv
+    return zeroed(q, q_invalid), zeroed(kv, kv_invalid)
+
+
 # ------------------------------------------------------------------------------------------
 # the attention core (what ``knarpe::attention_core`` computes), gather-based
 # ------------------------------------------------------------------------------------------

@@ -1631,7 +1631,7 @@ def knarpe_attention_triton(q, kv, q_pose, kv_pose, k, in_proj_weight, in_proj_b
                             dist_limit=None, knn=None, dropout_p=0.0, deterministic: Optional[bool] = None,
                             cast_to: Optional[torch.dtype] = None):
     """Fused KNARPE attention; returns (out, (idx, masked)). Arguments are validated upstream;
-    the rows of padded tokens are zeroed here (``functional.zero_padding``, after a cast to
+    the rows of padded tokens are zeroed here (``reference.zero_padding``, after a cast to
     ``cast_to`` if given), and the zeroed copies are released after the input projections.
 
     The selection and the core run as the registered ops ``knarpe::knn_select`` and
@@ -1642,9 +1642,7 @@ def knarpe_attention_triton(q, kv, q_pose, kv_pose, k, in_proj_weight, in_proj_b
     ``torch.are_deterministic_algorithms_enabled()`` at backward time). With ``FUSE_SELECTION``
     (and no ``knn``) the one-launch path of ``attention_bwd.KnarpeCore`` runs instead (eager only).
     """
-    from ..functional import zero_padding
-
-    q, kv = zero_padding(q, kv, q_invalid, kv_invalid, cast_to)
+    q, kv = reference.zero_padding(q, kv, q_invalid, kv_invalid, cast_to)
     squeeze = q.dim() == 3
     q4 = q[:, :, None] if squeeze else q
     weights = (in_proj_weight, in_proj_bias, out_proj_weight, out_proj_bias, rpe_weight, rpe_bias)

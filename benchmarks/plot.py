@@ -66,7 +66,7 @@ def find_runs(paths: List[Path]) -> Dict[str, Dict[str, Dict]]:
         if not isinstance(data, dict) or not isinstance(data.get("meta"), dict) or not data["meta"].get("slug"):
             continue  # not a GPU-check phase file (a GPU test run's "...-gputests-knn.json", bench_hptr's check)
         data["path"] = str(f)
-        device = data["meta"].get("slug") or name[: -len(kind) - 1]
+        device = data["meta"]["slug"]
         have = runs.setdefault(device, {}).get(kind)
         if have is None or _stamp(data) > _stamp(have):
             runs[device][kind] = data

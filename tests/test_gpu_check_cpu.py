@@ -89,6 +89,35 @@ def test_eager_host_script_writes_a_row_per_case_pass_and_backend(tmp_path):
     assert (tmp_path / "eager-host-profiles.txt").read_text().count("==== enhance-TL") == 3
 
 
+def test_knn_ab_script_times_both_plans_and_checks_them(tmp_path):
+    """benchmarks/knn_ab.py (the selection's streaming and whole-row plans side by side) runs on
+    the CPU through the interpreter: a row per shape with both plans and the dense reference
+    timed, the plans equal, and a bad --shapes item named."""
+    script = str(ROOT / "benchmarks" / "knn_ab.py")
+    proc = subprocess.run([sys.executable, script, "--shapes", "1x3x40x5,2x2x70x20", "--out", str(tmp_path)], cwd=ROOT,
+                          env=_interpreter_env(), capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    rows = json.loads((tmp_path / "knn-ab.json").read_text())["rows"]
+    assert [(r["B"], r["M"], r["N"], r["k"]) for r in rows] == [(1, 3, 40, 5), (2, 2, 70, 20)]
+    assert all(r["status"] == "ok" and r["streaming_ms"] > 0 and r["whole-row_ms"] > 0 and r["dense_topk_ms"] > 0
+               for r in rows)
+    bad = subprocess.run([sys.executable, script, "--shapes", "1x3x40"], cwd=ROOT, env=_interpreter_env(),
+                         capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "BxMxNxk" in bad.stderr and "'1x3x40'" in bad.stderr
+
+
+def test_knn_whole_row_environment_knob_is_checked():
+    """KNARPE_KNN_WHOLE_ROW_MAX_KEYS (the A/B runs' switch for child processes) sets the limit at
+    import, and a value that is not a key count fails there, naming the variable."""
+    code = "from knarpe_kernels.triton import knn; print(knn.KNN_WHOLE_ROW_MAX_KEYS)"
+    ok = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120,
+                        env=dict(_interpreter_env(), KNARPE_KNN_WHOLE_ROW_MAX_KEYS="0"))
+    assert ok.returncode == 0 and ok.stdout.split()[-1] == "0", ok.stderr[-2000:]
+    bad = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120,
+                         env=dict(_interpreter_env(), KNARPE_KNN_WHOLE_ROW_MAX_KEYS="lots"))
+    assert bad.returncode != 0 and "KNARPE_KNN_WHOLE_ROW_MAX_KEYS must be a non-negative integer" in bad.stderr
+
+
 def test_heads_probe_script_records_every_variant(tmp_path):
     """benchmarks/heads_probe.py (the heads kernels per layer shape: configs, atomics vs
     coefficient stores, split backward lists) runs every kind of record on a tiny shape."""

@@ -153,18 +153,35 @@ def _case_id(c):
     return f"B{B}-M{M}-N{N}-k{k}-{'inv' if inv else 'noinv'}-lim_{lim}"
 
 
-@pytest.fixture(params=["buffered", "registers"])
-def path(request, monkeypatch):
-    """Force the launcher onto the buffered or the registers-only helper."""
+def _force_path(name, monkeypatch):
+    """Put the launcher on one selection path: "whole-row" (one program per query row, all its
+    keys as one tile; every case here has few enough keys), or the buffered or registers-only
+    streaming helper (whole rows off)."""
+    if name == "whole-row":
+        monkeypatch.setattr(knn_mod, "KNN_WHOLE_ROW_MAX_KEYS", 2048)
+        monkeypatch.setattr(knn_mod, "KNN_WHOLE_ROW_MIN_KP", 0)  # whatever the list length and row count
+        return name
+    monkeypatch.setattr(knn_mod, "KNN_WHOLE_ROW_MAX_KEYS", 0)
     real = knn_mod.knn_launch_config
-    buffered = request.param == "buffered"
+    buffered = name == "buffered"
 
     def cfg(kp):
         bm, bn, nw, _ = real(kp)
         return bm, bn, nw, buffered
 
     monkeypatch.setattr(knn_mod, "knn_launch_config", cfg)
-    return request.param
+    return name
+
+
+@pytest.fixture(params=["buffered", "registers", "whole-row"])
+def path(request, monkeypatch):
+    return _force_path(request.param, monkeypatch)
+
+
+@pytest.fixture(params=["buffered", "registers"])
+def streaming_path(request, monkeypatch):
+    """The streaming helpers only (the key-range splits apply to them)."""
+    return _force_path(request.param, monkeypatch)
 
 
 @pytest.mark.parametrize("case", CASES, ids=[_case_id(c) for c in CASES])
@@ -187,7 +204,7 @@ SPLIT_CASES = [c for c in CASES if c[2] >= 100]
 
 @pytest.mark.parametrize("splits", [2, 3])
 @pytest.mark.parametrize("case", SPLIT_CASES, ids=[_case_id(c) for c in SPLIT_CASES])
-def test_split_key_ranges_match_oracle(case, splits, path, gen, monkeypatch):
+def test_split_key_ranges_match_oracle(case, splits, streaming_path, gen, monkeypatch):
     """Keys split over several programs, then one merge launch (KNN_SPLITS; off by default): the same selection, ties and limits included; a split may hold fewer
     valid keys than k, or none."""
     monkeypatch.setattr(knn_mod, "KNN_SPLITS", splits)
@@ -210,11 +227,14 @@ def test_split_key_ranges_match_oracle(case, splits, path, gen, monkeypatch):
     assert len(calls) == 1
 
 
-@pytest.mark.parametrize("splits", [1, 2], ids=["whole", "split"])
-def test_q_invalid_masks_whole_rows(splits, path, gen, monkeypatch):
+@pytest.mark.parametrize("path_name,splits", [("buffered", 1), ("buffered", 2), ("registers", 1), ("registers", 2),
+                                              ("whole-row", 1)],
+                         ids=["buffered", "buffered-split", "registers", "registers-split", "whole-row"])
+def test_q_invalid_masks_whole_rows(path_name, splits, gen, monkeypatch):
     """q_invalid (here strided): every slot of a flagged query masked, its indices and every other
     query's selection those of the call without it; the reference agrees (whole lists and the
     split merge)."""
+    _force_path(path_name, monkeypatch)
     monkeypatch.setattr(knn_mod, "KNN_SPLITS", splits)
     B, M, N, k = 2, 37, 150, 11
     q, kv = rand_pose(gen, B, M), rand_pose(gen, B, N)
@@ -545,6 +565,61 @@ def test_gpu_k_sweep(k, monkeypatch, gen):
     check(q, kv, k, inv, lim, seed=gen.initial_seed())
     # grid-snapped positions: many exact ties
     check(q.round(), kv.round(), k, inv, seed=gen.initial_seed())
+
+
+def test_whole_row_config_by_key_count(monkeypatch):
+    """Whole rows up to KNN_WHOLE_ROW_MAX_KEYS keys (and list lengths), the streaming configs past
+    it; the tile covers the row and the list."""
+    monkeypatch.setattr(knn_mod, "KNN_WHOLE_ROW_MAX_KEYS", 2048)
+    assert knn_mod.knn_whole_row_config(512, 1128) == (1, 2048, 8, False)
+    assert knn_mod.knn_whole_row_config(64, 40) == (1, 64, 1, False)
+    assert knn_mod.knn_whole_row_config(1024, 70) == (1, 1024, 4, False)  # the list is the wider
+    assert knn_mod.knn_whole_row_config(2, 2048) == (1, 2048, 8, False)
+    assert knn_mod.knn_whole_row_config(64, 2049) is None
+    assert knn_mod.knn_whole_row_config(4096, 100) is None
+    monkeypatch.setattr(knn_mod, "KNN_WHOLE_ROW_MAX_KEYS", 0)
+    assert knn_mod.knn_whole_row_config(64, 40) is None
+
+
+def test_whole_rows_taken_for_long_lists_or_idle_sms(monkeypatch):
+    """The launcher's rule: whole rows from KNN_WHOLE_ROW_MIN_KP on, and below it where the
+    streaming plan has fewer (batch, row-block) tiles than the device has SMs (132 stands in for
+    the interpreter); the kernel then really runs on whole rows."""
+    cpu, cuda = torch.device("cpu"), torch.device("cuda")
+    monkeypatch.setattr(knn_mod, "sm_count", lambda device: 132)
+    monkeypatch.setattr(knn_mod, "KNN_WHOLE_ROW_MIN_KP", 256)
+    assert knn_mod.whole_rows_pay(512, 1000, cuda)  # anchors to all tokens, k = 360
+    assert knn_mod.whole_rows_pay(64, 64, cuda)  # intra-map B = 1: 64 blocks of 16 rows
+    assert not knn_mod.whole_rows_pay(64, 192, cuda)  # B = 3
+    assert knn_mod.whole_rows_pay(128, 5, cpu) and not knn_mod.whole_rows_pay(128, 132, cpu)
+
+    tiles = []  # (batch, row-block) tiles of each launch: 3 rows on whole rows, 1 block streaming
+    real = knn_mod._num_programs
+    monkeypatch.setattr(knn_mod, "_num_programs", lambda device, num_tiles, num_warps: (
+        tiles.append(num_tiles), real(device, num_tiles, num_warps))[1])
+    g = torch.Generator().manual_seed(0)
+    q, kv = rand_pose(g, 1, 3), rand_pose(g, 1, 70)
+    ref = oracle(q, kv, 5)
+    q, kv = q.to(DEVICE), kv.to(DEVICE)
+    assert torch.equal(knn_select_triton(q, kv, 5)[0].cpu(), ref[0])  # 1 tile of 64 rows: whole rows
+    monkeypatch.setattr(knn_mod, "KNN_WHOLE_ROW_MAX_KEYS", 64)
+    assert torch.equal(knn_select_triton(q, kv, 5)[0].cpu(), ref[0])  # 70 keys past the limit: streaming
+    assert tiles == [3, 1]
+
+
+@cuda_only
+@pytest.mark.parametrize("N", [1, 40, 1128, 2048])
+@pytest.mark.parametrize("k", [1, 7, 36, 72, 144, 360, 1024], ids=lambda k: f"k{k}")
+def test_gpu_whole_rows(k, N, monkeypatch, gen):
+    """The whole-row selection compiled, HPTR's k at its key counts and the limits."""
+    _force_path("whole-row", monkeypatch)
+    B, M = 3, 67
+    q = rand_pose(gen, B, M)
+    kv = rand_pose(gen, B, N)
+    inv = rand_invalid(gen, B, N, p=0.1)
+    lim = torch.rand(B, M, generator=gen) * 25.0
+    check(q, kv, k, inv, lim, seed=gen.initial_seed())
+    check(q.round(), kv.round(), k, inv, seed=gen.initial_seed())  # many exact ties
 
 
 @cuda_only

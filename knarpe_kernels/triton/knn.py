@@ -46,6 +46,16 @@ is ever stored.  Two variants of the inner loop exist:
   of the sorting work disappears; the scratch is bounded by a persistent
   grid (programs loop over (batch, row-block) tiles).
 
+Whole rows (the launcher's choice when a batch element has at most
+``KNN_WHOLE_ROW_MAX_KEYS`` keys, 2048 by default, and the list is long or the
+streaming plan would leave SMs idle: ``whole_rows_pay``): one program per query row
+takes all of the row's keys as one tile, ``BLOCK_N = next_power_of_2(N)``,
+so the registers-only helper runs its tile loop once and the whole selection
+is one bitonic reduction spread over the program's warps.  The streaming
+configs above give each program ``BLOCK_M`` rows and walk the keys tile by
+tile, which leaves most SMs idle when a call has few query rows (HPTR's
+streaming step selects for 40-64 rows at a time).
+
 The networks work on a "hypercube" view of the rows: ``[BLOCK_M, 2, ..., 2]``
 where axis ``1 + (LOG - 1 - b)`` is bit ``b`` of the position in the row.  A
 compare-exchange across bit ``b`` gets each element's partner from a sum
@@ -94,6 +104,8 @@ __all__ = [
     "knn_merge_tile",
     "knn_decode",
     "knn_launch_config",
+    "knn_whole_row_config",
+    "whole_rows_pay",
     "MAX_K",
 ]
 
@@ -567,6 +579,56 @@ def knn_launch_config(kp: int):
     return 1, 512, 16, True
 
 
+# Whole rows: when a batch element has at most KNN_WHOLE_ROW_MAX_KEYS keys, each program can take one
+# query row with all of its keys as one tile (padded to a power of two) and reduce it to the k
+# nearest with one bitonic network; 0 = never (always the streaming configs above). The streaming
+# configs give a program BLOCK_M rows and walk the keys tile by tile, so a call with few query rows
+# (HPTR's streaming step: 40-64 rows, k = 36-360, ~1100 keys) runs on 3-32 programs of 132 SMs, one
+# tile after another: ~27 us a call whatever k (sessions 29, 34). One row a program gives B * M
+# programs and no sequential tile loop, at ~log2(KP)**2 / 2 compare-exchanges for every key where
+# the buffered streaming path sorts only the ~k (1 + ln(N / k)) keys that beat the running k-th
+# best. So whole rows are taken where that extra work is small (lists of KNN_WHOLE_ROW_MIN_KP or
+# more: most keys are candidates anyway) or where the streaming plan leaves SMs idle (fewer row
+# blocks than SMs). KNARPE_KNN_WHOLE_ROW_MAX_KEYS / _MIN_KP in the environment set them for a process
+# and its children (A/B runs: benchmarks/knn_ab.py, benchmarks/gpu_ab.sh's NEW_ENV).
+def _env_count(name: str, default: int) -> int:
+    text = os.environ.get(name)
+    if text is None:
+        return default
+    try:
+        value = int(text)
+    except ValueError:
+        value = -1
+    if value < 0:
+        raise ValueError(f"{name} must be a non-negative integer, got {text!r}")
+    return value
+
+
+KNN_WHOLE_ROW_MAX_KEYS = _env_count("KNARPE_KNN_WHOLE_ROW_MAX_KEYS", 2048)
+KNN_WHOLE_ROW_MIN_KP = _env_count("KNARPE_KNN_WHOLE_ROW_MIN_KP", 256)
+_NOMINAL_SMS = 132  # the interpreter's stand-in for sm_count (an H100's)
+
+
+def knn_whole_row_config(kp: int, n_keys: int):
+    """(BLOCK_M = 1, BLOCK_N, num_warps, buffered = False) of the whole-row selection of ``n_keys``
+    keys per row with list length ``kp``, or None where it cannot run (more keys than
+    KNN_WHOLE_ROW_MAX_KEYS, or a longer list)."""
+    if n_keys > KNN_WHOLE_ROW_MAX_KEYS or kp > KNN_WHOLE_ROW_MAX_KEYS:
+        return None
+    block_n = max(triton.next_power_of_2(n_keys), kp)
+    # ~8 keys a thread: enough warps to spread the network, one row still fits one program
+    return 1, block_n, max(1, min(8, block_n // 256)), False
+
+
+def whole_rows_pay(kp: int, streaming_tiles: int, device: torch.device) -> bool:
+    """Whether a call whose streaming plan has ``streaming_tiles`` (batch, row-block) tiles takes
+    whole rows instead (where knn_whole_row_config allows them): long lists, or fewer tiles than
+    the device has SMs."""
+    if kp >= KNN_WHOLE_ROW_MIN_KP:
+        return True
+    return streaming_tiles < (sm_count(device) if device.type == "cuda" else _NOMINAL_SMS)
+
+
 _SM_COUNT = {}
 
 
@@ -728,12 +790,18 @@ def knn_select_triton(q_pose, kv_pose, k, kv_invalid=None, dist_limit=None, q_in
     # KP >= 2: a one-slot list compiles to poor code (register spills on sm_90)
     kp = max(2, triton.next_power_of_2(k))
     block_m, block_n, num_warps, buffered = knn_launch_config(kp)
+    whole_row = knn_whole_row_config(kp, N)
+    if whole_row is not None and whole_rows_pay(kp, B * triton.cdiv(M, block_m), device):
+        block_m, block_n, num_warps, buffered = whole_row
+    else:
+        whole_row = None
     if not buffered:
         block_n = max(block_n, kp)
     num_m_blocks = triton.cdiv(M, block_m)
     num_tiles = B * num_m_blocks
     nprog = _num_programs(device, num_tiles, num_warps)
-    splits, split_len = knn_split_count(num_tiles, N, device)
+    # a whole row is one tile already: nothing to split
+    splits, split_len = knn_split_count(num_tiles, N, device) if whole_row is None else (1, N)
     cap = knn_buffer_cap(kp, block_n) if buffered else 1
     scratch = torch.empty(splits * nprog * block_m * cap if buffered else 1, dtype=torch.int64, device=device)
     # per-split lists [S, B * M, KP] (packed keys), merged by _knn_merge_splits_kernel

@@ -583,16 +583,17 @@ def test_whole_row_config_by_key_count(monkeypatch):
 
 def test_whole_rows_taken_for_long_lists_or_idle_sms(monkeypatch):
     """The launcher's rule: whole rows from KNN_WHOLE_ROW_MIN_KP on, and below it where the
-    streaming plan has fewer (batch, row-block) tiles than the device has SMs (132 stands in for
-    the interpreter); the kernel then really runs on whole rows."""
+    streaming plan has fewer (batch, row-block) tiles than a GPU has SMs (never on the
+    interpreter, which runs programs one by one); the kernel then really runs on whole rows."""
     cpu, cuda = torch.device("cpu"), torch.device("cuda")
     monkeypatch.setattr(knn_mod, "sm_count", lambda device: 132)
     monkeypatch.setattr(knn_mod, "KNN_WHOLE_ROW_MIN_KP", 256)
     assert knn_mod.whole_rows_pay(512, 1000, cuda)  # anchors to all tokens, k = 360
     assert knn_mod.whole_rows_pay(64, 64, cuda)  # intra-map B = 1: 64 blocks of 16 rows
     assert not knn_mod.whole_rows_pay(64, 192, cuda)  # B = 3
-    assert knn_mod.whole_rows_pay(128, 5, cpu) and not knn_mod.whole_rows_pay(128, 132, cpu)
+    assert knn_mod.whole_rows_pay(512, 1, cpu) and not knn_mod.whole_rows_pay(128, 5, cpu)
 
+    monkeypatch.setattr(knn_mod, "KNN_WHOLE_ROW_MIN_KP", 8)  # k = 5 a long list here, on any device
     tiles = []  # (batch, row-block) tiles of each launch: 3 rows on whole rows, 1 block streaming
     real = knn_mod._num_programs
     monkeypatch.setattr(knn_mod, "_num_programs", lambda device, num_tiles, num_warps: (

@@ -589,7 +589,7 @@ def knn_launch_config(kp: int):
 # the buffered streaming path sorts only the ~k (1 + ln(N / k)) keys that beat the running k-th
 # best. So whole rows are taken where that extra work is small (lists of KNN_WHOLE_ROW_MIN_KP or
 # more: most keys are candidates anyway) or where the streaming plan leaves SMs idle (fewer row
-# blocks than SMs). KNARPE_KNN_WHOLE_ROW_MAX_KEYS / _MIN_KP in the environment set them for a process
+# blocks than SMs; GPUs only). KNARPE_KNN_WHOLE_ROW_MAX_KEYS / _MIN_KP in the environment set them for a process
 # and its children (A/B runs: benchmarks/knn_ab.py, benchmarks/gpu_ab.sh's NEW_ENV).
 def _env_count(name: str, default: int) -> int:
     text = os.environ.get(name)
@@ -606,7 +606,6 @@ def _env_count(name: str, default: int) -> int:
 
 KNN_WHOLE_ROW_MAX_KEYS = _env_count("KNARPE_KNN_WHOLE_ROW_MAX_KEYS", 2048)
 KNN_WHOLE_ROW_MIN_KP = _env_count("KNARPE_KNN_WHOLE_ROW_MIN_KP", 256)
-_NOMINAL_SMS = 132  # the interpreter's stand-in for sm_count (an H100's)
 
 
 def knn_whole_row_config(kp: int, n_keys: int):
@@ -622,11 +621,12 @@ def knn_whole_row_config(kp: int, n_keys: int):
 
 def whole_rows_pay(kp: int, streaming_tiles: int, device: torch.device) -> bool:
     """Whether a call whose streaming plan has ``streaming_tiles`` (batch, row-block) tiles takes
-    whole rows instead (where knn_whole_row_config allows them): long lists, or fewer tiles than
-    the device has SMs."""
+    whole rows instead (where knn_whole_row_config allows them): long lists, or, on a GPU, fewer
+    tiles than it has SMs. (The interpreter runs programs one after another: no SMs to fill, and
+    B * M one-row programs cost it more than a few row blocks.)"""
     if kp >= KNN_WHOLE_ROW_MIN_KP:
         return True
-    return streaming_tiles < (sm_count(device) if device.type == "cuda" else _NOMINAL_SMS)
+    return device.type == "cuda" and streaming_tiles < sm_count(device)
 
 
 _SM_COUNT = {}

@@ -7,7 +7,7 @@ For each shape (B x M queries x N keys x k) and each plan of ``knn_select_triton
 * ``streaming``: ``KNN_WHOLE_ROW_MAX_KEYS = 0``, the configs of ``knn_launch_config`` (BLOCK_M
   rows a program, the keys walked tile by tile);
 * ``whole-row``: one program per query row, all of its keys as one tile (``knn_whole_row_config``),
-  forced for every shape (``KNN_WHOLE_ROW_MIN_KP = 0``);
+  forced for every shape (``KNN_WHOLE_ROW_SM_SHARE = 0``);
 
 (``default_plan`` says which of the two the launcher's rule, ``whole_rows_pay``, picks there),
 
@@ -59,7 +59,7 @@ TINY_SHAPES: Dict[str, Shape] = {
     "tiny few rows": (1, 5, 70, 9),
     "tiny k > 16": (2, 6, 100, 20),
 }
-# (KNN_WHOLE_ROW_MAX_KEYS, KNN_WHOLE_ROW_MIN_KP) of each plan: never whole rows / whole rows always
+# (KNN_WHOLE_ROW_MAX_KEYS, KNN_WHOLE_ROW_SM_SHARE) of each plan: never whole rows / whole rows always
 PLANS = {"streaming": (0, 0), "whole-row": (2048, 0)}
 
 
@@ -132,18 +132,18 @@ def run(shapes: Dict[str, Shape], device: torch.device, rep_ms: float, seed: int
         kp = max(2, 1 << (k - 1).bit_length())
         streaming_tiles = B * -(-M // knn_mod.knn_launch_config(kp)[0])
         row["default_plan"] = ("whole-row" if knn_mod.knn_whole_row_config(kp, N) is not None
-                               and knn_mod.whole_rows_pay(kp, streaming_tiles, device) else "streaming")
-        saved = knn_mod.KNN_WHOLE_ROW_MAX_KEYS, knn_mod.KNN_WHOLE_ROW_MIN_KP
+                               and knn_mod.whole_rows_pay(streaming_tiles, device) else "streaming")
+        saved = knn_mod.KNN_WHOLE_ROW_MAX_KEYS, knn_mod.KNN_WHOLE_ROW_SM_SHARE
         try:
-            for plan, (max_keys, min_kp) in PLANS.items():
-                knn_mod.KNN_WHOLE_ROW_MAX_KEYS, knn_mod.KNN_WHOLE_ROW_MIN_KP = max_keys, min_kp
+            for plan, (max_keys, share) in PLANS.items():
+                knn_mod.KNN_WHOLE_ROW_MAX_KEYS, knn_mod.KNN_WHOLE_ROW_SM_SHARE = max_keys, share
                 call = lambda: knn_mod.knn_select_triton(q, kv, k, kv_invalid=inv)  # noqa: E731
                 results[plan] = call()
                 row[f"{plan}_ms"] = bench(call)
                 if device.type == "cuda":
                     row[f"{plan}_graph_ms"] = bench(graph_of(call))
         finally:
-            knn_mod.KNN_WHOLE_ROW_MAX_KEYS, knn_mod.KNN_WHOLE_ROW_MIN_KP = saved
+            knn_mod.KNN_WHOLE_ROW_MAX_KEYS, knn_mod.KNN_WHOLE_ROW_SM_SHARE = saved
         dense = lambda: reference.knn_select(q, kv, k, kv_invalid=inv)  # noqa: E731
         ref_idx, ref_masked = dense()
         row["dense_topk_ms"] = bench(dense)

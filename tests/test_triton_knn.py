@@ -159,7 +159,7 @@ def _force_path(name, monkeypatch):
     streaming helper (whole rows off)."""
     if name == "whole-row":
         monkeypatch.setattr(knn_mod, "KNN_WHOLE_ROW_MAX_KEYS", 2048)
-        monkeypatch.setattr(knn_mod, "KNN_WHOLE_ROW_MIN_KP", 0)  # whatever the list length and row count
+        monkeypatch.setattr(knn_mod, "KNN_WHOLE_ROW_SM_SHARE", 0)  # whatever the row count and device
         return name
     monkeypatch.setattr(knn_mod, "KNN_WHOLE_ROW_MAX_KEYS", 0)
     real = knn_mod.knn_launch_config
@@ -581,19 +581,22 @@ def test_whole_row_config_by_key_count(monkeypatch):
     assert knn_mod.knn_whole_row_config(64, 40) is None
 
 
-def test_whole_rows_taken_for_long_lists_or_idle_sms(monkeypatch):
-    """The launcher's rule: whole rows from KNN_WHOLE_ROW_MIN_KP on, and below it where the
-    streaming plan has fewer (batch, row-block) tiles than a GPU has SMs (never on the
-    interpreter, which runs programs one by one); the kernel then really runs on whole rows."""
+def test_whole_rows_taken_where_the_streaming_plan_leaves_sms_idle(monkeypatch):
+    """The launcher's rule: whole rows where the streaming plan's (batch, row-block) tiles would
+    fill at most 1/16 of a GPU's SMs (HPTR's light and agent selections of a 64-agent streaming
+    step), never on the interpreter unless the share is 0; the kernel then really runs on whole
+    rows, and on the streaming plan past the key limit."""
     cpu, cuda = torch.device("cpu"), torch.device("cuda")
     monkeypatch.setattr(knn_mod, "sm_count", lambda device: 132)
-    monkeypatch.setattr(knn_mod, "KNN_WHOLE_ROW_MIN_KP", 256)
-    assert knn_mod.whole_rows_pay(512, 1000, cuda)  # anchors to all tokens, k = 360
-    assert knn_mod.whole_rows_pay(64, 64, cuda)  # intra-map B = 1: 64 blocks of 16 rows
-    assert not knn_mod.whole_rows_pay(64, 192, cuda)  # B = 3
-    assert knn_mod.whole_rows_pay(512, 1, cpu) and not knn_mod.whole_rows_pay(128, 5, cpu)
+    monkeypatch.setattr(knn_mod, "KNN_WHOLE_ROW_SM_SHARE", 16)
+    assert knn_mod.whole_rows_pay(5, cuda)  # lights to map: 40 rows, 8 a block
+    assert knn_mod.whole_rows_pay(8, cuda)
+    assert not knn_mod.whole_rows_pay(9, cuda)
+    assert not knn_mod.whole_rows_pay(32, cuda)  # anchors to all tokens, 64 agents: 2 rows a block
+    assert not knn_mod.whole_rows_pay(1, cpu)
+    monkeypatch.setattr(knn_mod, "KNN_WHOLE_ROW_SM_SHARE", 0)
+    assert knn_mod.whole_rows_pay(10_000, cuda) and knn_mod.whole_rows_pay(10_000, cpu)
 
-    monkeypatch.setattr(knn_mod, "KNN_WHOLE_ROW_MIN_KP", 8)  # k = 5 a long list here, on any device
     tiles = []  # (batch, row-block) tiles of each launch: 3 rows on whole rows, 1 block streaming
     real = knn_mod._num_programs
     monkeypatch.setattr(knn_mod, "_num_programs", lambda device, num_tiles, num_warps: (
@@ -602,7 +605,7 @@ def test_whole_rows_taken_for_long_lists_or_idle_sms(monkeypatch):
     q, kv = rand_pose(g, 1, 3), rand_pose(g, 1, 70)
     ref = oracle(q, kv, 5)
     q, kv = q.to(DEVICE), kv.to(DEVICE)
-    assert torch.equal(knn_select_triton(q, kv, 5)[0].cpu(), ref[0])  # 1 tile of 64 rows: whole rows
+    assert torch.equal(knn_select_triton(q, kv, 5)[0].cpu(), ref[0])  # share 0: whole rows
     monkeypatch.setattr(knn_mod, "KNN_WHOLE_ROW_MAX_KEYS", 64)
     assert torch.equal(knn_select_triton(q, kv, 5)[0].cpu(), ref[0])  # 70 keys past the limit: streaming
     assert tiles == [3, 1]

@@ -47,8 +47,8 @@ is ever stored.  Two variants of the inner loop exist:
   grid (programs loop over (batch, row-block) tiles).
 
 Whole rows (the launcher's choice when a batch element has at most
-``KNN_WHOLE_ROW_MAX_KEYS`` keys, 2048 by default, and the list is long or the
-streaming plan would leave SMs idle: ``whole_rows_pay``): one program per query row
+``KNN_WHOLE_ROW_MAX_KEYS`` keys, 2048 by default, and the streaming plan would
+leave most SMs idle: ``whole_rows_pay``): one program per query row
 takes all of the row's keys as one tile, ``BLOCK_N = next_power_of_2(N)``,
 so the registers-only helper runs its tile loop once and the whole selection
 is one bitonic reduction spread over the program's warps.  The streaming
@@ -582,15 +582,17 @@ def knn_launch_config(kp: int):
 # Whole rows: when a batch element has at most KNN_WHOLE_ROW_MAX_KEYS keys, each program can take one
 # query row with all of its keys as one tile (padded to a power of two) and reduce it to the k
 # nearest with one bitonic network; 0 = never (always the streaming configs above). The streaming
-# configs give a program BLOCK_M rows and walk the keys tile by tile, so a call with few query rows
-# (HPTR's streaming step: 40-64 rows, k = 36-360, ~1100 keys) runs on 3-32 programs of 132 SMs, one
-# tile after another: ~27 us a call whatever k (sessions 29, 34). One row a program gives B * M
-# programs and no sequential tile loop, at ~log2(KP)**2 / 2 compare-exchanges for every key where
-# the buffered streaming path sorts only the ~k (1 + ln(N / k)) keys that beat the running k-th
-# best. So whole rows are taken where that extra work is small (lists of KNN_WHOLE_ROW_MIN_KP or
-# more: most keys are candidates anyway) or where the streaming plan leaves SMs idle (fewer row
-# blocks than SMs; GPUs only). KNARPE_KNN_WHOLE_ROW_MAX_KEYS / _MIN_KP in the environment set them for a process
-# and its children (A/B runs: benchmarks/knn_ab.py, benchmarks/gpu_ab.sh's NEW_ENV).
+# configs give a program BLOCK_M rows and walk the keys tile by tile, merging only the keys that
+# beat the running k-th best; a call with very few query rows then runs on a handful of programs,
+# one tile after another. One row a program gives B * M programs and no tile loop, but sorts every
+# key (~log2(KP)**2 / 2 compare-exchanges each) and pads N to a power of two. Measured (session 42,
+# H200, graph replays, benchmarks/knn_ab.py): whole rows won only where the streaming plan had <= 5
+# (batch, row-block) tiles (HPTR's lights to map, 40 x 1024 keys, k = 72: 56.9 -> 15.5 us; the
+# agents' and lights' self-selections 11.7 -> 6.5-7.0 us), were even at 32-64 tiles and lost up to
+# 3.7x beyond (agents to map at 512 agents 23.8 -> 87.0 us). So they are taken where the streaming
+# plan would fill at most 1 / KNN_WHOLE_ROW_SM_SHARE of a GPU's SMs (<= 8 tiles on 132 SMs); 0 =
+# always (any device; tests). KNARPE_KNN_WHOLE_ROW_MAX_KEYS / _SM_SHARE in the environment set them
+# for a process and its children (A/B runs: benchmarks/knn_ab.py, benchmarks/gpu_ab.sh's NEW_ENV).
 def _env_count(name: str, default: int) -> int:
     text = os.environ.get(name)
     if text is None:
@@ -605,7 +607,7 @@ def _env_count(name: str, default: int) -> int:
 
 
 KNN_WHOLE_ROW_MAX_KEYS = _env_count("KNARPE_KNN_WHOLE_ROW_MAX_KEYS", 2048)
-KNN_WHOLE_ROW_MIN_KP = _env_count("KNARPE_KNN_WHOLE_ROW_MIN_KP", 256)
+KNN_WHOLE_ROW_SM_SHARE = _env_count("KNARPE_KNN_WHOLE_ROW_SM_SHARE", 16)
 
 
 def knn_whole_row_config(kp: int, n_keys: int):
@@ -619,14 +621,14 @@ def knn_whole_row_config(kp: int, n_keys: int):
     return 1, block_n, max(1, min(8, block_n // 256)), False
 
 
-def whole_rows_pay(kp: int, streaming_tiles: int, device: torch.device) -> bool:
+def whole_rows_pay(streaming_tiles: int, device: torch.device) -> bool:
     """Whether a call whose streaming plan has ``streaming_tiles`` (batch, row-block) tiles takes
-    whole rows instead (where knn_whole_row_config allows them): long lists, or, on a GPU, fewer
-    tiles than it has SMs. (The interpreter runs programs one after another: no SMs to fill, and
-    B * M one-row programs cost it more than a few row blocks.)"""
-    if kp >= KNN_WHOLE_ROW_MIN_KP:
+    whole rows instead (where knn_whole_row_config allows them): on a GPU, where those tiles would
+    fill at most 1 / KNN_WHOLE_ROW_SM_SHARE of its SMs; anywhere when the share is 0. (The
+    interpreter runs programs one after another: no SMs to fill.)"""
+    if KNN_WHOLE_ROW_SM_SHARE == 0:
         return True
-    return device.type == "cuda" and streaming_tiles < sm_count(device)
+    return device.type == "cuda" and streaming_tiles * KNN_WHOLE_ROW_SM_SHARE <= sm_count(device)
 
 
 _SM_COUNT = {}
@@ -791,7 +793,7 @@ def knn_select_triton(q_pose, kv_pose, k, kv_invalid=None, dist_limit=None, q_in
     kp = max(2, triton.next_power_of_2(k))
     block_m, block_n, num_warps, buffered = knn_launch_config(kp)
     whole_row = knn_whole_row_config(kp, N)
-    if whole_row is not None and whole_rows_pay(kp, B * triton.cdiv(M, block_m), device):
+    if whole_row is not None and whole_rows_pay(B * triton.cdiv(M, block_m), device):
         block_m, block_n, num_warps, buffered = whole_row
     else:
         whole_row = None

@@ -105,22 +105,13 @@ def timer(device: torch.device, rep_ms: float) -> Callable[[Callable], float]:
     return host
 
 
-def graph_of(fn: Callable) -> Callable:
-    """A CUDA graph of one call (warmed up on a side stream first, as torch.cuda.graph asks)."""
-    side = torch.cuda.Stream()
-    side.wait_stream(torch.cuda.current_stream())
-    with torch.cuda.stream(side):
-        fn()
-    torch.cuda.current_stream().wait_stream(side)
-    graph = torch.cuda.CUDAGraph()
-    with torch.cuda.graph(graph):
-        fn()
-    return graph.replay
-
-
 def run(shapes: Dict[str, Shape], device: torch.device, rep_ms: float, seed: int, log=print) -> List[Dict]:
+    from benchmarks.bench_forward import capture_graph
     from knarpe_kernels import reference
     from knarpe_kernels.triton import knn as knn_mod
+
+    def graph_of(fn: Callable) -> Callable:
+        return capture_graph(fn).replay
 
     bench = timer(device, rep_ms)
     rows = []

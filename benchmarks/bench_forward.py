@@ -58,8 +58,11 @@ class FatalCudaError(RuntimeError):
     """The CUDA context is unusable: the phase process must exit (gpu_check restarts it)."""
 
 
-class ItemTimeout(Exception):
-    pass
+class ItemTimeout(BaseException):
+    """An item's alarm (time_limit). A BaseException, as KeyboardInterrupt is, so that the
+    ``except Exception`` of a sub-step (check_one records each path's error and goes on) cannot
+    swallow it and run the item's next steps with no alarm left: it ends the whole item, in
+    Ctx.item."""
 
 
 def is_fatal_cuda(exc: BaseException) -> bool:
@@ -268,8 +271,17 @@ class Ctx:
         except FatalCudaError as exc:  # raised deliberately by fn (context already broken)
             fatal = exc
             results.add({**base, "status": "error", "error": err_str(exc)})
+        except ItemTimeout as exc:
+            # cut by the phase's budget (its limit below the item's own): not finished, not failed
+            budget_cut = limit < timeout_s
+            row = {**base, "status": "skipped" if budget_cut else "timeout",
+                   "error": (f"the phase's time budget ran out {limit:.0f} s into the item (its own limit "
+                             f"{timeout_s:.0f} s)" if budget_cut else err_str(exc))}
+            results.add(row)
+            self.log(f"  {row['status']}: {key}: {row['error']}")
+            cleanup(self)
         except Exception as exc:  # noqa: BLE001 - every failure is recorded, never fatal to the run
-            status = "timeout" if isinstance(exc, ItemTimeout) or "ItemTimeout" in str(exc) else "error"
+            status = "timeout" if "ItemTimeout" in str(exc) else "error"  # an alarm another exception wraps
             if _unavailable(exc):
                 status = "unavailable"
             row = {**base, "status": status, "error": err_str(exc)}

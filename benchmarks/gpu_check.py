@@ -1159,6 +1159,7 @@ def render_summary(out: Path, slug: str, phase_time: Dict, total_s: float) -> st
     n_pass = sum(1 for c in att if c.get("pass") is True)
     fails = [c for c in att if c.get("pass") is False or c.get("status") in ("error", "timeout", "crashed")]
     skipped = [c for c in att + others if c.get("status") in ("skipped", "unavailable")]
+    item_errors = [c for c in others if c.get("status") not in ("skipped", "unavailable")]
     set_fail = [c for c in sets if c.get("pass") is False]
     set_wrong = [c for c in set_fail if c.get("status", "ok") == "ok"]  # the rest did not finish (error, timeout)
     ties = sum(int(c.get("n_ties") or 0) for c in sets)
@@ -1167,22 +1168,26 @@ def render_summary(out: Path, slug: str, phase_time: Dict, total_s: float) -> st
              f"{sum(1 for c in sets if c.get('pass'))} exact, {len(set_wrong)} wrong ({ties} tie queries), "
              f"{len(set_fail) - len(set_wrong)} not finished | "
              f"grads: {sum(1 for g in grads if g.get('pass'))}/{len(grads)} pass"
-             + (f" | {len(others)} whole-item errors" if others else ""))
+             + (f" | {len(item_errors)} whole-item errors" if item_errors else ""))
     worst = {}
     for c in att:
         if c.get("status", "ok") == "ok" and isinstance(c.get("rel_err"), (int, float)):
             worst[c.get("variant")] = max(worst.get(c.get("variant"), 0.0), c["rel_err"])
     if worst:
         L.append("  worst rel err by variant: " + ", ".join(f"{k} {v:.2e}" for k, v in worst.items()))
-    for c in (fails + set_fail + others)[:14]:
+    for c in (fails + set_fail + item_errors)[:14]:
         what = c.get("path") or c.get("kind") or "item"
         detail = (f"rel err {_f(c.get('rel_err'), '{:.2e}')} > {c.get('bound')}" if c.get("status", "ok") == "ok"
                   and c.get("kind") == "attention" else
                   f"{c.get('n_errors')}/{c.get('n_queries')} queries wrong" if c.get("kind") == "knn-set"
                   and c.get("status", "ok") == "ok" else f"{c.get('status')}: {str(c.get('error', ''))[:150]}")
         L.append(f"  FAIL {c.get('case')} {c.get('variant', '')} {what}: {detail}")
-    if len(fails + set_fail + others) > 14:
-        L.append(f"  ... {len(fails + set_fail + others) - 14} more in {slug}-check.json")
+    if len(fails + set_fail + item_errors) > 14:
+        L.append(f"  ... {len(fails + set_fail + item_errors) - 14} more in {slug}-check.json")
+    cut = [c for c in others if c.get("status") == "skipped"]
+    if cut:
+        L.append(f"  not finished (the phase's budget): {', '.join(str(c.get('case')) for c in cut[:6])}"
+                 + (f" and {len(cut) - 6} more" if len(cut) > 6 else ""))
 
     # knn
     if knn:

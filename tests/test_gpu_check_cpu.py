@@ -226,6 +226,60 @@ def test_bench_error_rows_name_the_first_error(monkeypatch):
     assert root_cause(looped) is looped
 
 
+def test_item_alarm_ends_the_item_and_a_budget_cut_is_not_a_failure(tmp_path, monkeypatch):
+    """An item's alarm escapes the ``except Exception`` of its sub-steps (check_one's per-path
+    handlers once recorded it as that path's error and ran the next paths with no alarm left) and
+    ends the item: "timeout" when the item's own limit ran out, "skipped" (not a failure) when
+    the phase's budget cut the item short (session 42's check counted one such cut as a fail)."""
+    import argparse
+    import time
+
+    monkeypatch.syspath_prepend(str(ROOT))
+    from benchmarks.bench_forward import Ctx
+
+    swallowed = []
+
+    def item_with_sub_steps():
+        for step in range(2):
+            try:
+                time.sleep(30)
+            except Exception:  # noqa: BLE001 - what a sub-step's handler does
+                swallowed.append(step)
+
+    def run(deadline, timeout_s):
+        args = argparse.Namespace(device="cpu", quick=True, out=str(tmp_path / str(timeout_s)), slug="cpu",
+                                  deadline=deadline, warmup_ms=1, rep_ms=1)
+        ctx = Ctx(args, "check")
+        t0 = time.time()
+        assert ctx.item("case|fp32", "check", {"case": "case"}, item_with_sub_steps, timeout_s=timeout_s) is None
+        return ctx.results("check").rows, time.time() - t0
+
+    rows, took = run(None, 5.0)
+    assert [r["status"] for r in rows] == ["timeout"] and "longer than 5 s" in rows[0]["error"] and took < 8
+    rows, took = run(time.time() + 1.5, 60.0)  # the phase has ~1.5 s left: the item gets the 5 s floor
+    assert [r["status"] for r in rows] == ["skipped"] and "budget ran out" in rows[0]["error"] and took < 8
+    assert swallowed == []
+
+
+def test_summary_counts_budget_cut_items_as_not_finished(tmp_path, monkeypatch):
+    """The check summary lists an item the phase's budget cut short as not finished (counted
+    among the skipped), never as a FAIL or a whole-item error; a real whole-item error stays both."""
+    monkeypatch.syspath_prepend(str(ROOT))
+    from benchmarks.gpu_check import render_summary
+
+    rows = [{"kind": "attention", "path": "fused", "case": "a", "variant": "fp32", "rel_err": 1e-7, "bound": 1e-5,
+             "pass": True, "status": "ok"},
+            {"case": "random 3", "variant": "bf16-autocast", "status": "skipped",
+             "error": "the phase's time budget ran out 9 s into the item (its own limit 90 s)"},
+            {"case": "random 4", "variant": "fp32", "status": "timeout", "error": "item took longer than 90 s"}]
+    (tmp_path / "cpu-check.json").write_text(json.dumps({"meta": {}, "rows": rows}))
+    text = render_summary(tmp_path, "cpu", {}, 1.0)
+    assert "CHECK attention: 1 pass, 0 fail/error, 1 skipped" in text
+    assert "1 whole-item errors" in text
+    assert "FAIL random 4" in text and "FAIL random 3" not in text
+    assert "not finished (the phase's budget): random 3" in text
+
+
 def test_gpu_ab_script_runs_every_part_in_order(tmp_path):
     """benchmarks/gpu_ab.sh (one device call: tests, G = 6 probe on both trees, whole-model A/B,
     extra scenes, eager host profile) with every knob set, its commands stubbed: each part runs

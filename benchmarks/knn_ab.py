@@ -31,6 +31,7 @@ import os
 import sys
 import time
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Callable, Dict, List, Tuple
 
 if __package__ in (None, ""):
@@ -90,22 +91,8 @@ def scene(shape: Shape, device: torch.device, seed: int):
     return q.to(device), kv.to(device), inv.to(device)
 
 
-def timer(device: torch.device, rep_ms: float) -> Callable[[Callable], float]:
-    if device.type == "cuda":
-        import triton
-
-        return lambda fn: float(triton.testing.do_bench(fn, warmup=10, rep=rep_ms, return_mode="median"))
-
-    def host(fn):
-        fn()
-        t0 = time.perf_counter()
-        fn()
-        return (time.perf_counter() - t0) * 1e3
-
-    return host
-
-
 def run(shapes: Dict[str, Shape], device: torch.device, rep_ms: float, seed: int, log=print) -> List[Dict]:
+    from benchmarks.bench_forward import bench as bench_ms
     from benchmarks.bench_forward import capture_graph
     from knarpe_kernels import reference
     from knarpe_kernels.triton import knn as knn_mod
@@ -113,17 +100,19 @@ def run(shapes: Dict[str, Shape], device: torch.device, rep_ms: float, seed: int
     def graph_of(fn: Callable) -> Callable:
         return capture_graph(fn).replay
 
-    bench = timer(device, rep_ms)
+    # bench_forward.bench reads only these of its context
+    timing = SimpleNamespace(is_cuda=device.type == "cuda", warmup_ms=10.0, rep_ms=rep_ms)
+
+    def bench(fn: Callable) -> float:
+        return bench_ms(timing, fn)["ms"]
+
     rows = []
     for name, shape in shapes.items():
         B, M, N, k = shape
         q, kv, inv = scene(shape, device, seed)
         row: Dict = {"name": name, "B": B, "M": M, "N": N, "k": k, "status": "ok"}
         results = {}
-        kp = max(2, 1 << (k - 1).bit_length())
-        streaming_tiles = B * -(-M // knn_mod.knn_launch_config(kp)[0])
-        row["default_plan"] = ("whole-row" if knn_mod.knn_whole_row_config(kp, N) is not None
-                               and knn_mod.whole_rows_pay(streaming_tiles, device) else "streaming")
+        row["default_plan"] = "whole-row" if knn_mod.knn_launch_plan(k, B, M, N, device)[-1] else "streaming"
         saved = knn_mod.KNN_WHOLE_ROW_MAX_KEYS, knn_mod.KNN_WHOLE_ROW_SM_SHARE
         try:
             for plan, (max_keys, share) in PLANS.items():

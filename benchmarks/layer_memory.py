@@ -193,11 +193,12 @@ def main(argv=None) -> None:
     args = parser.parse_args(argv)
     if args.cuda and not torch.cuda.is_available():
         parser.error("--cuda needs a CUDA device (without it the trace runs on the CPU)")
+    training = not args.inference
     if args.cuda:  # at full size: the caching allocator's peak and this trace's, side by side
         full = layer_case(args.case, args.tokens)
         for backend in args.backend.split(","):
-            measured = trace_call(full, backend, args.dtype, device="cuda", measure=True, training=not args.inference)
-            traced = trace_call(full, backend, args.dtype, device="cuda", training=not args.inference)
+            measured = trace_call(full, backend, args.dtype, device="cuda", measure=True, training=training)
+            traced = trace_call(full, backend, args.dtype, device="cuda", training=training)
             peak = max(traced.timeline)
             print(f"{args.case} at {args.tokens} tokens, {backend}, {args.dtype} on {torch.cuda.get_device_name()}: "
                   f"max_memory_allocated {measured:.1f} MiB, traced {peak / 2**20:.1f} MiB "
@@ -209,25 +210,25 @@ def main(argv=None) -> None:
     if not scales(args.case):  # a cross-attention case: one trace at full size
         full = layer_case(args.case, args.tokens)
         for backend in args.backend.split(","):
-            traced = trace_call(full, backend, args.dtype, training=not args.inference)
+            traced = trace_call(full, backend, args.dtype, training=training)
             peak = max(traced.timeline)
             at = traced.timeline.index(peak)
             print(f"{args.case} ({full.shape_str()}), {backend}, {args.dtype}: peak {peak / 2**20:.2f} MiB "
                   f"(after op {at}: {traced.ops[at]})")
             if args.top:
-                kept = trace_call(full, backend, args.dtype, keep={at}, training=not args.inference)
+                kept = trace_call(full, backend, args.dtype, keep={at}, training=training)
                 for nbytes, label in kept.snapshots[at][:args.top]:
                     print(f"  {nbytes / 2**20:7.3f} MiB  {label}")
         return
     for backend in args.backend.split(","):
         peak, at, a, b = extrapolated_peak(args.case, backend, args.dtype, args.tokens, small,
-                                           training=not args.inference)
+                                           training=training)
         print(f"{args.case} at {args.tokens} tokens, {backend}, {args.dtype}: peak {peak:.1f} MiB "
               f"(after op {at}: {a.ops[at]}; {a.timeline[at] / 2**20:.2f} / {b.timeline[at] / 2**20:.2f} MiB "
               f"at {small[0]} / {small[1]} tokens)")
         if args.top:
             traced = trace_call(layer_case(args.case, small[1]), backend, args.dtype, keep={at},
-                                training=not args.inference)
+                                training=training)
             for nbytes, label in traced.snapshots[at][:args.top]:
                 per = nbytes * args.tokens / small[1] / 2**20
                 print(f"  {nbytes / 2**20:7.3f} MiB at {small[1]} tokens (~{per:6.1f} if per token)  {label}")

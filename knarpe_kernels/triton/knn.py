@@ -104,6 +104,7 @@ __all__ = [
     "knn_merge_tile",
     "knn_decode",
     "knn_launch_config",
+    "knn_launch_plan",
     "knn_whole_row_config",
     "whole_rows_pay",
     "MAX_K",
@@ -631,6 +632,21 @@ def whole_rows_pay(streaming_tiles: int, device: torch.device) -> bool:
     return device.type == "cuda" and streaming_tiles * KNN_WHOLE_ROW_SM_SHARE <= sm_count(device)
 
 
+def knn_launch_plan(k: int, B: int, M: int, N: int, device: torch.device):
+    """(KP, BLOCK_M, BLOCK_N, num_warps, buffered, whole_row) of one selection call: the streaming
+    config of the list length, or whole rows where knn_whole_row_config allows them and
+    whole_rows_pay says they pay. (knn_select_triton launches it; benchmarks/knn_ab.py reports it.)"""
+    # KP >= 2: a one-slot list compiles to poor code (register spills on sm_90)
+    kp = max(2, triton.next_power_of_2(k))
+    block_m, block_n, num_warps, buffered = knn_launch_config(kp)
+    whole_row = knn_whole_row_config(kp, N)
+    if whole_row is not None and whole_rows_pay(B * triton.cdiv(M, block_m), device):
+        return (kp,) + whole_row + (True,)
+    if not buffered:
+        block_n = max(block_n, kp)
+    return kp, block_m, block_n, num_warps, buffered, False
+
+
 _SM_COUNT = {}
 
 
@@ -789,21 +805,12 @@ def knn_select_triton(q_pose, kv_pose, k, kv_invalid=None, dist_limit=None, q_in
         masked.fill_(True)
         return idx, masked
 
-    # KP >= 2: a one-slot list compiles to poor code (register spills on sm_90)
-    kp = max(2, triton.next_power_of_2(k))
-    block_m, block_n, num_warps, buffered = knn_launch_config(kp)
-    whole_row = knn_whole_row_config(kp, N)
-    if whole_row is not None and whole_rows_pay(B * triton.cdiv(M, block_m), device):
-        block_m, block_n, num_warps, buffered = whole_row
-    else:
-        whole_row = None
-    if not buffered:
-        block_n = max(block_n, kp)
+    kp, block_m, block_n, num_warps, buffered, whole_row = knn_launch_plan(k, B, M, N, device)
     num_m_blocks = triton.cdiv(M, block_m)
     num_tiles = B * num_m_blocks
     nprog = _num_programs(device, num_tiles, num_warps)
     # a whole row is one tile already: nothing to split
-    splits, split_len = knn_split_count(num_tiles, N, device) if whole_row is None else (1, N)
+    splits, split_len = (1, N) if whole_row else knn_split_count(num_tiles, N, device)
     cap = knn_buffer_cap(kp, block_n) if buffered else 1
     scratch = torch.empty(splits * nprog * block_m * cap if buffered else 1, dtype=torch.int64, device=device)
     # per-split lists [S, B * M, KP] (packed keys), merged by _knn_merge_splits_kernel

@@ -14,6 +14,10 @@ Implementations timed per case and precision variant:
     triton-preknn   backend="triton" with knn=(idx, masked) computed beforehand (a layer stack
                     reusing its neighbour lists)
     triton-graph    triton-fused captured in a CUDA graph and replayed (launch overhead removed)
+    triton-module-graphs
+                    triton-fused called eagerly on ``KnarpeAttention(cuda_graphs=True)``: the
+                    module replays its own graph of the call (knarpe_kernels.graphed; host work,
+                    input copies and the output's copy included); CUDA only
     ref-graph       ref-eager-pkg (the package's reference backend) captured and replayed the
                     same way: the device-time comparison the eager rows' host time hides
 
@@ -588,6 +592,14 @@ class Call:
         if name == "triton-fused":
             return self.wrap(lambda: self.mod_tri(s["q"], s["kv"], s["q_pose"], s["kv_pose"], k,
                                                   kv_invalid=s["kv_invalid"], q_invalid=s["q_invalid"]), cache=cache)
+        if name == "triton-module-graphs":
+            from knarpe_kernels.graphed import InferenceGraphs
+
+            mod = C.module_copy(self.mod_tri)
+            mod.cuda_graphs = InferenceGraphs()
+            self.mod_graphs = mod
+            return self.wrap(lambda: mod(s["q"], s["kv"], s["q_pose"], s["kv_pose"], k,
+                                         kv_invalid=s["kv_invalid"], q_invalid=s["q_invalid"]), cache=cache)
         if name == "triton-preknn":
             knn = self.knn_pre if self.knn_pre is not None else self.precompute_knn()
             return self.wrap(lambda: self.mod_tri(s["q"], s["kv"], s["q_pose"], s["kv_pose"], knn=knn,
@@ -689,7 +701,7 @@ def _forward_group(ctx: Ctx, res: Results, case: C.Case, v: Variant, compiled: s
         impls.append("ref-compiled")
     impls += ["triton-fused", "triton-preknn"]
     if case.headline and ctx.is_cuda and v.name in ("fp32", "bf16-autocast") and not ctx.args.no_graph:
-        impls += ["ref-graph", "triton-graph"]
+        impls += ["ref-graph", "triton-graph", "triton-module-graphs"]
     todo = [i for i in impls if not ctx.state.is_done(f"forward|{case.name}|{v.name}|{i}")]
     if not todo:
         return
@@ -732,8 +744,25 @@ def _forward_impl(ctx: Ctx, call: Call, impl: str) -> Dict:
         extra["backend"] = "triton"
     if impl == "triton-preknn":
         call.precompute_knn()
+    if impl == "triton-module-graphs":
+        return _forward_module_graphs(ctx, call, extra)
     fn = call.impl(impl)
     return timed_row(ctx, fn, extra)
+
+
+def _forward_module_graphs(ctx: Ctx, call: Call, extra: Dict) -> Dict:
+    """The module's own graphs: the first call runs eagerly, the second captures (both timed
+    as ``first_call_s`` / ``capture_s``), the timed calls replay. ``graph_reserved_mib``: the
+    growth of reserved memory over the capture (the graph's pool and static buffers)."""
+    fn = call.impl("triton-module-graphs")
+    sync(ctx)
+    reserved = torch.cuda.memory_reserved()
+    row = {"status": "ok", "first_call_s": first_call(ctx, fn), "capture_s": first_call(ctx, fn), **extra}
+    row["graph_reserved_mib"] = (torch.cuda.memory_reserved() - reserved) / 2**20
+    row.update(bench(ctx, fn))
+    row["peak_mib"] = peak_extra_mib(ctx, fn)
+    row["graph_counts"] = dict(call.mod_graphs.cuda_graphs.counts)
+    return row
 
 
 def _forward_compiled(ctx: Ctx, call: Call) -> Dict:

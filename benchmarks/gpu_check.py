@@ -1120,7 +1120,11 @@ def forward_summary(rows: List[Dict], checks: List[Dict]) -> List[Dict]:
         eager, comp = ms("ref-eager"), ms("ref-compiled")
         t.update(ref_eager_ms=eager, ref_compiled_ms=comp, triton_ms=ms("triton-fused"),
                  triton_preknn_ms=ms("triton-preknn"), triton_graph_ms=ms("triton-graph"),
-                 ref_graph_ms=ms("ref-graph"),
+                 ref_graph_ms=ms("ref-graph"), module_graphs_ms=ms("triton-module-graphs"),
+                 eager_over_module_graphs=eager / ms("triton-module-graphs")
+                 if eager and ms("triton-module-graphs") else None,
+                 compiled_over_module_graphs=comp / ms("triton-module-graphs")
+                 if comp and ms("triton-module-graphs") else None,
                  graph_ref_over_triton=(ms("ref-graph") / ms("triton-graph"))
                  if ms("ref-graph") and ms("triton-graph") else None,
                  ref_pkg_ms=ms("ref-eager-pkg"), triton_basis=tri_name,
@@ -1273,9 +1277,10 @@ def render_summary(out: Path, slug: str, phase_time: Dict, total_s: float) -> st
     if summ:
         L.append("-" * 100)
         L.append("FORWARD (ms, median)  ref = dense topk + reference; tri = triton fused (p: pre-selected knn); "
-                 "%floor = floor/tri")
+                 "modgr = tri on KnarpeAttention(cuda_graphs=True); %floor = floor/tri")
         L.append(f"  {'case':20s} {'dtype':13s} {'ref':>7s} {'comp':>7s} {'tri':>7s} {'preknn':>7s} {'graph':>7s} "
-                 f"{'refgr':>7s} {'ref/tri':>7s} {'cmp/tri':>7s} {'mem x':>6s} {'%floor':>6s} {'max err':>8s}")
+                 f"{'refgr':>7s} {'modgr':>7s} {'ref/tri':>7s} {'cmp/tri':>7s} {'ref/mg':>7s} {'mem x':>6s} "
+                 f"{'%floor':>6s} {'max err':>8s}")
         for t in summ:
             if not t.get("headline") and t["variant"] != "bf16-autocast":
                 continue
@@ -1290,8 +1295,10 @@ def render_summary(out: Path, slug: str, phase_time: Dict, total_s: float) -> st
             L.append(f"  {t['case'][:20]:20s} {t['variant']:13s} {_f(t.get('ref_eager_ms')):>7s} "
                      f"{_f(t.get('ref_compiled_ms')):>7s} {tri_s:>7s} {_f(t.get('triton_preknn_ms')):>7s} "
                      f"{_f(t.get('triton_graph_ms')):>7s} {_f(t.get('ref_graph_ms')):>7s} "
+                     f"{_f(t.get('module_graphs_ms')):>7s} "
                      f"{_f(t.get('eager_over_triton'), '{:.1f}x') + p:>7s} "
                      f"{_f(t.get('compiled_over_triton'), '{:.1f}x') + (p if t.get('compiled_over_triton') else ''):>7s} "
+                     f"{_f(t.get('eager_over_module_graphs'), '{:.1f}x'):>7s} "
                      f"{_f(t.get('mem_ratio'), '{:.1f}x'):>6s} {_f(t.get('pct_floor'), '{:.0f}%'):>6s} {err_s:>8s}")
         errs = [(t["case"], t["variant"], i, r) for t in summ for i, r in t["impl"].items()
                 if r.get("status") in ("error", "timeout", "crashed")]

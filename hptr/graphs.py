@@ -67,8 +67,9 @@ import torch
 import torch.utils._pytree as pytree
 from torch import Tensor
 
-from knarpe_kernels.derived import DerivedPins, pinned_for_capture
-from knarpe_kernels.dispatch import gc_paused, graph_mode
+from knarpe_kernels.derived import DerivedPins
+from knarpe_kernels.dispatch import graph_mode
+from knarpe_kernels.graphed import CudaGraphRunner, capture_context
 
 from .model import MapEncoding
 from .stream import StreamSession
@@ -217,48 +218,9 @@ def _check_capture_device(named_tensors: Sequence[Tuple[str, Tensor]]) -> torch.
     return device
 
 
-@contextlib.contextmanager
-def _capture_context(autocast_dtype: Optional[torch.dtype], pins: Optional[DerivedPins] = None):
-    """no_grad, the caller's autocast policy with the weight-cast cache off, the KNARPE
-    weight-derived tensors read from their cache and pinned (see module doc), and the kernels'
-    graph launch plans (``knarpe_kernels.graph_mode``: warm-up and capture run the same kernels)."""
-    with contextlib.ExitStack() as stack:
-        stack.enter_context(graph_mode())
-        stack.enter_context(torch.no_grad())
-        if autocast_dtype is not None:
-            stack.enter_context(torch.autocast("cuda", dtype=autocast_dtype, cache_enabled=False))
-        if pins is not None:
-            stack.enter_context(pinned_for_capture(pins))
-        yield
-
-
-class _CudaGraphRunner:
-    """Side-stream warm-up, capture, replay (``torch.cuda.CUDAGraph``)."""
-
-    def __init__(self, device: torch.device, warmup: int, pool=None) -> None:
-        self.device, self.warmup, self.pool_handle = device, warmup, pool
-        self.graph: Optional[torch.cuda.CUDAGraph] = None
-
-    def capture(self, run: Callable[[], Any], context: Callable[[], Any]) -> Any:
-        with torch.cuda.device(self.device):
-            side = torch.cuda.Stream()
-            side.wait_stream(torch.cuda.current_stream())
-            with torch.cuda.stream(side), context():
-                for _ in range(self.warmup):
-                    run()
-            torch.cuda.current_stream().wait_stream(side)
-            torch.cuda.synchronize()
-            graph = torch.cuda.CUDAGraph()
-            with gc_paused(), torch.cuda.graph(graph, pool=self.pool_handle), context():
-                out = run()
-            self.graph = graph
-            return out
-
-    def replay(self) -> None:
-        self.graph.replay()
-
-    def pool(self):
-        return self.graph.pool()
+# the capture context and the CUDA runner are knarpe_kernels.graphed's (a module's own graphs use them too)
+_capture_context = capture_context
+_CudaGraphRunner = CudaGraphRunner
 
 
 def _new_runner(device: torch.device, warmup: int, pool=None):

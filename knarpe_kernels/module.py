@@ -6,6 +6,7 @@ Its parameters are named and shaped exactly as the published HPTR ``AttentionRPE
 
 from __future__ import annotations
 
+import weakref
 from typing import Optional, Tuple, Union
 
 import torch
@@ -14,6 +15,9 @@ from torch import Tensor, nn
 from .dispatch import BACKENDS, BackendChoice, explain_backend
 from .encoding import check_d_rpe
 from .functional import knarpe_attention
+from .graphed import InferenceGraphs, why_not_graphed
+
+_NO_TENSOR = (type(None), int, float)  # a dist_limit the graph signature takes as a constant
 
 
 class KnarpeAttention(nn.Module):
@@ -26,10 +30,15 @@ class KnarpeAttention(nn.Module):
         dropout: dropout probability on the attention weights (training only).
         bias: whether the projections have biases.
         backend: "auto", "triton", "native" or "reference" (see ``explain_backend``).
+        cuda_graphs: replay inference calls from CUDA graphs the module captures itself, one per
+            call signature (``knarpe_kernels.graphed``): an eager call is bound by the host, a
+            replay is one launch. Calls with autograd on, on CPU or with dropout stay eager
+            (``why_not_graphed``). False (default) keeps every call eager; an int sets how many
+            signatures keep a graph (True: 4).
     """
 
     def __init__(self, d_model: int, n_head: int, d_rpe: Optional[int] = None, dropout: float = 0.0,
-                 bias: bool = True, backend: str = "auto") -> None:
+                 bias: bool = True, backend: str = "auto", cuda_graphs: Union[bool, int] = False) -> None:
         super().__init__()
         for name, value in (("d_model", d_model), ("n_head", n_head)):
             if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
@@ -43,7 +52,12 @@ class KnarpeAttention(nn.Module):
         if backend != "auto" and backend not in BACKENDS:
             raise ValueError(f"backend must be 'auto' or one of {BACKENDS}, got {backend!r}")
         self.d_model, self.n_head, self.d_head, self.d_rpe = d_model, n_head, d_model // n_head, d_rpe
+        if not isinstance(cuda_graphs, int) or (not isinstance(cuda_graphs, bool) and cuda_graphs < 1):
+            raise ValueError(f"cuda_graphs must be a bool or an int >= 1 (graphs kept), got {cuda_graphs!r}")
         self.dropout, self.backend = dropout, backend
+        self.cuda_graphs: Optional[InferenceGraphs] = None
+        if cuda_graphs:
+            self.cuda_graphs = InferenceGraphs(max_graphs=4 if cuda_graphs is True else int(cuda_graphs))
         self.in_proj_weight = nn.Parameter(torch.empty(3 * d_model, d_model))
         self.out_proj_weight = nn.Parameter(torch.empty(d_model, d_model))
         if bias:
@@ -65,7 +79,8 @@ class KnarpeAttention(nn.Module):
 
     def extra_repr(self) -> str:
         return (f"d_model={self.d_model}, n_head={self.n_head}, d_rpe={self.d_rpe}, dropout={self.dropout}, "
-                f"bias={self.in_proj_bias is not None}, backend={self.backend!r}")
+                f"bias={self.in_proj_bias is not None}, backend={self.backend!r}"
+                + (f", cuda_graphs={self.cuda_graphs.max_graphs}" if self.cuda_graphs is not None else ""))
 
     def forward(self, q: Tensor, kv: Tensor, q_pose: Tensor, kv_pose: Tensor, k: Optional[int] = None, *,
                 kv_invalid: Optional[Tensor] = None, q_invalid: Optional[Tensor] = None,
@@ -87,6 +102,37 @@ class KnarpeAttention(nn.Module):
             output of q's shape (exactly 0 for queries with no unmasked neighbour), and the
             selection when ``return_knn``.
         """
+        graphs = self.cuda_graphs
+        if graphs is not None and self._graphable(q, kv, q_pose, kv_pose, k, kv_invalid, q_invalid, dist_limit, knn):
+            tensors = (q, kv, q_pose, kv_pose, kv_invalid, q_invalid,
+                       dist_limit if isinstance(dist_limit, Tensor) else None,
+                       *(knn if knn is not None else (None, None)))
+            constant_limit = None if isinstance(dist_limit, Tensor) else dist_limit
+            constants = (k, constant_limit, return_knn, knn is not None, self.backend,
+                         *(None if p is None else (p.data_ptr(), p.dtype) for p in self._weights()))
+            return graphs(_graphable_run(weakref.ref(self), k, constant_limit, return_knn, knn is not None),
+                          tensors, constants)
+        return self._eager(q, kv, q_pose, kv_pose, k, kv_invalid, q_invalid, dist_limit, knn, return_knn)
+
+    def _weights(self):
+        return (self.in_proj_weight, self.in_proj_bias, self.out_proj_weight, self.out_proj_bias,
+                self.mlp_rpe.weight, self.mlp_rpe.bias)
+
+    def _graphable(self, q, kv, q_pose, kv_pose, k, kv_invalid, q_invalid, dist_limit, knn) -> bool:
+        """Whether this call may go through the graphs: well-formed enough to have a signature
+        (anything else runs eagerly, where the checks name what is wrong) and ``why_not_graphed``."""
+        if not all(isinstance(t, Tensor) for t in (q, kv, q_pose, kv_pose)):
+            return False
+        if not all(t is None or isinstance(t, Tensor) for t in (kv_invalid, q_invalid)):
+            return False
+        if not (isinstance(dist_limit, (Tensor, *_NO_TENSOR)) and (k is None or type(k) is int)):
+            return False
+        if knn is not None and not (isinstance(knn, (tuple, list)) and len(knn) == 2
+                                    and all(isinstance(t, Tensor) for t in knn)):
+            return False
+        return why_not_graphed(q.device, self.training and self.dropout > 0) is None
+
+    def _eager(self, q, kv, q_pose, kv_pose, k, kv_invalid, q_invalid, dist_limit, knn, return_knn):
         return knarpe_attention(
             q, kv, q_pose, kv_pose, k, in_proj_weight=self.in_proj_weight, in_proj_bias=self.in_proj_bias,
             out_proj_weight=self.out_proj_weight, out_proj_bias=self.out_proj_bias,
@@ -97,3 +143,24 @@ class KnarpeAttention(nn.Module):
     def explain_backend(self, q: Tensor, k: int = 1) -> BackendChoice:
         """Which backend ``forward`` would run on for queries like ``q``, and why not the others."""
         return explain_backend(q, self, k=k)
+
+    def why_not_graphed(self, q: Tensor) -> Optional[str]:
+        """None when a call with queries like ``q`` would go through the module's CUDA graphs now,
+        else why it runs eagerly."""
+        if self.cuda_graphs is None:
+            return "the module was built with cuda_graphs=False"
+        return why_not_graphed(q.device, self.training and self.dropout > 0)
+
+
+def _graphable_run(module_ref, k, dist_limit, return_knn: bool, has_knn: bool):
+    """The call a graph captures, over the graph's tensor arguments; holds the module weakly (the
+    module holds its graphs)."""
+
+    def run(q, kv, q_pose, kv_pose, kv_invalid, q_invalid, limit_tensor, knn_idx, knn_masked):
+        module = module_ref()
+        if module is None:
+            raise RuntimeError("the KnarpeAttention module of this graph was freed")
+        limit = limit_tensor if limit_tensor is not None else dist_limit
+        return module._eager(q, kv, q_pose, kv_pose, k, kv_invalid, q_invalid, limit,
+                             (knn_idx, knn_masked) if has_knn else None, return_knn)
+    return run

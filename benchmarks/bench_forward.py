@@ -753,9 +753,12 @@ def _forward_impl(ctx: Ctx, call: Call, impl: str) -> Dict:
 def _forward_module_graphs(ctx: Ctx, call: Call, extra: Dict) -> Dict:
     """The module's own graphs: the first call runs eagerly, the second captures (both timed
     as ``first_call_s`` / ``capture_s``), the timed calls replay. ``graph_reserved_mib``: the
-    growth of reserved memory over the capture (the graph's pool and static buffers)."""
+    growth of reserved memory over the two calls, from an emptied cache (the capture empties it
+    again: what stays is the graph's pool and its static buffers). ``peak_mib`` is a replay's: the copies
+    in and out, not the pool reserved at capture."""
     fn = call.impl("triton-module-graphs")
     sync(ctx)
+    torch.cuda.empty_cache()  # as the capture itself does (torch.cuda.graph): the growth is then the graph's
     reserved = torch.cuda.memory_reserved()
     row = {"status": "ok", "first_call_s": first_call(ctx, fn), "capture_s": first_call(ctx, fn), **extra}
     row["graph_reserved_mib"] = (torch.cuda.memory_reserved() - reserved) / 2**20

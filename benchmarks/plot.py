@@ -190,7 +190,9 @@ def section(slug: str, run: Dict[str, Dict], docs: Path, plots: bool) -> str:
                    "torch.topk + the reference attention; *compiled* = the same under torch.compile; *fused* = "
                    "backend triton, selection inside the kernel; *knn given* = selection passed in; *graph* = fused "
                    "replayed from a CUDA graph; *ref graph* = the package's reference backend replayed so (the device time "
-                   "without the host's). Memory = peak allocated growth during the call. Floor = max(bytes / "
+                   "without the host's); *module graphs* = fused called eagerly on `KnarpeAttention(cuda_graphs=True)`, which "
+                   "replays its own graph of the call (host work and the input and output copies included). Memory = "
+                   "peak allocated growth during the call (fused: the eager call's). Floor = max(bytes / "
                    "copy bandwidth, per-pair gathers / L2 bandwidth, sin+cos / rate, FLOPs / matmul rate) with the "
                    "ceilings above.")
         out.append("")
@@ -202,14 +204,18 @@ def section(slug: str, run: Dict[str, Dict], docs: Path, plots: bool) -> str:
             rows.append([t["case"], t["variant"], _f(t.get("ref_eager_ms")), _f(t.get("ref_compiled_ms")),
                          _f(t.get("triton_ms")) if t.get("triton_ms") is not None else _status(t, "triton-fused"),
                          _f(t.get("triton_preknn_ms")), _f(t.get("triton_graph_ms")), _f(t.get("ref_graph_ms")),
+                         _f(t.get("module_graphs_ms")),
                          _f(t.get("eager_over_triton"), "{:.2f}×") + p, _f(t.get("compiled_over_triton"), "{:.2f}×"),
+                         _f(t.get("eager_over_module_graphs"), "{:.2f}×"),
+                         _f(t.get("compiled_over_module_graphs"), "{:.2f}×"),
                          f"{_f(t.get('ref_eager_mib'), '{:.1f}')} / {_f(t.get('triton_mib'), '{:.1f}')}",
                          _f(t.get("floor_ms"), "{:.4f}") + (f" ({t.get('floor_bound_by')})" if t.get("floor_bound_by")
                                                            else ""),
                          _f(t.get("pct_floor"), "{:.0f}%"), _f(t.get("max_err"), "{:.1e}")])
         out.append(_md_table(["case", "precision", "ref ms", "compiled ms", "fused ms", "knn given ms", "graph ms",
-                              "ref graph ms", "ref / triton", "compiled / triton", "MiB ref / triton", "floor ms", "% of floor",
-                              "max rel err"], rows))
+                              "ref graph ms", "module graphs ms", "ref / triton", "compiled / triton",
+                              "ref / module graphs", "compiled / module graphs", "MiB ref / triton", "floor ms",
+                              "% of floor", "max rel err"], rows))
         out.append("")
         comp = [t for t in summ if t.get("compile_s")]
         if comp:

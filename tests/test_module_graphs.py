@@ -11,6 +11,7 @@ capture real graphs (and run the Triton kernels in them).
 from __future__ import annotations
 
 import copy
+import os
 import pickle
 
 import pytest
@@ -301,10 +302,11 @@ def test_copies_and_pickles_start_without_graphs(cpu_graphs):
         assert torch.equal(twin.in_proj_weight, attn.in_proj_weight)
 
 
-def test_triton_kernels_replay_through_the_interpreter(cpu_graphs, monkeypatch):
+@pytest.mark.skipif(os.environ.get("TRITON_INTERPRET") != "1",
+                    reason="the Triton kernels on CPU tensors need TRITON_INTERPRET=1 from the start")
+def test_triton_kernels_replay_through_the_interpreter(cpu_graphs):
     """The triton backend inside the capture context (graph_mode's launch plans, pinned
     weight-derived tensors), replayed on new inputs, against the plain module."""
-    monkeypatch.setenv("TRITON_INTERPRET", "1")
     seed = fresh_seed()
     attn, plain = modules(seed, backend="triton", dtype=torch.float32, d_model=32, cuda_graphs=True)
     for i in range(3):

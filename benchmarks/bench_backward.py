@@ -13,6 +13,9 @@ Per case (the forward cases at B = 3) and precision (fp32, bf16 autocast):
     ref-graph            the package's reference backend's step captured in a CUDA graph and
                          replayed (headline cases, CUDA): device time without the host's
     triton-graph         the triton step captured and replayed the same way
+    triton-module-graphs the triton module with its own graphs (``ModuleGraphs``, headline cases,
+                         CUDA): the step as a user writes it, the module replaying a forward
+                         graph inside an autograd node and a backward graph in its backward
 
 One step = forward, then ``torch.autograd.grad`` of (out * g).sum() w.r.t. q, kv and every
 parameter (nothing accumulates between runs). While the Triton backward is not built the
@@ -38,7 +41,7 @@ import torch  # noqa: E402
 
 from benchmarks import cases as C  # noqa: E402
 from benchmarks.bench_forward import (VARIANTS, Call, Ctx, bench, case_fields, case_seed, cleanup,  # noqa: E402
-                                      peak_extra_mib, rel_err, sync, tf32_state, triton_usable)
+                                      first_call, peak_extra_mib, rel_err, sync, tf32_state, triton_usable)
 
 GRAD_BOUNDS = {"fp32": 1e-4, "fp32-tf32": 1e-3, "bf16-autocast": 3e-2, "bf16-cast": 3e-2}
 
@@ -144,6 +147,37 @@ def _graphed_step(ctx: Ctx, step: Step, backend: str) -> Dict:
     return row
 
 
+def _module_graphs_step(ctx: Ctx, call: Call, module_step) -> Dict:
+    """A copy of the triton module with its own graphs (``ModuleGraphs``), stepped as a user
+    steps it: the first step runs eagerly, the second captures the forward and backward graphs
+    (both timed as ``first_call_s`` / ``capture_s``), the timed steps replay them.
+    ``graph_reserved_mib``: reserved-memory growth over those two steps from an emptied cache
+    (the graphs' pool: saved tensors, static inputs, outputs and gradients). Gradients are
+    compared with the eager triton step's on the same inputs and output gradient."""
+    from knarpe_kernels.graphed import ModuleGraphs
+
+    mod = C.module_copy(call.mod_tri)
+    mod.cuda_graphs = ModuleGraphs()
+    mod.train()
+    step, eager = module_step(mod), module_step(call.mod_tri)
+    sync(ctx)
+    torch.cuda.empty_cache()
+    reserved = torch.cuda.memory_reserved()
+    row: Dict = {"status": "ok", "first_call_s": first_call(ctx, step), "capture_s": first_call(ctx, step)}
+    row["graph_reserved_mib"] = (torch.cuda.memory_reserved() - reserved) / 2**20
+    row.update(bench(ctx, step))
+    row["peak_mib"] = peak_extra_mib(ctx, step)
+    got, want = step(), eager()
+    sync(ctx)
+    errs = [rel_err(a, b) for a, b in zip(got, want) if a is not None and b is not None]
+    row["graph_grad_rel_err_vs_eager"] = max(errs) if errs else None
+    row["graph_counts"] = dict(mod.cuda_graphs.counts)
+    if not row["graph_counts"]["replays"] or row["graph_counts"]["busy"]:
+        row["status"] = "error"
+        row["error"] = f"the timed steps did not all replay: {row['graph_counts']}"
+    return row
+
+
 def _reference_grads64(call: Call, knn, step_like: Step):
     """float64 gradients of the reference on the same inputs, selection and output gradient."""
     mod64 = C.module_copy(call.mod_ref, dtype=torch.float64, backend="reference")
@@ -195,7 +229,7 @@ def run_backward(ctx: Ctx) -> None:
                 impls.append("ref-eager-det")
             impls += ["triton", "triton-det"]
             if case.headline and ctx.is_cuda and not ctx.args.no_graph:
-                impls += ["ref-graph", "triton-graph"]
+                impls += ["ref-graph", "triton-graph", "triton-module-graphs"]
             with tf32_state(v.tf32):
                 for impl in impls:
                     def run(impl=impl):
@@ -232,6 +266,8 @@ def run_backward(ctx: Ctx) -> None:
                         step = module_step(call.mod_tri)
                         if impl == "triton-graph":
                             return _graphed_step(ctx, step, "triton")
+                        if impl == "triton-module-graphs":
+                            return _module_graphs_step(ctx, call, module_step)
                         row = _timed_step(ctx, step, det=impl == "triton-det")
                         if impl == "triton" and "grad_checked" not in setup:
                             setup["grad_checked"] = True

@@ -593,10 +593,10 @@ class Call:
             return self.wrap(lambda: self.mod_tri(s["q"], s["kv"], s["q_pose"], s["kv_pose"], k,
                                                   kv_invalid=s["kv_invalid"], q_invalid=s["q_invalid"]), cache=cache)
         if name == "triton-module-graphs":
-            from knarpe_kernels.graphed import InferenceGraphs
+            from knarpe_kernels.graphed import ModuleGraphs
 
             mod = C.module_copy(self.mod_tri)
-            mod.cuda_graphs = InferenceGraphs()
+            mod.cuda_graphs = ModuleGraphs()
             self.mod_graphs = mod
             return self.wrap(lambda: mod(s["q"], s["kv"], s["q_pose"], s["kv_pose"], k,
                                          kv_invalid=s["kv_invalid"], q_invalid=s["q_invalid"]), cache=cache)

@@ -1217,7 +1217,7 @@ def render_summary(out: Path, slug: str, phase_time: Dict, total_s: float) -> st
     if bwd:
         L.append("-" * 100)
         L.append("FWD+BWD (ms)                  variant        ref-eager  ref-comp   triton  tri-det  eager/tri  "
-                 "ref-gr  tri-gr  gr r/t  MiB ref/tri  note")
+                 "ref-gr  tri-gr  gr r/t  mod-gr  e/mod  MiB ref/tri  note")
         by = {}
         for r in bwd:
             by.setdefault((r.get("case"), r.get("variant")), {})[r.get("impl")] = r
@@ -1240,6 +1240,8 @@ def render_summary(out: Path, slug: str, phase_time: Dict, total_s: float) -> st
             L.append(f"  {name[:28]:28s} {vname:13s} {_f(e):>9s} {_f(cmp_):>9s} {_f(t):>8s} {_f(td):>8s} "
                      f"{_f(e / t if e and t else None, '{:.1f}x'):>9s}  {_f(g('ref-graph')):>6s}  {_f(g('triton-graph')):>6s}  "
                      f"{_f(g('ref-graph') / g('triton-graph') if g('ref-graph') and g('triton-graph') else None, '{:.1f}x'):>6s}  "
+                     f"{_f(g('triton-module-graphs')):>6s}  "
+                     f"{_f(e / g('triton-module-graphs') if e and g('triton-module-graphs') else None, '{:.1f}x'):>5s}  "
                      f"{_f(g('ref-eager', 'peak_mib'), '{:.0f}'):>5s}/"
                      f"{_f(g('triton', 'peak_mib'), '{:.0f}'):<5s} {note}")
 

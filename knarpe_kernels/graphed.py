@@ -1,40 +1,54 @@
-"""CUDA graphs of a module's inference calls, captured and replayed by the module itself.
+"""CUDA graphs of a module's calls, captured and replayed by the module itself.
 
-    attn = KnarpeAttention(256, 4, cuda_graphs=True).cuda().eval()
+    attn = KnarpeAttention(256, 4, cuda_graphs=True).cuda()
     with torch.no_grad():
         out = attn(q, kv, q_pose, kv_pose, 36)   # 1st call of this signature: eager
         out = attn(q, kv, q_pose, kv_pose, 36)   # 2nd: captured, then replayed from now on
+    for batch in loader:                         # training calls: a forward and a backward graph
+        out = attn(q, kv, q_pose, kv_pose, 36)
+        loss_fn(out).backward()                  # replays the backward graph
 
 Why: an eager KNARPE call is bound by the host, not the GPU. On session 41's H100 an intra-map
 inference call (B = 1) enqueued 0.73 ms of host work (Python, ~8 launches, the checks) for
-0.12 ms of kernels; replayed from a CUDA graph the same call costs one launch. A streaming
-application calls the same layer with the same shapes every frame, which is what a graph needs.
+0.12 ms of kernels, and a training call of a layer ~2.9 ms of host work for ~0.9 ms of kernels
+at B = 3; replayed from a CUDA graph the same call costs one launch (two with its backward).
+Training and streaming call the same layer with the same padded shapes every step, which is
+what a graph needs.
 
 What a call does with ``cuda_graphs=True``:
 
-* It is *graphable* when it runs without autograd (``torch.no_grad`` or ``inference_mode``), on
-  CUDA tensors, outside any CUDA-graph capture (and ``graph_mode``, which ``hptr.graphs`` and
-  other captures run their warm-ups in) and any torch.compile trace, and without dropout
-  (``eval()`` or ``dropout=0``). Any other call runs eagerly, as without the option
-  (:func:`why_not_graphed` says why).
-* Its *signature* is everything a graph freezes: every tensor argument's shape, strides, dtype
-  and device, which arguments are the same tensor (``q is kv``: self-attention projects once),
-  the non-tensor arguments (``k``, a float ``dist_limit``, ``return_knn``), the autocast state,
-  the TF32 setting, and each parameter's storage and dtype.
+* It is *graphable* when it runs on CUDA tensors, outside any CUDA-graph capture (and
+  ``graph_mode``, which ``hptr.graphs`` and other captures run their warm-ups in) and any
+  torch.compile trace. Any other call runs eagerly, as without the option (:func:`why_not_graphed`
+  says why).
+* Its *signature* is everything a graph freezes: every tensor argument's shape, strides, dtype,
+  device and ``requires_grad``, which arguments are the same tensor (``q is kv``: self-attention
+  projects once), the non-tensor arguments (``k``, a float ``dist_limit``, ``return_knn``), the
+  module's training mode and dropout, the autocast state, the TF32 and deterministic-algorithms
+  settings, grad mode, and each parameter's storage, dtype and ``requires_grad``.
 * The first ``capture_after - 1`` calls of a signature run eagerly (one-off shapes are never
-  captured); the next one warms up on a side stream and captures (what ``hptr.graphs.capture``
-  does for one call), and every later call copies its tensors into the graph's static inputs,
-  replays, and returns **copies** of the outputs (the caller may keep them; the next call does
-  not overwrite them).
-* At most ``max_graphs`` signatures keep a graph (the least recently used one goes first, and its
-  memory with it); :meth:`InferenceGraphs.clear` drops all of them.
+  captured); the next one warms up on a side stream and captures, and every later call copies its
+  tensors into the graph's static inputs, replays, and returns **copies** of the outputs (the
+  caller may keep them; the next call does not overwrite them).
+* Inference calls (no autograd) replay one graph. Calls that autograd records (training) replay a
+  forward graph inside one autograd node, whose backward replays a backward graph captured with
+  it (as ``torch.cuda.make_graphed_callables`` does); the gradients of the inputs and parameters
+  are handed to autograd as copies and accumulate into ``.grad`` as usual. Until a replay's
+  backward has run, the saved tensors in the graphs' memory are that replay's: a second call with
+  the same signature before it (a module called twice in one forward) runs eagerly (``busy``).
+  No double backward (as the eager fused op).
+* Dropout draws new masks on every replay (a seed drawn on the device inside the graph; the
+  backward reads the same one).
+* At most ``max_graphs`` signatures keep graphs (the least recently used one goes first, and its
+  memory with it); :meth:`ModuleGraphs.clear` drops all of them. A training signature's memory is
+  that of one eager training call (its saved tensors and the backward's buffers).
 
 What a replay still sees: in-place updates of the parameters (``load_state_dict``, an optimizer
-step, ``copy_``): the graph reads their storage, and the weight-derived tensors it pins are
-recomputed first (``knarpe_kernels.derived``). A parameter replaced or moved (``.to()``) changes
-the signature: the next calls capture anew. Environment settings read at capture (``KNARPE_*``
-variables) are frozen into the graph. Not for concurrent calls from several threads or streams
-on one module: one graph has one set of static inputs.
+step, ``copy_``): the graph reads their storage, and the weight-derived tensors an inference graph
+pins are recomputed first (``knarpe_kernels.derived``). A parameter replaced or moved (``.to()``)
+changes the signature: the next calls capture anew. Environment settings read at capture
+(``KNARPE_*`` variables) are frozen into the graph. Not for concurrent calls from several threads
+or streams on one module: one graph has one set of static inputs.
 """
 
 from __future__ import annotations
@@ -46,20 +60,28 @@ from typing import Any, Callable, Dict, Iterator, List, Optional, Sequence, Tupl
 import torch
 import torch.utils._pytree as pytree
 from torch import Tensor
+from torch.autograd.function import once_differentiable
 
 from .derived import DerivedPins, pinned_for_capture
 from .dispatch import gc_paused, graph_mode, graph_mode_on
 
 
 @contextlib.contextmanager
-def capture_context(autocast_dtype: Optional[torch.dtype], pins: Optional[DerivedPins] = None) -> Iterator[None]:
-    """What inference warm-up runs and their capture run in: no_grad, the kernels' graph launch
-    plans (``graph_mode``: warm-up and capture launch the same kernels), the caller's autocast
-    policy with the weight-cast cache off (cached casts would live outside the graph's pool and be
-    freed when the caller's autocast context exits), and the weight-derived tensors pinned."""
+def capture_context(autocast_dtype: Optional[torch.dtype], pins: Optional[DerivedPins] = None,
+                    grad: bool = False) -> Iterator[None]:
+    """What warm-up runs and their capture run in: no_grad (``grad``: autograd on, outside
+    inference mode), the kernels' graph launch plans (``graph_mode``: warm-up and capture launch
+    the same kernels), the caller's autocast policy with the weight-cast cache off (cached casts
+    would live outside the graph's pool and be freed when the caller's autocast context exits),
+    and the weight-derived tensors pinned (``pins``; nothing is derived and kept for weights that
+    autograd tracks)."""
     with contextlib.ExitStack() as stack:
         stack.enter_context(graph_mode())
-        stack.enter_context(torch.no_grad())
+        if grad:
+            stack.enter_context(torch.inference_mode(False))
+            stack.enter_context(torch.enable_grad())
+        else:
+            stack.enter_context(torch.no_grad())
         if autocast_dtype is not None:
             stack.enter_context(torch.autocast("cuda", dtype=autocast_dtype, cache_enabled=False))
         if pins is not None:
@@ -74,13 +96,16 @@ class CudaGraphRunner:
         self.device, self.warmup, self.pool_handle = device, warmup, pool
         self.graph: Optional[torch.cuda.CUDAGraph] = None
 
-    def capture(self, run: Callable[[], Any], context: Callable[[], Any]) -> Any:
+    def capture(self, run: Callable[[], Any], context: Callable[[], Any],
+                warmup_run: Optional[Callable[[], Any]] = None) -> Any:
+        """``warmup`` runs of ``warmup_run`` (default ``run``) on a side stream, then ``run``
+        captured; returns what the captured run returned (its static outputs)."""
         with torch.cuda.device(self.device):
             side = torch.cuda.Stream()
             side.wait_stream(torch.cuda.current_stream())
             with torch.cuda.stream(side), context():
                 for _ in range(self.warmup):
-                    run()
+                    (warmup_run or run)()
             torch.cuda.current_stream().wait_stream(side)
             torch.cuda.synchronize()
             graph = torch.cuda.CUDAGraph()
@@ -96,8 +121,8 @@ class CudaGraphRunner:
         return self.graph.pool()
 
 
-def new_runner(device: torch.device, warmup: int) -> CudaGraphRunner:
-    return CudaGraphRunner(device, warmup)
+def new_runner(device: torch.device, warmup: int, pool=None) -> CudaGraphRunner:
+    return CudaGraphRunner(device, warmup, pool)
 
 
 def capturable_device(device: torch.device) -> Optional[str]:
@@ -109,15 +134,11 @@ def capturable_device(device: torch.device) -> Optional[str]:
     return None
 
 
-def why_not_graphed(device: torch.device, training_dropout: bool) -> Optional[str]:
-    """None when a call on ``device`` may replay a graph now, else why it runs eagerly."""
+def why_not_graphed(device: torch.device) -> Optional[str]:
+    """None when a call on ``device`` may go through a module's graphs now, else why it runs eagerly."""
     why = capturable_device(device)
     if why is not None:
         return why
-    if torch.is_grad_enabled():
-        return "autograd is on: graphs are for inference (torch.no_grad or torch.inference_mode)"
-    if training_dropout:
-        return "the module is in training mode with dropout > 0: call eval() first"
     if torch.compiler.is_compiling():
         return "torch.compile is tracing the call: the compiled graph decides"
     if graph_mode_on():
@@ -125,48 +146,72 @@ def why_not_graphed(device: torch.device, training_dropout: bool) -> Optional[st
     return None
 
 
+def needs_autograd(tensors: Sequence[Optional[Tensor]], params: Sequence[Optional[Tensor]]) -> bool:
+    """Whether autograd records a call with these inputs and parameters."""
+    return torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in (*tensors, *params))
+
+
 def _signature(tensors: Sequence[Optional[Tensor]], constants: Tuple) -> Tuple:
     ids = [None if t is None else id(t) for t in tensors]
-    layout = tuple(None if t is None else (t.shape, t.stride(), t.dtype, t.device) for t in tensors)
+    layout = tuple(None if t is None else (t.shape, t.stride(), t.dtype, t.device, t.requires_grad) for t in tensors)
     aliases = tuple(None if i is None else ids.index(i) for i in ids)
     autocast = (torch.get_autocast_dtype("cuda") if torch.is_autocast_enabled("cuda") else None)
-    return layout, aliases, constants, autocast, torch.backends.cuda.matmul.allow_tf32
+    return (layout, aliases, constants, autocast, torch.backends.cuda.matmul.allow_tf32, torch.is_grad_enabled(),
+            torch.are_deterministic_algorithms_enabled())
+
+
+def _autocast_dtype() -> Optional[torch.dtype]:
+    return torch.get_autocast_dtype("cuda") if torch.is_autocast_enabled("cuda") else None
+
+
+def _static_inputs(tensors: Sequence[Optional[Tensor]], keep_requires_grad: bool) -> Tuple[List[Optional[Tensor]], List[int]]:
+    """A static buffer per distinct input tensor (aliases kept: ``q is kv`` stays so; with
+    ``keep_requires_grad`` a buffer requires grad where its input does) and the slots of each
+    tensor's first occurrence, the ones a call copies in."""
+    statics: List[Optional[Tensor]] = []
+    copy_slots: List[int] = []
+    firsts: Dict[int, int] = {}
+    with torch.inference_mode(False), torch.no_grad():  # normal tensors: copied into anywhere
+        for i, t in enumerate(tensors):
+            if t is None:
+                statics.append(None)
+            elif id(t) in firsts:
+                statics.append(statics[firsts[id(t)]])
+            else:
+                firsts[id(t)] = i
+                copy_slots.append(i)
+                buf = torch.empty_like(t, memory_format=torch.preserve_format)
+                buf.copy_(t)
+                statics.append(buf.requires_grad_(keep_requires_grad and t.requires_grad))
+    return statics, copy_slots
+
+
+def _capture_failed(what: str, exc: Exception) -> RuntimeError:
+    return RuntimeError(
+        f"capturing this {what} call in a CUDA graph failed ({type(exc).__name__}: {exc}); its eager calls ran. "
+        f"Construct the module with cuda_graphs=False to keep every call eager, and please report the shapes")
 
 
 class GraphedCall:
-    """One signature's graph: static inputs (aliases kept: ``q is kv`` stays so), the captured
-    outputs, the pinned weight-derived tensors."""
+    """One signature's graph of an inference call: static inputs, the captured outputs, the
+    pinned weight-derived tensors."""
 
     def __init__(self, run: Callable[..., Any], tensors: Sequence[Optional[Tensor]], warmup: int) -> None:
-        self.autocast_dtype = torch.get_autocast_dtype("cuda") if torch.is_autocast_enabled("cuda") else None
+        self.autocast_dtype = _autocast_dtype()
         device = next(t.device for t in tensors if t is not None)
-        statics: List[Optional[Tensor]] = []
-        self.copy_slots: List[int] = []  # the first occurrence of each distinct tensor
-        firsts: Dict[int, int] = {}
-        with torch.inference_mode(False), torch.no_grad():  # normal tensors: copied into anywhere
-            for i, t in enumerate(tensors):
-                if t is None:
-                    statics.append(None)
-                elif id(t) in firsts:
-                    statics.append(statics[firsts[id(t)]])
-                else:
-                    firsts[id(t)] = i
-                    self.copy_slots.append(i)
-                    buf = torch.empty_like(t, memory_format=torch.preserve_format)
-                    buf.copy_(t)
-                    statics.append(buf)
-        self.static_inputs = statics
+        self.static_inputs, self.copy_slots = _static_inputs(tensors, keep_requires_grad=False)
+        statics = self.static_inputs
         self.pins = DerivedPins()
         self.runner = new_runner(device, warmup)
         try:
             out = self.runner.capture(lambda: run(*statics), lambda: capture_context(self.autocast_dtype, self.pins))
         except Exception as exc:  # noqa: BLE001 - re-raised with what to do
-            raise RuntimeError(
-                f"capturing this inference call in a CUDA graph failed ({type(exc).__name__}: {exc}); its eager "
-                f"calls ran. Construct the module with cuda_graphs=False to keep every call eager, and please "
-                f"report the shapes") from exc
+            raise _capture_failed("inference", exc) from exc
         self._out_leaves, self._out_spec = pytree.tree_flatten(out)
         self.runner.replay()  # the static outputs hold this call's result
+
+    def busy(self) -> bool:
+        return False
 
     def result(self):
         return pytree.tree_unflatten([t.clone() if isinstance(t, Tensor) else t for t in self._out_leaves],
@@ -181,43 +226,197 @@ class GraphedCall:
         return self.result()
 
 
-class InferenceGraphs:
-    """A module's graphs, by signature (see the module docstring). ``counts`` says what the calls
-    did: ``eager`` (signature not seen often enough yet), ``captures``, ``replays``, ``evictions``."""
+class TrainingGraphedCall:
+    """One signature's graphs of a call that autograd records, as
+    ``torch.cuda.make_graphed_callables`` makes them for a callable: a forward graph, which
+    leaves what the backward reads (the kernels' saved tensors) in the graphs' pool, and a
+    backward graph over static output gradients, in the same pool. A call copies its inputs in
+    and replays the forward inside an autograd node (``_ReplayedCall``); that node's backward
+    copies the output gradients in, replays the backward and hands autograd copies of the static
+    gradients of the inputs and parameters (autograd accumulates them into ``.grad`` as usual).
 
-    def __init__(self, max_graphs: int = 4, capture_after: int = 2, warmup: int = 2) -> None:
+    One replay at a time: until a replay's backward has run (or its outputs and graph are
+    freed without one), the saved tensors belong to it, so ``busy()`` and the next call with
+    this signature runs eagerly. A backward after a later replay overwrote them (a second
+    backward through a retained graph) raises instead of returning gradients of other inputs.
+    """
+
+    def __init__(self, run: Callable[..., Any], tensors: Sequence[Optional[Tensor]],
+                 params: Sequence[Optional[Tensor]], warmup: int) -> None:
+        self.autocast_dtype = _autocast_dtype()
+        device = next(t.device for t in tensors if t is not None)
+        self.static_inputs, self.copy_slots = _static_inputs(tensors, keep_requires_grad=True)
+        statics = self.static_inputs
+        self.grad_slots = [i for i in self.copy_slots if statics[i].requires_grad]
+        self.params = [p for p in params if p is not None and p.requires_grad]
+        targets = [statics[i] for i in self.grad_slots] + self.params
+        self.generation, self.pending = 0, None
+        state: Dict[str, Any] = {}
+
+        def forward():
+            out = run(*statics)
+            state["outputs"] = [t for t in pytree.tree_leaves(out) if isinstance(t, Tensor) and t.requires_grad]
+            return out
+
+        def warmup_step():  # a forward and its backward: lazy initialisation, autotuning of both
+            forward()
+            outs = state["outputs"]
+            with torch.autocast("cuda", enabled=False):  # as a caller's backward runs: outside autocast
+                torch.autograd.grad(outs, targets, [torch.ones_like(o) for o in outs], allow_unused=True)
+
+        def backward():
+            with torch.autocast("cuda", enabled=False):
+                grads = torch.autograd.grad(state["outputs"], targets, self.static_grad_outputs, allow_unused=True)
+            state["present"] = [g is not None for g in grads]
+            return [g for g in grads if g is not None]
+
+        def context():
+            return capture_context(self.autocast_dtype, grad=True)
+
+        self.forward_runner = new_runner(device, warmup)
+        try:
+            out = self.forward_runner.capture(forward, context, warmup_run=warmup_step)
+            self._out_leaves, self._out_spec = pytree.tree_flatten(out)
+            self.differentiable = [isinstance(t, Tensor) and t.requires_grad for t in self._out_leaves]
+            if not any(self.differentiable):
+                raise RuntimeError("no output of the captured call requires grad")
+            with torch.no_grad():
+                self.static_grad_outputs = [torch.empty_like(o) for o in state["outputs"]]
+            self.backward_runner = new_runner(device, 0, pool=self.forward_runner.pool())
+            self.static_grads = self.backward_runner.capture(backward, context)
+        except Exception as exc:  # noqa: BLE001 - re-raised with what to do
+            raise _capture_failed("training", exc) from exc
+        self.grad_present = state["present"]
+
+    def busy(self) -> bool:
+        return self.pending is not None
+
+    def begin(self) -> int:
+        self.generation += 1
+        self.pending = self.generation
+        return self.generation
+
+    def end(self, generation: int) -> None:
+        if self.pending == generation:
+            self.pending = None
+
+    def __call__(self, tensors: Sequence[Optional[Tensor]]):
+        statics = self.static_inputs
+        with torch.no_grad():
+            for i in self.copy_slots:
+                statics[i].copy_(tensors[i])
+        inputs = [tensors[i] for i in self.grad_slots] + self.params
+        leaves = _ReplayedCall.apply(self, *inputs)
+        return pytree.tree_unflatten(list(leaves), self._out_spec)
+
+
+class _Release:
+    """Held by a replay's autograd node: frees the graphs for the next replay when the node goes
+    without a backward (its outputs dropped)."""
+
+    __slots__ = ("call", "generation")
+
+    def __init__(self, call: TrainingGraphedCall, generation: int) -> None:
+        self.call, self.generation = call, generation
+
+    def __del__(self) -> None:
+        self.call.end(self.generation)
+
+
+class _ReplayedCall(torch.autograd.Function):
+    """forward(call, *inputs needing grad, *parameters needing grad) -> the call's output leaves
+    (copies), from the forward graph; backward from the backward graph. No double backward."""
+
+    @staticmethod
+    def forward(ctx, call: TrainingGraphedCall, *inputs):
+        ctx.call = call
+        ctx.generation = call.begin()
+        ctx.release = _Release(call, ctx.generation)
+        call.forward_runner.replay()
+        outs = tuple(t.clone() if isinstance(t, Tensor) else t for t in call._out_leaves)
+        ctx.mark_non_differentiable(*[o for o, d in zip(outs, call.differentiable) if not d and isinstance(o, Tensor)])
+        return outs
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, *grads):
+        call: TrainingGraphedCall = ctx.call
+        if call.generation != ctx.generation:
+            raise RuntimeError(
+                "this KnarpeAttention call was replayed from the module's CUDA graph, and the module was called "
+                "again (another replay of the same graph) before this second backward through it: the saved "
+                "tensors it needs were overwritten. Backward through a graphed call once (no retain_graph reuse "
+                "across calls), or construct the module with cuda_graphs=False")
+        for buf, g in zip(call.static_grad_outputs, (g for g, d in zip(grads, call.differentiable) if d)):
+            if g is None:
+                buf.zero_()
+            else:
+                buf.copy_(g)
+        call.backward_runner.replay()
+        call.end(ctx.generation)
+        static = iter(call.static_grads)
+        # copies: autograd and its hooks may keep what they are handed; the next replay rewrites these
+        return (None, *[next(static).clone() if present else None for present in call.grad_present])
+
+
+class ModuleGraphs:
+    """A module's graphs, by signature (see the module docstring). ``counts`` says what the calls
+    did: ``eager`` (signature not seen often enough yet), ``captures``, ``replays``, ``busy``
+    (eager: the signature's training graphs still wait for an earlier replay's backward),
+    ``evictions``. ``training=False`` keeps calls that autograd records eager."""
+
+    def __init__(self, max_graphs: int = 4, capture_after: int = 2, warmup: int = 2, training: bool = True) -> None:
         for name, value, low in (("max_graphs", max_graphs, 1), ("capture_after", capture_after, 1),
                                  ("warmup", warmup, 1)):
             if isinstance(value, bool) or not isinstance(value, int) or value < low:
                 raise ValueError(f"{name} must be an int >= {low}, got {value!r}")
+        if not isinstance(training, bool):
+            raise TypeError(f"training must be a bool, got {type(training).__name__}")
         self.max_graphs, self.capture_after, self.warmup = max_graphs, capture_after, warmup
-        self._graphs: "collections.OrderedDict[Tuple, GraphedCall]" = collections.OrderedDict()
+        self.training = training
+        self._graphs: "collections.OrderedDict[Tuple, Any]" = collections.OrderedDict()
         self._seen: "collections.OrderedDict[Tuple, int]" = collections.OrderedDict()
-        self.counts = {"eager": 0, "captures": 0, "replays": 0, "evictions": 0}
+        self.counts = {"eager": 0, "captures": 0, "replays": 0, "busy": 0, "evictions": 0}
 
     def __len__(self) -> int:
         return len(self._graphs)
 
-    def __deepcopy__(self, memo) -> "InferenceGraphs":  # a copied module starts with no graphs
-        return InferenceGraphs(self.max_graphs, self.capture_after, self.warmup)
+    def _settings(self) -> Dict:
+        return {"max_graphs": self.max_graphs, "capture_after": self.capture_after, "warmup": self.warmup,
+                "training": self.training}
+
+    def __deepcopy__(self, memo) -> "ModuleGraphs":  # a copied module starts with no graphs
+        return ModuleGraphs(**self._settings())
 
     def __getstate__(self) -> Dict:  # nor does a pickled one carry any
-        return {"max_graphs": self.max_graphs, "capture_after": self.capture_after, "warmup": self.warmup}
+        return self._settings()
 
     def __setstate__(self, state: Dict) -> None:
         self.__init__(**state)
 
     def clear(self) -> None:
-        """Drop every graph (and its memory) and every count of signatures seen."""
+        """Drop every graph (and its memory) and every count of signatures seen. (A training
+        replay still waiting for its backward keeps its graphs until then.)"""
         self._graphs.clear()
         self._seen.clear()
 
-    def __call__(self, run: Callable[..., Any], tensors: Sequence[Optional[Tensor]], constants: Tuple):
-        """``run(*tensors)``, eagerly or from the signature's graph."""
+    def why_not(self, autograd: bool) -> Optional[str]:
+        """None when the graphs take a call (``autograd``: one autograd records), else why not."""
+        if autograd and not self.training:
+            return "autograd records the call and the module's graphs are for inference calls (training=False)"
+        return None
+
+    def __call__(self, run: Callable[..., Any], tensors: Sequence[Optional[Tensor]], constants: Tuple,
+                 params: Sequence[Optional[Tensor]] = ()):
+        """``run(*tensors)``, eagerly or from the signature's graphs (``params``: the module's
+        parameters, which a call that autograd records differentiates)."""
         key = _signature(tensors, constants)
         graph = self._graphs.get(key)
         if graph is not None:
             self._graphs.move_to_end(key)
+            if graph.busy():
+                self.counts["busy"] += 1
+                return run(*tensors)
             self.counts["replays"] += 1
             return graph(tensors)
         seen = self._seen.get(key, 0) + 1
@@ -230,13 +429,17 @@ class InferenceGraphs:
             self.counts["eager"] += 1
             return out
         self._seen.pop(key, None)
-        graph = GraphedCall(run, tensors, self.warmup)
+        if needs_autograd(tensors, params):
+            graph = TrainingGraphedCall(run, tensors, params, self.warmup)
+        else:
+            graph = GraphedCall(run, tensors, self.warmup)
         self._graphs[key] = graph
         self.counts["captures"] += 1
         while len(self._graphs) > self.max_graphs:
             self._graphs.popitem(last=False)
             self.counts["evictions"] += 1
-        return graph.result()
+        return graph(tensors) if isinstance(graph, TrainingGraphedCall) else graph.result()
 
 
-__all__ = ["InferenceGraphs", "GraphedCall", "why_not_graphed", "capturable_device", "capture_context", "CudaGraphRunner"]
+__all__ = ["ModuleGraphs", "GraphedCall", "TrainingGraphedCall", "why_not_graphed", "needs_autograd",
+           "capturable_device", "capture_context", "CudaGraphRunner"]

@@ -15,7 +15,7 @@ from torch import Tensor, nn
 from .dispatch import BACKENDS, BackendChoice, explain_backend
 from .encoding import check_d_rpe
 from .functional import knarpe_attention
-from .graphed import InferenceGraphs, why_not_graphed
+from .graphed import ModuleGraphs, needs_autograd, why_not_graphed
 
 _NO_TENSOR = (type(None), int, float)  # a dist_limit the graph signature takes as a constant
 
@@ -30,11 +30,14 @@ class KnarpeAttention(nn.Module):
         dropout: dropout probability on the attention weights (training only).
         bias: whether the projections have biases.
         backend: "auto", "triton", "native" or "reference" (see ``explain_backend``).
-        cuda_graphs: replay inference calls from CUDA graphs the module captures itself, one per
-            call signature (``knarpe_kernels.graphed``): an eager call is bound by the host, a
-            replay is one launch. Calls with autograd on, on CPU or with dropout stay eager
+        cuda_graphs: replay calls from CUDA graphs the module captures itself, one per call
+            signature (``knarpe_kernels.graphed``): an eager call is bound by the host, a replay
+            is one launch. Inference calls replay one graph; training calls (autograd on) a
+            forward graph inside an autograd node whose backward replays a backward graph.
+            Calls on CPU, under torch.compile or inside another capture stay eager
             (``why_not_graphed``). False (default) keeps every call eager; an int sets how many
-            signatures keep a graph (True: 4).
+            signatures keep graphs (True: 4); ``module.cuda_graphs.training = False`` keeps
+            training calls eager.
     """
 
     def __init__(self, d_model: int, n_head: int, d_rpe: Optional[int] = None, dropout: float = 0.0,
@@ -55,9 +58,9 @@ class KnarpeAttention(nn.Module):
         if not isinstance(cuda_graphs, int) or (not isinstance(cuda_graphs, bool) and cuda_graphs < 1):
             raise ValueError(f"cuda_graphs must be a bool or an int >= 1 (graphs kept), got {cuda_graphs!r}")
         self.dropout, self.backend = dropout, backend
-        self.cuda_graphs: Optional[InferenceGraphs] = None
+        self.cuda_graphs: Optional[ModuleGraphs] = None
         if cuda_graphs:
-            self.cuda_graphs = InferenceGraphs(max_graphs=4 if cuda_graphs is True else int(cuda_graphs))
+            self.cuda_graphs = ModuleGraphs(max_graphs=4 if cuda_graphs is True else int(cuda_graphs))
         self.in_proj_weight = nn.Parameter(torch.empty(3 * d_model, d_model))
         self.out_proj_weight = nn.Parameter(torch.empty(d_model, d_model))
         if bias:
@@ -108,10 +111,11 @@ class KnarpeAttention(nn.Module):
                        dist_limit if isinstance(dist_limit, Tensor) else None,
                        *(knn if knn is not None else (None, None)))
             constant_limit = None if isinstance(dist_limit, Tensor) else dist_limit
-            constants = (k, constant_limit, return_knn, knn is not None, self.backend,
-                         *(None if p is None else (p.data_ptr(), p.dtype) for p in self._weights()))
+            weights = self._weights()
+            constants = (k, constant_limit, return_knn, knn is not None, self.backend, self.training, self.dropout,
+                         *(None if p is None else (p.data_ptr(), p.dtype, p.requires_grad) for p in weights))
             return graphs(_graphable_run(weakref.ref(self), k, constant_limit, return_knn, knn is not None),
-                          tensors, constants)
+                          tensors, constants, weights)
         return self._eager(q, kv, q_pose, kv_pose, k, kv_invalid, q_invalid, dist_limit, knn, return_knn)
 
     def _weights(self):
@@ -130,7 +134,10 @@ class KnarpeAttention(nn.Module):
         if knn is not None and not (isinstance(knn, (tuple, list)) and len(knn) == 2
                                     and all(isinstance(t, Tensor) for t in knn)):
             return False
-        return why_not_graphed(q.device, self.training and self.dropout > 0) is None
+        if why_not_graphed(q.device) is not None:
+            return False
+        tensors = (q, kv, q_pose, kv_pose, kv_invalid, q_invalid, dist_limit if isinstance(dist_limit, Tensor) else None)
+        return self.cuda_graphs.why_not(needs_autograd(tensors, self._weights())) is None
 
     def _eager(self, q, kv, q_pose, kv_pose, k, kv_invalid, q_invalid, dist_limit, knn, return_knn):
         return knarpe_attention(
@@ -149,7 +156,7 @@ class KnarpeAttention(nn.Module):
         else why it runs eagerly."""
         if self.cuda_graphs is None:
             return "the module was built with cuda_graphs=False"
-        return why_not_graphed(q.device, self.training and self.dropout > 0)
+        return why_not_graphed(q.device) or self.cuda_graphs.why_not(needs_autograd((q,), self._weights()))
 
 
 def _graphable_run(module_ref, k, dist_limit, return_knn: bool, has_knn: bool):

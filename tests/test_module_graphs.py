@@ -31,15 +31,15 @@ class ReplayingRunner:
 
     instances = []
 
-    def __init__(self, device, warmup):
-        self.warmup, self.replays, self.warmups = warmup, 0, 0
+    def __init__(self, device, warmup, pool=None):
+        self.warmup, self.replays, self.warmups, self.pool_handle = warmup, 0, 0, pool
         ReplayingRunner.instances.append(self)
 
-    def capture(self, run, context):
+    def capture(self, run, context, warmup_run=None):
         self.run, self.context = run, context
         with context():
             for _ in range(self.warmup):
-                run()
+                (warmup_run or run)()
                 self.warmups += 1
             self.out = run()
         return self.out
@@ -48,8 +48,12 @@ class ReplayingRunner:
         self.replays += 1
         with self.context():
             new = self.run()
-        for static, fresh in zip(pytree.tree_leaves(self.out), pytree.tree_leaves(new)):
-            static.copy_(fresh)
+        with torch.no_grad():
+            for static, fresh in zip(pytree.tree_leaves(self.out), pytree.tree_leaves(new)):
+                static.copy_(fresh)
+
+    def pool(self):
+        return ("pool of", id(self))
 
 
 @pytest.fixture
@@ -64,7 +68,8 @@ def modules(seed, backend="reference", dtype=torch.float64, d_model=D, **kw):
     """A module with graphs and the same weights without, both in eval mode."""
     params = make_params(seed, d_model)
     with_graphs = kk.KnarpeAttention(d_model, H, backend=backend, **kw).to(dtype)
-    plain = kk.KnarpeAttention(d_model, H, backend=backend).to(dtype)
+    kw.pop("cuda_graphs", None)
+    plain = kk.KnarpeAttention(d_model, H, backend=backend, **kw).to(dtype)
     return load_params(with_graphs, params).eval(), load_params(plain, params).eval()
 
 
@@ -93,7 +98,7 @@ def test_second_call_captures_and_later_calls_replay_new_inputs(cpu_graphs):
             want = plain(*args_of(sc), K, **kwargs_of(sc))
             assert torch.equal(out, want), f"call {i} (seed {seed})"
             outs.append(out)
-    assert attn.cuda_graphs.counts == {"eager": 1, "captures": 1, "replays": 2, "evictions": 0}
+    assert attn.cuda_graphs.counts == {"eager": 1, "captures": 1, "replays": 2, "busy": 0, "evictions": 0}
     assert len(cpu_graphs.instances) == 1 and cpu_graphs.instances[0].replays == 3  # capture's + 2 calls
     assert cpu_graphs.instances[0].warmups == attn.cuda_graphs.warmup
     # each call handed back its own copy: the later replays did not overwrite the earlier results
@@ -169,22 +174,22 @@ def test_least_recently_used_graph_goes_first(cpu_graphs):
         for M in (3, 3, 4, 4, 3, 5, 5):  # 5 arrives when 3 was used last: 4 goes
             attn(*args_of(scenes[M]), K, **kwargs_of(scenes[M]))
     graphs = attn.cuda_graphs
-    assert graphs.counts == {"eager": 3, "captures": 3, "replays": 1, "evictions": 1}
+    assert graphs.counts == {"eager": 3, "captures": 3, "replays": 1, "busy": 0, "evictions": 1}
     kept = sorted(key[0][0][0][1] for key in graphs._graphs)  # q's shape [B, M, D]: M
     assert kept == [3, 5]
     graphs.clear()
     assert len(graphs) == 0
 
 
-@pytest.mark.parametrize("why", ["grad", "training-dropout", "graph_mode", "option-off"])
+@pytest.mark.parametrize("why", ["training-off", "graph_mode", "option-off"])
 def test_calls_that_stay_eager(cpu_graphs, why):
     seed = fresh_seed()
-    attn, plain = modules(seed, cuda_graphs=why != "option-off", dropout=0.1 if why == "training-dropout" else 0.0)
+    attn, plain = modules(seed, cuda_graphs=why != "option-off")
     sc = scene(seed, B=1, M=4, N=6)
-    if why == "training-dropout":
-        attn.train()
+    if why == "training-off":
+        attn.cuda_graphs.training = False
     for _ in range(3):
-        if why == "grad":
+        if why == "training-off":
             out = attn(*args_of(sc), K, **kwargs_of(sc))
             assert out.requires_grad
         elif why == "graph_mode":
@@ -198,10 +203,11 @@ def test_calls_that_stay_eager(cpu_graphs, why):
         assert attn.cuda_graphs is None and "cuda_graphs=False" in attn.why_not_graphed(sc["q"])
     else:
         assert attn.cuda_graphs.counts["eager"] == 0 and len(attn.cuda_graphs) == 0
-    with torch.no_grad():
-        reason = attn.why_not_graphed(sc["q"])
-    expect = {"grad": None, "training-dropout": "dropout", "graph_mode": None, "option-off": "cuda_graphs=False"}[why]
+    reason = attn.why_not_graphed(sc["q"])  # autograd on: a training call
+    expect = {"training-off": "training=False", "graph_mode": None, "option-off": "cuda_graphs=False"}[why]
     assert (reason is None) if expect is None else (expect in reason)
+    with torch.no_grad():  # inference calls still go through the graphs with training=False
+        assert (attn.why_not_graphed(sc["q"]) is None) == (why != "option-off")
 
 
 def test_dropout_in_eval_mode_is_graphed(cpu_graphs):
@@ -222,7 +228,7 @@ def test_real_device_rule_on_cpu():
         for _ in range(3):
             attn(*args_of(sc), K, **kwargs_of(sc))
         assert "CUDA graphs capture CUDA work only" in attn.why_not_graphed(sc["q"])
-    assert attn.cuda_graphs.counts == {"eager": 0, "captures": 0, "replays": 0, "evictions": 0}
+    assert attn.cuda_graphs.counts == {"eager": 0, "captures": 0, "replays": 0, "busy": 0, "evictions": 0}
 
 
 def test_weights_updated_in_place_are_read_and_replaced_weights_recapture(cpu_graphs):
@@ -265,7 +271,7 @@ def test_capture_failure_names_the_way_out(cpu_graphs, monkeypatch):
     sc = scene(seed, B=1, M=4, N=6)
 
     class Failing(ReplayingRunner):
-        def capture(self, run, context):
+        def capture(self, run, context, warmup_run=None):
             raise RuntimeError("operation not permitted when stream is capturing")
 
     monkeypatch.setattr(graphed, "new_runner", Failing)
@@ -319,6 +325,198 @@ def test_triton_kernels_replay_through_the_interpreter(cpu_graphs):
 
 
 # ----------------------------------------------------------------------------------------------
+# Training calls: a forward graph inside an autograd node, a backward graph for its backward
+
+
+def training_modules(seed, **kw):
+    """With graphs and without, same weights, both in training mode (dropout 0 unless given)."""
+    attn, plain = modules(seed, cuda_graphs=True, **kw)
+    return attn.train(), plain.train()
+
+
+def leaf_inputs(sc, same=False):
+    """q and kv as fresh leaves that require grad (kv is q for self-attention)."""
+    q = sc["q"].detach().clone().requires_grad_(True)
+    kv = q if same else sc["kv"].detach().clone().requires_grad_(True)
+    return q, kv
+
+
+def grads_of(module):
+    return {n: (None if p.grad is None else p.grad.clone()) for n, p in module.named_parameters()}
+
+
+def assert_same_grads(attn, plain, what, tol=1e-12):
+    got, want = grads_of(attn), grads_of(plain)
+    for name in want:
+        assert (got[name] is None) == (want[name] is None), f"{name}: {what}"
+        if want[name] is not None:
+            assert rel_err(got[name], want[name]) <= tol, f"{name}: {rel_err(got[name], want[name]):.2e} {what}"
+
+
+def test_training_calls_replay_a_forward_and_a_backward_graph(cpu_graphs):
+    seed = fresh_seed()
+    attn, plain = training_modules(seed)
+    for i in range(5):
+        sc = scene(seed + i, B=2, M=5, N=7)
+        g = torch.randn(2, 5, D, generator=generator(seed + 100 + i), dtype=torch.float64)
+        (q1, kv1), (q2, kv2) = leaf_inputs(sc), leaf_inputs(sc)
+        out = attn(q1, kv1, sc["q_pose"], sc["kv_pose"], K, **kwargs_of(sc))
+        want = plain(q2, kv2, sc["q_pose"], sc["kv_pose"], K, **kwargs_of(sc))
+        assert out.requires_grad and torch.equal(out, want), f"call {i} (seed {seed})"
+        (out * g).sum().backward()
+        (want * g).sum().backward()
+        for name, a, b in (("q", q1, q2), ("kv", kv1, kv2)):
+            assert rel_err(a.grad, b.grad) <= 1e-12, f"{name}.grad call {i} (seed {seed})"
+        assert_same_grads(attn, plain, f"accumulated over calls 0..{i} (seed {seed})")  # .grad accumulates
+    assert attn.cuda_graphs.counts == {"eager": 1, "captures": 1, "replays": 3, "busy": 0, "evictions": 0}
+    forward_runner, backward_runner = cpu_graphs.instances
+    assert forward_runner.warmups == attn.cuda_graphs.warmup and backward_runner.warmups == 0
+    assert backward_runner.pool_handle == forward_runner.pool()  # one memory pool for both graphs
+    assert forward_runner.replays == backward_runner.replays == 4  # the capturing call's and 3 more
+
+
+def test_training_self_attention_and_grads_of_the_inputs_only(cpu_graphs):
+    seed = fresh_seed()
+    attn, plain = training_modules(seed)
+    for i in range(4):
+        sc = scene(seed + i, B=1, M=6, N=6)
+        x1, _ = leaf_inputs(sc, same=True)
+        x2, _ = leaf_inputs(sc, same=True)
+        pad = sc["q_invalid"]
+        out = attn(x1, x1, sc["q_pose"], sc["q_pose"], K, kv_invalid=pad, q_invalid=pad)
+        want = plain(x2, x2, sc["q_pose"], sc["q_pose"], K, kv_invalid=pad, q_invalid=pad)
+        (gx1,) = torch.autograd.grad(out.square().sum(), x1)  # the parameters' .grad stay untouched
+        (gx2,) = torch.autograd.grad(want.square().sum(), x2)
+        assert rel_err(gx1, gx2) <= 1e-12, f"call {i} (seed {seed})"
+    assert all(p.grad is None for p in attn.parameters())
+    (graph,) = attn.cuda_graphs._graphs.values()
+    assert isinstance(graph, graphed.TrainingGraphedCall) and graph.grad_slots == [0]
+    assert attn.cuda_graphs.counts["replays"] == 2
+
+
+def test_a_second_call_before_the_backward_runs_eagerly(cpu_graphs):
+    """A module called twice in one forward: the second call cannot replay (the first replay's
+    saved tensors are in the graphs' memory until its backward), so it runs eagerly."""
+    seed = fresh_seed()
+    attn, plain = training_modules(seed)
+    scenes = [scene(seed + i, B=1, M=4, N=6) for i in range(2)]
+
+    def step(module, twice):
+        outs = []
+        for sc in (scenes if twice else scenes[:1]):
+            q, kv = leaf_inputs(sc)
+            outs.append(module(q, kv, sc["q_pose"], sc["kv_pose"], K, **kwargs_of(sc)))
+        sum((o * (j + 1)).sum() for j, o in enumerate(outs)).backward()
+
+    for twice in (False, False, True, True, False):
+        step(attn, twice)
+        step(plain, twice)
+        assert_same_grads(attn, plain, f"twice={twice} (seed {seed})")
+    assert attn.cuda_graphs.counts == {"eager": 1, "captures": 1, "replays": 3, "busy": 2, "evictions": 0}
+
+
+def test_outputs_dropped_without_a_backward_free_the_graphs(cpu_graphs):
+    seed = fresh_seed()
+    attn, _ = training_modules(seed)
+    sc = scene(seed, B=1, M=4, N=6)
+    for _ in range(2):
+        attn(*leaf_inputs(sc), sc["q_pose"], sc["kv_pose"], K, **kwargs_of(sc)).sum().backward()
+    out = attn(*leaf_inputs(sc), sc["q_pose"], sc["kv_pose"], K, **kwargs_of(sc))
+    (graph,) = attn.cuda_graphs._graphs.values()
+    assert graph.busy()
+    del out  # its autograd node goes with it: no backward will come
+    assert not graph.busy()
+    attn(*leaf_inputs(sc), sc["q_pose"], sc["kv_pose"], K, **kwargs_of(sc)).sum().backward()
+    assert attn.cuda_graphs.counts["replays"] == 2 and attn.cuda_graphs.counts["busy"] == 0
+
+
+def test_a_backward_after_a_later_replay_raises(cpu_graphs):
+    """retain_graph=True, the module called again (a replay), then the first graph's second
+    backward: its saved tensors were overwritten, so it raises instead of returning wrong grads."""
+    seed = fresh_seed()
+    attn, _ = training_modules(seed)
+    sc = scene(seed, B=1, M=4, N=6)
+    for _ in range(2):
+        attn(*leaf_inputs(sc), sc["q_pose"], sc["kv_pose"], K, **kwargs_of(sc)).sum().backward()
+    loss = attn(*leaf_inputs(sc), sc["q_pose"], sc["kv_pose"], K, **kwargs_of(sc)).sum()
+    loss.backward(retain_graph=True)
+    attn(*leaf_inputs(sc), sc["q_pose"], sc["kv_pose"], K, **kwargs_of(sc)).sum().backward()
+    with pytest.raises(RuntimeError, match="overwritten"):
+        loss.backward()
+
+
+def test_no_double_backward_through_a_replay(cpu_graphs):
+    seed = fresh_seed()
+    attn, _ = training_modules(seed)
+    sc = scene(seed, B=1, M=4, N=6)
+    for _ in range(2):
+        attn(*leaf_inputs(sc), sc["q_pose"], sc["kv_pose"], K, **kwargs_of(sc)).sum().backward()
+    q, kv = leaf_inputs(sc)
+    out = attn(q, kv, sc["q_pose"], sc["kv_pose"], K, **kwargs_of(sc))
+    (gq,) = torch.autograd.grad(out.square().sum(), q, create_graph=True)
+    with pytest.raises(RuntimeError, match="once_differentiable"):
+        gq.sum().backward()
+
+
+def test_frozen_parameters_get_no_grad_and_their_own_graphs(cpu_graphs):
+    seed = fresh_seed()
+    attn, plain = training_modules(seed)
+    sc = scene(seed, B=1, M=4, N=6)
+    for frozen in (False, False, False, True, True, True):
+        for m in (attn, plain):
+            m.mlp_rpe.requires_grad_(not frozen)
+            m.zero_grad(set_to_none=True)
+        for m in (attn, plain):
+            m(*leaf_inputs(sc), sc["q_pose"], sc["kv_pose"], K, **kwargs_of(sc)).sum().backward()
+        assert_same_grads(attn, plain, f"frozen={frozen} (seed {seed})")
+        assert (attn.mlp_rpe.weight.grad is None) == frozen
+    assert len(attn.cuda_graphs) == 2 and attn.cuda_graphs.counts["replays"] == 2
+
+
+def test_training_dropout_draws_in_every_replay(cpu_graphs):
+    """Attention dropout inside the graphs: each call draws its own mask, the backward uses it.
+    (On the CPU a replay re-runs the call: seeding torch before each pair makes both modules
+    draw the same masks.)"""
+    seed = fresh_seed()
+    attn, plain = training_modules(seed, dropout=0.3)
+    sc = scene(seed, B=2, M=6, N=9)
+    outs = []
+    for i in range(5):
+        torch.manual_seed(seed + i)
+        (q1, kv1) = leaf_inputs(sc)
+        out = attn(q1, kv1, sc["q_pose"], sc["kv_pose"], K, **kwargs_of(sc))
+        torch.manual_seed(seed + i)
+        (q2, kv2) = leaf_inputs(sc)
+        want = plain(q2, kv2, sc["q_pose"], sc["kv_pose"], K, **kwargs_of(sc))
+        out.square().sum().backward()
+        want.square().sum().backward()
+        if i >= 2:  # the capturing call (i = 1) drew in its warm-up runs first
+            assert torch.equal(out, want), f"call {i} (seed {seed})"
+            assert rel_err(q1.grad, q2.grad) <= 1e-12 and rel_err(kv1.grad, kv2.grad) <= 1e-12, f"call {i}"
+        outs.append(out.detach())
+    assert not torch.equal(outs[2], outs[3])  # new masks per call
+    assert attn.cuda_graphs.counts["replays"] == 3
+
+
+@pytest.mark.skipif(os.environ.get("TRITON_INTERPRET") != "1",
+                    reason="the Triton kernels on CPU tensors need TRITON_INTERPRET=1 from the start")
+def test_triton_training_calls_replay_through_the_interpreter(cpu_graphs):
+    seed = fresh_seed()
+    attn, plain = modules(seed, backend="triton", dtype=torch.float32, d_model=32, cuda_graphs=True)
+    attn.train(), plain.train()
+    for i in range(3):
+        sc = scene(seed + i, d_model=32, B=1, M=5, N=9, dtype=torch.float32)
+        (q1, kv1), (q2, kv2) = leaf_inputs(sc), leaf_inputs(sc)
+        out = attn(q1, kv1, sc["q_pose"], sc["kv_pose"], K, **kwargs_of(sc))
+        want = plain(q2, kv2, sc["q_pose"], sc["kv_pose"], K, **kwargs_of(sc))
+        out.square().sum().backward()
+        want.square().sum().backward()
+        assert rel_err(out, want) <= 1e-5 and rel_err(q1.grad, q2.grad) <= 1e-5 and rel_err(kv1.grad, kv2.grad) <= 1e-5
+        assert_same_grads(attn, plain, f"call {i} (seed {seed})", tol=1e-5)
+    assert attn.cuda_graphs.counts["replays"] == 1
+
+
+# ----------------------------------------------------------------------------------------------
 # CUDA: real graphs
 cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 
@@ -349,3 +547,80 @@ def test_gpu_graphs_replay_the_eager_result(dtype):
             m.out_proj_weight.mul_(0.5)
         out, want = attn(*args_of(sc), 19, **kwargs_of(sc)), plain(*args_of(sc), 19, **kwargs_of(sc))
     assert rel_err(out.float(), want.float()) <= tol and attn.cuda_graphs.counts["replays"] == 3
+
+
+def _cuda_scene(seed, B=2, M=37, N=300):
+    dev = torch.device("cuda")
+    sc = scene(seed, d_model=32, B=B, M=M, N=N, dtype=torch.float32)
+    return {k: (v.to(dev, torch.float32) if v.is_floating_point() else v.to(dev)) if torch.is_tensor(v) else v
+            for k, v in sc.items()}
+
+
+@cuda
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32", "bf16-autocast"])
+def test_gpu_training_graphs_give_the_eager_gradients(dtype):
+    """Real forward and backward graphs: outputs, input gradients and accumulated parameter
+    gradients equal the eager module's, call after call, with new inputs each call."""
+    seed = fresh_seed()
+    dev = torch.device("cuda")
+    attn, plain = training_modules(seed, backend="auto", dtype=torch.float32, d_model=32)
+    attn, plain = attn.to(dev), plain.to(dev)
+    ctx = (torch.autocast("cuda", dtype=dtype) if dtype != torch.float32 else torch.autocast("cuda", enabled=False))
+    tol = 1e-5 if dtype == torch.float32 else 1e-2
+    for i in range(4):
+        sc = _cuda_scene(seed + i)
+        (q1, kv1), (q2, kv2) = leaf_inputs(sc), leaf_inputs(sc)
+        with ctx:
+            out = attn(q1, kv1, sc["q_pose"], sc["kv_pose"], 19, **kwargs_of(sc))
+            want = plain(q2, kv2, sc["q_pose"], sc["kv_pose"], 19, **kwargs_of(sc))
+        g = torch.randn_like(want.float())
+        (out.float() * g).sum().backward()
+        (want.float() * g).sum().backward()
+        assert torch.isfinite(out).all() and rel_err(out.float(), want.float()) <= tol, f"call {i} (seed {seed})"
+        assert rel_err(q1.grad, q2.grad) <= tol and rel_err(kv1.grad, kv2.grad) <= tol, f"call {i} (seed {seed})"
+        assert_same_grads(attn, plain, f"call {i} (seed {seed})", tol=tol)
+    assert attn.cuda_graphs.counts == {"eager": 1, "captures": 1, "replays": 2, "busy": 0, "evictions": 0}
+
+
+@cuda
+def test_gpu_training_busy_graphs_run_eagerly_and_a_retained_backward_works():
+    """Two forwards before their backwards: the second runs eagerly (the graph's saved tensors
+    belong to the first). A retained graph's second backward, with no replay in between,
+    gives the same gradients again."""
+    seed = fresh_seed()
+    dev = torch.device("cuda")
+    attn, plain = training_modules(seed, backend="auto", dtype=torch.float32, d_model=32)
+    attn, plain = attn.to(dev), plain.to(dev)
+    sc = _cuda_scene(seed)
+    for _ in range(2):
+        attn(*leaf_inputs(sc), sc["q_pose"], sc["kv_pose"], 19, **kwargs_of(sc)).sum().backward()
+    (q1, kv1), (q2, kv2) = leaf_inputs(sc), leaf_inputs(sc)
+    first = attn(q1, kv1, sc["q_pose"], sc["kv_pose"], 19, **kwargs_of(sc))
+    second = attn(q2, kv2, sc["q_pose"], sc["kv_pose"], 19, **kwargs_of(sc))
+    assert attn.cuda_graphs.counts["busy"] == 1
+    assert rel_err(first, second) <= 1e-5
+    first.square().sum().backward(retain_graph=True)
+    once = (q1.grad.clone(), kv1.grad.clone())
+    q1.grad = kv1.grad = None
+    first.square().sum().backward()
+    assert torch.equal(q1.grad, once[0]) and torch.equal(kv1.grad, once[1])
+    second.square().sum().backward()
+    assert rel_err(q2.grad, once[0]) <= 1e-5 and rel_err(kv2.grad, once[1]) <= 1e-5
+
+
+@cuda
+def test_gpu_training_dropout_draws_new_masks_in_each_replay():
+    seed = fresh_seed()
+    dev = torch.device("cuda")
+    attn, _ = training_modules(seed, backend="auto", dtype=torch.float32, d_model=32, dropout=0.3)
+    attn = attn.to(dev)
+    sc = _cuda_scene(seed)
+    outs = []
+    for _ in range(5):
+        q, kv = leaf_inputs(sc)
+        out = attn(q, kv, sc["q_pose"], sc["kv_pose"], 19, **kwargs_of(sc))
+        out.square().sum().backward()
+        assert torch.isfinite(out).all() and torch.isfinite(q.grad).all() and torch.isfinite(kv.grad).all()
+        outs.append(out.detach())
+    assert attn.cuda_graphs.counts["replays"] == 3
+    assert not torch.equal(outs[2], outs[3]) and not torch.equal(outs[3], outs[4])

@@ -189,7 +189,9 @@ def _static_inputs(tensors: Sequence[Optional[Tensor]], keep_requires_grad: bool
 def _capture_failed(what: str, exc: Exception) -> RuntimeError:
     return RuntimeError(
         f"capturing this {what} call in a CUDA graph failed ({type(exc).__name__}: {exc}); its eager calls ran. "
-        f"Construct the module with cuda_graphs=False to keep every call eager, and please report the shapes")
+        f"Construct the module with cuda_graphs=False to keep every call eager, and please report the shapes. "
+        f"A failed capture can leave this process's CUDA state unusable (torch keeps its random number generator "
+        f"in capture mode): restart the process rather than continue")
 
 
 class GraphedCall:
@@ -249,12 +251,21 @@ class TrainingGraphedCall:
         statics = self.static_inputs
         self.grad_slots = [i for i in self.copy_slots if statics[i].requires_grad]
         self.params = [p for p in params if p is not None and p.requires_grad]
-        targets = [statics[i] for i in self.grad_slots] + self.params
+        # The captured run differentiates aliases of the trainable parameters (same storage, so
+        # in-place updates are read; leaves of their own): a parameter's AccumulateGrad node
+        # kept alive by the caller's earlier graph (a loss held for logging) carries the stream it
+        # was made on, and the backward capture would sync with it ("legacy stream depends on a
+        # capturing stream"). The aliases' nodes are made in the capture, on its stream.
+        weights = tuple(None if p is None else (p.detach().requires_grad_(True) if p.requires_grad else p)
+                        for p in params)
+        targets = [statics[i] for i in self.grad_slots] + [
+            w for w, p in zip(weights, params) if p is not None and p.requires_grad]
         self.generation, self.pending = 0, None
         state: Dict[str, Any] = {}
 
         def forward():
-            out = run(*statics)
+            state.pop("outputs", None)  # the last warm-up's graph goes first (its nodes' streams)
+            out = run(*statics, weights=weights) if params else run(*statics)
             state["outputs"] = [t for t in pytree.tree_leaves(out) if isinstance(t, Tensor) and t.requires_grad]
             return out
 

@@ -139,11 +139,12 @@ class KnarpeAttention(nn.Module):
         tensors = (q, kv, q_pose, kv_pose, kv_invalid, q_invalid, dist_limit if isinstance(dist_limit, Tensor) else None)
         return self.cuda_graphs.why_not(needs_autograd(tensors, self._weights())) is None
 
-    def _eager(self, q, kv, q_pose, kv_pose, k, kv_invalid, q_invalid, dist_limit, knn, return_knn):
+    def _eager(self, q, kv, q_pose, kv_pose, k, kv_invalid, q_invalid, dist_limit, knn, return_knn, weights=None):
+        # weights: stand-ins for ``_weights()`` (a training capture differentiates aliases of them)
+        w_in, b_in, w_out, b_out, w_rpe, b_rpe = self._weights() if weights is None else weights
         return knarpe_attention(
-            q, kv, q_pose, kv_pose, k, in_proj_weight=self.in_proj_weight, in_proj_bias=self.in_proj_bias,
-            out_proj_weight=self.out_proj_weight, out_proj_bias=self.out_proj_bias,
-            rpe_weight=self.mlp_rpe.weight, rpe_bias=self.mlp_rpe.bias, n_head=self.n_head,
+            q, kv, q_pose, kv_pose, k, in_proj_weight=w_in, in_proj_bias=b_in,
+            out_proj_weight=w_out, out_proj_bias=b_out, rpe_weight=w_rpe, rpe_bias=b_rpe, n_head=self.n_head,
             kv_invalid=kv_invalid, q_invalid=q_invalid, dist_limit=dist_limit, knn=knn, return_knn=return_knn,
             dropout_p=self.dropout, training=self.training, backend=self.backend)
 
@@ -163,11 +164,11 @@ def _graphable_run(module_ref, k, dist_limit, return_knn: bool, has_knn: bool):
     """The call a graph captures, over the graph's tensor arguments; holds the module weakly (the
     module holds its graphs)."""
 
-    def run(q, kv, q_pose, kv_pose, kv_invalid, q_invalid, limit_tensor, knn_idx, knn_masked):
+    def run(q, kv, q_pose, kv_pose, kv_invalid, q_invalid, limit_tensor, knn_idx, knn_masked, weights=None):
         module = module_ref()
         if module is None:
             raise RuntimeError("the KnarpeAttention module of this graph was freed")
         limit = limit_tensor if limit_tensor is not None else dist_limit
         return module._eager(q, kv, q_pose, kv_pose, k, kv_invalid, q_invalid, limit,
-                             (knn_idx, knn_masked) if has_knn else None, return_knn)
+                             (knn_idx, knn_masked) if has_knn else None, return_knn, weights)
     return run

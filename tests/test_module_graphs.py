@@ -394,6 +394,53 @@ def test_training_self_attention_and_grads_of_the_inputs_only(cpu_graphs):
     assert attn.cuda_graphs.counts["replays"] == 2
 
 
+def accumulate_grad_leaves(outputs):
+    """The leaves whose AccumulateGrad nodes the outputs' autograd graph reaches."""
+    leaves, seen = [], set()
+    stack = [o.grad_fn for o in outputs if o.grad_fn is not None]
+    while stack:
+        node = stack.pop()
+        if node is None or id(node) in seen:
+            continue
+        seen.add(id(node))
+        if hasattr(node, "variable"):
+            leaves.append(node.variable)
+        stack.extend(next_node for next_node, _ in node.next_functions)
+    return leaves
+
+
+def test_training_graphs_differentiate_aliases_of_the_parameters(cpu_graphs):
+    """The caller keeps the previous step's outputs (and so its autograd graph and the parameters'
+    AccumulateGrad nodes) alive while the next call captures, and an optimizer updates the
+    weights in place between steps: every step still equals the plain module's, and the captured
+    graph reaches aliases of the parameters (same storage), never the parameters' own nodes (on
+    CUDA those carry the stream of the eager call that made them, and the backward capture failed
+    on it: session 44)."""
+    seed = fresh_seed()
+    attn, plain = training_modules(seed)
+    optimizers = [torch.optim.SGD(m.parameters(), lr=0.05) for m in (attn, plain)]
+    held = []
+    for i in range(5):
+        sc = scene(seed + i, B=2, M=5, N=7)
+        (q1, kv1), (q2, kv2) = leaf_inputs(sc), leaf_inputs(sc)
+        out = attn(q1, kv1, sc["q_pose"], sc["kv_pose"], K, **kwargs_of(sc))
+        want = plain(q2, kv2, sc["q_pose"], sc["kv_pose"], K, **kwargs_of(sc))
+        assert torch.equal(out, want), f"call {i} (seed {seed})"
+        out.square().sum().backward()
+        want.square().sum().backward()
+        assert rel_err(q1.grad, q2.grad) <= 1e-12 and rel_err(kv1.grad, kv2.grad) <= 1e-12, f"call {i}"
+        assert_same_grads(attn, plain, f"call {i} (seed {seed})")
+        for opt in optimizers:
+            opt.step()
+            opt.zero_grad(set_to_none=True)
+        held.append((out, want))  # kept, as a loss kept for logging keeps its graph
+    assert attn.cuda_graphs.counts["replays"] == 3
+    captured = accumulate_grad_leaves(pytree.tree_leaves(cpu_graphs.instances[0].out))
+    params = list(attn.parameters())
+    assert not any(leaf is p for leaf in captured for p in params)
+    assert {p.data_ptr() for p in params} <= {leaf.data_ptr() for leaf in captured}
+
+
 def test_a_second_call_before_the_backward_runs_eagerly(cpu_graphs):
     """A module called twice in one forward: the second call cannot replay (the first replay's
     saved tensors are in the graphs' memory until its backward), so it runs eagerly."""
@@ -567,6 +614,7 @@ def test_gpu_training_graphs_give_the_eager_gradients(dtype):
     attn, plain = attn.to(dev), plain.to(dev)
     ctx = (torch.autocast("cuda", dtype=dtype) if dtype != torch.float32 else torch.autocast("cuda", enabled=False))
     tol = 1e-5 if dtype == torch.float32 else 1e-2
+    held = []
     for i in range(4):
         sc = _cuda_scene(seed + i)
         (q1, kv1), (q2, kv2) = leaf_inputs(sc), leaf_inputs(sc)
@@ -579,6 +627,8 @@ def test_gpu_training_graphs_give_the_eager_gradients(dtype):
         assert torch.isfinite(out).all() and rel_err(out.float(), want.float()) <= tol, f"call {i} (seed {seed})"
         assert rel_err(q1.grad, q2.grad) <= tol and rel_err(kv1.grad, kv2.grad) <= tol, f"call {i} (seed {seed})"
         assert_same_grads(attn, plain, f"call {i} (seed {seed})", tol=tol)
+        # the previous call's outputs stay alive during the capture (they failed it in session 44)
+        held.append((out, want))
     assert attn.cuda_graphs.counts == {"eager": 1, "captures": 1, "replays": 2, "busy": 0, "evictions": 0}
 
 
@@ -603,7 +653,8 @@ def test_gpu_training_busy_graphs_run_eagerly_and_a_retained_backward_works():
     once = (q1.grad.clone(), kv1.grad.clone())
     q1.grad = kv1.grad = None
     first.square().sum().backward()
-    assert torch.equal(q1.grad, once[0]) and torch.equal(kv1.grad, once[1])
+    # the same graph again, not bitwise: the kv gradients are summed with atomics
+    assert rel_err(q1.grad, once[0]) <= 1e-6 and rel_err(kv1.grad, once[1]) <= 1e-6
     second.square().sum().backward()
     assert rel_err(q2.grad, once[0]) <= 1e-5 and rel_err(kv2.grad, once[1]) <= 1e-5
 

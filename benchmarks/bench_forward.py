@@ -432,6 +432,32 @@ def bench(ctx: Ctx, fn: Callable[[], object], warmup_ms: Optional[float] = None,
     return {"ms": statistics.median(times), "p20_ms": q(0.2), "p80_ms": q(0.8), "n_runs": len(times)}
 
 
+def _b2b_calls(ctx: Ctx) -> int:
+    return 50 if ctx.is_cuda else 2  # CPU: a smoke run of the code path
+
+
+def back_to_back_ms(ctx: Ctx, fn: Callable[[], object], calls: int = 50) -> float:
+    """ms per call over ``calls`` consecutive calls with nothing between them (CUDA: events around
+    the whole loop, one sync at its end). ``do_bench`` flushes L2 before each call and times it
+    alone, so the host's latency before a call's first kernel counts in its median; in a loop of
+    calls (a training step's layers) the host runs ahead of the GPU and only throughput counts.
+    The two together say whether a graphed call is bound by its launch latency or by its work."""
+    fn()
+    sync(ctx)
+    if ctx.is_cuda:
+        start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+        start.record()
+        for _ in range(calls):
+            fn()
+        end.record()
+        end.synchronize()
+        return start.elapsed_time(end) / calls
+    t0 = time.perf_counter()
+    for _ in range(calls):
+        fn()
+    return (time.perf_counter() - t0) * 1e3 / calls
+
+
 def peak_extra_mib(ctx: Ctx, fn: Callable[[], object]) -> Optional[float]:
     """Extra device memory of one call: peak allocated minus allocated before (MiB)."""
     if not ctx.is_cuda:
@@ -763,6 +789,7 @@ def _forward_module_graphs(ctx: Ctx, call: Call, extra: Dict) -> Dict:
     row = {"status": "ok", "first_call_s": first_call(ctx, fn), "capture_s": first_call(ctx, fn), **extra}
     row["graph_reserved_mib"] = (torch.cuda.memory_reserved() - reserved) / 2**20
     row.update(bench(ctx, fn))
+    row["back_to_back_ms"] = back_to_back_ms(ctx, fn, _b2b_calls(ctx))
     row["peak_mib"] = peak_extra_mib(ctx, fn)
     row["graph_counts"] = dict(call.mod_graphs.cuda_graphs.counts)
     return row
@@ -838,6 +865,7 @@ def _forward_graph(ctx: Ctx, call: Call, impl: str = "triton-fused") -> Dict:
     row = {"status": "ok", "backend": "triton" if impl.startswith("triton") else "reference",
            "derived_pins": len(graph.derived_pins)}
     row.update(bench(ctx, graph.refresh_and_replay))
+    row["back_to_back_ms"] = back_to_back_ms(ctx, graph.refresh_and_replay, _b2b_calls(ctx))
     return row
 
 

@@ -1121,6 +1121,8 @@ def forward_summary(rows: List[Dict], checks: List[Dict]) -> List[Dict]:
         t.update(ref_eager_ms=eager, ref_compiled_ms=comp, triton_ms=ms("triton-fused"),
                  triton_preknn_ms=ms("triton-preknn"), triton_graph_ms=ms("triton-graph"),
                  ref_graph_ms=ms("ref-graph"), module_graphs_ms=ms("triton-module-graphs"),
+                 module_graphs_b2b_ms=(t["impl"].get("triton-module-graphs") or {}).get("back_to_back_ms")
+                 if ms("triton-module-graphs") else None,
                  eager_over_module_graphs=eager / ms("triton-module-graphs")
                  if eager and ms("triton-module-graphs") else None,
                  compiled_over_module_graphs=comp / ms("triton-module-graphs")
@@ -1217,7 +1219,7 @@ def render_summary(out: Path, slug: str, phase_time: Dict, total_s: float) -> st
     if bwd:
         L.append("-" * 100)
         L.append("FWD+BWD (ms)                  variant        ref-eager  ref-comp   triton  tri-det  eager/tri  "
-                 "ref-gr  tri-gr  gr r/t  mod-gr  e/mod  MiB ref/tri  note")
+                 "ref-gr  tri-gr  gr r/t  mod-gr  e/mod  b2b tri/mod  MiB ref/tri  note")
         by = {}
         for r in bwd:
             by.setdefault((r.get("case"), r.get("variant")), {})[r.get("impl")] = r
@@ -1242,6 +1244,7 @@ def render_summary(out: Path, slug: str, phase_time: Dict, total_s: float) -> st
                      f"{_f(g('ref-graph') / g('triton-graph') if g('ref-graph') and g('triton-graph') else None, '{:.1f}x'):>6s}  "
                      f"{_f(g('triton-module-graphs')):>6s}  "
                      f"{_f(e / g('triton-module-graphs') if e and g('triton-module-graphs') else None, '{:.1f}x'):>5s}  "
+                     f"{_f(g('triton-graph', 'back_to_back_ms')):>5s}/{_f(g('triton-module-graphs', 'back_to_back_ms')):<5s}  "
                      f"{_f(g('ref-eager', 'peak_mib'), '{:.0f}'):>5s}/"
                      f"{_f(g('triton', 'peak_mib'), '{:.0f}'):<5s} {note}")
 
@@ -1279,9 +1282,9 @@ def render_summary(out: Path, slug: str, phase_time: Dict, total_s: float) -> st
     if summ:
         L.append("-" * 100)
         L.append("FORWARD (ms, median)  ref = dense topk + reference; tri = triton fused (p: pre-selected knn); "
-                 "modgr = tri on KnarpeAttention(cuda_graphs=True); %floor = floor/tri")
+                 "modgr = tri on KnarpeAttention(cuda_graphs=True), mg b2b its calls back to back; %floor = floor/tri")
         L.append(f"  {'case':20s} {'dtype':13s} {'ref':>7s} {'comp':>7s} {'tri':>7s} {'preknn':>7s} {'graph':>7s} "
-                 f"{'refgr':>7s} {'modgr':>7s} {'ref/tri':>7s} {'cmp/tri':>7s} {'ref/mg':>7s} {'mem x':>6s} "
+                 f"{'refgr':>7s} {'modgr':>7s} {'mg b2b':>7s} {'ref/tri':>7s} {'cmp/tri':>7s} {'ref/mg':>7s} {'mem x':>6s} "
                  f"{'%floor':>6s} {'max err':>8s}")
         for t in summ:
             if not t.get("headline") and t["variant"] != "bf16-autocast":
@@ -1297,7 +1300,7 @@ def render_summary(out: Path, slug: str, phase_time: Dict, total_s: float) -> st
             L.append(f"  {t['case'][:20]:20s} {t['variant']:13s} {_f(t.get('ref_eager_ms')):>7s} "
                      f"{_f(t.get('ref_compiled_ms')):>7s} {tri_s:>7s} {_f(t.get('triton_preknn_ms')):>7s} "
                      f"{_f(t.get('triton_graph_ms')):>7s} {_f(t.get('ref_graph_ms')):>7s} "
-                     f"{_f(t.get('module_graphs_ms')):>7s} "
+                     f"{_f(t.get('module_graphs_ms')):>7s} {_f(t.get('module_graphs_b2b_ms')):>7s} "
                      f"{_f(t.get('eager_over_triton'), '{:.1f}x') + p:>7s} "
                      f"{_f(t.get('compiled_over_triton'), '{:.1f}x') + (p if t.get('compiled_over_triton') else ''):>7s} "
                      f"{_f(t.get('eager_over_module_graphs'), '{:.1f}x'):>7s} "

@@ -91,6 +91,70 @@ def hptr_rows(iters: int) -> List[Dict]:
     return [offline, step]
 
 
+class _NoReplayRunner:
+    """A graph runner whose capture runs the call (warm-ups included) and whose replay does
+    nothing: what is left of a replayed call is its host work."""
+
+    def __init__(self, device, warmup, pool=None):
+        self.warmup = warmup
+
+    def capture(self, run, context, warmup_run=None):
+        with context():
+            for _ in range(self.warmup):
+                (warmup_run or run)()
+            return run()
+
+    def replay(self):
+        pass
+
+    def pool(self):
+        return None
+
+
+def module_graph_rows(iters: int) -> List[Dict]:
+    """Host time of calls replayed by ``KnarpeAttention(cuda_graphs=True)`` (the runner's replay a
+    no-op): the signature, the copies in, the autograd node, the copies out; training: forward and
+    ``autograd.grad`` of the inputs and parameters (the backward graph's copies and clones)."""
+    from benchmarks import cases as C
+    from knarpe_kernels import graphed
+
+    saved = graphed.capturable_device, graphed.new_runner
+    graphed.capturable_device, graphed.new_runner = (lambda device: None), _NoReplayRunner
+    rows = []
+    try:
+        for name in ("intra-map B=1", "anchor-to-all B=1"):
+            case = C.tiny(C.find_case(name))
+            scene = C.make_scene(case, device="cpu", seed=0)
+            module = C.make_module(case, device="cpu", seed=0, backend="triton")
+            module.cuda_graphs = graphed.ModuleGraphs()
+            q = scene["q"].detach().clone().requires_grad_(True)
+            kv = scene["kv"].detach().clone().requires_grad_(True)
+            leaves = [q, kv, *module.parameters()]
+
+            def call(q, kv):
+                return module(q, kv, scene["q_pose"], scene["kv_pose"], case.k, kv_invalid=scene["kv_invalid"])
+
+            def inference():
+                with torch.no_grad():
+                    return call(scene["q"], scene["kv"])
+
+            def training():
+                return torch.autograd.grad(call(q, kv).sum(), leaves)
+
+            row = {"what": f"{name} (tiny) through the module's graphs"}
+            module.eval()
+            row["inference"] = per_call_us(inference, iters)
+            module.train()
+            row["training"] = per_call_us(training, iters)
+            counts = module.cuda_graphs.counts
+            if counts["captures"] != 2 or counts["busy"]:
+                raise RuntimeError(f"{name}: the timed calls did not all replay: {counts}")
+            rows.append(row)
+    finally:
+        graphed.capturable_device, graphed.new_runner = saved
+    return rows
+
+
 _VIEW_OPS = frozenset((
     "view", "_unsafe_view", "expand", "transpose", "permute", "t", "slice", "select", "unsqueeze", "squeeze",
     "as_strided", "alias", "detach", "split", "unbind", "chunk", "empty", "empty_like", "empty_strided", "reshape",
@@ -257,6 +321,9 @@ def main(argv=None) -> int:
     p.add_argument("--count-launches", action="store_true",
                    help="only count the kernel launches of one HPTR streaming step (both backends, fp32/bf16, "
                         "eager and as captured) and of one fp32 training step")
+    p.add_argument("--module-graphs", action="store_true",
+                   help="only the host time of calls replayed by KnarpeAttention(cuda_graphs=True), inference and "
+                        "training (the replay itself a no-op)")
     p.add_argument("--profile", default=None, metavar="CASE", choices=[c.name for c in C.CASES],
                    help="cProfile one layer case (by name)")
     args = p.parse_args(argv)
@@ -283,6 +350,13 @@ def main(argv=None) -> int:
             f, b = r["forward"], r["backward"]
             print(f"  {backend:10s} {f['launches']:8d} {f['aten']:6d} {f['triton']:8d} {b['launches']:9d} "
                   f"{b['aten']:6d} {b['triton']:8d}")
+        return 0
+    if args.module_graphs:
+        print(f"host time per call replayed from the module's graphs, replay stubbed "
+              f"({torch.get_num_threads()} thread(s), torch {torch.__version__}):")
+        print(f"  {'call':52s} {'inference us':>12s} {'training us':>12s}")
+        for r in module_graph_rows(args.iters):
+            print(f"  {r['what']:52s} {r['inference']:12.0f} {r['training']:12.0f}")
         return 0
     rows = layer_rows(args.iters) + ([] if args.no_hptr else hptr_rows(args.iters))
     print(f"host time per eager inference call, kernels stubbed ({torch.get_num_threads()} thread(s), "

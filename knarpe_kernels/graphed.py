@@ -152,11 +152,13 @@ def needs_autograd(tensors: Sequence[Optional[Tensor]], params: Sequence[Optiona
 
 
 def _signature(tensors: Sequence[Optional[Tensor]], constants: Tuple) -> Tuple:
-    ids = [None if t is None else id(t) for t in tensors]
-    layout = tuple(None if t is None else (t.shape, t.stride(), t.dtype, t.device, t.requires_grad) for t in tensors)
-    aliases = tuple(None if i is None else ids.index(i) for i in ids)
-    autocast = (torch.get_autocast_dtype("cuda") if torch.is_autocast_enabled("cuda") else None)
-    return (layout, aliases, constants, autocast, torch.backends.cuda.matmul.allow_tf32, torch.is_grad_enabled(),
+    # one pass (every call computes it: its host time is part of a replay's); each tensor's entry
+    # ends with the slot of its first occurrence (aliases: ``q is kv``)
+    firsts: Dict[int, int] = {}
+    layout = tuple(None if t is None else
+                   (t.shape, t.stride(), t.dtype, t.device, t.requires_grad, firsts.setdefault(id(t), i))
+                   for i, t in enumerate(tensors))
+    return (layout, constants, _autocast_dtype(), torch.backends.cuda.matmul.allow_tf32, torch.is_grad_enabled(),
             torch.are_deterministic_algorithms_enabled())
 
 

@@ -106,12 +106,13 @@ class KnarpeAttention(nn.Module):
             selection when ``return_knn``.
         """
         graphs = self.cuda_graphs
-        if graphs is not None and self._graphable(q, kv, q_pose, kv_pose, k, kv_invalid, q_invalid, dist_limit, knn):
+        weights = None if graphs is None else self._weights()
+        if graphs is not None and self._graphable(q, kv, q_pose, kv_pose, k, kv_invalid, q_invalid, dist_limit, knn,
+                                                  weights):
             tensors = (q, kv, q_pose, kv_pose, kv_invalid, q_invalid,
                        dist_limit if isinstance(dist_limit, Tensor) else None,
                        *(knn if knn is not None else (None, None)))
             constant_limit = None if isinstance(dist_limit, Tensor) else dist_limit
-            weights = self._weights()
             constants = (k, constant_limit, return_knn, knn is not None, self.backend, self.training, self.dropout,
                          *(None if p is None else (p.data_ptr(), p.dtype, p.requires_grad) for p in weights))
             return graphs(_graphable_run(weakref.ref(self), k, constant_limit, return_knn, knn is not None),
@@ -122,7 +123,7 @@ class KnarpeAttention(nn.Module):
         return (self.in_proj_weight, self.in_proj_bias, self.out_proj_weight, self.out_proj_bias,
                 self.mlp_rpe.weight, self.mlp_rpe.bias)
 
-    def _graphable(self, q, kv, q_pose, kv_pose, k, kv_invalid, q_invalid, dist_limit, knn) -> bool:
+    def _graphable(self, q, kv, q_pose, kv_pose, k, kv_invalid, q_invalid, dist_limit, knn, weights) -> bool:
         """Whether this call may go through the graphs: well-formed enough to have a signature
         (anything else runs eagerly, where the checks name what is wrong) and ``why_not_graphed``."""
         if not all(isinstance(t, Tensor) for t in (q, kv, q_pose, kv_pose)):
@@ -137,7 +138,7 @@ class KnarpeAttention(nn.Module):
         if why_not_graphed(q.device) is not None:
             return False
         tensors = (q, kv, q_pose, kv_pose, kv_invalid, q_invalid, dist_limit if isinstance(dist_limit, Tensor) else None)
-        return self.cuda_graphs.why_not(needs_autograd(tensors, self._weights())) is None
+        return self.cuda_graphs.why_not(needs_autograd(tensors, weights)) is None
 
     def _eager(self, q, kv, q_pose, kv_pose, k, kv_invalid, q_invalid, dist_limit, knn, return_knn, weights=None):
         # weights: stand-ins for ``_weights()`` (a training capture differentiates aliases of them)

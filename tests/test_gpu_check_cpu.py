@@ -73,6 +73,15 @@ def test_host_time_script_runs():
     assert len(rows) == 6, proc.stdout
 
 
+def test_host_time_of_module_graph_replays():
+    """host_time.py --module-graphs: every timed call replayed (the script checks the counts)."""
+    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "host_time.py"), "--module-graphs", "--iters", "2"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    rows = [ln for ln in proc.stdout.splitlines() if "through the module's graphs" in ln]
+    assert len(rows) == 2 and all(ln.split()[-1].isdigit() and ln.split()[-2].isdigit() for ln in rows), proc.stdout
+
+
 def test_eager_host_script_writes_a_row_per_case_pass_and_backend(tmp_path):
     """benchmarks/eager_host.py (an eager call's host time on the GPU machine) runs end to end
     on the CPU through the interpreter (--smoke): both passes, both backends, v24's eager training
@@ -278,6 +287,31 @@ def test_summary_counts_budget_cut_items_as_not_finished(tmp_path, monkeypatch):
     assert "1 whole-item errors" in text
     assert "FAIL random 4" in text and "FAIL random 3" not in text
     assert "not finished (the phase's budget): random 3" in text
+
+
+def test_back_to_back_timing_runs_the_calls_and_the_summary_shows_it(tmp_path, monkeypatch):
+    """``back_to_back_ms``: a warm-up call, then the timed calls in a row; the backward table shows
+    the caller's graph and the module's graphs back to back beside do_bench's medians."""
+    import argparse
+
+    monkeypatch.syspath_prepend(str(ROOT))
+    from benchmarks.bench_forward import Ctx, back_to_back_ms
+    from benchmarks.gpu_check import render_summary
+
+    args = argparse.Namespace(device="cpu", quick=True, out=str(tmp_path), slug="cpu", deadline=None,
+                              warmup_ms=1, rep_ms=1)
+    calls = []
+    ms = back_to_back_ms(Ctx(args, "backward"), lambda: calls.append(1), calls=7)
+    assert len(calls) == 8 and ms >= 0.0
+    base = {"kind": "backward", "case": "intra-map B=3", "variant": "bf16-autocast", "status": "ok"}
+    rows = [{**base, "impl": "ref-eager", "ms": 10.0, "peak_mib": 900.0},
+            {**base, "impl": "triton", "ms": 8.0, "peak_mib": 60.0},
+            {**base, "impl": "triton-graph", "ms": 0.664, "back_to_back_ms": 0.651},
+            {**base, "impl": "triton-module-graphs", "ms": 0.833, "back_to_back_ms": 0.702}]
+    (tmp_path / "cpu-backward.json").write_text(json.dumps({"meta": {}, "rows": rows}))
+    text = render_summary(tmp_path, "cpu", {}, 1.0)
+    line = next(ln for ln in text.splitlines() if ln.strip().startswith("intra-map B=3"))
+    assert "0.833" in line and "12.0x" in line and "0.651/0.702" in line
 
 
 def test_gpu_ab_script_runs_every_part_in_order(tmp_path):

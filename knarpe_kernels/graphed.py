@@ -48,7 +48,9 @@ step, ``copy_``): the graph reads their storage, and the weight-derived tensors 
 pins are recomputed first (``knarpe_kernels.derived``). A parameter replaced or moved (``.to()``)
 changes the signature: the next calls capture anew. Environment settings read at capture
 (``KNARPE_*`` variables) are frozen into the graph. Not for concurrent calls from several threads
-or streams on one module: one graph has one set of static inputs.
+or streams on one module: one graph has one set of static inputs. Captures run in
+``capture_error_mode="thread_local"`` (:data:`CAPTURE_ERROR_MODE`): other threads may use CUDA
+meanwhile (a DataLoader's pin-memory thread).
 """
 
 from __future__ import annotations
@@ -89,6 +91,15 @@ def capture_context(autocast_dtype: Optional[torch.dtype], pins: Optional[Derive
         yield
 
 
+# The module captures lazily, in the middle of a user's loop, where other threads use CUDA too: a
+# DataLoader's pin-memory thread calls cudaHostAlloc for every new pinned batch. Under the default
+# "global" mode any thread's unsafe call during a capture invalidates it (and the error surfaces in
+# that thread, which then fails the next batch fetch); "thread_local" restricts only the capturing
+# thread. Other threads' work is not captured either way (capture follows the stream), and the
+# allocator sends only the capture stream's allocations to the graph's pool.
+CAPTURE_ERROR_MODE = "thread_local"
+
+
 class CudaGraphRunner:
     """Side-stream warm-up, capture, replay (``torch.cuda.CUDAGraph``); CPU tests replace it."""
 
@@ -109,7 +120,8 @@ class CudaGraphRunner:
             torch.cuda.current_stream().wait_stream(side)
             torch.cuda.synchronize()
             graph = torch.cuda.CUDAGraph()
-            with gc_paused(), torch.cuda.graph(graph, pool=self.pool_handle), context():
+            with gc_paused(), torch.cuda.graph(graph, pool=self.pool_handle, capture_error_mode=CAPTURE_ERROR_MODE), \
+                    context():
                 out = run()
             self.graph = graph
             return out

@@ -10,6 +10,7 @@ capture real graphs (and run the Triton kernels in them).
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import os
 import pickle
@@ -279,6 +280,43 @@ def test_capture_failure_names_the_way_out(cpu_graphs, monkeypatch):
         attn(*args_of(sc), K, **kwargs_of(sc))
         with pytest.raises(RuntimeError, match="cuda_graphs=False"):
             attn(*args_of(sc), K, **kwargs_of(sc))
+
+
+def test_the_cuda_runner_captures_in_thread_local_mode(monkeypatch):
+    """CudaGraphRunner's order of work with torch.cuda faked: warm-ups on a side stream, a sync,
+    then the capture, in "thread_local" mode (another thread's CUDA calls, a DataLoader's
+    pin-memory thread allocating pinned batches, must not invalidate a capture the module takes in
+    the middle of a loop), with the pool it was given."""
+    events = []
+
+    class FakeStream:
+        def wait_stream(self, other):
+            events.append("wait")
+
+    @contextlib.contextmanager
+    def fake_graph(graph, pool=None, stream=None, capture_error_mode="global"):
+        events.append(("capture", pool, capture_error_mode))
+        yield
+
+    class FakeGraph:
+        def replay(self):
+            events.append("replay")
+
+    cuda = torch.cuda
+    monkeypatch.setattr(cuda, "device", lambda device: contextlib.nullcontext())
+    monkeypatch.setattr(cuda, "Stream", FakeStream)
+    monkeypatch.setattr(cuda, "current_stream", FakeStream)
+    monkeypatch.setattr(cuda, "stream", lambda s: contextlib.nullcontext())
+    monkeypatch.setattr(cuda, "synchronize", lambda: events.append("sync"))
+    monkeypatch.setattr(cuda, "CUDAGraph", FakeGraph)
+    monkeypatch.setattr(cuda, "graph", fake_graph)
+    runner = graphed.CudaGraphRunner(torch.device("cuda"), warmup=2, pool="the pool")
+    out = runner.capture(lambda: events.append("run") or "static out", contextlib.nullcontext,
+                         warmup_run=lambda: events.append("warm-up"))
+    runner.replay()
+    assert out == "static out"
+    assert events == ["wait", "warm-up", "warm-up", "wait", "sync", ("capture", "the pool", "thread_local"), "run",
+                      "replay"]
 
 
 @pytest.mark.parametrize("value", ["yes", 0, -2, 1.5, None], ids=repr)
@@ -657,6 +695,52 @@ def test_gpu_training_busy_graphs_run_eagerly_and_a_retained_backward_works():
     assert rel_err(q1.grad, once[0]) <= 1e-6 and rel_err(kv1.grad, once[1]) <= 1e-6
     second.square().sum().backward()
     assert rel_err(q2.grad, once[0]) <= 1e-5 and rel_err(kv2.grad, once[1]) <= 1e-5
+
+
+@cuda
+def test_gpu_captures_survive_a_thread_pinning_memory():
+    """A DataLoader with pin_memory=True keeps a thread that allocates pinned host memory while
+    the training loop runs, so also while the module captures its graphs: the captures (inference
+    and training) succeed, their replays equal the plain module, and the thread sees no error."""
+    import threading
+
+    seed = fresh_seed()
+    dev = torch.device("cuda")
+    attn, plain = training_modules(seed, backend="auto", dtype=torch.float32, d_model=32)
+    attn, plain = attn.to(dev), plain.to(dev)
+    stop, errors, pinned = threading.Event(), [], []
+
+    def pin_batches():  # new sizes: each one a fresh cudaHostAlloc, not a cached block
+        size = 1 << 16
+        try:
+            while not stop.is_set():
+                pinned.append(torch.empty(size, dtype=torch.uint8).pin_memory())
+                size += 4096
+                if len(pinned) > 64:
+                    pinned.clear()
+        except Exception as exc:  # noqa: BLE001 - reported by the test below
+            errors.append(exc)
+
+    thread = threading.Thread(target=pin_batches, daemon=True)
+    thread.start()
+    try:
+        for i in range(4):
+            sc = _cuda_scene(seed + i)
+            with torch.no_grad():
+                out = attn.eval()(*args_of(sc), 19, **kwargs_of(sc))
+                want = plain.eval()(*args_of(sc), 19, **kwargs_of(sc))
+            assert rel_err(out, want) <= 1e-5, f"inference call {i} (seed {seed})"
+            (q1, kv1), (q2, kv2) = leaf_inputs(sc), leaf_inputs(sc)
+            out = attn.train()(q1, kv1, sc["q_pose"], sc["kv_pose"], 19, **kwargs_of(sc))
+            want = plain.train()(q2, kv2, sc["q_pose"], sc["kv_pose"], 19, **kwargs_of(sc))
+            out.square().sum().backward()
+            want.square().sum().backward()
+            assert rel_err(out, want) <= 1e-5 and rel_err(kv1.grad, kv2.grad) <= 1e-5, f"training call {i}"
+    finally:
+        stop.set()
+        thread.join(timeout=30)
+    assert not errors, f"the pinning thread failed: {errors[0]!r}"
+    assert attn.cuda_graphs.counts["captures"] == 2 and attn.cuda_graphs.counts["replays"] == 4
 
 
 @cuda

@@ -50,13 +50,15 @@ changes the signature: the next calls capture anew. Environment settings read at
 (``KNARPE_*`` variables) are frozen into the graph. Not for concurrent calls from several threads
 or streams on one module: one graph has one set of static inputs. Captures run in
 ``capture_error_mode="thread_local"`` (:data:`CAPTURE_ERROR_MODE`): other threads may use CUDA
-meanwhile (a DataLoader's pin-memory thread).
+meanwhile (a DataLoader's pin-memory thread); one capture at a time in the process: a call that
+finds another thread capturing runs eagerly and captures at a later call.
 """
 
 from __future__ import annotations
 
 import collections
 import contextlib
+import threading
 from typing import Any, Callable, Dict, Iterator, List, Optional, Sequence, Tuple
 
 import torch
@@ -98,6 +100,10 @@ def capture_context(autocast_dtype: Optional[torch.dtype], pins: Optional[Derive
 # thread. Other threads' work is not captured either way (capture follows the stream), and the
 # allocator sends only the capture stream's allocations to the graph's pool.
 CAPTURE_ERROR_MODE = "thread_local"
+# One capture at a time in the process, whatever module takes it: nn.DataParallel runs replicas
+# (which share their module's ModuleGraphs) in one thread per GPU, and a call that finds another
+# thread capturing runs eagerly and tries again at its next call.
+_CAPTURE_LOCK = threading.Lock()
 
 
 class CudaGraphRunner:
@@ -453,11 +459,17 @@ class ModuleGraphs:
                 self._seen.popitem(last=False)
             self.counts["eager"] += 1
             return out
-        self._seen.pop(key, None)
-        if needs_autograd(tensors, params):
-            graph = TrainingGraphedCall(run, tensors, params, self.warmup)
-        else:
-            graph = GraphedCall(run, tensors, self.warmup)
+        if not _CAPTURE_LOCK.acquire(blocking=False):  # another thread captures: eager, and later again
+            self.counts["eager"] += 1
+            return run(*tensors)
+        try:
+            self._seen.pop(key, None)
+            if needs_autograd(tensors, params):
+                graph = TrainingGraphedCall(run, tensors, params, self.warmup)
+            else:
+                graph = GraphedCall(run, tensors, self.warmup)
+        finally:
+            _CAPTURE_LOCK.release()
         self._graphs[key] = graph
         self.counts["captures"] += 1
         while len(self._graphs) > self.max_graphs:

@@ -282,6 +282,50 @@ def test_capture_failure_names_the_way_out(cpu_graphs, monkeypatch):
             attn(*args_of(sc), K, **kwargs_of(sc))
 
 
+def test_a_call_while_another_thread_captures_runs_eagerly(cpu_graphs, monkeypatch):
+    """One capture at a time in the process (nn.DataParallel's threads, one per replica): a
+    module reaching its capture while another thread is capturing runs that call eagerly, right,
+    and captures at its next call."""
+    import threading
+
+    seed = fresh_seed()
+    first, _ = modules(seed, cuda_graphs=True)
+    second, plain = modules(seed + 1, cuda_graphs=True)
+    sc = scene(seed, B=1, M=4, N=6)
+    inside, release = threading.Event(), threading.Event()
+
+    class HeldRunner(ReplayingRunner):
+        def capture(self, run, context, warmup_run=None):
+            if threading.current_thread() is not threading.main_thread():
+                inside.set()
+                assert release.wait(30)
+            return super().capture(run, context, warmup_run)
+
+    monkeypatch.setattr(graphed, "new_runner", HeldRunner)
+
+    def two_calls():
+        with torch.no_grad():
+            for _ in range(2):
+                first(*args_of(sc), K, **kwargs_of(sc))
+
+    thread = threading.Thread(target=two_calls)
+    thread.start()
+    try:
+        assert inside.wait(30)
+        with torch.no_grad():
+            for i in range(2):  # the second call would capture: the other thread holds the capture
+                assert torch.equal(second(*args_of(sc), K, **kwargs_of(sc)), plain(*args_of(sc), K, **kwargs_of(sc)))
+        assert second.cuda_graphs.counts == {"eager": 2, "captures": 0, "replays": 0, "busy": 0, "evictions": 0}
+    finally:
+        release.set()
+        thread.join(30)
+    assert first.cuda_graphs.counts["captures"] == 1
+    with torch.no_grad():
+        for i in range(2):
+            assert torch.equal(second(*args_of(sc), K, **kwargs_of(sc)), plain(*args_of(sc), K, **kwargs_of(sc)))
+    assert second.cuda_graphs.counts == {"eager": 2, "captures": 1, "replays": 1, "busy": 0, "evictions": 0}
+
+
 def test_the_cuda_runner_captures_in_thread_local_mode(monkeypatch):
     """CudaGraphRunner's order of work with torch.cuda faked: warm-ups on a side stream, a sync,
     then the capture, in "thread_local" mode (another thread's CUDA calls, a DataLoader's

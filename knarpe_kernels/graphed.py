@@ -18,9 +18,11 @@ what a graph needs.
 What a call does with ``cuda_graphs=True``:
 
 * It is *graphable* when it runs on CUDA tensors, outside any CUDA-graph capture (and
-  ``graph_mode``, which ``hptr.graphs`` and other captures run their warm-ups in) and any
-  torch.compile trace. Any other call runs eagerly, as without the option (:func:`why_not_graphed`
-  says why).
+  ``graph_mode``, which ``hptr.graphs`` and other captures run their warm-ups in), any
+  torch.compile trace, any torch.func transform and any backward pass (activation checkpointing's
+  recomputation); a call that autograd records also needs no saved-tensor hooks in effect
+  (checkpointing's forward, ``save_on_cpu``: what it saves must go through them). Any other call
+  runs eagerly, as without the option (:func:`why_not_graphed` says why).
 * Its *signature* is everything a graph freezes: every tensor argument's shape, strides, dtype,
   device and ``requires_grad``, which arguments are the same tensor (``q is kv``: self-attention
   projects once), the non-tensor arguments (``k``, a float ``dist_limit``, ``return_knn``), the
@@ -161,7 +163,31 @@ def why_not_graphed(device: torch.device) -> Optional[str]:
         return "torch.compile is tracing the call: the compiled graph decides"
     if graph_mode_on():
         return "inside knarpe_kernels.graph_mode: the caller warms up or captures a graph of its own"
+    if _inside_functorch_transform():
+        return "inside a torch.func transform (grad, vmap, jvp): its wrapped tensors cannot be a graph's inputs"
+    if _inside_backward():
+        return ("called inside a backward pass (activation checkpointing recomputes the forward there, and may stop "
+                "it part-way): the call runs eagerly")
     return None
+
+
+def _saved_tensor_hooks_active() -> bool:
+    """Whether ``torch.autograd.graph.saved_tensors_hooks`` are in effect (torch.utils.checkpoint's
+    non-reentrant forward, ``save_on_cpu``)."""
+    top = getattr(torch._C._autograd, "_top_saved_tensors_default_hooks", None)
+    return top is not None and top(False) is not None
+
+
+def _inside_functorch_transform() -> bool:
+    peek = getattr(getattr(torch._C, "_functorch", None), "peek_interpreter_stack", None)
+    return peek is not None and peek() is not None
+
+
+def _inside_backward() -> bool:
+    """Whether the autograd engine is running a backward on this thread (torch.utils.checkpoint's
+    own test for it)."""
+    task_id = getattr(torch._C, "_current_graph_task_id", None)
+    return task_id is not None and task_id() != -1
 
 
 def needs_autograd(tensors: Sequence[Optional[Tensor]], params: Sequence[Optional[Tensor]]) -> bool:
@@ -435,6 +461,9 @@ class ModuleGraphs:
         """None when the graphs take a call (``autograd``: one autograd records), else why not."""
         if autograd and not self.training:
             return "autograd records the call and the module's graphs are for inference calls (training=False)"
+        if autograd and _saved_tensor_hooks_active():
+            return ("saved-tensor hooks are active (activation checkpointing, torch.autograd.graph.save_on_cpu): what "
+                    "a call saves for its backward must go through them, and a replay keeps it in the graphs' memory")
         return None
 
     def __call__(self, run: Callable[..., Any], tensors: Sequence[Optional[Tensor]], constants: Tuple,

@@ -523,6 +523,61 @@ def test_training_graphs_differentiate_aliases_of_the_parameters(cpu_graphs):
     assert {p.data_ptr() for p in params} <= {leaf.data_ptr() for leaf in captured}
 
 
+@pytest.mark.parametrize("reentrant", [False, True], ids=["checkpoint", "checkpoint-reentrant"])
+def test_training_under_activation_checkpointing(cpu_graphs, reentrant):
+    """torch.utils.checkpoint around the module. Non-reentrant: its forward runs under saved-tensor
+    hooks (what a call saves must go through them, and checkpoint checks the recomputation saves
+    as much), so training calls stay eager there; so do calls inside a backward (the recomputation,
+    which checkpoint may stop part-way). Reentrant: the forward runs without grad and replays an
+    inference graph; the recomputation runs eagerly inside the backward. Gradients equal the
+    plain module's, step after step (session 45: a capture inside the recomputation failed)."""
+    from torch.utils.checkpoint import checkpoint
+
+    seed = fresh_seed()
+    attn, plain = training_modules(seed)
+    for i in range(4):
+        sc = scene(seed + i, B=2, M=5, N=7)
+        outs = []
+        for module in (attn, plain):
+            q, kv = leaf_inputs(sc)
+
+            def block(q, kv, module=module):
+                return module(q, kv, sc["q_pose"], sc["kv_pose"], K, **kwargs_of(sc)).tanh()
+
+            out = checkpoint(block, q, kv, use_reentrant=reentrant)
+            out.square().sum().backward()
+            outs.append((out.detach(), q.grad, kv.grad))
+        (o1, gq1, gkv1), (o2, gq2, gkv2) = outs
+        assert torch.equal(o1, o2), f"step {i} (seed {seed})"
+        assert rel_err(gq1, gq2) <= 1e-12 and rel_err(gkv1, gkv2) <= 1e-12, f"step {i} (seed {seed})"
+        assert_same_grads(attn, plain, f"step {i} (seed {seed})")
+    counts = attn.cuda_graphs.counts
+    if reentrant:  # the no-grad forwards: eager, capture, replays
+        assert counts == {"eager": 1, "captures": 1, "replays": 2, "busy": 0, "evictions": 0}, counts
+    else:
+        assert counts == {"eager": 0, "captures": 0, "replays": 0, "busy": 0, "evictions": 0}, counts
+    sc = scene(seed, B=2, M=5, N=7)
+    q, kv = leaf_inputs(sc)
+    with torch.autograd.graph.save_on_cpu():
+        assert "saved-tensor hooks" in attn.why_not_graphed(q)
+    assert attn.why_not_graphed(q) is None
+
+
+def test_calls_inside_torch_func_transforms_run_eagerly(cpu_graphs):
+    """torch.func.grad wraps its inputs: such calls stay eager (and right), and the module's
+    graphs are untouched."""
+    seed = fresh_seed()
+    attn, plain = training_modules(seed)
+    sc = scene(seed, B=1, M=5, N=7)
+
+    def loss(module):
+        return lambda q: module(q, sc["kv"], sc["q_pose"], sc["kv_pose"], K, **kwargs_of(sc)).square().sum()
+
+    for _ in range(3):
+        assert torch.equal(torch.func.grad(loss(attn))(sc["q"]), torch.func.grad(loss(plain))(sc["q"]))
+    assert attn.cuda_graphs.counts == {"eager": 0, "captures": 0, "replays": 0, "busy": 0, "evictions": 0}
+
+
 def test_a_second_call_before_the_backward_runs_eagerly(cpu_graphs):
     """A module called twice in one forward: the second call cannot replay (the first replay's
     saved tensors are in the graphs' memory until its backward), so it runs eagerly."""

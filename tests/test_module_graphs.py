@@ -563,6 +563,33 @@ def test_training_under_activation_checkpointing(cpu_graphs, reentrant):
     assert attn.why_not_graphed(q) is None
 
 
+def test_training_under_distributed_data_parallel(cpu_graphs, tmp_path):
+    """DistributedDataParallel (one gloo process): its reducer hooks the parameters' gradient
+    accumulation, which the replays' gradients go through like eager ones; every step's gradients
+    equal the plain module's and DDP finishes each reduction (it raises at the next forward if
+    a parameter got no gradient)."""
+    import torch.distributed as dist
+
+    seed = fresh_seed()
+    attn, plain = training_modules(seed)
+    dist.init_process_group("gloo", init_method=f"file://{tmp_path / 'store'}", world_size=1, rank=0)
+    try:
+        ddp = torch.nn.parallel.DistributedDataParallel(attn)
+        for i in range(5):
+            sc = scene(seed + i, B=2, M=5, N=7)
+            (q1, kv1), (q2, kv2) = leaf_inputs(sc), leaf_inputs(sc)
+            out = ddp(q1, kv1, sc["q_pose"], sc["kv_pose"], K, **kwargs_of(sc))
+            want = plain(q2, kv2, sc["q_pose"], sc["kv_pose"], K, **kwargs_of(sc))
+            out.square().sum().backward()
+            want.square().sum().backward()
+            assert_same_grads(attn, plain, f"step {i} (seed {seed})")
+            for m in (attn, plain):
+                m.zero_grad(set_to_none=True)
+    finally:
+        dist.destroy_process_group()
+    assert attn.cuda_graphs.counts == {"eager": 1, "captures": 1, "replays": 3, "busy": 0, "evictions": 0}
+
+
 def test_calls_inside_torch_func_transforms_run_eagerly(cpu_graphs):
     """torch.func.grad wraps its inputs: such calls stay eager (and right), and the module's
     graphs are untouched."""
@@ -840,6 +867,35 @@ def test_gpu_captures_survive_a_thread_pinning_memory():
         thread.join(timeout=30)
     assert not errors, f"the pinning thread failed: {errors[0]!r}"
     assert attn.cuda_graphs.counts["captures"] == 2 and attn.cuda_graphs.counts["replays"] == 4
+
+
+@cuda
+def test_gpu_training_loop_with_grad_scaler_and_an_optimizer():
+    """The loop a user writes: fp16 autocast, GradScaler, an optimizer (in-place updates the
+    replays read), the losses kept for logging; after each step the parameters equal the plain
+    module's, trained the same way (SGD with momentum: linear in the gradients, whose fp16
+    rounding differs between the graphs' split launch plans and eager calls)."""
+    seed = fresh_seed()
+    dev = torch.device("cuda")
+    attn, plain = training_modules(seed, backend="auto", dtype=torch.float32, d_model=32)
+    attn, plain = attn.to(dev), plain.to(dev)
+    opts = [torch.optim.SGD(m.parameters(), lr=0.1, momentum=0.9) for m in (attn, plain)]
+    scalers = [torch.amp.GradScaler("cuda", init_scale=2.0**10) for _ in range(2)]  # no overflow, no skipped step
+    losses = []
+    for i in range(5):
+        sc = _cuda_scene(seed + i)
+        for m, opt, scaler in zip((attn, plain), opts, scalers):
+            q, kv = leaf_inputs(sc)
+            with torch.autocast("cuda", dtype=torch.float16):
+                loss = m(q, kv, sc["q_pose"], sc["kv_pose"], 19, **kwargs_of(sc)).float().square().mean()
+            scaler.scale(loss).backward()
+            scaler.step(opt)
+            scaler.update()
+            opt.zero_grad(set_to_none=True)
+            losses.append(loss)
+        for (name, p), p2 in zip(attn.named_parameters(), plain.parameters()):
+            assert torch.isfinite(p).all() and rel_err(p, p2) <= 1e-2, f"{name} after step {i} (seed {seed})"
+    assert attn.cuda_graphs.counts["replays"] == 3 and attn.cuda_graphs.counts["busy"] == 0
 
 
 @cuda

@@ -135,7 +135,7 @@ class KnarpeAttention(nn.Module):
         if knn is not None and not (isinstance(knn, (tuple, list)) and len(knn) == 2
                                     and all(isinstance(t, Tensor) for t in knn)):
             return False
-        if why_not_graphed(q.device) is not None:
+        if why_not_graphed(q.device) is not None or _parametrized(self):
             return False
         tensors = (q, kv, q_pose, kv_pose, kv_invalid, q_invalid, dist_limit if isinstance(dist_limit, Tensor) else None)
         return self.cuda_graphs.why_not(needs_autograd(tensors, weights)) is None
@@ -158,7 +158,17 @@ class KnarpeAttention(nn.Module):
         else why it runs eagerly."""
         if self.cuda_graphs is None:
             return "the module was built with cuda_graphs=False"
-        return why_not_graphed(q.device) or self.cuda_graphs.why_not(needs_autograd((q,), self._weights()))
+        return (why_not_graphed(q.device) or _parametrized(self)
+                or self.cuda_graphs.why_not(needs_autograd((q,), self._weights())))
+
+
+def _parametrized(module: nn.Module) -> Optional[str]:
+    """Why a module with parametrizations (weight_norm, spectral_norm, ``register_parametrization``)
+    runs eagerly: its weights are new tensors on every access, which no graph can read."""
+    if nn.utils.parametrize.is_parametrized(module) or nn.utils.parametrize.is_parametrized(module.mlp_rpe):
+        return ("the module's weights are parametrized (weight_norm, spectral_norm, register_parametrization): "
+                "they are recomputed on every access, which a graph cannot read")
+    return None
 
 
 def _graphable_run(module_ref, k, dist_limit, return_knn: bool, has_knn: bool):

@@ -590,6 +590,34 @@ def test_training_under_distributed_data_parallel(cpu_graphs, tmp_path):
     assert attn.cuda_graphs.counts == {"eager": 1, "captures": 1, "replays": 3, "busy": 0, "evictions": 0}
 
 
+def test_parametrized_weights_keep_calls_eager(cpu_graphs):
+    """A parametrized weight (weight_norm and the like) is a new tensor at every access: such a
+    module's calls stay eager, say why, and give the plain module's results and gradients."""
+    import torch.nn.utils.parametrize as parametrize
+
+    class Scaled(torch.nn.Module):
+        def forward(self, w):
+            return 0.5 * w
+
+    seed = fresh_seed()
+    attn, plain = training_modules(seed)
+    for m in (attn, plain):
+        parametrize.register_parametrization(m.mlp_rpe, "weight", Scaled())
+    sc = scene(seed, B=2, M=5, N=7)
+    for i in range(3):
+        (q1, kv1), (q2, kv2) = leaf_inputs(sc), leaf_inputs(sc)
+        out = attn(q1, kv1, sc["q_pose"], sc["kv_pose"], K, **kwargs_of(sc))
+        want = plain(q2, kv2, sc["q_pose"], sc["kv_pose"], K, **kwargs_of(sc))
+        assert torch.equal(out, want), f"call {i} (seed {seed})"
+        out.square().sum().backward()
+        want.square().sum().backward()
+        assert_same_grads(attn, plain, f"call {i} (seed {seed})")
+        with torch.no_grad():
+            assert torch.equal(attn(*args_of(sc), K, **kwargs_of(sc)), plain(*args_of(sc), K, **kwargs_of(sc)))
+    assert "parametrized" in attn.why_not_graphed(sc["q"])
+    assert attn.cuda_graphs.counts == {"eager": 0, "captures": 0, "replays": 0, "busy": 0, "evictions": 0}
+
+
 def test_calls_inside_torch_func_transforms_run_eagerly(cpu_graphs):
     """torch.func.grad wraps its inputs: such calls stay eager (and right), and the module's
     graphs are untouched."""

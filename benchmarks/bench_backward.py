@@ -40,7 +40,7 @@ if __package__ in (None, ""):
 import torch  # noqa: E402
 
 from benchmarks import cases as C  # noqa: E402
-from benchmarks.bench_forward import (VARIANTS, Call, Ctx, _b2b_calls, back_to_back_ms, bench,  # noqa: E402
+from benchmarks.bench_forward import (VARIANTS, Call, Ctx, _b2b_calls, back_to_back, bench,  # noqa: E402
                                       case_fields, case_seed, cleanup, first_call, peak_extra_mib, rel_err, sync,
                                       tf32_state, triton_usable)
 
@@ -141,7 +141,7 @@ def _graphed_step(ctx: Ctx, step: Step, backend: str) -> Dict:
     got = graph.static_output
     row: Dict = {"status": "ok", "backend": backend}
     row.update(bench(ctx, graph.refresh_and_replay))
-    row["back_to_back_ms"] = back_to_back_ms(ctx, graph.refresh_and_replay, _b2b_calls(ctx))
+    row.update(back_to_back(ctx, graph.refresh_and_replay, _b2b_calls(ctx)))
     graph.refresh_and_replay()
     sync(ctx)
     errs = [rel_err(a, b) for a, b in zip(got, want) if a is not None and b is not None]
@@ -168,7 +168,7 @@ def _module_graphs_step(ctx: Ctx, call: Call, module_step) -> Dict:
     row: Dict = {"status": "ok", "first_call_s": first_call(ctx, step), "capture_s": first_call(ctx, step)}
     row["graph_reserved_mib"] = (torch.cuda.memory_reserved() - reserved) / 2**20
     row.update(bench(ctx, step))
-    row["back_to_back_ms"] = back_to_back_ms(ctx, step, _b2b_calls(ctx))
+    row.update(back_to_back(ctx, step, _b2b_calls(ctx)))
     row["peak_mib"] = peak_extra_mib(ctx, step)
     got, want = step(), eager()
     sync(ctx)

@@ -433,29 +433,37 @@ def bench(ctx: Ctx, fn: Callable[[], object], warmup_ms: Optional[float] = None,
 
 
 def _b2b_calls(ctx: Ctx) -> int:
-    return 50 if ctx.is_cuda else 2  # CPU: a smoke run of the code path
+    # 20: ~25 launches a training call stay below the GPU's queue of pending launches (~1000),
+    # which would otherwise hold the host back to the GPU's pace and hide the host's own time
+    return 20 if ctx.is_cuda else 2  # CPU: a smoke run of the code path
 
 
-def back_to_back_ms(ctx: Ctx, fn: Callable[[], object], calls: int = 50) -> float:
+def back_to_back(ctx: Ctx, fn: Callable[[], object], calls: int = 20) -> Dict[str, float]:
     """ms per call over ``calls`` consecutive calls with nothing between them (CUDA: events around
-    the whole loop, one sync at its end). ``do_bench`` flushes L2 before each call and times it
-    alone, so the host's latency before a call's first kernel counts in its median; in a loop of
-    calls (a training step's layers) the host runs ahead of the GPU and only throughput counts.
-    The two together say whether a graphed call is bound by its launch latency or by its work."""
+    the whole loop, one sync at its end), and the host's ms per call to enqueue them (the loop's
+    host time before that sync). ``do_bench`` flushes L2 before each call and times it alone, so
+    the host's latency before a call's first kernel counts in its median; in a loop of calls (a
+    training step's layers) the host runs ahead of the GPU and only throughput counts. Together:
+    a graphed call is bound by its launch latency (back to back near the GPU's work, below the
+    median), by its host work (host ms >= back-to-back ms) or by its GPU work."""
     fn()
     sync(ctx)
+    t0 = time.perf_counter()
     if ctx.is_cuda:
         start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
         start.record()
         for _ in range(calls):
             fn()
         end.record()
+        host_s = time.perf_counter() - t0
         end.synchronize()
-        return start.elapsed_time(end) / calls
-    t0 = time.perf_counter()
-    for _ in range(calls):
-        fn()
-    return (time.perf_counter() - t0) * 1e3 / calls
+        gpu_ms = start.elapsed_time(end) / calls
+    else:
+        for _ in range(calls):
+            fn()
+        host_s = time.perf_counter() - t0
+        gpu_ms = host_s * 1e3 / calls
+    return {"back_to_back_ms": gpu_ms, "back_to_back_host_ms": host_s * 1e3 / calls}
 
 
 def peak_extra_mib(ctx: Ctx, fn: Callable[[], object]) -> Optional[float]:
@@ -789,7 +797,7 @@ def _forward_module_graphs(ctx: Ctx, call: Call, extra: Dict) -> Dict:
     row = {"status": "ok", "first_call_s": first_call(ctx, fn), "capture_s": first_call(ctx, fn), **extra}
     row["graph_reserved_mib"] = (torch.cuda.memory_reserved() - reserved) / 2**20
     row.update(bench(ctx, fn))
-    row["back_to_back_ms"] = back_to_back_ms(ctx, fn, _b2b_calls(ctx))
+    row.update(back_to_back(ctx, fn, _b2b_calls(ctx)))
     row["peak_mib"] = peak_extra_mib(ctx, fn)
     row["graph_counts"] = dict(call.mod_graphs.cuda_graphs.counts)
     return row
@@ -865,7 +873,7 @@ def _forward_graph(ctx: Ctx, call: Call, impl: str = "triton-fused") -> Dict:
     row = {"status": "ok", "backend": "triton" if impl.startswith("triton") else "reference",
            "derived_pins": len(graph.derived_pins)}
     row.update(bench(ctx, graph.refresh_and_replay))
-    row["back_to_back_ms"] = back_to_back_ms(ctx, graph.refresh_and_replay, _b2b_calls(ctx))
+    row.update(back_to_back(ctx, graph.refresh_and_replay, _b2b_calls(ctx)))
     return row
 
 

@@ -290,19 +290,20 @@ def test_summary_counts_budget_cut_items_as_not_finished(tmp_path, monkeypatch):
 
 
 def test_back_to_back_timing_runs_the_calls_and_the_summary_shows_it(tmp_path, monkeypatch):
-    """``back_to_back_ms``: a warm-up call, then the timed calls in a row; the backward table shows
+    """``back_to_back``: a warm-up call, then the timed calls in a row; the backward table shows
     the caller's graph and the module's graphs back to back beside do_bench's medians."""
     import argparse
 
     monkeypatch.syspath_prepend(str(ROOT))
-    from benchmarks.bench_forward import Ctx, back_to_back_ms
+    from benchmarks.bench_forward import Ctx, back_to_back
     from benchmarks.gpu_check import render_summary
 
     args = argparse.Namespace(device="cpu", quick=True, out=str(tmp_path), slug="cpu", deadline=None,
                               warmup_ms=1, rep_ms=1)
     calls = []
-    ms = back_to_back_ms(Ctx(args, "backward"), lambda: calls.append(1), calls=7)
-    assert len(calls) == 8 and ms >= 0.0
+    timing = back_to_back(Ctx(args, "backward"), lambda: calls.append(1), calls=7)
+    assert len(calls) == 8 and set(timing) == {"back_to_back_ms", "back_to_back_host_ms"}
+    assert all(v >= 0.0 for v in timing.values())
     base = {"kind": "backward", "case": "intra-map B=3", "variant": "bf16-autocast", "status": "ok"}
     rows = [{**base, "impl": "ref-eager", "ms": 10.0, "peak_mib": 900.0},
             {**base, "impl": "triton", "ms": 8.0, "peak_mib": 60.0},

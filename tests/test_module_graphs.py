@@ -864,14 +864,10 @@ def test_gpu_captures_survive_a_thread_pinning_memory():
     attn, plain = attn.to(dev), plain.to(dev)
     stop, errors, pinned = threading.Event(), [], []
 
-    def pin_batches():  # new sizes: each one a fresh cudaHostAlloc, not a cached block
-        size = 1 << 16
+    def pin_batches():  # all kept: every block is a new cudaHostAlloc, not one from the host cache
         try:
-            while not stop.is_set():
-                pinned.append(torch.empty(size, dtype=torch.uint8).pin_memory())
-                size += 4096
-                if len(pinned) > 64:
-                    pinned.clear()
+            while not stop.is_set() and len(pinned) < 50_000:  # at most ~200 MiB pinned
+                pinned.append(torch.empty(4096, dtype=torch.uint8).pin_memory())
         except Exception as exc:  # noqa: BLE001 - reported by the test below
             errors.append(exc)
 
@@ -894,6 +890,7 @@ def test_gpu_captures_survive_a_thread_pinning_memory():
         stop.set()
         thread.join(timeout=30)
     assert not errors, f"the pinning thread failed: {errors[0]!r}"
+    pinned.clear()
     assert attn.cuda_graphs.counts["captures"] == 2 and attn.cuda_graphs.counts["replays"] == 4
 
 

@@ -16,6 +16,8 @@ Per case (the forward cases at B = 3) and precision (fp32, bf16 autocast):
     triton-module-graphs the triton module with its own graphs (``ModuleGraphs``, headline cases,
                          CUDA): the step as a user writes it, the module replaying a forward
                          graph inside an autograd node and a backward graph in its backward
+    triton-graph-v23     triton-graph with v23 on (G > 1 cases while it is off by default): the
+                         G > 1 backward's neighbour lists split over several programs
 
 One step = forward, then ``torch.autograd.grad`` of (out * g).sum() w.r.t. q, kv and every
 parameter (nothing accumulates between runs). While the Triton backward is not built the
@@ -233,6 +235,8 @@ def run_backward(ctx: Ctx) -> None:
             impls += ["triton", "triton-det"]
             if case.headline and ctx.is_cuda and not ctx.args.no_graph:
                 impls += ["ref-graph", "triton-graph", "triton-module-graphs"]
+                if case.G > 1 and not _group_splits_default():
+                    impls.append("triton-graph-v23")
             with tf32_state(v.tf32):
                 for impl in impls:
                     def run(impl=impl):
@@ -269,6 +273,9 @@ def run_backward(ctx: Ctx) -> None:
                         step = module_step(call.mod_tri)
                         if impl == "triton-graph":
                             return _graphed_step(ctx, step, "triton")
+                        if impl == "triton-graph-v23":
+                            with _group_splits():
+                                return _graphed_step(ctx, step, "triton")
                         if impl == "triton-module-graphs":
                             return _module_graphs_step(ctx, call, module_step)
                         row = _timed_step(ctx, step, det=impl == "triton-det")
@@ -289,6 +296,27 @@ def run_backward(ctx: Ctx) -> None:
             setup.clear()
             cleanup(ctx)
     ctx.log("backward: done")
+
+
+def _group_splits_default() -> bool:
+    from knarpe_kernels.triton import attention_bwd
+
+    return getattr(attention_bwd, "GROUP_BACKWARD_SPLITS", True)
+
+
+@contextlib.contextmanager
+def _group_splits():
+    """v23, an option that is off by default: the G > 1 backward's neighbour lists split over
+    several programs (``attention_bwd.GROUP_BACKWARD_SPLITS``), here for one graphed step (its
+    capture bakes the split in), beside the default ``triton-graph`` row of the same run."""
+    from knarpe_kernels.triton import attention_bwd
+
+    saved = attention_bwd.GROUP_BACKWARD_SPLITS
+    attention_bwd.GROUP_BACKWARD_SPLITS = True
+    try:
+        yield
+    finally:
+        attention_bwd.GROUP_BACKWARD_SPLITS = saved
 
 
 def triton_grad_available(call: Call) -> Optional[str]:

@@ -1248,6 +1248,16 @@ def render_summary(out: Path, slug: str, phase_time: Dict, total_s: float) -> st
                      f"{_f(g('ref-eager', 'peak_mib'), '{:.0f}'):>5s}/"
                      f"{_f(g('triton', 'peak_mib'), '{:.0f}'):<5s} {note}")
 
+        v23 = [(key, d) for key, d in by.items() if d.get("triton-graph-v23")]
+        for (name, vname), d in v23:
+            r = d["triton-graph-v23"]
+            base = (d.get("triton-graph") or {}).get("ms") if (d.get("triton-graph") or {}).get("status") == "ok" else None
+            got = r.get("ms") if r.get("status") == "ok" else None
+            L.append(f"  v23 (G > 1 backward lists split) {name[:24]} {vname}: graphed {_f(base)} -> {_f(got)} ms"
+                     + (f" ({base / got:.2f}x)" if base and got else "")
+                     + (f", grad err vs its eager {_f(r.get('graph_grad_rel_err_vs_eager'), '{:.1e}')}"
+                        if r.get("status") == "ok" else f" [{r.get('status')}: {str(r.get('error', ''))[:60]}]"))
+
     var = _load(out, slug, "ab")["rows"]
     if var:
         from benchmarks.bench_ab import format_rows

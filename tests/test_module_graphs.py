@@ -924,6 +924,39 @@ def test_gpu_training_loop_with_grad_scaler_and_an_optimizer():
 
 
 @cuda
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32", "bf16-autocast"])
+def test_gpu_replayed_calls_never_wait_for_the_gpu(dtype):
+    """A replayed call, inference or forward + backward, makes no host-device synchronisation
+    (torch's sync debug mode raises on one): the host may run ahead of the GPU, which is what
+    makes a replay cheaper than its eager call."""
+    seed = fresh_seed()
+    dev = torch.device("cuda")
+    attn, _ = training_modules(seed, backend="auto", dtype=torch.float32, d_model=32)
+    attn = attn.to(dev)
+    ctx = (torch.autocast("cuda", dtype=dtype) if dtype != torch.float32 else torch.autocast("cuda", enabled=False))
+    sc = _cuda_scene(seed)
+    for _ in range(3):  # eager, capture, replay
+        with torch.no_grad(), ctx:
+            attn.eval()(*args_of(sc), 19, **kwargs_of(sc))
+        q, kv = leaf_inputs(sc)
+        with ctx:
+            out = attn.train()(q, kv, sc["q_pose"], sc["kv_pose"], 19, **kwargs_of(sc))
+        torch.autograd.grad(out.float().sum(), [q, kv, *attn.parameters()])
+    torch.cuda.synchronize()
+    previous = torch.cuda.get_sync_debug_mode()
+    torch.cuda.set_sync_debug_mode("error")
+    try:
+        with torch.no_grad(), ctx:
+            attn.eval()(*args_of(sc), 19, **kwargs_of(sc))
+        with ctx:
+            out = attn.train()(q, kv, sc["q_pose"], sc["kv_pose"], 19, **kwargs_of(sc))
+        torch.autograd.grad(out.float().sum(), [q, kv, *attn.parameters()])
+    finally:
+        torch.cuda.set_sync_debug_mode(previous)
+    assert attn.cuda_graphs.counts["replays"] == 4 and attn.cuda_graphs.counts["busy"] == 0
+
+
+@cuda
 def test_gpu_training_dropout_draws_new_masks_in_each_replay():
     seed = fresh_seed()
     dev = torch.device("cuda")

@@ -58,7 +58,6 @@ naming the first CPU tensor (and saying whether CUDA is available at all).
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import warnings
 from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple, Union
@@ -68,7 +67,6 @@ import torch.utils._pytree as pytree
 from torch import Tensor
 
 from knarpe_kernels.derived import DerivedPins
-from knarpe_kernels.dispatch import graph_mode
 from knarpe_kernels.graphed import CudaGraphRunner, capture_context
 
 from .model import MapEncoding
@@ -218,13 +216,9 @@ def _check_capture_device(named_tensors: Sequence[Tuple[str, Tensor]]) -> torch.
     return device
 
 
-# the capture context and the CUDA runner are knarpe_kernels.graphed's (a module's own graphs use them too)
-_capture_context = capture_context
-_CudaGraphRunner = CudaGraphRunner
-
-
 def _new_runner(device: torch.device, warmup: int, pool=None):
-    return _CudaGraphRunner(device, warmup, pool)
+    # the capture context and the CUDA runner are knarpe_kernels.graphed's (a module's own graphs use them too)
+    return CudaGraphRunner(device, warmup, pool)
 
 
 def _capture_error(what: str, exc: BaseException) -> RuntimeError:
@@ -299,7 +293,7 @@ class GraphedCallable:
             return fn(*s_args, **s_kwargs)
 
         try:
-            out = self._runner.capture(run, lambda: _capture_context(self.autocast_dtype, self.derived_pins))
+            out = self._runner.capture(run, lambda: capture_context(self.autocast_dtype, self.derived_pins))
         except Exception as exc:  # noqa: BLE001 - re-raised with the usual causes
             raise _capture_error(self._what, exc) from exc
         self.static_outputs = out
@@ -594,16 +588,8 @@ class GraphedTrainStep:
             optimizer.step()
             return loss.detach()
 
-        @contextlib.contextmanager
-        def context():
-            with contextlib.ExitStack() as stack:
-                stack.enter_context(graph_mode())  # warm-up and capture: the same kernels
-                stack.enter_context(torch.inference_mode(False))
-                stack.enter_context(torch.enable_grad())
-                if self.autocast_dtype is not None:
-                    # no weight-cast cache: cached casts would live outside the graph's memory
-                    stack.enter_context(torch.autocast("cuda", dtype=self.autocast_dtype, cache_enabled=False))
-                yield
+        def context():  # graph_mode, autograd on, autocast without its weight-cast cache
+            return capture_context(self.autocast_dtype, grad=True)
 
         def step():
             # grads set to None before the capture are allocated by it (in the graph's pool) and

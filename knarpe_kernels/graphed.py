@@ -296,16 +296,16 @@ class TrainingGraphedCall:
         self.static_inputs, self.copy_slots = _static_inputs(tensors, keep_requires_grad=True)
         statics = self.static_inputs
         self.grad_slots = [i for i in self.copy_slots if statics[i].requires_grad]
-        self.params = [p for p in params if p is not None and p.requires_grad]
         # The captured run differentiates aliases of the trainable parameters (same storage, so
         # in-place updates are read; leaves of their own): a parameter's AccumulateGrad node
         # kept alive by the caller's earlier graph (a loss held for logging) carries the stream it
         # was made on, and the backward capture would sync with it ("legacy stream depends on a
         # capturing stream"). The aliases' nodes are made in the capture, on its stream.
-        weights = tuple(None if p is None else (p.detach().requires_grad_(True) if p.requires_grad else p)
-                        for p in params)
-        targets = [statics[i] for i in self.grad_slots] + [
-            w for w, p in zip(weights, params) if p is not None and p.requires_grad]
+        trainable = {i: p.detach().requires_grad_(True) for i, p in enumerate(params)
+                     if p is not None and p.requires_grad}
+        weights = tuple(trainable.get(i, p) for i, p in enumerate(params))
+        self.params = [params[i] for i in trainable]
+        targets = [statics[i] for i in self.grad_slots] + list(trainable.values())
         self.generation, self.pending = 0, None
         state: Dict[str, Any] = {}
 

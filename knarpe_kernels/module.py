@@ -106,9 +106,10 @@ class KnarpeAttention(nn.Module):
             selection when ``return_knn``.
         """
         graphs = self.cuda_graphs
-        weights = None if graphs is None else self._weights()
-        if graphs is not None and self._graphable(q, kv, q_pose, kv_pose, k, kv_invalid, q_invalid, dist_limit, knn,
-                                                  weights):
+        # a parametrized module stays eager before its weights are computed (each access recomputes them)
+        weights = None if graphs is None or _parametrized(self) else self._weights()
+        if weights is not None and self._graphable(q, kv, q_pose, kv_pose, k, kv_invalid, q_invalid, dist_limit, knn,
+                                                   weights):
             tensors = (q, kv, q_pose, kv_pose, kv_invalid, q_invalid,
                        dist_limit if isinstance(dist_limit, Tensor) else None,
                        *(knn if knn is not None else (None, None)))
@@ -135,7 +136,7 @@ class KnarpeAttention(nn.Module):
         if knn is not None and not (isinstance(knn, (tuple, list)) and len(knn) == 2
                                     and all(isinstance(t, Tensor) for t in knn)):
             return False
-        if why_not_graphed(q.device) is not None or _parametrized(self):
+        if why_not_graphed(q.device) is not None:
             return False
         tensors = (q, kv, q_pose, kv_pose, kv_invalid, q_invalid, dist_limit if isinstance(dist_limit, Tensor) else None)
         return self.cuda_graphs.why_not(needs_autograd(tensors, weights)) is None

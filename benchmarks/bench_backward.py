@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import contextlib
 import sys
+from unittest import mock
 import time
 import warnings
 from pathlib import Path
@@ -42,8 +43,9 @@ if __package__ in (None, ""):
 import torch  # noqa: E402
 
 from benchmarks import cases as C  # noqa: E402
-from benchmarks.bench_forward import (VARIANTS, Call, Ctx, _b2b_calls, back_to_back, bench,  # noqa: E402
-                                      case_fields, case_seed, cleanup, first_call, peak_extra_mib, rel_err, sync,
+from knarpe_kernels.triton import attention_bwd  # noqa: E402
+from benchmarks.bench_forward import (VARIANTS, Call, Ctx, back_to_back, bench, case_fields,  # noqa: E402
+                                      case_seed, cleanup, module_graphs_timings, peak_extra_mib, rel_err, sync,
                                       tf32_state, triton_usable)
 
 GRAD_BOUNDS = {"fp32": 1e-4, "fp32-tf32": 1e-3, "bf16-autocast": 3e-2, "bf16-cast": 3e-2}
@@ -143,7 +145,7 @@ def _graphed_step(ctx: Ctx, step: Step, backend: str) -> Dict:
     got = graph.static_output
     row: Dict = {"status": "ok", "backend": backend}
     row.update(bench(ctx, graph.refresh_and_replay))
-    row.update(back_to_back(ctx, graph.refresh_and_replay, _b2b_calls(ctx)))
+    row.update(back_to_back(ctx, graph.refresh_and_replay))
     graph.refresh_and_replay()
     sync(ctx)
     errs = [rel_err(a, b) for a, b in zip(got, want) if a is not None and b is not None]
@@ -154,24 +156,17 @@ def _graphed_step(ctx: Ctx, step: Step, backend: str) -> Dict:
 def _module_graphs_step(ctx: Ctx, call: Call, module_step) -> Dict:
     """A copy of the triton module with its own graphs (``ModuleGraphs``), stepped as a user
     steps it: the first step runs eagerly, the second captures the forward and backward graphs
-    (both timed as ``first_call_s`` / ``capture_s``), the timed steps replay them.
-    ``graph_reserved_mib``: reserved-memory growth over those two steps from an emptied cache
-    (the graphs' pool: saved tensors, static inputs, outputs and gradients). Gradients are
-    compared with the eager triton step's on the same inputs and output gradient."""
+    (both timed as ``first_call_s`` / ``capture_s``), the timed steps replay them
+    (``module_graphs_timings``; ``graph_reserved_mib`` here also holds the saved tensors and the
+    gradients). Gradients are compared with the eager triton step's on the same inputs and output
+    gradient."""
     from knarpe_kernels.graphed import ModuleGraphs
 
     mod = C.module_copy(call.mod_tri)
     mod.cuda_graphs = ModuleGraphs()
     mod.train()
     step, eager = module_step(mod), module_step(call.mod_tri)
-    sync(ctx)
-    torch.cuda.empty_cache()
-    reserved = torch.cuda.memory_reserved()
-    row: Dict = {"status": "ok", "first_call_s": first_call(ctx, step), "capture_s": first_call(ctx, step)}
-    row["graph_reserved_mib"] = (torch.cuda.memory_reserved() - reserved) / 2**20
-    row.update(bench(ctx, step))
-    row.update(back_to_back(ctx, step, _b2b_calls(ctx)))
-    row["peak_mib"] = peak_extra_mib(ctx, step)
+    row = module_graphs_timings(ctx, step)
     got, want = step(), eager()
     sync(ctx)
     errs = [rel_err(a, b) for a, b in zip(got, want) if a is not None and b is not None]
@@ -235,7 +230,7 @@ def run_backward(ctx: Ctx) -> None:
             impls += ["triton", "triton-det"]
             if case.headline and ctx.is_cuda and not ctx.args.no_graph:
                 impls += ["ref-graph", "triton-graph", "triton-module-graphs"]
-                if case.G > 1 and not _group_splits_default():
+                if case.G > 1 and not attention_bwd.GROUP_BACKWARD_SPLITS:  # v23, off by default
                     impls.append("triton-graph-v23")
             with tf32_state(v.tf32):
                 for impl in impls:
@@ -273,8 +268,8 @@ def run_backward(ctx: Ctx) -> None:
                         step = module_step(call.mod_tri)
                         if impl == "triton-graph":
                             return _graphed_step(ctx, step, "triton")
-                        if impl == "triton-graph-v23":
-                            with _group_splits():
+                        if impl == "triton-graph-v23":  # the capture bakes the split in
+                            with mock.patch.object(attention_bwd, "GROUP_BACKWARD_SPLITS", True):
                                 return _graphed_step(ctx, step, "triton")
                         if impl == "triton-module-graphs":
                             return _module_graphs_step(ctx, call, module_step)
@@ -296,27 +291,6 @@ def run_backward(ctx: Ctx) -> None:
             setup.clear()
             cleanup(ctx)
     ctx.log("backward: done")
-
-
-def _group_splits_default() -> bool:
-    from knarpe_kernels.triton import attention_bwd
-
-    return getattr(attention_bwd, "GROUP_BACKWARD_SPLITS", True)
-
-
-@contextlib.contextmanager
-def _group_splits():
-    """v23, an option that is off by default: the G > 1 backward's neighbour lists split over
-    several programs (``attention_bwd.GROUP_BACKWARD_SPLITS``), here for one graphed step (its
-    capture bakes the split in), beside the default ``triton-graph`` row of the same run."""
-    from knarpe_kernels.triton import attention_bwd
-
-    saved = attention_bwd.GROUP_BACKWARD_SPLITS
-    attention_bwd.GROUP_BACKWARD_SPLITS = True
-    try:
-        yield
-    finally:
-        attention_bwd.GROUP_BACKWARD_SPLITS = saved
 
 
 def triton_grad_available(call: Call) -> Optional[str]:

@@ -432,13 +432,7 @@ def bench(ctx: Ctx, fn: Callable[[], object], warmup_ms: Optional[float] = None,
     return {"ms": statistics.median(times), "p20_ms": q(0.2), "p80_ms": q(0.8), "n_runs": len(times)}
 
 
-def _b2b_calls(ctx: Ctx) -> int:
-    # 20: ~25 launches a training call stay below the GPU's queue of pending launches (~1000),
-    # which would otherwise hold the host back to the GPU's pace and hide the host's own time
-    return 20 if ctx.is_cuda else 2  # CPU: a smoke run of the code path
-
-
-def back_to_back(ctx: Ctx, fn: Callable[[], object], calls: int = 20) -> Dict[str, float]:
+def back_to_back(ctx: Ctx, fn: Callable[[], object], calls: Optional[int] = None) -> Dict[str, float]:
     """ms per call over ``calls`` consecutive calls with nothing between them (CUDA: events around
     the whole loop, one sync at its end), and the host's ms per call to enqueue them (the loop's
     host time before that sync). ``do_bench`` flushes L2 before each call and times it alone, so
@@ -446,6 +440,11 @@ def back_to_back(ctx: Ctx, fn: Callable[[], object], calls: int = 20) -> Dict[st
     training step's layers) the host runs ahead of the GPU and only throughput counts. Together:
     a graphed call is bound by its launch latency (back to back near the GPU's work, below the
     median), by its host work (host ms >= back-to-back ms) or by its GPU work."""
+    if calls is None:
+        # 20 on CUDA: ~25 launches a training call stay below the GPU's queue of pending launches
+        # (~1000), which would otherwise hold the host back to the GPU's pace and hide its own time;
+        # CPU: a smoke run of the code path
+        calls = 20 if ctx.is_cuda else 2
     fn()
     sync(ctx)
     t0 = time.perf_counter()
@@ -791,15 +790,25 @@ def _forward_module_graphs(ctx: Ctx, call: Call, extra: Dict) -> Dict:
     again: what stays is the graph's pool and its static buffers). ``peak_mib`` is a replay's: the copies
     in and out, not the pool reserved at capture."""
     fn = call.impl("triton-module-graphs")
+    row = {**module_graphs_timings(ctx, fn), **extra}
+    row["graph_counts"] = dict(call.mod_graphs.cuda_graphs.counts)
+    return row
+
+
+def module_graphs_timings(ctx: Ctx, fn: Callable[[], object]) -> Dict:
+    """A call on a module with its own graphs, from its first sighting: the eager first call and
+    the capturing second (``first_call_s`` / ``capture_s``), the reserved memory they add from an
+    emptied cache (``graph_reserved_mib``: the graphs' pool and static buffers; the capture empties
+    the cache too, as torch.cuda.graph does), then the replays: median, back to back, and a
+    replay's peak (``peak_mib``: copies in and out, not the pool)."""
     sync(ctx)
-    torch.cuda.empty_cache()  # as the capture itself does (torch.cuda.graph): the growth is then the graph's
+    torch.cuda.empty_cache()
     reserved = torch.cuda.memory_reserved()
-    row = {"status": "ok", "first_call_s": first_call(ctx, fn), "capture_s": first_call(ctx, fn), **extra}
+    row = {"status": "ok", "first_call_s": first_call(ctx, fn), "capture_s": first_call(ctx, fn)}
     row["graph_reserved_mib"] = (torch.cuda.memory_reserved() - reserved) / 2**20
     row.update(bench(ctx, fn))
-    row.update(back_to_back(ctx, fn, _b2b_calls(ctx)))
+    row.update(back_to_back(ctx, fn))
     row["peak_mib"] = peak_extra_mib(ctx, fn)
-    row["graph_counts"] = dict(call.mod_graphs.cuda_graphs.counts)
     return row
 
 
@@ -873,7 +882,7 @@ def _forward_graph(ctx: Ctx, call: Call, impl: str = "triton-fused") -> Dict:
     row = {"status": "ok", "backend": "triton" if impl.startswith("triton") else "reference",
            "derived_pins": len(graph.derived_pins)}
     row.update(bench(ctx, graph.refresh_and_replay))
-    row.update(back_to_back(ctx, graph.refresh_and_replay, _b2b_calls(ctx)))
+    row.update(back_to_back(ctx, graph.refresh_and_replay))
     return row
 
 

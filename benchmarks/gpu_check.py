@@ -1106,13 +1106,12 @@ def forward_summary(rows: List[Dict], checks: List[Dict]) -> List[Dict]:
         t["check_fail"] = t.get("check_fail", False) or c.get("pass") is False
     out = []
     for t in table.values():
-        def ms(name):
+        def ms(name, key="ms"):
             r = t["impl"].get(name)
-            return r.get("ms") if r and r.get("status") == "ok" else None
+            return r.get(key) if r and r.get("status") == "ok" else None
 
         def mib(name):
-            r = t["impl"].get(name)
-            return r.get("peak_mib") if r and r.get("status") == "ok" else None
+            return ms(name, "peak_mib")
 
         tri, tri_name = ms("triton-fused"), "triton-fused"
         if tri is None and ms("triton-preknn") is not None:
@@ -1121,8 +1120,7 @@ def forward_summary(rows: List[Dict], checks: List[Dict]) -> List[Dict]:
         t.update(ref_eager_ms=eager, ref_compiled_ms=comp, triton_ms=ms("triton-fused"),
                  triton_preknn_ms=ms("triton-preknn"), triton_graph_ms=ms("triton-graph"),
                  ref_graph_ms=ms("ref-graph"), module_graphs_ms=ms("triton-module-graphs"),
-                 module_graphs_b2b_ms=(t["impl"].get("triton-module-graphs") or {}).get("back_to_back_ms")
-                 if ms("triton-module-graphs") else None,
+                 module_graphs_b2b_ms=ms("triton-module-graphs", "back_to_back_ms"),
                  eager_over_module_graphs=eager / ms("triton-module-graphs")
                  if eager and ms("triton-module-graphs") else None,
                  compiled_over_module_graphs=comp / ms("triton-module-graphs")
@@ -1223,6 +1221,7 @@ def render_summary(out: Path, slug: str, phase_time: Dict, total_s: float) -> st
         by = {}
         for r in bwd:
             by.setdefault((r.get("case"), r.get("variant")), {})[r.get("impl")] = r
+        v23_lines = []
         for (name, vname), d in by.items():
             def g(impl, key="ms"):
                 r = d.get(impl)
@@ -1247,16 +1246,15 @@ def render_summary(out: Path, slug: str, phase_time: Dict, total_s: float) -> st
                      f"{_f(g('triton-graph', 'back_to_back_ms')):>5s}/{_f(g('triton-module-graphs', 'back_to_back_ms')):<5s}  "
                      f"{_f(g('ref-eager', 'peak_mib'), '{:.0f}'):>5s}/"
                      f"{_f(g('triton', 'peak_mib'), '{:.0f}'):<5s} {note}")
-
-        v23 = [(key, d) for key, d in by.items() if d.get("triton-graph-v23")]
-        for (name, vname), d in v23:
-            r = d["triton-graph-v23"]
-            base = (d.get("triton-graph") or {}).get("ms") if (d.get("triton-graph") or {}).get("status") == "ok" else None
-            got = r.get("ms") if r.get("status") == "ok" else None
-            L.append(f"  v23 (G > 1 backward lists split) {name[:24]} {vname}: graphed {_f(base)} -> {_f(got)} ms"
-                     + (f" ({base / got:.2f}x)" if base and got else "")
-                     + (f", grad err vs its eager {_f(r.get('graph_grad_rel_err_vs_eager'), '{:.1e}')}"
-                        if r.get("status") == "ok" else f" [{r.get('status')}: {str(r.get('error', ''))[:60]}]"))
+            r = d.get("triton-graph-v23")
+            if r:
+                base, got = g("triton-graph"), g("triton-graph-v23")
+                v23_lines.append(
+                    f"  v23 (G > 1 backward lists split) {name[:24]} {vname}: graphed {_f(base)} -> {_f(got)} ms"
+                    + (f" ({base / got:.2f}x)" if base and got else "")
+                    + (f", grad err vs its eager {_f(r.get('graph_grad_rel_err_vs_eager'), '{:.1e}')}"
+                       if r.get("status") == "ok" else f" [{r.get('status')}: {str(r.get('error', ''))[:60]}]"))
+        L.extend(v23_lines)
 
     var = _load(out, slug, "ab")["rows"]
     if var:

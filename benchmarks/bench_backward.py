@@ -16,8 +16,10 @@ Per case (the forward cases at B = 3) and precision (fp32, bf16 autocast):
     triton-module-graphs the triton module with its own graphs (``ModuleGraphs``, headline cases,
                          CUDA): the step as a user writes it, the module replaying a forward
                          graph inside an autograd node and a backward graph in its backward
-    triton-graph-v23     triton-graph with v23 on (G > 1 cases while it is off by default): the
-                         G > 1 backward's neighbour lists split over several programs
+    triton-graph-v23     triton-graph with v23 at the setting opposite to the process's (G > 1
+                         cases; on by default since session 46, so this row is then whole lists):
+                         the G > 1 backward's neighbour lists split over several programs. The
+                         row records ``group_backward_splits`` (the setting it ran with)
 
 One step = forward, then ``torch.autograd.grad`` of (out * g).sum() w.r.t. q, kv and every
 parameter (nothing accumulates between runs). While the Triton backward is not built the
@@ -230,7 +232,7 @@ def run_backward(ctx: Ctx) -> None:
             impls += ["triton", "triton-det"]
             if case.headline and ctx.is_cuda and not ctx.args.no_graph:
                 impls += ["ref-graph", "triton-graph", "triton-module-graphs"]
-                if case.G > 1 and not attention_bwd.GROUP_BACKWARD_SPLITS:  # v23, off by default
+                if case.G > 1:  # v23 at the other setting
                     impls.append("triton-graph-v23")
             with tf32_state(v.tf32):
                 for impl in impls:
@@ -268,9 +270,10 @@ def run_backward(ctx: Ctx) -> None:
                         step = module_step(call.mod_tri)
                         if impl == "triton-graph":
                             return _graphed_step(ctx, step, "triton")
-                        if impl == "triton-graph-v23":  # the capture bakes the split in
-                            with mock.patch.object(attention_bwd, "GROUP_BACKWARD_SPLITS", True):
-                                return _graphed_step(ctx, step, "triton")
+                        if impl == "triton-graph-v23":  # the capture bakes the setting in
+                            other = not attention_bwd.GROUP_BACKWARD_SPLITS
+                            with mock.patch.object(attention_bwd, "GROUP_BACKWARD_SPLITS", other):
+                                return {**_graphed_step(ctx, step, "triton"), "group_backward_splits": other}
                         if impl == "triton-module-graphs":
                             return _module_graphs_step(ctx, call, module_step)
                         row = _timed_step(ctx, step, det=impl == "triton-det")

@@ -1249,8 +1249,11 @@ def render_summary(out: Path, slug: str, phase_time: Dict, total_s: float) -> st
             r = d.get("triton-graph-v23")
             if r:
                 base, got = g("triton-graph"), g("triton-graph-v23")
+                if not r.get("group_backward_splits", True):  # the row ran whole lists: the default splits
+                    base, got = got, base
                 v23_lines.append(
-                    f"  v23 (G > 1 backward lists split) {name[:24]} {vname}: graphed {_f(base)} -> {_f(got)} ms"
+                    f"  v23 (G > 1 backward lists split) {name[:24]} {vname}: graphed whole lists {_f(base)} -> "
+                    f"split {_f(got)} ms"
                     + (f" ({base / got:.2f}x)" if base and got else "")
                     + (f", grad err vs its eager {_f(r.get('graph_grad_rel_err_vs_eager'), '{:.1e}')}"
                        if r.get("status") == "ok" else f" [{r.get('status')}: {str(r.get('error', ''))[:60]}]"))

@@ -232,6 +232,72 @@ def _static_inputs(tensors: Sequence[Optional[Tensor]], keep_requires_grad: bool
     return statics, copy_slots
 
 
+def _unflatten_dense_tensors(flat: Tensor, templates: Sequence[Tensor]) -> List[Tensor]:
+    """``flat`` cut into views shaped as ``templates`` (consecutive, in order)."""
+    cut = getattr(torch._utils, "_unflatten_dense_tensors", None)
+    if cut is not None:
+        return list(cut(flat, templates))
+    views, offset = [], 0
+    for t in templates:
+        views.append(flat[offset:offset + t.numel()].view(t.shape))
+        offset += t.numel()
+    return views
+
+
+def _copy_groups(statics: Sequence[Optional[Tensor]], copy_slots: Sequence[int]) -> List[Tuple[List[Tensor], List[int]]]:
+    """The copy slots grouped by dtype, each group with its static buffers: a call copies a group
+    in with one ``torch._foreach_copy_`` (one multi-tensor kernel on CUDA where a copy_ per tensor
+    is a cudaMemcpyAsync each; session 46's H100 host took ~25 us per copy)."""
+    groups: Dict[torch.dtype, List[int]] = {}
+    for i in copy_slots:
+        groups.setdefault(statics[i].dtype, []).append(i)
+    return [([statics[i] for i in slots], slots) for slots in groups.values()]
+
+
+def _copy_in(groups: Sequence[Tuple[List[Tensor], List[int]]], tensors: Sequence[Optional[Tensor]]) -> None:
+    with torch.no_grad():
+        for buffers, slots in groups:
+            if len(slots) == 1:
+                buffers[0].copy_(tensors[slots[0]])
+            else:
+                torch._foreach_copy_(buffers, [tensors[i] for i in slots])
+
+
+class _GradPacking:
+    """How the backward graph hands its gradients over cheaply: inside the capture the contiguous
+    gradients of one kind (inputs, parameters) and dtype are concatenated into one flat static
+    buffer (:meth:`pack`), so a replay clones one buffer per group and hands autograd views of it
+    (:meth:`unpack`) instead of cloning each tensor (an allocation and a copy each, ~9 per layer).
+    Inputs and parameters are packed apart: a parameter's ``.grad`` may keep its group's storage
+    alive, and should not keep the larger input gradients with it. A gradient alone in its group
+    or not contiguous travels as itself."""
+
+    def __init__(self, grads: Sequence[Tensor], is_param: Sequence[bool]) -> None:
+        groups: Dict[Tuple[bool, torch.dtype], List[int]] = {}
+        for j, (g, param) in enumerate(zip(grads, is_param)):
+            key = (param, g.dtype) if g.is_contiguous() else ("alone", j)
+            groups.setdefault(key, []).append(j)
+        self.groups = list(groups.values())  # the packed tensors, in order: their members
+        self.count = len(grads)
+        # shape templates of each group's members (meta tensors: no memory) for one C++ call that
+        # cuts a flat clone into views (the one DDP's bucketing uses; Python slicing costs ~5 us a
+        # view on the host)
+        self.templates = [[torch.empty(grads[j].shape, device="meta") for j in m] for m in self.groups]
+
+    def pack(self, grads: Sequence[Tensor]) -> List[Tensor]:
+        return [grads[m[0]] if len(m) == 1 else torch.cat([grads[j].reshape(-1) for j in m]) for m in self.groups]
+
+    def unpack(self, packed: Sequence[Tensor]) -> List[Tensor]:
+        out: List[Optional[Tensor]] = [None] * self.count
+        for members, templates, t in zip(self.groups, self.templates, packed):
+            if len(members) == 1:
+                out[members[0]] = t
+                continue
+            for j, view in zip(members, _unflatten_dense_tensors(t, templates)):
+                out[j] = view
+        return out
+
+
 def _capture_failed(what: str, exc: Exception) -> RuntimeError:
     return RuntimeError(
         f"capturing this {what} call in a CUDA graph failed ({type(exc).__name__}: {exc}); its eager calls ran. "
@@ -247,8 +313,9 @@ class GraphedCall:
     def __init__(self, run: Callable[..., Any], tensors: Sequence[Optional[Tensor]], warmup: int) -> None:
         self.autocast_dtype = _autocast_dtype()
         device = next(t.device for t in tensors if t is not None)
-        self.static_inputs, self.copy_slots = _static_inputs(tensors, keep_requires_grad=False)
+        self.static_inputs, copy_slots = _static_inputs(tensors, keep_requires_grad=False)
         statics = self.static_inputs
+        self.copy_groups = _copy_groups(statics, copy_slots)
         self.pins = DerivedPins()
         self.runner = new_runner(device, warmup)
         try:
@@ -266,9 +333,7 @@ class GraphedCall:
                                      self._out_spec)
 
     def __call__(self, tensors: Sequence[Optional[Tensor]]):
-        statics = self.static_inputs
-        for i in self.copy_slots:
-            statics[i].copy_(tensors[i])
+        _copy_in(self.copy_groups, tensors)
         self.pins.refresh()
         self.runner.replay()
         return self.result()
@@ -293,9 +358,10 @@ class TrainingGraphedCall:
                  params: Sequence[Optional[Tensor]], warmup: int) -> None:
         self.autocast_dtype = _autocast_dtype()
         device = next(t.device for t in tensors if t is not None)
-        self.static_inputs, self.copy_slots = _static_inputs(tensors, keep_requires_grad=True)
+        self.static_inputs, copy_slots = _static_inputs(tensors, keep_requires_grad=True)
         statics = self.static_inputs
-        self.grad_slots = [i for i in self.copy_slots if statics[i].requires_grad]
+        self.copy_groups = _copy_groups(statics, copy_slots)
+        self.grad_slots = [i for i in copy_slots if statics[i].requires_grad]
         # The captured run differentiates aliases of the trainable parameters (same storage, so
         # in-place updates are read; leaves of their own): a parameter's AccumulateGrad node
         # kept alive by the caller's earlier graph (a loss held for logging) carries the stream it
@@ -325,7 +391,11 @@ class TrainingGraphedCall:
             with torch.autocast("cuda", enabled=False):
                 grads = torch.autograd.grad(state["outputs"], targets, self.static_grad_outputs, allow_unused=True)
             state["present"] = [g is not None for g in grads]
-            return [g for g in grads if g is not None]
+            present = [g for g in grads if g is not None]
+            if "packing" not in state:
+                is_param = [j >= len(self.grad_slots) for j, g in enumerate(grads) if g is not None]
+                state["packing"] = _GradPacking(present, is_param)
+            return state["packing"].pack(present)
 
         def context():
             return capture_context(self.autocast_dtype, grad=True)
@@ -340,10 +410,10 @@ class TrainingGraphedCall:
             with torch.no_grad():
                 self.static_grad_outputs = [torch.empty_like(o) for o in state["outputs"]]
             self.backward_runner = new_runner(device, 0, pool=self.forward_runner.pool())
-            self.static_grads = self.backward_runner.capture(backward, context)
+            self.static_packed_grads = self.backward_runner.capture(backward, context)
         except Exception as exc:  # noqa: BLE001 - re-raised with what to do
             raise _capture_failed("training", exc) from exc
-        self.grad_present = state["present"]
+        self.grad_present, self.grad_packing = state["present"], state["packing"]
 
     def busy(self) -> bool:
         return self.pending is not None
@@ -358,10 +428,7 @@ class TrainingGraphedCall:
             self.pending = None
 
     def __call__(self, tensors: Sequence[Optional[Tensor]]):
-        statics = self.static_inputs
-        with torch.no_grad():
-            for i in self.copy_slots:
-                statics[i].copy_(tensors[i])
+        _copy_in(self.copy_groups, tensors)
         inputs = [tensors[i] for i in self.grad_slots] + self.params
         leaves = _ReplayedCall.apply(self, *inputs)
         return pytree.tree_unflatten(list(leaves), self._out_spec)
@@ -411,9 +478,9 @@ class _ReplayedCall(torch.autograd.Function):
                 buf.copy_(g)
         call.backward_runner.replay()
         call.end(ctx.generation)
-        static = iter(call.static_grads)
         # copies: autograd and its hooks may keep what they are handed; the next replay rewrites these
-        return (None, *[next(static).clone() if present else None for present in call.grad_present])
+        copies = iter(call.grad_packing.unpack([t.clone() for t in call.static_packed_grads]))
+        return (None, *[next(copies) if present else None for present in call.grad_present])
 
 
 class ModuleGraphs:

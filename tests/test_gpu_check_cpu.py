@@ -309,13 +309,18 @@ def test_back_to_back_timing_runs_the_calls_and_the_summary_shows_it(tmp_path, m
             {**base, "impl": "triton", "ms": 8.0, "peak_mib": 60.0},
             {**base, "impl": "triton-graph", "ms": 0.664, "back_to_back_ms": 0.651},
             {**base, "impl": "triton-module-graphs", "ms": 0.833, "back_to_back_ms": 0.702},
-            {**base, "impl": "triton-graph-v23", "ms": 0.604, "graph_grad_rel_err_vs_eager": 2e-7}]
+            {**base, "impl": "triton-graph-v23", "ms": 0.604, "graph_grad_rel_err_vs_eager": 2e-7,
+             "group_backward_splits": True}]
     (tmp_path / "cpu-backward.json").write_text(json.dumps({"meta": {}, "rows": rows}))
     text = render_summary(tmp_path, "cpu", {}, 1.0)
     line = next(ln for ln in text.splitlines() if ln.strip().startswith("intra-map B=3"))
     assert "0.833" in line and "12.0x" in line and "0.651/0.702" in line
     v23 = next(ln for ln in text.splitlines() if "v23" in ln)
-    assert "0.664 -> 0.604 ms (1.10x)" in v23 and "2.0e-07" in v23
+    assert "whole lists 0.664 -> split 0.604 ms (1.10x)" in v23 and "2.0e-07" in v23
+    rows[-1].update(ms=0.730, group_backward_splits=False)  # the default splits: the row ran whole lists
+    (tmp_path / "cpu-backward.json").write_text(json.dumps({"meta": {}, "rows": rows}))
+    v23 = next(ln for ln in render_summary(tmp_path, "cpu", {}, 1.0).splitlines() if "v23" in ln)
+    assert "whole lists 0.730 -> split 0.664 ms (1.10x)" in v23
 
 
 def test_gpu_ab_script_runs_every_part_in_order(tmp_path):

@@ -123,7 +123,7 @@ def test_self_attention_keeps_its_aliases(cpu_graphs):
     (graph,) = attn.cuda_graphs._graphs.values()
     s = graph.static_inputs
     assert s[0] is s[1] and s[2] is s[3] and s[4] is s[5]
-    assert graph.copy_slots == [0, 2, 4]
+    assert sorted(i for _, slots in graph.copy_groups for i in slots) == [0, 2, 4]  # each tensor copied in once
 
 
 @pytest.mark.parametrize("change", ["shape", "mask-absent", "k", "dist_limit", "return_knn", "knn", "strides", "aliases"])
@@ -474,6 +474,47 @@ def test_training_self_attention_and_grads_of_the_inputs_only(cpu_graphs):
     (graph,) = attn.cuda_graphs._graphs.values()
     assert isinstance(graph, graphed.TrainingGraphedCall) and graph.grad_slots == [0]
     assert attn.cuda_graphs.counts["replays"] == 2
+
+
+def test_training_replays_hand_over_gradients_packed_by_kind(cpu_graphs):
+    """A replay clones one buffer per kind and dtype: the parameters' gradients are views of one
+    storage, the inputs' of another, and the next replay leaves the gradients handed over alone."""
+    seed = fresh_seed()
+    attn, plain = training_modules(seed)
+    params, handed = list(attn.parameters()), []
+    for i in range(4):
+        sc = scene(seed + i, B=2, M=5, N=7)
+        (q1, kv1), (q2, kv2) = leaf_inputs(sc), leaf_inputs(sc)
+        out = attn(q1, kv1, sc["q_pose"], sc["kv_pose"], K, **kwargs_of(sc))
+        want = plain(q2, kv2, sc["q_pose"], sc["kv_pose"], K, **kwargs_of(sc))
+        got = torch.autograd.grad(out.square().sum(), [q1, kv1, *params])
+        expected = torch.autograd.grad(want.square().sum(), [q2, kv2, *plain.parameters()])
+        handed.append((got, [g.clone() for g in got]))
+        for j, (a, b) in enumerate(zip(got, expected)):
+            assert rel_err(a, b) <= 1e-12, f"gradient {j}, call {i} (seed {seed})"
+    assert attn.cuda_graphs.counts["replays"] == 2
+    for got, _ in handed[2:]:  # the replays'
+        storages = [g.untyped_storage().data_ptr() for g in got]
+        assert len(set(storages[2:])) == 1, "the parameters' gradients share one buffer"
+        assert storages[0] == storages[1] and storages[0] != storages[2], "the inputs' share another"
+    for i, (got, kept) in enumerate(handed):
+        assert all(torch.equal(a, b) for a, b in zip(got, kept)), f"call {i}'s gradients were overwritten"
+
+
+def test_gradient_packing_round_trip():
+    """Packing groups contiguous gradients by kind and dtype; a lone or non-contiguous one travels as itself."""
+    g = torch.Generator().manual_seed(fresh_seed())
+    grads = [torch.randn(3, 4, generator=g), torch.randn(5, generator=g), torch.randn(4, 3, generator=g).t(),
+             torch.randn(2, 2, generator=g).double(), torch.randn(6, generator=g), torch.randn(2, 3, generator=g)]
+    is_param = [False, True, True, True, True, False]
+    packing = graphed._GradPacking(grads, is_param)
+    packed = packing.pack(grads)
+    assert len(packed) == 4  # inputs fp32 (0, 5), parameters fp32 (1, 4), the transposed one, the fp64 one
+    assert packed[0].shape == (12 + 6,) and packed[1].shape == (5 + 6,)
+    unpacked = packing.unpack([t.clone() for t in packed])
+    for j, (a, b) in enumerate(zip(unpacked, grads)):
+        assert a.shape == b.shape and a.dtype == b.dtype and torch.equal(a, b), f"gradient {j}"
+    assert unpacked[2].stride() == grads[2].stride()
 
 
 def accumulate_grad_leaves(outputs):

@@ -602,11 +602,12 @@ def _split_views(flat, sizes, *shapes):
 # (40 x 72) 53 -> 30 us; the graphed HPTR training step 10.63 -> 9.69 ms with this alone.
 #   None (default): the heuristic below; an int forces that many splits (tests, benchmarks); 1 disables.
 BACKWARD_SPLITS: Optional[int] = None
-# The G > 1 query kernel (HPTR's anchor decoder) splits its lists by the same rule: 64 agents are
-# 64 programs on 132 SMs, and its backward took 380 us of the H200's graphed training step over
-# two calls (session 37, v21). Off until timed against whole lists; KNARPE_GROUP_BACKWARD_SPLITS=1
-# in the environment turns it on for a process and its children (benchmarks/gpu_ab.sh's NEW_ENV).
-GROUP_BACKWARD_SPLITS = os.environ.get("KNARPE_GROUP_BACKWARD_SPLITS") == "1"
+# The G > 1 query kernel (HPTR's anchor decoder) splits its lists by the same rule (v23): 64 agents
+# are 64 programs on 132 SMs, and its backward took 380 us of the H200's graphed training step over
+# two calls (session 37, v21). On since session 46 timed it against whole lists on an H100 (anchor
+# B = 3 graphed step fp32 3.304 -> 2.987 ms, bf16 0.849 -> 0.824); KNARPE_GROUP_BACKWARD_SPLITS=0
+# in the environment turns it off for a process and its children.
+GROUP_BACKWARD_SPLITS = os.environ.get("KNARPE_GROUP_BACKWARD_SPLITS", "1") != "0"
 
 
 def heads_backward_splits(B: int, M: int, K: int, device: torch.device):

@@ -201,7 +201,8 @@ def run_backward(ctx: Ctx) -> None:
         n_compile = 0 if not ctx.is_cuda else (0 if ctx.quick else 1)
     if ctx.args.no_compile:
         n_compile = 0
-    compile_pairs = [("anchor-to-all B=3", "bf16-autocast"), ("intra-map B=3", "fp32")][:n_compile]
+    compile_pairs = [("anchor-to-all B=3", "bf16-autocast"), ("intra-map B=3", "fp32"),
+                     ("intra-map B=3", "bf16-autocast"), ("anchor-to-all B=3", "fp32")][:n_compile]
     if not ctx.is_cuda and n_compile:
         compile_pairs = [(cases[0].name, "fp32")][:n_compile] if cases else []
     ctx.log(f"backward: {len(cases)} cases, compile {compile_pairs or 'none'}")

@@ -388,8 +388,12 @@ class TrainingGraphedCall:
                 torch.autograd.grad(outs, targets, [torch.ones_like(o) for o in outs], allow_unused=True)
 
         def backward():
+            # retain_graph: the saved tensors stay allocated through the capture, so nothing the
+            # backward graph allocates (its temporaries, the packed gradients) can take their memory
+            # in the shared pool; a retained graph's second backward reads them intact
             with torch.autocast("cuda", enabled=False):
-                grads = torch.autograd.grad(state["outputs"], targets, self.static_grad_outputs, allow_unused=True)
+                grads = torch.autograd.grad(state["outputs"], targets, self.static_grad_outputs, allow_unused=True,
+                                            retain_graph=True)
             state["present"] = [g is not None for g in grads]
             present = [g for g in grads if g is not None]
             if "packing" not in state:

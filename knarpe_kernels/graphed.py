@@ -35,7 +35,8 @@ What a call does with ``cuda_graphs=True``:
 * Inference calls (no autograd) replay one graph. Calls that autograd records (training) replay a
   forward graph inside one autograd node, whose backward replays a backward graph captured with
   it (as ``torch.cuda.make_graphed_callables`` does); the gradients of the inputs and parameters
-  are handed to autograd as copies and accumulate into ``.grad`` as usual. Until a replay's
+  are handed to autograd as copies (views of one copy per kind and dtype: :class:`_GradPacking`)
+  and accumulate into ``.grad`` as usual. Until a replay's
   backward has run, the saved tensors in the graphs' memory are that replay's: a second call with
   the same signature before it (a module called twice in one forward) runs eagerly (``busy``).
   No double backward (as the eager fused op).

@@ -19,7 +19,11 @@ itself (the intra-map encoder), queries go through ``query_norm`` and keys/value
 
 from __future__ import annotations
 
-from typing import Optional, Sequence, Tuple
+import contextlib
+import functools
+import os
+import threading
+from typing import Iterator, List, Optional, Sequence, Tuple
 
 import torch
 import torch.nn.functional as F
@@ -47,9 +51,138 @@ def linear(x: Tensor, weight: Tensor, bias: Optional[Tensor] = None) -> Tensor:
     and tracing keep autocast's own casts.
     """
     cast = _inference_casts(weight, bias, x)
+    if cast is None:
+        cast = _training_casts(weight, bias, x)
     if cast is not None:
         weight, bias = cast
     return F.linear(x, weight, bias)
+
+
+# Training under autocast: one batched cast of the model's linear weights per forward (v32). A
+# CUDA-graph capture runs autocast without its cast cache, so every linear call cast its fp32
+# weight and bias (a kernel each) and their backward cast the gradients back (one more each):
+# ~480 tiny kernels of HPTR's graphed training step. :func:`batched_training_casts` casts them all
+# with one ``torch.cat`` into a bf16 buffer, and the gradients back with one into an fp32 buffer.
+# HPTR_BATCHED_TRAINING_CASTS=0 in the environment turns it off for a process and its children
+# (A/B runs of benchmarks/bench_hptr.py, whose items run in child processes).
+BATCHED_TRAINING_CASTS = os.environ.get("HPTR_BATCHED_TRAINING_CASTS", "1") != "0"
+_TRAINING_CASTS = threading.local()  # .casts: {id(param): (param, its cast)} while a forward runs
+
+
+class _BatchedCast(torch.autograd.Function):
+    """``tensors`` cast to ``dtype``, as views of one buffer written by one ``torch.cat``; the
+    backward writes the casts' gradients into one buffer of the tensors' dtype the same way and
+    returns views of it (None where a cast got no gradient: an unused weight keeps ``.grad``
+    None, as with autocast's own casts). Both casts round as ``Tensor.to`` does: the same values."""
+
+    @staticmethod
+    def forward(ctx, dtype: torch.dtype, *tensors: Tensor):
+        ctx.shapes = [t.shape for t in tensors]
+        ctx.source_dtype = tensors[0].dtype
+        flat = torch.empty(sum(t.numel() for t in tensors), dtype=dtype, device=tensors[0].device)
+        torch.cat([t.reshape(-1) for t in tensors], out=flat)
+        return tuple(_cut(flat, ctx.shapes))
+
+    @staticmethod
+    def backward(ctx, *grads: Optional[Tensor]):
+        present = [i for i, g in enumerate(grads) if g is not None]
+        out: List[Optional[Tensor]] = [None] * len(grads)
+        if present:
+            shapes = [ctx.shapes[i] for i in present]
+            flat = torch.empty(sum(s.numel() for s in shapes), dtype=ctx.source_dtype, device=grads[present[0]].device)
+            torch.cat([grads[i].reshape(-1) for i in present], out=flat)
+            for i, g in zip(present, _cut(flat, shapes)):
+                out[i] = g
+        return (None, *out)
+
+
+def _cut(flat: Tensor, shapes: Sequence[torch.Size]) -> List[Tensor]:
+    """``flat`` cut into consecutive views of ``shapes`` (one C++ call where torch has it)."""
+    cut = getattr(torch._utils, "_unflatten_dense_tensors", None)
+    if cut is not None:
+        return list(cut(flat, _shape_templates(tuple(shapes))))
+    views, offset = [], 0
+    for s in shapes:
+        views.append(flat[offset:offset + s.numel()].view(s))
+        offset += s.numel()
+    return views
+
+
+@functools.lru_cache(maxsize=16)
+def _shape_templates(shapes: Tuple[torch.Size, ...]) -> List[Tensor]:
+    """Meta tensors of ``shapes`` (no memory), made once per model layout: ~90 per forward
+    otherwise, a few us of host each."""
+    return [torch.empty(s, device="meta") for s in shapes]
+
+
+def batched_cast_parameters(model: nn.Module) -> List[Tensor]:
+    """The parameters :func:`linear` and :func:`_compute_weights` read, in module order: the
+    weights and biases of our :class:`Linear` layers and of :class:`FullSelfAttention`'s
+    projections. Not the KNARPE layers' (they fold scales in fp32 and round once), nor the layer
+    norms' (autocast runs layer_norm in fp32), nor the anchors' embedding (an einsum's operand)."""
+    params, seen = [], set()
+    for module in model.modules():
+        if type(module) is Linear:
+            own = (module.weight, module.bias)
+        elif type(module) is FullSelfAttention:
+            own = (module.in_proj_weight, module.in_proj_bias, module.out_proj_weight, module.out_proj_bias)
+        else:
+            continue
+        for p in own:
+            if p is not None and id(p) not in seen:
+                seen.add(id(p))
+                params.append(p)
+    return params
+
+
+@contextlib.contextmanager
+def batched_training_casts(model: nn.Module, device: torch.device) -> Iterator[None]:
+    """While a training forward of ``model`` runs under autocast on ``device``: every fp32
+    parameter of :func:`batched_cast_parameters` that autograd tracks is cast once, all in one
+    batched cast, and :func:`linear` uses those casts instead of casting at every call. A no-op
+    outside autocast, without grad, under torch.compile (inductor fuses the casts itself), inside
+    another such block, or with :data:`BATCHED_TRAINING_CASTS` off."""
+    kind = device.type
+    if (not BATCHED_TRAINING_CASTS or getattr(_TRAINING_CASTS, "casts", None) is not None
+            or not torch.is_autocast_enabled(kind) or not torch.is_grad_enabled() or torch.compiler.is_compiling()):
+        yield
+        return
+    dtype = torch.get_autocast_dtype(kind)
+    params = [p for p in batched_cast_parameters(model)
+              if p.requires_grad and p.dtype == torch.float32 and p.device == device]
+    if not params:
+        yield
+        return
+    casts = _BatchedCast.apply(dtype, *params)
+    _TRAINING_CASTS.casts = {id(p): (p, c) for p, c in zip(params, casts)}
+    _TRAINING_CASTS.dtype, _TRAINING_CASTS.used = dtype, set()
+    try:
+        yield
+    finally:
+        _TRAINING_CASTS.casts = None
+
+
+def _training_casts(weight: Tensor, bias: Optional[Tensor], x: Tensor) -> Optional[Tuple[Tensor, Optional[Tensor]]]:
+    """(weight, bias) from the running :func:`batched_training_casts` block, where it cast them
+    and autocast would cast for ``x`` to its dtype; None elsewhere. A weight read a second time in
+    one forward takes autocast's own cast there, so its gradients still add in fp32, as they
+    would with autocast's casts alone."""
+    casts = getattr(_TRAINING_CASTS, "casts", None)
+    if casts is None:
+        return None
+    entry = casts.get(id(weight))
+    device = x.device.type
+    if (entry is None or entry[0] is not weight or id(weight) in _TRAINING_CASTS.used
+            or not torch.is_autocast_enabled(device) or torch.get_autocast_dtype(device) != _TRAINING_CASTS.dtype):
+        return None
+    if bias is not None:
+        bias_entry = casts.get(id(bias))
+        if bias_entry is None or bias_entry[0] is not bias or id(bias) in _TRAINING_CASTS.used:
+            return None
+        _TRAINING_CASTS.used.add(id(bias))
+        bias = bias_entry[1]
+    _TRAINING_CASTS.used.add(id(weight))
+    return entry[1], bias
 
 
 def _inference_casts(weight: Tensor, bias: Optional[Tensor], x: Tensor) -> Optional[Tuple[Tensor, Optional[Tensor]]]:
@@ -289,6 +422,8 @@ def _compute_weights(weight: Tensor, bias: Optional[Tensor], x: Tensor) -> Tuple
     """The weight and bias as autocast's F.linear would use them (cast to its dtype; cast once
     in inference, as :func:`linear` does), for callers that slice the weight first."""
     cast = _inference_casts(weight, bias, x)
+    if cast is None:
+        cast = _training_casts(weight, bias, x)
     if cast is not None:
         return cast
     device = x.device.type

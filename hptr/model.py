@@ -30,7 +30,7 @@ from torch import Tensor, nn
 
 from knarpe_kernels import knn_select
 
-from .layers import MLP, Knn, Linear, PointNet, TransformerLayer
+from .layers import MLP, Knn, Linear, PointNet, TransformerLayer, batched_training_casts
 
 BACKEND_CHOICES = ("auto", "triton", "native", "reference")
 
@@ -300,8 +300,9 @@ class HPTR(nn.Module):
         """
         shapes = self._check_map_inputs(map_valid, map_attr, map_pose)
         self._check_step_inputs(shapes, agent_valid, agent_type, agent_attr, agent_pose, tl_valid, tl_attr, tl_pose)
-        return self._predict(self._encode_map(map_valid, map_attr, map_pose),
-                             agent_valid, agent_type, agent_attr, agent_pose, tl_valid, tl_attr, tl_pose)
+        with batched_training_casts(self, map_attr.device):  # training under autocast: one cast of the weights
+            return self._predict(self._encode_map(map_valid, map_attr, map_pose),
+                                 agent_valid, agent_type, agent_attr, agent_pose, tl_valid, tl_attr, tl_pose)
 
     def encode_map(self, map_valid: Tensor, map_attr: Tensor, map_pose: Tensor) -> MapEncoding:
         """The map part of the forward, done once per map (see :meth:`stream`)."""

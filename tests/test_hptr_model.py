@@ -488,6 +488,76 @@ def test_autocast_linears_cast_their_weights_once_and_see_inplace_updates():
     assert torch.equal(ours.weight.grad, plain.weight.grad) and torch.equal(ours.bias.grad, plain.bias.grad)
 
 
+def _training_step_under_autocast(model, inputs, seed):
+    """Outputs and parameter gradients of one bf16-autocast training forward + backward."""
+    model.zero_grad(set_to_none=True)
+    g = generator(seed)
+    device = inputs["map_attr"].device
+    with torch.autocast(device.type, dtype=torch.bfloat16):
+        valid, conf, pred = model(**inputs)
+    weights = (torch.randn(conf.shape, generator=g).to(device), torch.randn(pred.shape, generator=g).to(device))
+    ((conf.float() * weights[0]).sum() + (pred.float() * weights[1]).sum()).backward()
+    return (conf, pred), {n: p.grad for n, p in model.named_parameters()}
+
+
+@pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(
+    not torch.cuda.is_available(), reason="needs CUDA"))])
+def test_training_under_autocast_casts_the_weights_in_one_batch(device, monkeypatch):
+    """A training forward under autocast casts the linear weights once, in one batched cast, and
+    their gradients back in one: the same outputs and gradients bit for bit as autocast's cast per
+    call (None where a parameter gets no gradient), with ~2 casts per linear parameter fewer."""
+    from hptr import layers
+
+    seed = fresh_seed()
+    model = small_model(seed, dropout=0.0).train().to(device)  # no masks: the runs agree bit for bit
+    inputs = {k: v.to(device) for k, v in make_inputs(seed + 1).items()}
+    batched = layers.batched_cast_parameters(model)
+    assert batched
+    census = {}
+    for on in (False, True):
+        monkeypatch.setattr(layers, "BATCHED_TRAINING_CASTS", on)
+        with recorded_ops() as ops:
+            census[on] = _training_step_under_autocast(model, inputs, seed + 2), ops.names
+    ((out_off, grads_off), names_off), ((out_on, grads_on), names_on) = census[False], census[True]
+    for a, b in zip(out_off, out_on):
+        assert a.dtype == torch.bfloat16 and torch.equal(a, b), f"seed {seed}"
+    for name, g_off in grads_off.items():
+        g_on = grads_on[name]
+        assert (g_off is None) == (g_on is None), f"{name}: gradient present in one run only (seed {seed})"
+        if g_off is not None:  # on CUDA the KNARPE backward's atomics sum in another order per run
+            same = torch.equal(g_off, g_on) if device == "cpu" else rel_err(g_on, g_off) <= 1e-2  # (bf16)
+            assert g_on.dtype == torch.float32 and same, f"{name} (seed {seed})"
+    casts_off, casts_on = names_off.count("_to_copy"), names_on.count("_to_copy")
+    assert casts_off - casts_on >= 2 * len(batched) - 4, (casts_off, casts_on, len(batched))
+    assert names_on.count("cat") == names_off.count("cat") + 2  # the batched cast and its backward
+
+
+def test_batched_training_casts_stay_out_of_inference_and_fp32(monkeypatch):
+    """No batched cast without autocast, without grad, or with the switch off; frozen parameters
+    are left to autocast."""
+    from hptr import layers
+
+    seed = fresh_seed()
+    model = small_model(seed).train()
+    inputs = make_inputs(seed + 1)
+    calls = []
+    real = layers._BatchedCast.apply
+    monkeypatch.setattr(layers._BatchedCast, "apply", lambda *a: calls.append(len(a) - 1) or real(*a))
+    model(**inputs)  # fp32
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        model(**inputs)
+    assert calls == []
+    frozen = model.tl_encoder.linears[0].weight.requires_grad_(False)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        model(**inputs)
+    assert calls == [len([p for p in layers.batched_cast_parameters(model) if p.requires_grad])]
+    assert frozen.grad is None
+    monkeypatch.setattr(layers, "BATCHED_TRAINING_CASTS", False)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        model(**inputs)
+    assert len(calls) == 1
+
+
 def test_autocast_layer_norm_stays_in_16_bits_in_inference():
     """hptr's LayerNorm under autocast normalises a bf16 input in bf16 (fp32 inside) with one
     launch, within a bf16 rounding of the fp32 norm, sees in-place gamma updates, and in

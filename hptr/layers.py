@@ -63,24 +63,27 @@ def linear(x: Tensor, weight: Tensor, bias: Optional[Tensor] = None) -> Tensor:
 # weight and bias (a kernel each) and their backward cast the gradients back (one more each):
 # ~480 tiny kernels of HPTR's graphed training step. :func:`batched_training_casts` casts them all
 # with one ``torch.cat`` into a bf16 buffer, and the gradients back with one into an fp32 buffer.
-# HPTR_BATCHED_TRAINING_CASTS=0 in the environment turns it off for a process and its children
-# (A/B runs of benchmarks/bench_hptr.py, whose items run in child processes).
-BATCHED_TRAINING_CASTS = os.environ.get("HPTR_BATCHED_TRAINING_CASTS", "1") != "0"
+# Off until timed in its present form: session 46's H100 step got slower with a first form (a cat
+# into a bf16 output, which copies input by input: +0.14 ms); this one (cat, then one cast) has
+# not run on a GPU. HPTR_BATCHED_TRAINING_CASTS=1 in the environment turns it on for a process
+# and its children (A/B runs of benchmarks/bench_hptr.py, whose items run in child processes).
+BATCHED_TRAINING_CASTS = os.environ.get("HPTR_BATCHED_TRAINING_CASTS") == "1"
 _TRAINING_CASTS = threading.local()  # .casts: {id(param): (param, its cast)} while a forward runs
 
 
 class _BatchedCast(torch.autograd.Function):
-    """``tensors`` cast to ``dtype``, as views of one buffer written by one ``torch.cat``; the
-    backward writes the casts' gradients into one buffer of the tensors' dtype the same way and
-    returns views of it (None where a cast got no gradient: an unused weight keeps ``.grad``
-    None, as with autocast's own casts). Both casts round as ``Tensor.to`` does: the same values."""
+    """``tensors`` cast to ``dtype``, as views of one buffer (one ``torch.cat``, one cast); the
+    backward concatenates the casts' gradients the same way, casts them back and returns views
+    (None where a cast got no gradient: an unused weight keeps ``.grad`` None, as with
+    autocast's own casts). Both casts round as ``Tensor.to`` does: the same values."""
 
     @staticmethod
     def forward(ctx, dtype: torch.dtype, *tensors: Tensor):
         ctx.shapes = [t.shape for t in tensors]
         ctx.source_dtype = tensors[0].dtype
-        flat = torch.empty(sum(t.numel() for t in tensors), dtype=dtype, device=tensors[0].device)
-        torch.cat([t.reshape(-1) for t in tensors], out=flat)
+        # cat in the tensors' own dtype, then one cast: a cat into an output of another dtype
+        # copies input by input (a kernel each: session 46's H100 step got slower with it)
+        flat = torch.cat([t.reshape(-1) for t in tensors]).to(dtype)
         return tuple(_cut(flat, ctx.shapes))
 
     @staticmethod
@@ -89,8 +92,7 @@ class _BatchedCast(torch.autograd.Function):
         out: List[Optional[Tensor]] = [None] * len(grads)
         if present:
             shapes = [ctx.shapes[i] for i in present]
-            flat = torch.empty(sum(s.numel() for s in shapes), dtype=ctx.source_dtype, device=grads[present[0]].device)
-            torch.cat([grads[i].reshape(-1) for i in present], out=flat)
+            flat = torch.cat([grads[i].reshape(-1) for i in present]).to(ctx.source_dtype)
             for i, g in zip(present, _cut(flat, shapes)):
                 out[i] = g
         return (None, *out)
@@ -141,7 +143,7 @@ def batched_training_casts(model: nn.Module, device: torch.device) -> Iterator[N
     parameter of :func:`batched_cast_parameters` that autograd tracks is cast once, all in one
     batched cast, and :func:`linear` uses those casts instead of casting at every call. A no-op
     outside autocast, without grad, under torch.compile (inductor fuses the casts itself), inside
-    another such block, or with :data:`BATCHED_TRAINING_CASTS` off."""
+    another such block, or with :data:`BATCHED_TRAINING_CASTS` off (the default for now)."""
     kind = device.type
     if (not BATCHED_TRAINING_CASTS or getattr(_TRAINING_CASTS, "casts", None) is not None
             or not torch.is_autocast_enabled(kind) or not torch.is_grad_enabled() or torch.compiler.is_compiling()):

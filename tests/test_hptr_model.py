@@ -533,13 +533,14 @@ def test_training_under_autocast_casts_the_weights_in_one_batch(device, monkeypa
 
 
 def test_batched_training_casts_stay_out_of_inference_and_fp32(monkeypatch):
-    """No batched cast without autocast, without grad, or with the switch off; frozen parameters
-    are left to autocast."""
+    """With the switch on: no batched cast without autocast or without grad; frozen parameters
+    are left to autocast. None with the switch off (the default until timed on a GPU)."""
     from hptr import layers
 
     seed = fresh_seed()
     model = small_model(seed).train()
     inputs = make_inputs(seed + 1)
+    monkeypatch.setattr(layers, "BATCHED_TRAINING_CASTS", True)
     calls = []
     real = layers._BatchedCast.apply
     monkeypatch.setattr(layers._BatchedCast, "apply", lambda *a: calls.append(len(a) - 1) or real(*a))

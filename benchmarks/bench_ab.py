@@ -8,7 +8,10 @@ for the whole call (selection included, eager and as a CUDA-graph replay):
   the heuristic of ``split_count``), each with block-diagonal (default) or compact
   (``COMPACT_HEADS = True``: per-head k/v dots, [rows, d_head] v accumulators) heads;
 * fp32 only: the tensor-core kernel with 3xTF32 dots (``FP32_TENSOR_CORE_DOTS``) beside the
-  default "ieee" dots (3xTF32 at BLOCK_K = 16 was wrong on the H200, session 24).
+  default "ieee" dots (3xTF32 at BLOCK_K = 16 was wrong on the H200, session 24);
+* few queries over many keys (enhance-TL, enhance-agent): v33's absorbed key / value
+  projections (``absorbed.ABSORBED_KEYS``: no [B, N, 2D] key projection) beside the heads kernel,
+  with each variant's peak memory of the no-grad call (``peak_mib``, CUDA).
 
 Every variant is checked against the float64 reference on the same selection (rel err), so a
 fast wrong variant shows. Rows go to ``<slug>-ab.json``.
@@ -34,7 +37,11 @@ VARIANT_KNOBS = {
     # fp32 only: the tensor-core kernel with 3xTF32 dots (BLOCK_K >= 32) instead of "ieee" ones
     "dots+3xtf32": dict(HEADS_KERNEL=False, SPLITS=1, COMPACT_HEADS=False, FP32_TENSOR_CORE_DOTS=True),
     "whole+3xtf32": dict(HEADS_KERNEL=True, SPLITS=1, COMPACT_HEADS=False, FP32_TENSOR_CORE_DOTS=True),
+    # v33 (absorbed.py): inference calls of few queries over many keys skip the key projection
+    "absorbed": dict(HEADS_KERNEL=True, SPLITS=1, COMPACT_HEADS=False, ABSORBED_KEYS=True),
 }
+# knobs that live in absorbed.py rather than attention_fwd
+_ABSORBED_KNOBS = ("ABSORBED_KEYS",)
 FP32_ONLY = tuple(name for name, knobs in VARIANT_KNOBS.items() if knobs.get("FP32_TENSOR_CORE_DOTS"))
 
 
@@ -42,16 +49,19 @@ FP32_ONLY = tuple(name for name, knobs in VARIANT_KNOBS.items() if knobs.get("FP
 def kernel_knobs(knobs: Dict) -> Iterator[None]:
     """Set module-level knobs of attention_fwd (COMPACT_HEADS, SPLITS, ...) inside the block; the
     old values come back on exit, also when the block raises."""
-    from knarpe_kernels.triton import attention_fwd
+    from knarpe_kernels.triton import absorbed, attention_fwd
 
-    old = {name: getattr(attention_fwd, name) for name in knobs}
+    where = {name: absorbed if name in _ABSORBED_KNOBS else attention_fwd for name in knobs}
+    knobs = dict({"ABSORBED_KEYS": False}, **knobs)  # the other variants: the standard path
+    where.setdefault("ABSORBED_KEYS", absorbed)
+    old = {name: getattr(where[name], name) for name in knobs}
     for name, value in knobs.items():
-        setattr(attention_fwd, name, value)
+        setattr(where[name], name, value)
     try:
         yield
     finally:
         for name, value in old.items():
-            setattr(attention_fwd, name, value)
+            setattr(where[name], name, value)
 
 
 def run_ab(ctx: Ctx) -> None:
@@ -75,6 +85,8 @@ def run_ab(ctx: Ctx) -> None:
             expect = ref64(scene["q"].double(), scene["kv"].double(), scene["q_pose"], scene["kv_pose"], knn=knn)
         names: List[str] = (["heads", "dots", "dots+3xtf32"] if case.G == 1
                             else ["whole", "whole+3xtf32", "split", "compact", "compact+split"])
+        if case.q_kind != "self" and case.G == 1:
+            names.append("absorbed")
         expect_grad = train_step(ref64, {**scene, "q": scene["q"].double(), "kv": scene["kv"].double()}, knn) \
             if case.G > 1 else None
         for dtype in (None, torch.bfloat16):
@@ -94,6 +106,7 @@ def run_ab(ctx: Ctx) -> None:
                             full = lambda: module(*args, case.k, kv_invalid=scene["kv_invalid"])  # noqa: E731
                             row["call_ms"] = bench(ctx, full)["ms"]
                             row["graph_ms"] = bench(ctx, capture_graph(full).refresh_and_replay)["ms"] if ctx.is_cuda else None
+                            row["peak_mib"] = peak_mib(full) if ctx.is_cuda else None
                         if case.G > 1:  # forward + backward (the backward kernel has the same variants)
                             with torch.autocast(ctx.device.type, dtype=torch.bfloat16, enabled=dtype is not None):
                                 train = lambda: train_step(module, scene, knn)  # noqa: E731
@@ -105,7 +118,21 @@ def run_ab(ctx: Ctx) -> None:
                 if row:
                     ctx.log(f"ab {case.name} {dname} {name}: err {row['rel_err']:.1e} attention "
                             f"{row['attention_ms']:.3f} ms, call {row['call_ms']:.3f}, graph {_ms(row['graph_ms'])}, "
-                            f"fwd+bwd {_ms(row.get('fwd_bwd_ms'))} (grad err {_err(row.get('grad_rel_err')).strip()})")
+                            f"fwd+bwd {_ms(row.get('fwd_bwd_ms'))} (grad err {_err(row.get('grad_rel_err')).strip()}), "
+                            f"peak {_mib(row.get('peak_mib')).strip()} MiB")
+
+
+def peak_mib(call) -> float:
+    """MiB the caching allocator's peak rises above what is allocated before one ``call()``
+    (after a warm-up call: compiled kernels and the module's cached weights exist before)."""
+    call()
+    torch.cuda.synchronize()
+    base = torch.cuda.memory_allocated()
+    torch.cuda.reset_peak_memory_stats()
+    out = call()
+    torch.cuda.synchronize()
+    del out
+    return (torch.cuda.max_memory_allocated() - base) / 2**20
 
 
 def train_step(module, scene, knn):
@@ -127,7 +154,7 @@ def _err(x) -> str:
 
 def format_rows(rows: List[Dict]) -> List[str]:
     lines = [f"  {'case':20s} {'dtype':13s} {'kernel':13s} {'attn':>7s} {'call':>7s} {'graph':>7s} {'rel err':>8s} "
-             f"{'fwd+bwd':>7s} {'grad err':>8s}"]
+             f"{'fwd+bwd':>7s} {'grad err':>8s} {'MiB':>6s}"]
     for r in rows:
         if r.get("status") != "ok":
             lines.append(f"  {r.get('case', '')[:20]:20s} {r.get('variant', ''):13s} {r.get('kernel', ''):13s} "
@@ -135,5 +162,9 @@ def format_rows(rows: List[Dict]) -> List[str]:
             continue
         lines.append(f"  {r['case'][:20]:20s} {r['variant']:13s} {r['kernel']:13s} {r['attention_ms']:7.3f} "
                      f"{r['call_ms']:7.3f} {_ms(r['graph_ms']):>7s} {r['rel_err']:8.1e} {_ms(r.get('fwd_bwd_ms')):>7s} "
-                     f"{_err(r.get('grad_rel_err')):>8s}")
+                     f"{_err(r.get('grad_rel_err')):>8s} {_mib(r.get('peak_mib')):>6s}")
     return lines
+
+
+def _mib(x) -> str:
+    return "-" if x is None else f"{x:6.2f}"

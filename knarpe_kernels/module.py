@@ -163,6 +163,17 @@ class KnarpeAttention(nn.Module):
                 or self.cuda_graphs.why_not(needs_autograd((q,), self._weights())))
 
 
+    def why_not_absorbed(self, q: Tensor, kv: Tensor, knn=None, kv_invalid: Optional[Tensor] = None
+                         ) -> Optional[str]:
+        """None when a triton call with these tensors would take v33's absorbed key projections
+        (few queries over many keys, inference: no [B, N, 2D] key projection; design.md section
+        4), else why it keeps the standard path."""
+        from .triton.absorbed import why_not_absorbed
+        from .triton.attention_fwd import FUSE_SELECTION
+
+        return why_not_absorbed(q, kv, knn, kv_invalid, self.n_head, self._weights(), FUSE_SELECTION)
+
+
 def _parametrized(module: nn.Module) -> Optional[str]:
     """Why a module with parametrizations (weight_norm, spectral_norm, ``register_parametrization``)
     runs eagerly: its weights are new tensors on every access, which no graph can read."""

@@ -41,7 +41,8 @@ def test_ab_phase_runs_and_every_variant_matches_the_reference(tmp_path):
     (path,) = tmp_path.glob("*-ab.json")
     rows = json.loads(path.read_text())["rows"]
     kernels = {(r["case"], r["variant"], r["kernel"]) for r in rows}
-    assert len(kernels) == 12, kernels  # 2 dtypes x (G = 1: 2 kernels, G = 6: 4 variants)
+    assert len(kernels) == 14, kernels  # 2 dtypes x (G = 1: 2 kernels and v33's absorbed path, G = 6: 4 variants)
+    assert {k for k in kernels if k[2] == "absorbed"} == {("enhance-TL", v, "absorbed") for v in ("fp32", "bf16-autocast")}
     for r in rows:
         assert r["status"] == "ok", f"--seed {seed}: {r}"
         bound = 1e-5 if r["variant"] == "fp32" else 1e-2
@@ -60,7 +61,7 @@ def test_sanitize_case_runs_every_kernel_path():
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     lines = proc.stdout.splitlines()
     assert lines[-1] == "sanitize case done"
-    assert sum(ln.startswith("forward") for ln in lines) == 6 and sum(ln.startswith("backward") for ln in lines) == 12
+    assert sum(ln.startswith("forward") for ln in lines) == 8 and sum(ln.startswith("backward") for ln in lines) == 12
     assert all(ln.endswith("finite True") for ln in lines[:-1]), lines
 
 

@@ -223,16 +223,17 @@ def neighbour_rows(start, row, K, N, pid_b, idx_ptr, masked_ptr, kv_invalid_ptr,
 @triton.jit
 def neighbour_chunk(start, row, K, N, pid_b, idx_ptr, masked_ptr, kv_invalid_ptr, kv_base, kv_pose_base,
                     f_xy_ptr, qx, qy, qyaw, cos_q, sin_q, d, d_ok, kv_row, HAS_INVALID: tl.constexpr,
-                    D: tl.constexpr, D_RPE: tl.constexpr, U_PAD: tl.constexpr, BLOCK_K: tl.constexpr):
+                    V_COL: tl.constexpr, D_RPE: tl.constexpr, U_PAD: tl.constexpr, BLOCK_K: tl.constexpr):
     """neighbour_rows plus the neighbours' k and v tiles [BLOCK_K, D_PAD] (zeros for invalid slots;
-    kv_proj rows ``kv_row`` apart, 2 D when contiguous): returns (j, valid, nbr, rho, k_tile, v_tile)."""
+    kv_proj rows ``kv_row`` apart, 2 D when contiguous; v from column V_COL: D, or 0 where k and v
+    are one tensor, v33's absorbed projections): returns (j, valid, nbr, rho, k_tile, v_tile)."""
     j, valid, nbr, rho = neighbour_rows(start, row, K, N, pid_b, idx_ptr, masked_ptr, kv_invalid_ptr,
                                         kv_pose_base, f_xy_ptr, qx, qy, qyaw, cos_q, sin_q, HAS_INVALID,
                                         D_RPE, U_PAD, BLOCK_K)
     kv_off = nbr[:, None] * kv_row + d[None, :]
     kv_mask = valid[:, None] & d_ok[None, :]
     k_tile = tl.load(kv_base + kv_off, mask=kv_mask, other=0.0)
-    v_tile = tl.load(kv_base + kv_off + D, mask=kv_mask, other=0.0)
+    v_tile = tl.load(kv_base + kv_off + V_COL, mask=kv_mask, other=0.0)
     return j, valid, nbr, rho, k_tile, v_tile
 
 
@@ -403,7 +404,8 @@ def _knarpe_fwd_kernel(
     kv_invalid_ptr, dist_limit_ptr, f_xy_ptr,
     z_ptr, sigma_ptr, lse_ptr, asum_ptr,
     M, N, K, dist_limit_value, dropout_p, seed_ptr, split_len, q_row, qhat_row,
-    KV_ROW: tl.constexpr, G: tl.constexpr, H: tl.constexpr, DH: tl.constexpr, D_PAD: tl.constexpr,
+    KV_ROW: tl.constexpr, V_COL: tl.constexpr, G: tl.constexpr, H: tl.constexpr, DH: tl.constexpr,
+    D_PAD: tl.constexpr,
     D_RPE: tl.constexpr, U_PAD: tl.constexpr, GH_PAD: tl.constexpr, G_PAD: tl.constexpr,
     BLOCK_K: tl.constexpr, KP: tl.constexpr, BLOCK_N: tl.constexpr,
     FUSED_KNN: tl.constexpr, HAS_INVALID: tl.constexpr, LIMIT_MODE: tl.constexpr,
@@ -418,7 +420,9 @@ def _knarpe_fwd_kernel(
     on the FMA units): the logits as dots over DOT_CHUNK columns at a time (chunked_row_dots).
     q_row / qhat_row / KV_ROW: strides of q's and q-hat's (query, group) rows and of kv_proj's
     rows (``query_row_strides``, ``key_row_stride``; KV_ROW a constant: it scales every
-    neighbour's address in the loop).
+    neighbour's address in the loop). V_COL: the column of kv's rows where v starts, D, or 0
+    where k and v are the same key tokens (v33, ``absorbed.py``: raw tokens, possibly fp32
+    under autocast, rounded to the queries' dtype as they are loaded, as a host cast would).
     """
     D: tl.constexpr = H * DH
     R_PAD: tl.constexpr = 2 * U_PAD  # padded encoding width
@@ -487,8 +491,8 @@ def _knarpe_fwd_kernel(
                                          GH_PAD, BLOCK_K, DOT_CHUNK, ACC, False)
             rho_c = round_to(rpe_tile(rx, ry, ryaw, f_xy_ptr, D_RPE, U_PAD, BLOCK_K, qx.dtype), q_ptr.dtype.element_ty)
             if not COMPACT:
-                v_tile = tl.load(kv_base + nbr[:, None] * KV_ROW + D + d[None, :],
-                                 mask=valid[:, None] & d_ok[None, :], other=0.0)
+                v_tile = tl.load(kv_base + nbr[:, None] * KV_ROW + V_COL + d[None, :],
+                                 mask=valid[:, None] & d_ok[None, :], other=0.0).to(q_ptr.dtype.element_ty)
         elif COMPACT:
             j, valid, nbr, rho = neighbour_rows(
                 start, row, K, N, pid_b, idx_ptr, masked_ptr, kv_invalid_ptr, kv_pose_base, f_xy_ptr,
@@ -496,12 +500,14 @@ def _knarpe_fwd_kernel(
             rho_c = round_to(computed_once(rho), qhat.dtype)  # the dtype of the dots
             logits = mma(qhat, tl.trans(rho_c), DOT_PRECISION, DOT_UPCAST)  # [GH_PAD, BLOCK_K]
             for hh in tl.static_range(H):  # each row keeps the product with its own head's keys
-                k_h = head_tile(kv_base, nbr, valid, hh * DH, dh, KV_ROW)
+                k_h = head_tile(kv_base, nbr, valid, hh * DH, dh, KV_ROW).to(q_rows.dtype)
                 logits += tl.where((r_h == hh)[:, None], mma(q_rows, tl.trans(k_h), DOT_PRECISION, DOT_UPCAST), 0.0)
         else:
             j, valid, nbr, rho, k_tile, v_tile = neighbour_chunk(
                 start, row, K, N, pid_b, idx_ptr, masked_ptr, kv_invalid_ptr, kv_base, kv_pose_base, f_xy_ptr,
-                qx, qy, qyaw, cos_q, sin_q, d, d_ok, KV_ROW, HAS_INVALID, D, D_RPE, U_PAD, BLOCK_K)
+                qx, qy, qyaw, cos_q, sin_q, d, d_ok, KV_ROW, HAS_INVALID, V_COL, D_RPE, U_PAD, BLOCK_K)
+            k_tile = k_tile.to(q_rows.dtype)  # (the same dtype but for v33's fp32 key tokens)
+            v_tile = v_tile.to(q_rows.dtype)
             rho_c = round_to(computed_once(rho), qhat.dtype)  # the dtype of the dots
             logits = mma(q_rows, tl.trans(k_tile), DOT_PRECISION, DOT_UPCAST)
             logits += mma(qhat, tl.trans(rho_c), DOT_PRECISION, DOT_UPCAST)  # [GH_PAD, BLOCK_K]
@@ -519,7 +525,7 @@ def _knarpe_fwd_kernel(
         acc_v = acc_v * scale[:, None]
         if COMPACT:
             for hh in tl.static_range(H):  # rows of head hh take that head's values
-                v_h = head_tile(kv_base, nbr, valid, D + hh * DH, dh, KV_ROW)
+                v_h = head_tile(kv_base, nbr, valid, V_COL + hh * DH, dh, KV_ROW).to(q_ptr.dtype.element_ty)
                 p_h = tl.where((r_h == hh)[:, None], p, 0.0).to(v_h.dtype)
                 acc_v += mma(p_h, v_h, DOT_PRECISION, DOT_UPCAST)
         else:
@@ -808,7 +814,7 @@ _knarpe_fwd_jit = triton.jit(_knarpe_fwd_kernel)
 # Tuned per (G, H, d_head, d_rpe, k); never per M or N, so a new scene size does not re-tune.
 _knarpe_fwd_tuned = triton.autotune(
     configs=[triton.Config({"BLOCK_K": bk}, num_warps=w) for bk in (16, 32) for w in (4, 8)],
-    key=["G", "H", "DH", "D_RPE", "KP", "FUSED_KNN", "COMPACT", "DOT_PRECISION"],
+    key=["G", "H", "DH", "D_RPE", "KP", "FUSED_KNN", "COMPACT", "DOT_PRECISION", "V_COL"],
     prune_configs_by={"early_config_prune": prune_tile_configs("q_ptr")},
 )(_knarpe_fwd_jit)
 INTERPRETER_CONFIG = dict(BLOCK_K=16, num_warps=4)
@@ -1164,7 +1170,7 @@ def seed_tensor(seed, device) -> torch.Tensor:
 
 def attention_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, k, *, knn=None, kv_invalid=None,
                            dist_limit=None, q_invalid=None, dropout_p=0.0, seed=0, fuse_selection=None,
-                           value_weight=None, with_kept=False):
+                           value_weight=None, with_kept=False, shared_kv=False):
     """Launch the fused kernel on projected inputs.
 
     q_scaled [B, M, G, D] (q projections times 1/sqrt(d_head)), qhat [B, M, G, H, d_rpe]
@@ -1178,6 +1184,9 @@ def attention_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, k, *, knn=N
     with q_invalid folded into masked. With ``value_weight`` (W^v as [H, DH, d_rpe], 16-bit, for
     inference) z comes back as z + W^v_h sigma in that dtype and sigma as None (``value_epilogue``;
     ``with_kept``: with kept in extra columns).
+    ``shared_kv`` (v33, ``absorbed.py``): kv_proj is [B, N, D], one tensor as both k and v (the raw
+    key tokens; fp32 under autocast is read as is and rounded in the kernel), H = 1, G >= 2, and no
+    value epilogue.
     """
     B, M, G, D = q_scaled.shape
     H, d_rpe = qhat.shape[3], qhat.shape[4]
@@ -1225,7 +1234,7 @@ def attention_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, k, *, knn=N
         acc_tl = tl.float64 if acc == torch.float64 else tl.float32
         U_PAD, GH_PAD = rpe_pad(d_rpe), rows_pad(G, H, cdtype)
         ran_heads = False
-        if knn is not None and G == 1 and _is_pow2(H) and _is_pow2(D // H):
+        if knn is not None and G == 1 and _is_pow2(H) and _is_pow2(D // H) and not shared_kv:
             many = many_programs(M * B * splits, device)
             kernel, config = pick_kernel(_knarpe_fwd_heads_tuned, _knarpe_fwd_heads_jit, INTERPRETER_HEADS_CONFIG,
                                          fixed_heads_config(many))
@@ -1246,7 +1255,8 @@ def attention_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, k, *, knn=N
                 kernel[(M, B, splits)](
                     q_scaled, qhat, kv_proj, q_pose_g, kv_pose_g, idx, masked.view(torch.int8), kvi, limit_ptr,
                     f_xy, z, sigma, lse, kept, M, N, k, limit_value, float(dropout_p), seed_t, split_len,
-                    q_row, qhat_row, KV_ROW=kv_row, G=G, H=H, DH=D // H, D_PAD=_next_pow2(D), D_RPE=d_rpe, U_PAD=U_PAD,
+                    q_row, qhat_row, KV_ROW=kv_row, V_COL=0 if shared_kv else D, G=G, H=H, DH=D // H,
+                    D_PAD=_next_pow2(D), D_RPE=d_rpe, U_PAD=U_PAD,
                     GH_PAD=GH_PAD, G_PAD=max(16, _next_pow2(G)), KP=KP,
                     BLOCK_N=max(KP, 16), FUSED_KNN=knn is None, HAS_INVALID=has_invalid, LIMIT_MODE=limit_mode,
                     DROPOUT=dropout_p > 0.0, DOT_PRECISION=precision,
@@ -1257,7 +1267,7 @@ def attention_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, k, *, knn=N
                 )
 
             launch_key = (G, H, D // H, d_rpe, KP, cdtype, knn is None, has_invalid, limit_mode, dropout_p > 0.0,
-                          autotune_on(), device)
+                          autotune_on(), device) + ((kv_proj.dtype,) if shared_kv else ())
             try:
                 launch_tensor_core("forward", launch_key, tensor_core_variants(D, H, cdtype), launch_variant)
             except NoTensorCoreVariantFits as exc:
@@ -1266,7 +1276,8 @@ def attention_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, k, *, knn=N
                     idx, masked = knn_select_triton(q_pose, kv_pose, k, kv_invalid=kv_invalid, dist_limit=dist_limit)
                     if q_invalid is not None:
                         masked = masked | q_invalid[:, :, None]
-                out = torch_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, masked.view(torch.bool),
+                kv_both = torch.cat([kv_proj, kv_proj], -1).to(cdtype) if shared_kv else kv_proj
+                out = torch_core_forward(q_scaled, qhat, kv_both, q_pose, kv_pose, idx, masked.view(torch.bool),
                                          dropout_p, seed_t)
                 if value_weight is not None:
                     z_all, lse_out, kept_out = value_epilogue(*out[:4], value_weight, with_kept)
@@ -1642,10 +1653,18 @@ def knarpe_attention_triton(q, kv, q_pose, kv_pose, k, in_proj_weight, in_proj_b
     ``torch.are_deterministic_algorithms_enabled()`` at backward time). With ``FUSE_SELECTION``
     (and no ``knn``) the one-launch path of ``attention_bwd.KnarpeCore`` runs instead (eager only).
     """
-    q, kv = reference.zero_padding(q, kv, q_invalid, kv_invalid, cast_to)
     squeeze = q.dim() == 3
-    q4 = q[:, :, None] if squeeze else q
     weights = (in_proj_weight, in_proj_bias, out_proj_weight, out_proj_bias, rpe_weight, rpe_bias)
+    if absorbed.ABSORBED_KEYS and absorbed.why_not_absorbed(q, kv, knn, kv_invalid, n_head, weights,
+                                                            FUSE_SELECTION) is None:
+        # few queries over many keys, inference: no key projection at all (v33, absorbed.py)
+        out, selection = absorbed.absorbed_attention(
+            q[:, :, None] if squeeze else q, kv, q_pose, kv_pose, k, *weights,
+            n_head=n_head, kv_invalid=kv_invalid, q_invalid=q_invalid, dist_limit=dist_limit, knn=knn,
+            dropout_p=dropout_p, cast_to=cast_to)
+        return (out.squeeze(2) if squeeze else out), selection
+    q, kv = reference.zero_padding(q, kv, q_invalid, kv_invalid, cast_to)
+    q4 = q[:, :, None] if squeeze else q
     if LAYER_NODE and not (knn is None and FUSE_SELECTION) and _layer_node_fits(q4, kv, weights):
         # eager training: the whole layer as one autograd node (attention_layer.KnarpeLayer)
         from .attention_layer import knarpe_layer
@@ -1706,3 +1725,6 @@ def knarpe_attention_triton(q, kv, q_pose, kv_pose, k, in_proj_weight, in_proj_b
                             dropout_p)
     # (squeeze, not out[:, :, 0]: its backward is a view, a select's a zero fill and a copy)
     return (out.squeeze(2) if squeeze else out), (idx, masked)
+
+
+from . import absorbed  # noqa: E402  (v33's path; it reads this module's functions at call time)

@@ -6,7 +6,7 @@
 Selection (k > N, kv_invalid, dist_limit), forward of both attention kernels (G = 1 heads,
 G = 6 tensor cores) in fp32 and bf16, backward with the atomic and the deterministic scatter; the
 G = 6 forward and backward also in the compact-heads layout (``COMPACT_HEADS``); v33's absorbed
-path (few queries reading the raw key tokens, fp32 under autocast) forward.
+path (few queries reading the raw key tokens, fp32 under autocast) forward and backward.
 Fixed kernel configs (KNARPE_AUTOTUNE=0): autotuning under the sanitizer would take minutes.
 Prints one line per call and "sanitize case done" at the end.
 """
@@ -73,13 +73,10 @@ def main(argv=None) -> int:
         for compact in (False,) if G is None else (False, True):
             with kernel_knobs({"COMPACT_HEADS": compact}):
                 run_layout(module, q, kv, qp, kp, k, kv_invalid, G, "compact " if compact else "", args.backward_only)
-    if not args.backward_only:  # v33: 3 queries over N keys (2 M H <= N), inference only
-        q_few = torch.randn(B, 3, D, generator=g).to(dev)
-        with kernel_knobs({"ABSORBED_KEYS": True}):
-            for dtype in (None, torch.bfloat16):
-                with torch.no_grad(), torch.autocast(dev.type, dtype=torch.bfloat16, enabled=dtype is not None):
-                    out = module(q_few, kv, qp[:, :3], kp, ks[0][1], kv_invalid=kv_invalid, dist_limit=4.0)
-                print(f"forward absorbed G=1 k={ks[0][1]} {dtype}: finite {bool(torch.isfinite(out).all())}", flush=True)
+    # v33's absorbed path: 3 queries over N keys (2 M H <= N), forward and backward
+    q_few = torch.randn(B, 3, D, generator=g).to(dev)
+    with kernel_knobs({"ABSORBED_KEYS": True}):
+        run_layout(module, q_few, kv, qp[:, :3], kp, ks[0][1], kv_invalid, None, "absorbed ", args.backward_only)
     if dev.type == "cuda":
         torch.cuda.synchronize()
     print("sanitize case done", flush=True)

@@ -166,8 +166,8 @@ class KnarpeAttention(nn.Module):
     def why_not_absorbed(self, q: Tensor, kv: Tensor, knn=None, kv_invalid: Optional[Tensor] = None
                          ) -> Optional[str]:
         """None when a triton call with these tensors would take v33's absorbed key projections
-        (few queries over many keys, inference: no [B, N, 2D] key projection; design.md section
-        4), else why it keeps the standard path."""
+        (few queries over many keys: no [B, N, 2D] key projection; design.md section 4), else why
+        it keeps the standard path."""
         from .triton.absorbed import why_not_absorbed
         from .triton.attention_fwd import FUSE_SELECTION
 

@@ -61,7 +61,7 @@ def test_sanitize_case_runs_every_kernel_path():
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     lines = proc.stdout.splitlines()
     assert lines[-1] == "sanitize case done"
-    assert sum(ln.startswith("forward") for ln in lines) == 8 and sum(ln.startswith("backward") for ln in lines) == 12
+    assert sum(ln.startswith("forward") for ln in lines) == 8 and sum(ln.startswith("backward") for ln in lines) == 16
     assert all(ln.endswith("finite True") for ln in lines[:-1]), lines
 
 

@@ -28,8 +28,11 @@ is taken where 2 M G H <= N. The key tokens are read in place (fp32 under autoca
 rounds each neighbour's row to the compute dtype as it loads it, as the host cast would) and
 never zeroed: the selection excludes padded keys, so no padded row is ever read.
 
-Inference only (no autograd): a training call keeps the standard path, whose saved tensors
-and backward kernels are the ones tested. ``why_not_absorbed`` says why a call does not take it;
+Training calls (autograd recording) take the same path with the projections unfolded, so that
+nothing weight-sized is saved: q' = W_k,h^T q_scaled,h and y_h = W_v,h z'_h + W^v_h sigma_h +
+(b_v,h + b^v_h) kept_h as batched GEMMs over heads, then the output projection; the core is
+``AbsorbedCore``, whose backward is the fused one with ``shared_kv`` (dk + dv of a key token
+add into its one row). ``why_not_absorbed`` says why a call does not take the path;
 ``ABSORBED_KEYS`` (``KNARPE_ABSORBED_KEYS=1``) turns it on: off by default until a GPU run has
 timed it (docs/perf-notes.md, "v33").
 """
@@ -42,6 +45,7 @@ from typing import Optional
 
 import torch
 import torch.nn.functional as F
+from torch.autograd.function import once_differentiable
 
 from .. import ops, reference
 from ..derived import derived, tracked
@@ -67,8 +71,6 @@ def why_not_absorbed(q: torch.Tensor, kv: torch.Tensor, knn, kv_invalid, n_head:
         return "self-attention (the keys are the queries)"
     if knn is None and fuse_selection:
         return "one-launch selection (FUSE_SELECTION)"
-    if tracked(q4, kv, *weights):
-        return "autograd records the call (inference only)"
     if not (fwd._eager_plain(q4, kv) and all(w is None or type(w) in (torch.Tensor, torch.nn.Parameter)
                                              for w in weights)):
         return "traced, a tensor subclass, or a device the kernels do not run on"
@@ -134,8 +136,76 @@ def output_weights(in_proj_weight, in_proj_bias, out_proj_weight, out_proj_bias,
     return a.transpose(0, 1).reshape(D, -1), r.transpose(0, 1).reshape(D, -1), c
 
 
+class AbsorbedCore(torch.autograd.Function):
+    """The core on shared key tokens: forward(q' [B, M, G', D], q-hat [B, M, G', 1, d_rpe], kv [B, N,
+    D], poses, idx, masked, dropout_p, seed, deterministic) -> (z', sigma, lse, kept), differentiable
+    w.r.t. q', q-hat and kv (dk + dv per token, in kv's dtype). Saves the inputs and outputs only,
+    as ``attention_bwd.KnarpeCore``; ``deterministic`` None follows the global switch at backward
+    time."""
+
+    @staticmethod
+    def forward(ctx, q_abs, qhat, kv, q_pose, kv_pose, idx, masked, dropout_p, seed, deterministic):
+        z, sigma, lse, kept, _, _ = fwd.attention_core_forward(
+            q_abs, qhat, kv, q_pose, kv_pose, idx.shape[2], knn=(idx, masked), dropout_p=dropout_p, seed=seed,
+            shared_kv=True)
+        ctx.set_materialize_grads(False)
+        ctx.save_for_backward(q_abs, qhat, kv, q_pose, kv_pose, idx, masked, lse, z, sigma, kept)
+        ctx.dropout_p, ctx.seed, ctx.deterministic = float(dropout_p), seed, deterministic
+        return z, sigma, lse, kept
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, dz, dsigma, dlse, dkept):
+        from .attention_bwd import _deterministic_now, attention_core_backward
+
+        q_abs, qhat, kv, q_pose, kv_pose, idx, masked, lse, z, sigma, kept = ctx.saved_tensors
+        dq, dqhat, dkv = attention_core_backward(
+            q_abs, qhat, kv, q_pose, kv_pose, idx, masked, lse, z, sigma, kept, dz, dsigma, dlse, dkept,
+            dropout_p=ctx.dropout_p, seed=ctx.seed, deterministic=_deterministic_now(ctx.deterministic),
+            shared_kv=True)
+        need = ctx.needs_input_grad
+        return (dq if need[0] else None, dqhat if need[1] else None, dkv if need[2] else None,
+                None, None, None, None, None, None, None)
+
+
+def _training_layer(q_c, kv, q_pose, kv_pose, idx, masked, q_invalid, in_proj_weight, in_proj_bias,
+                    out_proj_weight, out_proj_bias, rpe_weight, rpe_bias, H, cdtype, dropout_p, deterministic):
+    """A training call's layer (autograd records it): the projections unfolded (the module
+    docstring), so that autograd saves activations of the few queries and casts of the weights,
+    nothing of the keys' size beyond the caller's key tokens themselves."""
+    B, M, G, D = q_c.shape
+    DH, d_rpe, rows = D // H, rpe_weight.shape[1], B * M * G
+    scale = 1.0 / math.sqrt(DH)
+    w_q, w_k, w_v = (w.to(cdtype) for w in in_proj_weight.split(D))
+    b_q = b_v = None
+    if in_proj_bias is not None:
+        b_q, b_v = in_proj_bias[:D], in_proj_bias[2 * D:]
+    q_scaled = F.linear(q_c, w_q * scale, None if b_q is None else (b_q * scale).to(cdtype))
+    q_heads = q_scaled.view(rows, H, DH).transpose(0, 1)  # [H, rows, DH]
+    q_abs = torch.bmm(q_heads, w_k.view(H, DH, D)).transpose(0, 1).reshape(B, M, G * H, D).contiguous()
+    w_rpe_k, w_rpe_v = (to_internal_rpe_order(w).to(cdtype) for w in rpe_weight.split(D))
+    qhat = torch.bmm(q_heads, w_rpe_k.view(H, DH, d_rpe)).transpose(0, 1).reshape(B, M, G * H, 1, d_rpe).contiguous()
+    z, sigma, lse, kept = AbsorbedCore.apply(q_abs, qhat, kv, q_pose.detach(), kv_pose.detach(), idx, masked,
+                                             dropout_p, ops.dropout_seed(dropout_p, kv.device), deterministic)
+    # y_h = W_v,h z'_h + W^v_h sigma_h + (b_v,h + b^v_h) kept_h: [H, rows, DH]
+    y = torch.bmm(z.view(rows, H, D).transpose(0, 1).to(cdtype), w_v.view(H, DH, D).transpose(1, 2))
+    y = torch.baddbmm(y, sigma.view(rows, H, d_rpe).transpose(0, 1).to(cdtype),
+                      w_rpe_v.view(H, DH, d_rpe).transpose(1, 2))
+    bias_v = [b for b in (b_v, None if rpe_bias is None else rpe_bias[D:]) if b is not None]
+    if bias_v:
+        b = bias_v[0] if len(bias_v) == 1 else bias_v[0] + bias_v[1]
+        y = torch.addcmul(y, b.to(cdtype).view(H, 1, DH), kept.view(rows, H).transpose(0, 1)[..., None].to(cdtype))
+    out = F.linear(y.transpose(0, 1).reshape(B, M, G, D), out_proj_weight.to(cdtype),
+                   None if out_proj_bias is None else out_proj_bias.to(cdtype))
+    empty = torch.isinf(lse[:, :, 0, 0])  # no unmasked neighbour
+    if q_invalid is not None:
+        empty = empty | q_invalid
+    return out.masked_fill(empty[:, :, None, None], 0.0)
+
+
 def absorbed_attention(q4, kv, q_pose, kv_pose, k, in_proj_weight, in_proj_bias, out_proj_weight, out_proj_bias,
-                       rpe_weight, rpe_bias, *, n_head, kv_invalid, q_invalid, dist_limit, knn, dropout_p, cast_to):
+                       rpe_weight, rpe_bias, *, n_head, kv_invalid, q_invalid, dist_limit, knn, dropout_p, cast_to,
+                       deterministic=None):
     """The layer on the absorbed path (the module docstring's formulas): (out [B, M, G, D], (idx,
     masked)). ``q4`` is the caller's [B, M, G, D] queries (zeroed and cast here), ``kv`` the
     caller's key tokens, read in place. Checked by ``why_not_absorbed`` first."""
@@ -146,6 +216,12 @@ def absorbed_attention(q4, kv, q_pose, kv_pose, k, in_proj_weight, in_proj_bias,
     q4, _ = reference.zero_padding(q4, q4, q_invalid, q_invalid, cast_to)  # (the queries alone)
     idx, masked = fwd._call_selection(fwd.knn_select_triton, q_pose, kv_pose, k, knn, kv_invalid, dist_limit,
                                       q_invalid)
+    if tracked(q4, kv, in_proj_weight, in_proj_bias, out_proj_weight, out_proj_bias, rpe_weight, rpe_bias):
+        with torch.autocast(q4.device.type, enabled=False):
+            out = _training_layer(q4.to(cdtype), kv, q_pose, kv_pose, idx, masked, q_invalid, in_proj_weight,
+                                  in_proj_bias, out_proj_weight, out_proj_bias, rpe_weight, rpe_bias, H, cdtype,
+                                  dropout_p, deterministic)
+        return out, (idx, masked)
     with torch.autocast(q4.device.type, enabled=False):
         q_c = q4.to(cdtype)
         w_abs = derived(in_proj_weight, ("absorbed q", cdtype), lambda: query_weight(in_proj_weight, H).to(cdtype))

@@ -86,8 +86,12 @@ def _bwd_query_kernel(
     HAS_INVALID: tl.constexpr, DROPOUT: tl.constexpr, DETERMINISTIC: tl.constexpr, SPLIT_HI_LO: tl.constexpr,
     DOT_PRECISION: tl.constexpr, DOT_UPCAST: tl.constexpr, ACC: tl.constexpr, COMPACT: tl.constexpr,
     DOT_CHUNK: tl.constexpr, SPLIT: tl.constexpr, SIGMA_DELTA: tl.constexpr,
+    KV_ROW: tl.constexpr, V_COL: tl.constexpr, DKV_ROW: tl.constexpr, DV_COL: tl.constexpr,
 ):
-    """COMPACT (as the forward's): row (g, h) holds only its own head's d_head columns of q, dz,
+    """KV_ROW / V_COL: kv's row stride and the column where v starts (2 D and D; D and 0 for v33's
+    shared key tokens, rounded to the queries' dtype as they are loaded); DKV_ROW / DV_COL the same
+    for dkv (D and 0 there: dk and dv of a token add into one row).
+    COMPACT (as the forward's): row (g, h) holds only its own head's d_head columns of q, dz,
     z and dq, and the k / v products run per head on [BLOCK_K, d_head] tiles. DOT_CHUNK > 0 (as
     the forward's): the logits and da as dots over DOT_CHUNK columns (chunked_row_dots).
     Program (m, b, s) walks slots s * split_len .. (s + 1) * split_len of query m's list, as the
@@ -146,8 +150,8 @@ def _bwd_query_kernel(
         dsig_lo = (dsig - dsig_c.to(ACC)).to(q_bd.dtype)
 
     qx, qy, qyaw, cos_q, sin_q = query_frame(q_pose_ptr, row)
-    kv_base = kv_ptr + pid_b * N * (2 * D)
-    dkv_base = dkv_ptr + pid_b * N * (2 * D)
+    kv_base = kv_ptr + pid_b * N * KV_ROW
+    dkv_base = dkv_ptr + pid_b * N * DKV_ROW
     kv_pose_base = kv_pose_ptr + pid_b * N * 3
 
     if COMPACT:
@@ -165,9 +169,10 @@ def _bwd_query_kernel(
                 qx, qy, qyaw, cos_q, sin_q, HAS_INVALID, BLOCK_K)
             rho = rpe_tile(rx, ry, ryaw, f_xy_ptr, D_RPE, U_PAD, BLOCK_K, qx.dtype)
             if not COMPACT:
-                kv_off = nbr[:, None] * (2 * D) + d[None, :]
                 kv_mask = valid[:, None] & d_ok[None, :]
-                k_tile = tl.load(kv_base + kv_off, mask=kv_mask, other=0.0)
+                k_tile = tl.load(kv_base + nbr[:, None] * KV_ROW + d[None, :], mask=kv_mask,
+                                 other=0.0).to(q_bd.dtype)
+                dkv_off = nbr[:, None] * DKV_ROW + d[None, :]
         elif COMPACT:
             j, valid, nbr, rho = neighbour_rows(
                 start, row, K, N, pid_b, idx_ptr, masked_ptr, kv_invalid_ptr, kv_pose_base, f_xy_ptr,
@@ -175,8 +180,10 @@ def _bwd_query_kernel(
         else:
             j, valid, nbr, rho, k_tile, v_tile = neighbour_chunk(
                 start, row, K, N, pid_b, idx_ptr, masked_ptr, kv_invalid_ptr, kv_base, kv_pose_base, f_xy_ptr,
-                qx, qy, qyaw, cos_q, sin_q, d, d_ok, 2 * D, HAS_INVALID, D, D_RPE, U_PAD, BLOCK_K)
-            kv_off = nbr[:, None] * (2 * D) + d[None, :]
+                qx, qy, qyaw, cos_q, sin_q, d, d_ok, KV_ROW, HAS_INVALID, V_COL, D_RPE, U_PAD, BLOCK_K)
+            k_tile = k_tile.to(q_bd.dtype)  # (the same dtype but for v33's fp32 key tokens)
+            v_tile = v_tile.to(q_bd.dtype)
+            dkv_off = nbr[:, None] * DKV_ROW + d[None, :]
             kv_mask = valid[:, None] & d_ok[None, :]
         rho_c = round_to(computed_once(rho), q_ptr.dtype.element_ty)
         j_ok = j < K
@@ -184,7 +191,8 @@ def _bwd_query_kernel(
         # ---- recompute the normalised weights; da'_j = dz . v_j + dsigma . rho_j + dkept ----
         if DOT_CHUNK > 0:  # fp32 / fp64 "ieee" dots over DOT_CHUNK columns at a time
             s, da = chunked_row_dots(q_ptr, qhat_ptr, dz_ptr, dsigma_ptr, row, kv_base, nbr, valid, rx, ry, ryaw,
-                                     f_xy_ptr, r, r_g, r_h, live, D, H * D_RPE, 2 * D, G, H, DH, D_RPE, U_PAD, GH_PAD,
+                                     f_xy_ptr, r, r_g, r_h, live, D, H * D_RPE, KV_ROW, V_COL, G, H, DH, D_RPE, U_PAD,
+                                     GH_PAD,
                                      BLOCK_K,
                                      DOT_CHUNK, ACC, True)
         elif COMPACT:
@@ -194,8 +202,8 @@ def _bwd_query_kernel(
                 da += mma(dsig_lo, tl.trans(rho_c), DOT_PRECISION, DOT_UPCAST)
             for hh in tl.static_range(H):  # each row keeps the products with its own head's k and v
                 own_h = (r_h == hh)[:, None]
-                k_h = head_tile(kv_base, nbr, valid, hh * DH, dh, 2 * D)
-                v_h = head_tile(kv_base, nbr, valid, D + hh * DH, dh, 2 * D)
+                k_h = head_tile(kv_base, nbr, valid, hh * DH, dh, KV_ROW).to(q_bd.dtype)
+                v_h = head_tile(kv_base, nbr, valid, V_COL + hh * DH, dh, KV_ROW).to(q_bd.dtype)
                 s += tl.where(own_h, mma(q_bd, tl.trans(k_h), DOT_PRECISION, DOT_UPCAST), 0.0)
                 da_h = mma(dz_c, tl.trans(v_h), DOT_PRECISION, DOT_UPCAST)
                 if SPLIT_HI_LO:
@@ -225,7 +233,7 @@ def _bwd_query_kernel(
             # dq rows of head hh from that head's keys, loaded again (L1) rather than kept live
             # since the logits: keeping them is the [BLOCK_K, D] tile the compact layout avoids
             for hh in tl.static_range(H):
-                k_h = head_tile(kv_base, nbr, valid, hh * DH, dh, 2 * D)
+                k_h = head_tile(kv_base, nbr, valid, hh * DH, dh, KV_ROW).to(q_bd.dtype)
                 dq_acc += mma(tl.where((r_h == hh)[:, None], ds_c, 0.0).to(q_bd.dtype), k_h, DOT_PRECISION,
                               DOT_UPCAST)
         else:
@@ -245,15 +253,15 @@ def _bwd_query_kernel(
                 own_h = (r_h == hh)[:, None]
                 dk = mma(tl.trans(tl.where(own_h, ds_c, 0.0).to(q_bd.dtype)), q_bd, DOT_PRECISION, DOT_UPCAST)
                 dv = mma(tl.trans(tl.where(own_h, a_c, 0.0).to(dz_c.dtype)), dz_c, DOT_PRECISION, DOT_UPCAST)
-                h_off = nbr[:, None] * (2 * D) + hh * DH + dh[None, :]
+                h_off = nbr[:, None] * DKV_ROW + hh * DH + dh[None, :]
                 tl.atomic_add(dkv_base + h_off, dk, mask=valid[:, None], sem="relaxed")
-                tl.atomic_add(dkv_base + h_off + D, dv, mask=valid[:, None], sem="relaxed")
+                tl.atomic_add(dkv_base + h_off + DV_COL, dv, mask=valid[:, None], sem="relaxed")
         else:
             # dk_j = sum_g ds_(gh, j) q_gh: [BLOCK_K, GH_PAD] @ [GH_PAD, D]; dv likewise with dz
             dk = mma(tl.trans(ds_c), q_bd, DOT_PRECISION, DOT_UPCAST)
             dv = mma(tl.trans(a_drop.to(dz_c.dtype)), dz_c, DOT_PRECISION, DOT_UPCAST)
-            tl.atomic_add(dkv_base + kv_off, dk, mask=kv_mask, sem="relaxed")
-            tl.atomic_add(dkv_base + kv_off + D, dv, mask=kv_mask, sem="relaxed")
+            tl.atomic_add(dkv_base + dkv_off, dk, mask=kv_mask, sem="relaxed")
+            tl.atomic_add(dkv_base + dkv_off + DV_COL, dv, mask=kv_mask, sem="relaxed")
 
     store_head_rows(dq_ptr + row * (G * D), dq_acc, r_g, r_h, r_ok, d, d_ok, G, G_PAD, D, DH, ACC, COMPACT, SPLIT)
     store_or_add(dqhat_ptr + rc_off, dqhat_acc, r_ok[:, None] & c_ok[None, :], SPLIT)
@@ -408,7 +416,7 @@ _bwd_key_jit = triton.jit(_bwd_key_kernel)
 _bwd_query_tuned = triton.autotune(
     configs=[triton.Config({"BLOCK_K": bk}, num_warps=w, num_stages=st)
              for bk, w, st in ((16, 8, 1), (16, 8, 2), (16, 4, 1), (16, 16, 1), (32, 8, 1))],
-    key=["G", "H", "DH", "D_RPE", "KP", "DROPOUT", "DETERMINISTIC", "COMPACT", "DOT_PRECISION"],
+    key=["G", "H", "DH", "D_RPE", "KP", "DROPOUT", "DETERMINISTIC", "COMPACT", "DOT_PRECISION", "V_COL"],
     reset_to_zero=["dkv_ptr", "dq_ptr", "dqhat_ptr"],  # all three accumulate with SPLIT
     prune_configs_by={"early_config_prune": prune_tile_configs("q_ptr")},
 )(_bwd_query_jit)
@@ -462,8 +470,11 @@ def transposed_neighbours(idx, masked, N):
 
 def attention_core_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, masked, lse, z, sigma, kept,
                             dz, dsigma, dlse, dkept, *, kv_invalid=None, dropout_p=0.0, seed=0,
-                            deterministic=False):
+                            deterministic=False, shared_kv=False):
     """Gradients (dq_scaled, dqhat, dkv_proj) of the core, in the inputs' dtypes.
+
+    ``shared_kv`` (v33, ``absorbed.py``): kv_proj is [B, N, D], the key tokens as both k and v
+    (the forward's ``shared_kv``); the gradient is then dk + dv per token, [B, N, D], in kv's dtype.
 
     ``masked`` is the selection the forward attended over (bool [B, M, K]); ``kv_invalid`` is
     given only when the forward applied it itself (the fused-KNN path). Upstream gradients may
@@ -486,24 +497,28 @@ def attention_core_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, maske
     dz, dsigma, dlse, dkept = _grad(dz, z), _grad(dsigma, qhat), _grad(dlse, lse), _grad(dkept, kept)
     if not sigma_delta:
         sigma = z  # never read (SIGMA_DELTA=False)
-    use_heads = G == 1 and _is_pow2(H) and _is_pow2(D // H)
+    # shared key tokens: dk and dv of a token add into one [D] row (atomics), or the key kernel
+    # writes both halves of a [2 D] row and they are summed after (deterministic)
+    kv_row, v_col = (D, 0) if shared_kv else (2 * D, D)
+    dkv_w, dv_col = (D, 0) if shared_kv and not deterministic else (2 * D, D)
+    use_heads = G == 1 and _is_pow2(H) and _is_pow2(D // H) and not shared_kv
     may_split = not deterministic and B * M > 0 and (use_heads or GROUP_BACKWARD_SPLITS)
     splits, split_len = heads_backward_splits(B, M, K, device) if may_split else (1, max(K, 1))
     flat = None
     if splits > 1:
         # dq, dq-hat and dkv are all fp32 accumulators here: one zeroed buffer, one cast after
-        sizes = (B * M * G * D, B * M * G * H * d_rpe, B * N * 2 * D)
+        sizes = (B * M * G * D, B * M * G * H * d_rpe, B * N * dkv_w)
         flat = torch.zeros(sum(sizes), dtype=acc, device=device)
-        dq, dqhat, dkv = _split_views(flat, sizes, (B, M, G, D), (B, M, G, H, d_rpe), (B, N, 2 * D))
+        dq, dqhat, dkv = _split_views(flat, sizes, (B, M, G, D), (B, M, G, H, d_rpe), (B, N, dkv_w))
         coef = dkv  # unused
     else:
         dq = _out((B, M, G, D), cdtype, device)
         dqhat = _out((B, M, G, H, d_rpe), cdtype, device)
         if deterministic:
-            dkv = _out((B, N, 2 * D), acc, device)
+            dkv = _out((B, N, dkv_w), acc, device)
             coef = _out((B, M, K, 2 * G * H), acc, device)
         else:
-            dkv = torch.zeros((B, N, 2 * D), dtype=acc, device=device)
+            dkv = torch.zeros((B, N, dkv_w), dtype=acc, device=device)
             coef = dkv  # unused
     if B > 0 and M > 0:
         geo = torch.float64 if q_pose.dtype == torch.float64 else torch.float32
@@ -553,11 +568,13 @@ def attention_core_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, maske
                     DOT_UPCAST=attention_fwd.dot_upcast(cdtype), ACC=acc_tl,
                     COMPACT=compact, DOT_CHUNK=attention_fwd.fma_dot_chunk(cdtype, precision, D // H),
                     SPLIT=splits > 1, SIGMA_DELTA=sigma_delta,
+                    KV_ROW=kv_row, V_COL=v_col, DKV_ROW=dkv.shape[-1], DV_COL=dv_col,
                     **attention_fwd.tensor_core_config(config, cdtype, precision),
                 )
 
             launch_key = (G, H, D // H, d_rpe, _next_pow2(K), cdtype, has_invalid, dropout_p > 0.0,
-                          bool(deterministic), sigma_delta, autotune_on(), device)
+                          bool(deterministic), sigma_delta, autotune_on(), device) + \
+                ((kv_proj.dtype,) if shared_kv else ())
             why_torch = None  # why this call's core backward runs through the torch reference
             if cdtype == torch.float16 and not interpreter_on() and not FP16_TENSOR_CORE_BACKWARD:
                 why_torch = RuntimeError("the fp16 tensor-core backward kernel gave wrong gradients on the H200 "
@@ -570,15 +587,21 @@ def attention_core_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, maske
                     why_torch = exc
             if why_torch is not None:
                 attention_fwd.warn_torch_core("backward", launch_key, why_torch)
-                return torch_core_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, masked, lse, z,
-                                           sigma if sigma_delta else None, kept, dz, dsigma, dlse, dkept,
-                                           kv_invalid=kv_invalid, dropout_p=dropout_p,
-                                           seed=seed, deterministic=deterministic)
+                kv_both = torch.cat([kv_proj, kv_proj], -1).to(cdtype) if shared_kv else kv_proj
+                dq, dqhat, dkv = torch_core_backward(q_scaled, qhat, kv_both, q_pose, kv_pose, idx, masked, lse, z,
+                                                     sigma if sigma_delta else None, kept, dz, dsigma, dlse, dkept,
+                                                     kv_invalid=kv_invalid, dropout_p=dropout_p,
+                                                     seed=seed, deterministic=deterministic)
+                if shared_kv:
+                    dkv = (dkv[..., :D].to(acc) + dkv[..., D:].to(acc)).to(kv_proj.dtype)
+                return dq, dqhat, dkv
     else:
         dq.zero_()
         dqhat.zero_()
     if deterministic:
-        scatter_by_key(q_scaled, dz, coef, idx, masked, dkv, H)
+        scatter_by_key(q_scaled.contiguous(), dz, coef, idx, masked, dkv, H)  # (the key kernel reads [G, D] rows)
+        if shared_kv:
+            dkv = dkv[..., :D] + dkv[..., D:]  # (a fixed order: still bitwise reproducible)
     if flat is not None and cdtype != acc:  # the split accumulators: one cast for all three
         dq, dqhat, dkv = _split_views(flat.to(cdtype), sizes, dq.shape, dqhat.shape, dkv.shape)
     return dq, dqhat, dkv.to(kv_proj.dtype)

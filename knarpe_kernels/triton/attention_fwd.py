@@ -297,7 +297,7 @@ def mma(a, b, PRECISION: tl.constexpr, UPCAST: tl.constexpr):
 
 @triton.jit
 def chunked_row_dots(a_ptr, ahat_ptr, b_ptr, bhat_ptr, row, kv_base, nbr, valid, rx, ry, ryaw, f_xy_ptr,
-                     r, r_g, r_h, rows_ok, a_row, ahat_row, kv_row, G: tl.constexpr, H: tl.constexpr,
+                     r, r_g, r_h, rows_ok, a_row, ahat_row, kv_row, v_col, G: tl.constexpr, H: tl.constexpr,
                      DH: tl.constexpr, D_RPE: tl.constexpr, U_PAD: tl.constexpr, GH_PAD: tl.constexpr, BLOCK_K: tl.constexpr,
                      CHUNK: tl.constexpr, ACC: tl.constexpr, SECOND: tl.constexpr):
     """Per (group, head) row and neighbour: a . k_j + ahat . rho_j [GH_PAD, BLOCK_K] (the logits:
@@ -306,7 +306,8 @@ def chunked_row_dots(a_ptr, ahat_ptr, b_ptr, bhat_ptr, row, kv_base, nbr, valid,
     ahat, bhat [G, H, d_rpe]; rows outside ``rows_ok`` read nothing and give 0. ``a_row`` and
     ``ahat_row`` are the strides of a's and ahat's (query, group) rows (D and H d_rpe when
     contiguous; larger when both are column ranges of one projection); b and bhat are contiguous;
-    ``kv_row`` the stride of kv_proj's rows (2 D when contiguous).
+    ``kv_row`` the stride of kv_proj's rows (2 D when contiguous), ``v_col`` where v starts in them
+    (D; 0 for v33's shared key tokens).
 
     As "ieee" dots over CHUNK columns at a time. Triton lowers an "ieee" dot to FMAs that give
     each thread whole rows of A and columns of B over all of K, so whole-width dots (K = D = 256,
@@ -329,7 +330,7 @@ def chunked_row_dots(a_ptr, ahat_ptr, b_ptr, bhat_ptr, row, kv_base, nbr, valid,
             a_c = tl.load(a_ptr + (row * G + r_g[:, None]) * a_row + col[None, :], mask=head_ok, other=0.0)
             x += tl.dot(a_c.to(k_c.dtype), tl.trans(k_c), input_precision="ieee")
             if SECOND:
-                v_c = tl.load(kv_base + kv_off + D, mask=valid[:, None], other=0.0)
+                v_c = tl.load(kv_base + kv_off + v_col, mask=valid[:, None], other=0.0)
                 b_c = tl.load(b_ptr + row * (G * D) + r_g[:, None] * D + col[None, :], mask=head_ok, other=0.0)
                 y += tl.dot(b_c.to(v_c.dtype), tl.trans(v_c), input_precision="ieee")
     for u0 in tl.static_range(0, U_PAD, UC):
@@ -487,7 +488,8 @@ def _knarpe_fwd_kernel(
                 start, row, K, N, pid_b, idx_ptr, masked_ptr, kv_invalid_ptr, kv_pose_base,
                 qx, qy, qyaw, cos_q, sin_q, HAS_INVALID, BLOCK_K)
             logits, _ = chunked_row_dots(q_ptr, qhat_ptr, q_ptr, qhat_ptr, row, kv_base, nbr, valid, rx, ry, ryaw,
-                                         f_xy_ptr, r, r_g, r_h, r_ok, q_row, qhat_row, KV_ROW, G, H, DH, D_RPE, U_PAD,
+                                         f_xy_ptr, r, r_g, r_h, r_ok, q_row, qhat_row, KV_ROW, V_COL, G, H, DH, D_RPE,
+                                         U_PAD,
                                          GH_PAD, BLOCK_K, DOT_CHUNK, ACC, False)
             rho_c = round_to(rpe_tile(rx, ry, ryaw, f_xy_ptr, D_RPE, U_PAD, BLOCK_K, qx.dtype), q_ptr.dtype.element_ty)
             if not COMPACT:
@@ -1657,11 +1659,11 @@ def knarpe_attention_triton(q, kv, q_pose, kv_pose, k, in_proj_weight, in_proj_b
     weights = (in_proj_weight, in_proj_bias, out_proj_weight, out_proj_bias, rpe_weight, rpe_bias)
     if absorbed.ABSORBED_KEYS and absorbed.why_not_absorbed(q, kv, knn, kv_invalid, n_head, weights,
                                                             FUSE_SELECTION) is None:
-        # few queries over many keys, inference: no key projection at all (v33, absorbed.py)
+        # few queries over many keys: no key projection at all (v33, absorbed.py)
         out, selection = absorbed.absorbed_attention(
             q[:, :, None] if squeeze else q, kv, q_pose, kv_pose, k, *weights,
             n_head=n_head, kv_invalid=kv_invalid, q_invalid=q_invalid, dist_limit=dist_limit, knn=knn,
-            dropout_p=dropout_p, cast_to=cast_to)
+            dropout_p=dropout_p, cast_to=cast_to, deterministic=deterministic)
         return (out.squeeze(2) if squeeze else out), selection
     q, kv = reference.zero_padding(q, kv, q_invalid, kv_invalid, cast_to)
     q4 = q[:, :, None] if squeeze else q

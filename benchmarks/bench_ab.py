@@ -26,6 +26,7 @@ import torch
 
 from benchmarks import cases as C
 from benchmarks.bench_forward import Ctx, bench, capture_graph, rel_err
+from benchmarks.layer_memory import peak_mib
 
 VARIANT_KNOBS = {
     "heads": dict(HEADS_KERNEL=True, SPLITS=1, COMPACT_HEADS=False),
@@ -120,19 +121,6 @@ def run_ab(ctx: Ctx) -> None:
                             f"{row['attention_ms']:.3f} ms, call {row['call_ms']:.3f}, graph {_ms(row['graph_ms'])}, "
                             f"fwd+bwd {_ms(row.get('fwd_bwd_ms'))} (grad err {_err(row.get('grad_rel_err')).strip()}), "
                             f"peak {_mib(row.get('peak_mib')).strip()} MiB")
-
-
-def peak_mib(call) -> float:
-    """MiB the caching allocator's peak rises above what is allocated before one ``call()``
-    (after a warm-up call: compiled kernels and the module's cached weights exist before)."""
-    call()
-    torch.cuda.synchronize()
-    base = torch.cuda.memory_allocated()
-    torch.cuda.reset_peak_memory_stats()
-    out = call()
-    torch.cuda.synchronize()
-    del out
-    return (torch.cuda.max_memory_allocated() - base) / 2**20
 
 
 def train_step(module, scene, knn):

@@ -98,6 +98,21 @@ class LiveBytes(TorchDispatchMode):
         return out
 
 
+def peak_mib(call, warm: bool = True) -> float:
+    """MiB the CUDA caching allocator's peak rises above what is allocated before one ``call()``
+    (after a warm-up call unless ``warm`` is False: compiled kernels and the module's cached
+    weights then exist before)."""
+    if warm:
+        call()
+    torch.cuda.synchronize()
+    base = torch.cuda.memory_allocated()
+    torch.cuda.reset_peak_memory_stats()
+    result = call()
+    torch.cuda.synchronize()
+    del result
+    return (torch.cuda.max_memory_allocated() - base) / 2**20
+
+
 def layer_case(name: str, tokens: int) -> C.Case:
     """The forward issue's case ``name``: a self-attention case with ``tokens`` queries and keys;
     the others (a few queries attending to the scene's tokens) as they are, at full size."""
@@ -142,13 +157,7 @@ def trace_call(case: C.Case, backend: str, dtype: str, keep: Optional[set] = Non
     g = g.to(device)
     call()  # warm-up: compilation, autotuning, the module's caches (its result freed at once)
     if measure:
-        torch.cuda.synchronize()
-        base = torch.cuda.memory_allocated()
-        torch.cuda.reset_peak_memory_stats()
-        result = call()
-        torch.cuda.synchronize()
-        del result
-        return (torch.cuda.max_memory_allocated() - base) / 2**20
+        return peak_mib(call, warm=False)
     if collect is None:  # only the interpreter's launches leave cycles behind (LiveBytes)
         collect = backend == "triton" and device == "cpu"
     mode = LiveBytes(label_frames=keep is not None, existing=leaves + [g], collect=collect)

@@ -176,6 +176,20 @@ def load_params(module, params: Dict[str, Optional[Tensor]]):
     return module
 
 
+def reference_and_fast(seed: int, D: int, H: int, d_rpe: Optional[int], bias: bool, dtype: torch.dtype,
+                       device="cpu"):
+    """(float64 reference-backend module, triton-backend module in ``dtype``) with the same random
+    weights; the reference gets exactly the weights the kernel sees (rounded to ``dtype``)."""
+    import knarpe_kernels as kk
+
+    params = make_params(seed, D, d_rpe=d_rpe, bias=bias, dtype=torch.float64)
+    ref = load_params(kk.KnarpeAttention(D, H, d_rpe=d_rpe, bias=bias, backend="reference").double(), params)
+    fast = kk.KnarpeAttention(D, H, d_rpe=d_rpe, bias=bias, backend="triton").to(dtype)
+    fast.load_state_dict(ref.state_dict())
+    ref.load_state_dict({n: t.to(dtype).double() for n, t in fast.state_dict().items()})
+    return ref.to(device), fast.to(device)
+
+
 def far_rows_case(gen: torch.Generator, N: int, M: int, k: int, width: int, dtype: torch.dtype, device="cpu",
                   tail: int = 4096, batch: int = 1) -> Dict[str, Tensor]:
     """A selection into the far end of a big key buffer, for index-arithmetic checks.

@@ -20,7 +20,7 @@ pytest.importorskip("triton")
 import knarpe_kernels as kk  # noqa: E402
 from knarpe_kernels.triton import absorbed, attention_fwd  # noqa: E402
 
-from helpers import fresh_seed, load_params, make_params, make_scene, rel_err  # noqa: E402
+from helpers import fresh_seed, make_scene, reference_and_fast, rel_err  # noqa: E402
 
 TOL = {torch.float64: 1e-12, torch.float32: 1e-5, torch.float16: 1e-2, torch.bfloat16: 1e-2}
 ON_CPU_INTERPRETER = os.environ.get("TRITON_INTERPRET") == "1"
@@ -51,12 +51,7 @@ def spy(monkeypatch):
 
 
 def _modules(D, H, d_rpe, bias, dtype, seed):
-    params = make_params(seed, D, d_rpe=d_rpe, bias=bias, dtype=torch.float64)
-    ref = load_params(kk.KnarpeAttention(D, H, d_rpe=d_rpe, bias=bias, backend="reference").double(), params)
-    fast = kk.KnarpeAttention(D, H, d_rpe=d_rpe, bias=bias, backend="triton").to(dtype)
-    fast.load_state_dict(ref.state_dict())
-    ref.load_state_dict({n: t.to(dtype).double() for n, t in fast.state_dict().items()})
-    return ref.to(DEVICE), fast.to(DEVICE)
+    return reference_and_fast(seed, D, H, d_rpe, bias, dtype, DEVICE)
 
 
 def _scene(seed, **kwargs):

@@ -20,7 +20,7 @@ pytest.importorskip("triton")
 import knarpe_kernels as kk  # noqa: E402
 from knarpe_kernels.triton import attention_fwd  # noqa: E402
 
-from helpers import fresh_seed, load_params, make_params, make_scene, rel_err  # noqa: E402
+from helpers import fresh_seed, load_params, make_params, make_scene, reference_and_fast, rel_err  # noqa: E402
 
 TOL = {torch.float64: 1e-12, torch.float32: 1e-5, torch.float16: 1e-2, torch.bfloat16: 1e-2}
 DTYPE_ID = {torch.float64: "fp64", torch.float32: "fp32", torch.float16: "fp16", torch.bfloat16: "bf16"}
@@ -32,13 +32,7 @@ def poison_outputs(monkeypatch):
 
 
 def _modules(D, H, d_rpe, bias, dtype, seed):
-    params = make_params(seed, D, d_rpe=d_rpe, bias=bias, dtype=torch.float64)
-    ref = load_params(kk.KnarpeAttention(D, H, d_rpe=d_rpe, bias=bias, backend="reference").double(), params)
-    fast = kk.KnarpeAttention(D, H, d_rpe=d_rpe, bias=bias, backend="triton").to(dtype)
-    fast.load_state_dict(ref.state_dict())
-    # the reference sees exactly the weights the kernel sees (rounded to dtype)
-    ref.load_state_dict({n: t.to(dtype).double() for n, t in fast.state_dict().items()})
-    return ref, fast
+    return reference_and_fast(seed, D, H, d_rpe, bias, dtype)
 
 
 def _compare(case_id, *, B=2, M=5, N=23, D=32, H=2, G=None, k=7, d_rpe=None, dtype=torch.float32, bias=True,

@@ -4,8 +4,8 @@ The standard path (``attention_fwd.knarpe_attention_triton``) projects every key
 kv_proj = x W_kv^T + b_kv, a [B, N, 2D] tensor, then gathers it per neighbour. Where the queries
 are few and the keys many (HPTR's traffic lights and agents attending to the map: 40 or 64
 queries over ~1024 keys), that projection is most of the call's memory: the enhance-TL layer's
-reference peaks at 14.1 MiB in bf16 (session 41), and kv_proj alone is 1 MiB of the 0.7 MiB that
-issue 3's 20x allows. The same function needs no key projection at all. Per head h (x_j the key
+reference peaks at 14.1 MiB in bf16 (session 41), so issue 3's 20x allows 0.7 MiB, and kv_proj
+alone is 1 MiB. The same function needs no key projection at all. Per head h (x_j the key
 tokens, W_q,h / W_k,h / W_v,h the head's d_head rows of in_proj_weight, s = 1/sqrt(d_head)):
 
     s q_h . k_jh  = (s W_k,h^T q_h) . x_j + s q_h . b_k,h

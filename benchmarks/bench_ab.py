@@ -38,23 +38,21 @@ VARIANT_KNOBS = {
     # fp32 only: the tensor-core kernel with 3xTF32 dots (BLOCK_K >= 32) instead of "ieee" ones
     "dots+3xtf32": dict(HEADS_KERNEL=False, SPLITS=1, COMPACT_HEADS=False, FP32_TENSOR_CORE_DOTS=True),
     "whole+3xtf32": dict(HEADS_KERNEL=True, SPLITS=1, COMPACT_HEADS=False, FP32_TENSOR_CORE_DOTS=True),
-    # v33 (absorbed.py): inference calls of few queries over many keys skip the key projection
+    # v33 (absorbed.py): calls of few queries over many keys skip the key projection
     "absorbed": dict(HEADS_KERNEL=True, SPLITS=1, COMPACT_HEADS=False, ABSORBED_KEYS=True),
 }
-# knobs that live in absorbed.py rather than attention_fwd
-_ABSORBED_KNOBS = ("ABSORBED_KEYS",)
 FP32_ONLY = tuple(name for name, knobs in VARIANT_KNOBS.items() if knobs.get("FP32_TENSOR_CORE_DOTS"))
 
 
 @contextlib.contextmanager
 def kernel_knobs(knobs: Dict) -> Iterator[None]:
-    """Set module-level knobs of attention_fwd (COMPACT_HEADS, SPLITS, ...) inside the block; the
-    old values come back on exit, also when the block raises."""
+    """Set module-level knobs of attention_fwd (COMPACT_HEADS, SPLITS, ...) and absorbed.py's
+    ABSORBED_KEYS (off unless given: the standard path) inside the block; the old values come back
+    on exit, also when the block raises."""
     from knarpe_kernels.triton import absorbed, attention_fwd
 
-    where = {name: absorbed if name in _ABSORBED_KNOBS else attention_fwd for name in knobs}
-    knobs = dict({"ABSORBED_KEYS": False}, **knobs)  # the other variants: the standard path
-    where.setdefault("ABSORBED_KEYS", absorbed)
+    knobs = {"ABSORBED_KEYS": False, **knobs}
+    where = {name: absorbed if name == "ABSORBED_KEYS" else attention_fwd for name in knobs}
     old = {name: getattr(where[name], name) for name in knobs}
     for name, value in knobs.items():
         setattr(where[name], name, value)

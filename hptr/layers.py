@@ -31,6 +31,7 @@ from torch import Tensor, nn
 
 from knarpe_kernels import KnarpeAttention
 from knarpe_kernels.derived import derived, tracked
+from knarpe_kernels.graphed import cut_into_views
 
 Knn = Tuple[Tensor, Tensor]
 
@@ -99,15 +100,8 @@ class _BatchedCast(torch.autograd.Function):
 
 
 def _cut(flat: Tensor, shapes: Sequence[torch.Size]) -> List[Tensor]:
-    """``flat`` cut into consecutive views of ``shapes`` (one C++ call where torch has it)."""
-    cut = getattr(torch._utils, "_unflatten_dense_tensors", None)
-    if cut is not None:
-        return list(cut(flat, _shape_templates(tuple(shapes))))
-    views, offset = [], 0
-    for s in shapes:
-        views.append(flat[offset:offset + s.numel()].view(s))
-        offset += s.numel()
-    return views
+    """``flat`` cut into consecutive views of ``shapes``."""
+    return cut_into_views(flat, _shape_templates(tuple(shapes)))
 
 
 @functools.lru_cache(maxsize=16)

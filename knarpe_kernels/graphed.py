@@ -233,8 +233,9 @@ def _static_inputs(tensors: Sequence[Optional[Tensor]], keep_requires_grad: bool
     return statics, copy_slots
 
 
-def _unflatten_dense_tensors(flat: Tensor, templates: Sequence[Tensor]) -> List[Tensor]:
-    """``flat`` cut into views shaped as ``templates`` (consecutive, in order)."""
+def cut_into_views(flat: Tensor, templates: Sequence[Tensor]) -> List[Tensor]:
+    """``flat`` cut into views shaped as ``templates`` (consecutive, in order; meta tensors do):
+    one C++ call where torch has it (the one DDP's bucketing uses)."""
     cut = getattr(torch._utils, "_unflatten_dense_tensors", None)
     if cut is not None:
         return list(cut(flat, templates))
@@ -294,7 +295,7 @@ class _GradPacking:
             if len(members) == 1:
                 out[members[0]] = t
                 continue
-            for j, view in zip(members, _unflatten_dense_tensors(t, templates)):
+            for j, view in zip(members, cut_into_views(t, templates)):
                 out[j] = view
         return out
 

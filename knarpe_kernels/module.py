@@ -162,7 +162,6 @@ class KnarpeAttention(nn.Module):
         return (why_not_graphed(q.device) or _parametrized(self)
                 or self.cuda_graphs.why_not(needs_autograd((q,), self._weights())))
 
-
     def why_not_absorbed(self, q: Tensor, kv: Tensor, knn=None, kv_invalid: Optional[Tensor] = None
                          ) -> Optional[str]:
         """None when a triton call with these tensors would take v33's absorbed key projections

@@ -176,14 +176,19 @@ def _training_layer(q_c, kv, q_pose, kv_pose, idx, masked, q_invalid, in_proj_we
     B, M, G, D = q_c.shape
     DH, d_rpe, rows = D // H, rpe_weight.shape[1], B * M * G
     scale = 1.0 / math.sqrt(DH)
-    w_q, w_k, w_v = (w.to(cdtype) for w in in_proj_weight.split(D))
-    b_q = b_v = None
-    if in_proj_bias is not None:
-        b_q, b_v = in_proj_bias[:D], in_proj_bias[2 * D:]
-    q_scaled = F.linear(q_c, w_q * scale, None if b_q is None else (b_q * scale).to(cdtype))
+
+    def q_scaled_then_kv(i, rows):  # as project_inputs: 1/sqrt(d_head) folded into the q rows, one rounding
+        return ((rows * scale) if i == 0 else rows).to(cdtype)
+
+    tag = ("q_scaled, kv", cdtype)
+    w_q, w_kv = fwd.derived_rows(in_proj_weight, tag, [D, 2 * D], q_scaled_then_kv)
+    w_k, w_v = w_kv.split(D)
+    b_q = None if in_proj_bias is None else fwd.derived_rows(in_proj_bias, tag, [D, 2 * D], q_scaled_then_kv)[0]
+    q_scaled = F.linear(q_c, w_q, b_q)
     q_heads = q_scaled.view(rows, H, DH).transpose(0, 1)  # [H, rows, DH]
     q_abs = torch.bmm(q_heads, w_k.view(H, DH, D)).transpose(0, 1).reshape(B, M, G * H, D).contiguous()
-    w_rpe_k, w_rpe_v = (to_internal_rpe_order(w).to(cdtype) for w in rpe_weight.split(D))
+    w_rpe_k, w_rpe_v = fwd.derived_rows(rpe_weight, ("internal", cdtype), [D, D], lambda i, rows: rows,
+                                        rowwise=lambda w: to_internal_rpe_order(w).to(cdtype))
     qhat = torch.bmm(q_heads, w_rpe_k.view(H, DH, d_rpe)).transpose(0, 1).reshape(B, M, G * H, 1, d_rpe).contiguous()
     z, sigma, lse, kept = AbsorbedCore.apply(q_abs, qhat, kv, q_pose.detach(), kv_pose.detach(), idx, masked,
                                              dropout_p, ops.dropout_seed(dropout_p, kv.device), deterministic)
@@ -191,10 +196,11 @@ def _training_layer(q_c, kv, q_pose, kv_pose, idx, masked, q_invalid, in_proj_we
     y = torch.bmm(z.view(rows, H, D).transpose(0, 1).to(cdtype), w_v.view(H, DH, D).transpose(1, 2))
     y = torch.baddbmm(y, sigma.view(rows, H, d_rpe).transpose(0, 1).to(cdtype),
                       w_rpe_v.view(H, DH, d_rpe).transpose(1, 2))
-    bias_v = [b for b in (b_v, None if rpe_bias is None else rpe_bias[D:]) if b is not None]
-    if bias_v:
-        b = bias_v[0] if len(bias_v) == 1 else bias_v[0] + bias_v[1]
-        y = torch.addcmul(y, b.to(cdtype).view(H, 1, DH), kept.view(rows, H).transpose(0, 1)[..., None].to(cdtype))
+    b_v = None if in_proj_bias is None else in_proj_bias[2 * D:]
+    if rpe_bias is not None:
+        b_v = rpe_bias[D:] if b_v is None else b_v + rpe_bias[D:]
+    if b_v is not None:
+        y = torch.addcmul(y, b_v.to(cdtype).view(H, 1, DH), kept.view(rows, H).transpose(0, 1)[..., None].to(cdtype))
     out = F.linear(y.transpose(0, 1).reshape(B, M, G, D), out_proj_weight.to(cdtype),
                    None if out_proj_bias is None else out_proj_bias.to(cdtype))
     empty = torch.isinf(lse[:, :, 0, 0])  # no unmasked neighbour

@@ -317,12 +317,17 @@ class Call:
     run: Callable  # (call, dtype) -> None
 
 
-def _inputs(G: int, k: int, dtype, B: int = 1, M: int = 64, N: int = 1128):
+def _inputs(G: int, k: int, dtype, B: int = 1, M: int = 64, N: int = 1128, poses=torch.float32,
+            absorbed: bool = False):
+    """Launch inputs at HPTR's widths; ``poses`` fp64: the kernels' fp64 geometry (every pose
+    load, relative pose and encoding in fp64). ``absorbed``: v33's shapes (absorbed.py): G H rows
+    of width D and one head, kv the [B, N, D] key tokens (k and v alike)."""
     gen = torch.Generator().manual_seed(0)
-    q = torch.randn(B, M, G, D, generator=gen).to(dtype)
-    qhat = torch.randn(B, M, G, H, D_RPE, generator=gen).to(dtype)
-    kv = torch.randn(B, N, 2 * D, generator=gen).to(dtype)
-    q_pose, kv_pose = torch.randn(B, M, 3, generator=gen), torch.randn(B, N, 3, generator=gen)
+    rows, heads, kv_width = (G * H, 1, D) if absorbed else (G, H, 2 * D)
+    q = torch.randn(B, M, rows, D, generator=gen).to(dtype)
+    qhat = torch.randn(B, M, rows, heads, D_RPE, generator=gen).to(dtype)
+    kv = torch.randn(B, N, kv_width, generator=gen).to(dtype)
+    q_pose, kv_pose = torch.randn(B, M, 3, generator=gen).to(poses), torch.randn(B, N, 3, generator=gen).to(poses)
     idx = torch.randint(0, N, (B, M, k), generator=gen)
     masked = torch.zeros(B, M, k, dtype=torch.bool)
     kv_invalid = torch.zeros(B, N, dtype=torch.bool)
@@ -338,11 +343,12 @@ def _shared_rows(q, qhat, kv):
 
 
 def _forward(*, fused: bool, heads: bool = True, compact: bool = False, dropout: float = 0.0,
-             shared_rows: bool = False):
+             shared_rows: bool = False, poses=torch.float32, absorbed: bool = False):
     def run(call: Call, dtype):
         from knarpe_kernels.triton import attention_fwd
 
-        q, qhat, kv, q_pose, kv_pose, knn, kv_invalid = _inputs(call.G, call.k, dtype)
+        q, qhat, kv, q_pose, kv_pose, knn, kv_invalid = _inputs(call.G, call.k, dtype, poses=poses,
+                                                                absorbed=absorbed)
         if shared_rows:
             q, qhat, kv = _shared_rows(q, qhat, kv)
             kv_pose, kv_invalid = q_pose, kv_invalid[:, :q.shape[1]]
@@ -352,23 +358,26 @@ def _forward(*, fused: bool, heads: bool = True, compact: bool = False, dropout:
             attention_fwd.attention_core_forward(
                 q, qhat, kv, q_pose, kv_pose, call.k, knn=None if fused else knn,
                 kv_invalid=kv_invalid if fused else None, dist_limit=limit if fused else None,
-                dropout_p=dropout, fuse_selection=fused)
+                dropout_p=dropout, fuse_selection=fused, shared_kv=absorbed)
 
     return run
 
 
-def _backward(*, deterministic: bool, heads: bool = True, compact: bool = False, dropout: float = 0.0):
+def _backward(*, deterministic: bool, heads: bool = True, compact: bool = False, dropout: float = 0.0,
+              poses=torch.float32, absorbed: bool = False):
     def run(call: Call, dtype):
         from knarpe_kernels.triton import attention_bwd
 
-        q, qhat, kv, q_pose, kv_pose, (idx, masked), _ = _inputs(call.G, call.k, dtype)
+        q, qhat, kv, q_pose, kv_pose, (idx, masked), _ = _inputs(call.G, call.k, dtype, poses=poses,
+                                                                 absorbed=absorbed)
         B, M, G, _ = q.shape
-        z, sigma = torch.zeros(B, M, G, D), torch.zeros(B, M, G, H, D_RPE)
-        lse, kept = torch.zeros(B, M, G, H), torch.ones(B, M, G, H)
+        heads_ = qhat.shape[3]
+        z, sigma = torch.zeros(B, M, G, D), torch.zeros(B, M, G, heads_, D_RPE)
+        lse, kept = torch.zeros(B, M, G, heads_), torch.ones(B, M, G, heads_)
         with kernel_knobs(dict(HEADS_KERNEL=heads, COMPACT_HEADS=compact)):
             attention_bwd.attention_core_backward(
                 q, qhat, kv, q_pose, kv_pose, idx, masked, lse, z, sigma, kept, z, sigma, None, None,
-                dropout_p=dropout, deterministic=deterministic)
+                dropout_p=dropout, deterministic=deterministic, shared_kv=absorbed)
 
     return run
 
@@ -390,10 +399,10 @@ def _value_epilogue(splits: int):
     return run
 
 
-def _knn(call: Call, dtype, splits: int = 1):
+def _knn(call: Call, dtype, splits: int = 1, poses=torch.float32):
     from knarpe_kernels.triton import knn
 
-    _, _, _, q_pose, kv_pose, _, kv_invalid = _inputs(1, call.k, torch.float32)
+    _, _, _, q_pose, kv_pose, _, kv_invalid = _inputs(1, call.k, torch.float32, poses=poses)
     saved, knn.KNN_SPLITS = knn.KNN_SPLITS, splits  # the split kernels: graph captures on the GPU
     try:
         knn.knn_select_triton(q_pose, kv_pose, call.k, kv_invalid=kv_invalid,
@@ -404,6 +413,10 @@ def _knn(call: Call, dtype, splits: int = 1):
 
 def _knn_split(call: Call, dtype):
     _knn(call, dtype, splits=4)
+
+
+def _knn_fp64(call: Call, dtype):
+    _knn(call, dtype, poses=torch.float64)
 
 
 def _knn_q_invalid(call: Call, dtype):
@@ -450,6 +463,21 @@ CALLS = [
     Call("bwd tensor-core G=1 k=36", "backward", 1, 36, _backward(deterministic=False, heads=False)),
     Call("bwd tensor-core G=6 k=360", "backward", 6, 360, _backward(deterministic=False)),
     Call("bwd compact G=6 k=360", "backward", 6, 360, _backward(deterministic=False, compact=True)),
+    # fp64 poses (the kernels' fp64 geometry; poses from numpy float64 arrays). Named so that no
+    # other group's --only substrings (tests/test_compile_sm90.py) select them
+    Call("fp64 poses knn k=36", "knn", 1, 36, _knn_fp64),
+    Call("fp64 poses heads fwd G=1 k=36", "forward", 1, 36, _forward(fused=False, poses=torch.float64)),
+    Call("fp64 poses one-launch fwd G=1 k=36", "forward", 1, 36, _forward(fused=True, poses=torch.float64)),
+    Call("fp64 poses tensor-core fwd G=6 k=360", "forward", 6, 360, _forward(fused=False, poses=torch.float64)),
+    Call("fp64 poses heads bwd G=1 k=36", "backward", 1, 36, _backward(deterministic=False, poses=torch.float64)),
+    Call("fp64 poses tensor-core bwd G=6 k=360", "backward", 6, 360,
+         _backward(deterministic=False, poses=torch.float64)),
+    # v33's absorbed key / value projections (absorbed.py) at enhance-TL's shape: G H = 4 rows
+    Call("absorbed fwd G=1 k=72", "forward", 1, 72, _forward(fused=False, absorbed=True)),
+    Call("absorbed fwd G=1 k=72 fp64 poses", "forward", 1, 72, _forward(fused=False, absorbed=True,
+                                                                         poses=torch.float64)),
+    Call("absorbed bwd G=1 k=72", "backward", 1, 72, _backward(deterministic=False, absorbed=True)),
+    Call("absorbed bwd G=1 k=72 deterministic", "backward", 1, 72, _backward(deterministic=True, absorbed=True)),
 ]
 
 

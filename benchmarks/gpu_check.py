@@ -752,7 +752,8 @@ def big_index_check(ctx, name: str, B: int, N: int, v) -> List[Dict]:
 # Most GPU-specific first: the phase's share may end the run part-way (what ran is still reported).
 # the gradients against the reference first (session 24's share ended before their G = 6 rows)
 GPU_TEST_FILES = ("tests/test_triton_backward.py", "tests/test_large_offsets.py", "tests/test_hptr_graphs.py",
-                  "tests/test_ops.py", "tests/test_triton_knn.py", "tests/test_absorbed_keys.py")
+                  "tests/test_ops.py", "tests/test_triton_knn.py", "tests/test_absorbed_keys.py",
+                  "tests/test_fp64_poses.py")
 TEST_OUTCOMES = ("PASSED", "FAILED", "ERROR", "SKIPPED", "XFAIL", "XPASS")
 
 

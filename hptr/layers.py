@@ -63,12 +63,13 @@ def linear(x: Tensor, weight: Tensor, bias: Optional[Tensor] = None) -> Tensor:
 # CUDA-graph capture runs autocast without its cast cache, so every linear call cast its fp32
 # weight and bias (a kernel each) and their backward cast the gradients back (one more each):
 # ~480 tiny kernels of HPTR's graphed training step. :func:`batched_training_casts` casts them all
-# with one ``torch.cat`` into a bf16 buffer, and the gradients back with one into an fp32 buffer.
-# Off until timed in its present form: session 46's H100 step got slower with a first form (a cat
-# into a bf16 output, which copies input by input: +0.14 ms); this one (cat, then one cast) has
-# not run on a GPU. HPTR_BATCHED_TRAINING_CASTS=1 in the environment turns it on for a process
-# and its children (A/B runs of benchmarks/bench_hptr.py, whose items run in child processes).
-BATCHED_TRAINING_CASTS = os.environ.get("HPTR_BATCHED_TRAINING_CASTS") == "1"
+# as one ``torch.cat`` (fp32) and one cast to bf16, and the gradients back the same way.
+# On by default since session 48 (H200, WOMD model, 64 agents, graphed training step, bf16: triton
+# 8.418 -> 8.204 ms, reference 16.679 -> 16.475; fp32 unchanged, it casts nothing). Its buffers are
+# weight-sized (the 8.5 M parameters cast: 17 MB bf16, 34 MB fp32), not activation-sized.
+# HPTR_BATCHED_TRAINING_CASTS=0 in the environment turns it off for a process and its children
+# (A/B runs of benchmarks/bench_hptr.py, whose items run in child processes).
+BATCHED_TRAINING_CASTS = os.environ.get("HPTR_BATCHED_TRAINING_CASTS", "1") != "0"
 _TRAINING_CASTS = threading.local()  # .casts: {id(param): (param, its cast)} while a forward runs
 
 
@@ -137,7 +138,7 @@ def batched_training_casts(model: nn.Module, device: torch.device) -> Iterator[N
     parameter of :func:`batched_cast_parameters` that autograd tracks is cast once, all in one
     batched cast, and :func:`linear` uses those casts instead of casting at every call. A no-op
     outside autocast, without grad, under torch.compile (inductor fuses the casts itself), inside
-    another such block, or with :data:`BATCHED_TRAINING_CASTS` off (the default for now)."""
+    another such block, or with :data:`BATCHED_TRAINING_CASTS` off."""
     kind = device.type
     if (not BATCHED_TRAINING_CASTS or getattr(_TRAINING_CASTS, "casts", None) is not None
             or not torch.is_autocast_enabled(kind) or not torch.is_grad_enabled() or torch.compiler.is_compiling()):

@@ -83,6 +83,28 @@ def _knn_select_fake(q_pose, kv_pose, k, kv_invalid, dist_limit, dist_limit_valu
 # ------------------------------------------------------------------------------------------
 # knarpe::attention_core and its backward
 # ------------------------------------------------------------------------------------------
+def distinct_outputs(outputs: Tuple[Tensor, ...], inputs: Tuple[Optional[Tensor], ...]) -> Tuple[Tensor, ...]:
+    """``outputs`` with every tensor that shares memory with an input or with another output, or
+    starts inside its storage, cloned: a custom op's returns may not alias its inputs or each
+    other (torch.compile refuses the graph otherwise), and its fake implementation promises
+    fresh tensors (storage offset 0). The Triton backward returns dq, dq-hat and dkv as views of
+    one buffer when its neighbour lists are split (attention_bwd: one zero fill and one cast for
+    the three; dkv, the largest, first). Eager callers use the Triton functions directly and
+    keep the views."""
+    taken = {t.untyped_storage().data_ptr() for t in inputs if isinstance(t, Tensor) and t.numel()}
+    result = list(outputs)
+    for i in sorted(range(len(result)), key=lambda i: -result[i].numel()):
+        t = result[i]
+        if not t.numel():
+            continue
+        where = t.untyped_storage().data_ptr()
+        if where in taken or t.storage_offset() != 0:
+            result[i] = t.clone(memory_format=torch.contiguous_format)
+        else:
+            taken.add(where)
+    return tuple(result)
+
+
 @torch.library.custom_op("knarpe::attention_core", mutates_args=())
 def attention_core(q_scaled: Tensor, qhat: Tensor, kv_proj: Tensor, q_pose: Tensor, kv_pose: Tensor,
                    idx: Tensor, masked: Tensor, dropout_p: float, seed: Tensor,
@@ -94,7 +116,7 @@ def attention_core(q_scaled: Tensor, qhat: Tensor, kv_proj: Tensor, q_pose: Tens
         z, sigma, lse, kept, _, _ = attention_core_forward(
             q_scaled.contiguous(), qhat.contiguous(), kv_proj.contiguous(), q_pose, kv_pose, idx.shape[2],
             knn=(idx, masked), dropout_p=dropout_p, seed=seed)
-        return z, sigma, lse, kept
+        return distinct_outputs((z, sigma, lse, kept), (q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, masked, seed))
     return reference.attention_core(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, masked, dropout_p=dropout_p,
                                     seed=seed)
 
@@ -118,13 +140,16 @@ def attention_core_backward(q_scaled: Tensor, qhat: Tensor, kv_proj: Tensor, q_p
     if kernels_run_on(q_scaled):
         from .triton.attention_bwd import attention_core_backward as triton_backward
 
-        return triton_backward(q_scaled.contiguous(), qhat.contiguous(), kv_proj.contiguous(), q_pose, kv_pose,
-                               idx.contiguous(), masked, lse.contiguous(), z.contiguous(), sigma.contiguous(),
-                               kept.contiguous(), dz, dsigma, dlse, dkept, dropout_p=dropout_p, seed=seed,
-                               deterministic=deterministic)
-    return reference.attention_core_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, masked, lse, z, sigma,
-                                             kept, dz, dsigma, dlse, dkept, dropout_p=dropout_p,
-                                             seed=seed if dropout_p > 0 else None)
+        grads = triton_backward(q_scaled.contiguous(), qhat.contiguous(), kv_proj.contiguous(), q_pose, kv_pose,
+                                idx.contiguous(), masked, lse.contiguous(), z.contiguous(), sigma.contiguous(),
+                                kept.contiguous(), dz, dsigma, dlse, dkept, dropout_p=dropout_p, seed=seed,
+                                deterministic=deterministic)
+    else:
+        grads = reference.attention_core_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, masked, lse, z,
+                                                  sigma, kept, dz, dsigma, dlse, dkept, dropout_p=dropout_p,
+                                                  seed=seed if dropout_p > 0 else None)
+    return distinct_outputs(tuple(grads), (q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, masked, lse, z, sigma, kept,
+                                           dz, dsigma, dlse, dkept, seed))
 
 
 @attention_core_backward.register_fake

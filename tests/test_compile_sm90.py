@@ -153,3 +153,25 @@ def test_tensor_core_kernels_evaluate_each_encoding_element_once_sm90(tmp_path):
         assert r["loop_angles"] == r["ideal_angles"], (
             f"{r['variant']} (warps {r['num_warps']}): {r['loop_angles']} angles per thread per chunk, "
             f"{r['ideal_angles']} needed")
+
+
+def test_fp64_poses_and_absorbed_forwards_compile_sm90(tmp_path):
+    """The tensor-core forward with fp32 features and fp64 poses (one launch at G = 1, G = 6, and
+    v33's absorbed calls: G H rows of width D, one head, k and v one tensor) compiles for sm_90
+    and fits (the full report's "fp64 poses" and "absorbed" calls add the heads kernels, the KNN
+    and the backwards: ~80 s, too long for CI).
+    Session 48's card run found the tensor-core forward with "ieee" dots failing to compile at
+    BLOCK_K = 16 with fp64 poses ("PassManager::run failed", TritonGPURemoveLayoutConversions);
+    its launches now take BLOCK_K = 32 there (``attention_fwd.fp64_geometry_block_k``). The fp64
+    sin / cos are libdevice's (a Payne-Hanek frame): their stacks are not bounded here."""
+    proc, records = run_compile_report(tmp_path, "--fixed", "--dtypes", "fp32", "--only",
+                                       "fp64 poses one-launch,fp64 poses tensor-core fwd,absorbed fwd")
+    assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-4000:]
+    labels = {r["variant"] for r in records}
+    assert len(labels) == 4, sorted(labels)
+    for r in records:
+        assert not r["error"], f"{r['variant']}: {r['error']}"
+        assert r["fits"], f"{r['variant']}: {r['shared_bytes']} B of shared memory"
+    fp64_ieee = [r for r in records if "fp64 poses" in r["variant"] and r["kernel"] == "_knarpe_fwd_kernel"]
+    assert fp64_ieee and all(r["constexprs"]["BLOCK_K"] == 32 for r in fp64_ieee), [
+        (r["variant"], r["constexprs"]["BLOCK_K"]) for r in fp64_ieee]

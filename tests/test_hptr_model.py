@@ -534,12 +534,14 @@ def test_training_under_autocast_casts_the_weights_in_one_batch(device, monkeypa
 
 def test_batched_training_casts_stay_out_of_inference_and_fp32(monkeypatch):
     """With the switch on: no batched cast without autocast or without grad; frozen parameters
-    are left to autocast. None with the switch off (the default until timed on a GPU)."""
+    are left to autocast. None with the switch off (HPTR_BATCHED_TRAINING_CASTS=0; on by default
+    since session 48's GPU run)."""
     from hptr import layers
 
     seed = fresh_seed()
     model = small_model(seed).train()
     inputs = make_inputs(seed + 1)
+    assert layers.BATCHED_TRAINING_CASTS == (os.environ.get("HPTR_BATCHED_TRAINING_CASTS", "1") != "0")
     monkeypatch.setattr(layers, "BATCHED_TRAINING_CASTS", True)
     calls = []
     real = layers._BatchedCast.apply

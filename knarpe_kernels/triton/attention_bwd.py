@@ -507,9 +507,10 @@ def attention_core_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, maske
     flat = None
     if splits > 1:
         # dq, dq-hat and dkv are all fp32 accumulators here: one zeroed buffer, one cast after
-        sizes = (B * M * G * D, B * M * G * H * d_rpe, B * N * dkv_w)
+        # (dkv, the largest, first: the one ops.distinct_outputs keeps as it is)
+        sizes = (B * N * dkv_w, B * M * G * D, B * M * G * H * d_rpe)
         flat = torch.zeros(sum(sizes), dtype=acc, device=device)
-        dq, dqhat, dkv = _split_views(flat, sizes, (B, M, G, D), (B, M, G, H, d_rpe), (B, N, dkv_w))
+        dkv, dq, dqhat = _split_views(flat, sizes, (B, N, dkv_w), (B, M, G, D), (B, M, G, H, d_rpe))
         coef = dkv  # unused
     else:
         dq = _out((B, M, G, D), cdtype, device)
@@ -603,7 +604,7 @@ def attention_core_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, maske
         if shared_kv:
             dkv = dkv[..., :D] + dkv[..., D:]  # (a fixed order: still bitwise reproducible)
     if flat is not None and cdtype != acc:  # the split accumulators: one cast for all three
-        dq, dqhat, dkv = _split_views(flat.to(cdtype), sizes, dq.shape, dqhat.shape, dkv.shape)
+        dkv, dq, dqhat = _split_views(flat.to(cdtype), sizes, dkv.shape, dq.shape, dqhat.shape)
     return dq, dqhat, dkv.to(kv_proj.dtype)
 
 

@@ -782,7 +782,17 @@ def on_tensor_cores(dtype: torch.dtype, precision: str) -> bool:
     return dtype in (torch.bfloat16, torch.float16) or (dtype == torch.float32 and precision in ("tf32", "tf32x3"))
 
 
-def prune_tile_configs(first_arg: str):
+def fp64_geometry_block_k(config: dict, dtype: torch.dtype, precision: str, geo: torch.dtype) -> bool:
+    """Whether a tensor-core forward config cannot compile: BLOCK_K = 16 with "ieee" dots (fp32 /
+    fp64 inputs) and fp64 poses. Triton 3.6 fails there on sm_90 ("PassManager::run failed" in
+    TritonGPURemoveLayoutConversions: an arith.select on the neighbours' validity given two
+    layouts; compile_report's "fp64 poses" calls, session 48), at every G and for v33's absorbed
+    calls; BLOCK_K = 32 compiles, and so does the backward at 16."""
+    return (config.get("BLOCK_K", 32) < 32 and geo == torch.float64 and not on_tensor_cores(dtype, precision)
+            and dtype in (torch.float32, torch.float64))
+
+
+def prune_tile_configs(first_arg: str, pose_arg: Optional[str] = None):
     """Autotune pruning of the tensor-core kernels' configs, by where their dots run:
 
     * tensor cores: no BLOCK_K = 16 variant. On sm_90 (triton 3.6) those compilations give wrong
@@ -793,21 +803,28 @@ def prune_tile_configs(first_arg: str):
       KB a thread on sm_90 even with v14's chunked dots (compile-report-sm90.json), and each
       takes 10-20 s to compile: first-call autotuning time (the fp32 training step's first call
       took 98 s in session 28) for a config that cannot win.
+    * ``pose_arg`` given (the forward): no config ``fp64_geometry_block_k`` rules out.
     """
 
     def prune(configs, named_args, **kwargs):
-        if on_tensor_cores(named_args[first_arg].dtype, kwargs.get("DOT_PRECISION", "ieee")):
+        dtype, precision = named_args[first_arg].dtype, kwargs.get("DOT_PRECISION", "ieee")
+        if pose_arg is not None:
+            geo = named_args[pose_arg].dtype
+            configs = [c for c in configs if not fp64_geometry_block_k(c.kwargs, dtype, precision, geo)] or configs
+        if on_tensor_cores(dtype, precision):
             return [c for c in configs if c.kwargs["BLOCK_K"] >= 32] or configs[-1:]
         return [c for c in configs if c.num_warps >= 8] or configs
 
     return prune
 
 
-def tensor_core_config(config: dict, dtype: torch.dtype, precision: str) -> dict:
+def tensor_core_config(config: dict, dtype: torch.dtype, precision: str, geo: Optional[torch.dtype] = None) -> dict:
     """A fixed (KNARPE_AUTOTUNE=0 or interpreter) launch config with BLOCK_K raised to 32 where
-    the dots run on the tensor cores (prune_tile_configs). The interpreter keeps its
-    config: it computes every dot exactly."""
-    if config.get("BLOCK_K", 32) < 32 and not interpreter_on() and on_tensor_cores(dtype, precision):
+    the dots run on the tensor cores (prune_tile_configs), or, given the forward's pose dtype
+    ``geo``, where fp64 poses meet "ieee" dots (fp64_geometry_block_k). The interpreter keeps
+    its config: it computes every dot exactly."""
+    if config.get("BLOCK_K", 32) < 32 and not interpreter_on() and (
+            on_tensor_cores(dtype, precision) or (geo is not None and fp64_geometry_block_k(config, dtype, precision, geo))):
         return dict(config, BLOCK_K=32)
     return config
 
@@ -817,7 +834,7 @@ _knarpe_fwd_jit = triton.jit(_knarpe_fwd_kernel)
 _knarpe_fwd_tuned = triton.autotune(
     configs=[triton.Config({"BLOCK_K": bk}, num_warps=w) for bk in (16, 32) for w in (4, 8)],
     key=["G", "H", "DH", "D_RPE", "KP", "FUSED_KNN", "COMPACT", "DOT_PRECISION", "V_COL"],
-    prune_configs_by={"early_config_prune": prune_tile_configs("q_ptr")},
+    prune_configs_by={"early_config_prune": prune_tile_configs("q_ptr", "q_pose_ptr")},
 )(_knarpe_fwd_jit)
 INTERPRETER_CONFIG = dict(BLOCK_K=16, num_warps=4)
 
@@ -1265,7 +1282,7 @@ def attention_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, k, *, knn=N
                     DOT_UPCAST=dot_upcast(cdtype), ACC=acc_tl,
                     EXACT_D2=not interpreter_on(), COMPACT=compact,
                     DOT_CHUNK=fma_dot_chunk(cdtype, precision, D // H),
-                    **tensor_core_config(config, cdtype, precision),
+                    **tensor_core_config(config, cdtype, precision, geo),
                 )
 
             launch_key = (G, H, D // H, d_rpe, KP, cdtype, knn is None, has_invalid, limit_mode, dropout_p > 0.0,

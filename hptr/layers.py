@@ -140,8 +140,9 @@ def batched_training_casts(model: nn.Module, device: torch.device) -> Iterator[N
     outside autocast, without grad, under torch.compile (inductor fuses the casts itself), inside
     another such block, or with :data:`BATCHED_TRAINING_CASTS` off."""
     kind = device.type
-    if (not BATCHED_TRAINING_CASTS or getattr(_TRAINING_CASTS, "casts", None) is not None
-            or not torch.is_autocast_enabled(kind) or not torch.is_grad_enabled() or torch.compiler.is_compiling()):
+    # is_compiling first: under torch.compile nothing here is traced (not the thread-local either)
+    if (torch.compiler.is_compiling() or not BATCHED_TRAINING_CASTS or not torch.is_autocast_enabled(kind)
+            or not torch.is_grad_enabled() or getattr(_TRAINING_CASTS, "casts", None) is not None):
         yield
         return
     dtype = torch.get_autocast_dtype(kind)
@@ -164,6 +165,8 @@ def _training_casts(weight: Tensor, bias: Optional[Tensor], x: Tensor) -> Option
     and autocast would cast for ``x`` to its dtype; None elsewhere. A weight read a second time in
     one forward takes autocast's own cast there, so its gradients still add in fp32, as they
     would with autocast's casts alone."""
+    if torch.compiler.is_compiling():  # (batched_training_casts never runs there)
+        return None
     casts = getattr(_TRAINING_CASTS, "casts", None)
     if casts is None:
         return None

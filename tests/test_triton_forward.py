@@ -774,9 +774,11 @@ def test_tensor_core_kernel_too_big_for_the_gpu_falls_back_to_smaller_variants(m
     assert all("Required: 409600" in why for why in attention_fwd.TENSOR_CORE_TOO_BIG.values())
 
 
-def test_module_trains_when_no_tensor_core_variant_fits(monkeypatch):
+@pytest.mark.parametrize("refusal", ["shared_memory", "compiler"])
+def test_module_trains_when_no_tensor_core_variant_fits(refusal, monkeypatch):
     """End to end through KnarpeAttention (G = 6, training with autograd): when every tensor-core
-    launch is over the GPU's shared memory, the layer still gives the reference's output and
+    launch is over the GPU's shared memory, or Triton cannot compile it (session 48: the fp64
+    forward on sm_90, "PassManager::run failed"), the layer still gives the reference's output and
     gradients (its core runs through the torch reference)."""
     from triton.runtime.errors import OutOfResources
 
@@ -785,6 +787,8 @@ def test_module_trains_when_no_tensor_core_variant_fits(monkeypatch):
     class NeverFits:
         def __getitem__(self, grid):
             def run(*args, **kwargs):
+                if refusal == "compiler":
+                    raise RuntimeError("PassManager::run failed")
                 raise OutOfResources(120 * 1024, 99 * 1024, "shared memory")
             return run
 
@@ -847,6 +851,21 @@ def test_tensor_core_variant_order_and_the_error_when_none_fits(monkeypatch):
             attention_fwd.launch_tensor_core("backward", ("key",), variants, never_fits)
     assert tried == list(variants), "refused variants are not tried again for the same key"
     assert attention_fwd.launch_tensor_core("backward", ("other",), variants[1:], lambda c, p: None) == variants[1]
+
+    # a variant Triton cannot compile is passed over like one that does not fit; other errors
+    # (a CUDA error, a bug) propagate
+    def compact_only(compact, precision):
+        if not compact:
+            raise RuntimeError("PassManager::run failed")
+
+    assert attention_fwd.launch_tensor_core("forward", ("compiler",), variants, compact_only) == variants[1]
+    assert "does not compile" in attention_fwd.TENSOR_CORE_TOO_BIG[("forward", ("compiler",), variants[0])]
+
+    def cuda_error(compact, precision):
+        raise RuntimeError("CUDA error: an illegal memory access was encountered")
+
+    with pytest.raises(RuntimeError, match="illegal memory access"):
+        attention_fwd.launch_tensor_core("forward", ("cuda error",), variants, cuda_error)
 
 
 def test_autotune_off_launches_one_fixed_verified_config(monkeypatch):

@@ -714,9 +714,10 @@ def tensor_core_variants(D: int, H: int, dtype: torch.dtype) -> Tuple[Tuple[bool
 
 
 class NoTensorCoreVariantFits(RuntimeError):
-    """No variant of a tensor-core kernel fits the GPU's shared memory for a launch key. The
-    launchers catch it and compute that call's core with the torch reference instead
-    (``torch_core_forward``, ``attention_bwd.torch_core_backward``)."""
+    """No variant of a tensor-core kernel runs for a launch key: each needs more shared memory
+    than the GPU has, or Triton cannot compile it. The launchers catch it and compute that call's
+    core with the torch reference instead (``torch_core_forward``,
+    ``attention_bwd.torch_core_backward``)."""
 
 
 # launch keys whose core already runs through the torch fallback (warned about once each)
@@ -730,12 +731,22 @@ def warn_torch_core(kind: str, key, exc: Exception) -> None:
                        "tensors: slower and more memory than the kernels; the same function)", exc, kind)
 
 
+def compiler_refusal(exc: Exception) -> Optional[str]:
+    """The reason, if ``exc`` is Triton refusing to compile a kernel (a CompilationError, or the
+    MLIR pass manager's RuntimeError); None for anything else (CUDA errors propagate)."""
+    if isinstance(exc, CompilationError) or (isinstance(exc, RuntimeError) and "PassManager" in str(exc)):
+        return "does not compile: " + (str(exc).strip().splitlines() or [type(exc).__name__])[-1][:300]
+    return None
+
+
 def launch_tensor_core(kind: str, key, variants, launch):
     """``launch(compact, precision)`` for the first variant the device can run; returns it.
 
     A variant whose compiled kernel needs more shared memory than the device has raises
-    Triton's OutOfResources when it is loaded, before anything runs; it is remembered for
-    ``key`` and the next one is tried. NoTensorCoreVariantFits, naming the needs, if none fits."""
+    Triton's OutOfResources when it is loaded, before anything runs; one Triton cannot compile
+    raises before anything runs too (session 48: the fp64 forward on sm_90). Either is
+    remembered for ``key`` and the next one is tried. NoTensorCoreVariantFits, naming each
+    variant's reason, if none runs: a compiler refusal costs speed, not the call."""
     refused = []
     for variant in variants:
         why = TENSOR_CORE_TOO_BIG.get((kind, key, variant))
@@ -747,9 +758,16 @@ def launch_tensor_core(kind: str, key, variants, launch):
                 why = TENSOR_CORE_TOO_BIG[(kind, key, variant)] = str(exc).split(". ")[0]
                 logger.info("the %s tensor-core kernel (compact=%s, %s dots) does not fit for %s (%s); trying "
                             "the next variant", kind, variant[0], variant[1], key, why)
+            except (CompilationError, RuntimeError) as exc:
+                why = compiler_refusal(exc)
+                if why is None:
+                    raise
+                TENSOR_CORE_TOO_BIG[(kind, key, variant)] = why
+                logger.warning("the %s tensor-core kernel (compact=%s, %s dots) %s, for %s; trying the next "
+                               "variant", kind, variant[0], variant[1], why, key)
         refused.append(f"compact={variant[0]} {variant[1]} dots: {why}")
-    raise NoTensorCoreVariantFits(f"no variant of the {kind} tensor-core kernel fits this GPU's shared memory "
-                                  f"for {key} (" + "; ".join(refused) + ")")
+    raise NoTensorCoreVariantFits(f"no variant of the {kind} tensor-core kernel runs on this GPU for {key} "
+                                  "(" + "; ".join(refused) + ")")
 
 
 def launch_heads_kernel(kind: str, key, launch) -> bool:
@@ -761,14 +779,11 @@ def launch_heads_kernel(kind: str, key, launch) -> bool:
         launch()
         return True
     except (CompilationError, RuntimeError) as exc:
-        # RuntimeError: only the MLIR pass manager's ("PassManager::run failed"); others (CUDA
-        # errors) propagate
-        if not isinstance(exc, CompilationError) and "PassManager" not in str(exc):
+        reason = compiler_refusal(exc)
+        if reason is None:
             raise
-        reason = (str(exc).strip().splitlines() or [type(exc).__name__])[-1][:300]
         HEADS_KERNEL_FAILED[(kind, key)] = reason
-        logger.warning("the %s heads kernel does not compile for %s (%s); using the tensor-core kernel",
-                       kind, key, reason)
+        logger.warning("the %s heads kernel %s, for %s; using the tensor-core kernel", kind, reason, key)
         return False
 
 
@@ -783,13 +798,14 @@ def on_tensor_cores(dtype: torch.dtype, precision: str) -> bool:
 
 
 def fp64_geometry_block_k(config: dict, dtype: torch.dtype, precision: str, geo: torch.dtype) -> bool:
-    """Whether a tensor-core forward config cannot compile: BLOCK_K = 16 with "ieee" dots (fp32 /
-    fp64 inputs) and fp64 poses. Triton 3.6 fails there on sm_90 ("PassManager::run failed" in
+    """Whether a tensor-core forward config cannot compile: BLOCK_K = 16 with fp32 inputs on
+    "ieee" dots and fp64 poses. Triton 3.6 fails there on sm_90 ("PassManager::run failed" in
     TritonGPURemoveLayoutConversions: an arith.select on the neighbours' validity given two
     layouts; compile_report's "fp64 poses" calls, session 48), at every G and for v33's absorbed
-    calls; BLOCK_K = 32 compiles, and so does the backward at 16."""
-    return (config.get("BLOCK_K", 32) < 32 and geo == torch.float64 and not on_tensor_cores(dtype, precision)
-            and dtype in (torch.float32, torch.float64))
+    calls; BLOCK_K = 32 compiles, and so does the backward at 16. fp64 inputs with fp64 poses
+    fail at 16 and 32 alike: launch_tensor_core then computes the core with the torch reference."""
+    return (config.get("BLOCK_K", 32) < 32 and geo == torch.float64 and dtype == torch.float32
+            and not on_tensor_cores(dtype, precision))
 
 
 def prune_tile_configs(first_arg: str, pose_arg: Optional[str] = None):

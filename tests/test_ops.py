@@ -221,31 +221,35 @@ def test_opcheck_attention_core(variant, dropout, monkeypatch):
     torch.library.opcheck(torch.ops.knarpe.attention_core_backward.default, bargs)
 
 
-@needs_interpreter
+@pytest.mark.parametrize("device", [pytest.param("cpu", marks=needs_interpreter), pytest.param("cuda", marks=needs_cuda)])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32", "bf16"])
-def test_backward_op_returns_no_aliases_when_lists_split(dtype, monkeypatch):
-    """With its neighbour lists split (k > SPLIT_ALIGN = 32), the Triton backward returns dq, dq-hat and dkv as views of
-    one buffer (one zero fill, one cast); the op must return three tensors of their own (a custom
-    op's returns may not alias each other or an input: torch.compile refused the captured HPTR
-    training step for it, session 48 on the H200), with the same values."""
+def test_backward_op_returns_no_aliases_when_lists_split(dtype, device, monkeypatch):
+    """With its neighbour lists split (k > SPLIT_ALIGN = 32), the Triton backward returns dq,
+    dq-hat and dkv as views of one buffer (one zero fill, one cast); the op must return three
+    tensors of their own (a custom op's returns may not alias each other or an input:
+    torch.compile refused the captured HPTR training step for it, session 48 on the H200), with
+    the same values (to the atomics' summation order on CUDA)."""
     from knarpe_kernels.triton import attention_bwd
 
     monkeypatch.setattr(attention_bwd, "BACKWARD_SPLITS", 2)
     seed = fresh_seed()
-    qs, qh, kvp, qp, kp, idx, masked = core_inputs(seed, B=1, M=3, N=45, G=1, D=16, H=2, d_rpe=16, k=40,
-                                                   dtype=dtype, requires_grad=False)
+    inputs = core_inputs(seed, B=1, M=3, N=45, G=1, D=16, H=2, d_rpe=16, k=40, dtype=dtype, requires_grad=False)
+    qs, qh, kvp, qp, kp, idx, masked = (t.to(device) for t in inputs)
+    seed_t = seed_tensor().to(device)
     with torch.no_grad():
-        z, sigma, lse, kept = torch.ops.knarpe.attention_core(qs, qh, kvp, qp, kp, idx, masked, 0.0, seed_tensor(), None)
+        z, sigma, lse, kept = torch.ops.knarpe.attention_core(qs, qh, kvp, qp, kp, idx, masked, 0.0, seed_t, None)
     bargs = (qs, qh, kvp, qp, kp, idx, masked, lse, z, sigma, kept, torch.ones_like(z), torch.ones_like(sigma), None,
-             torch.ones_like(kept), 0.0, seed_tensor(), False)
-    views = attention_bwd.attention_core_backward(*bargs[:15], dropout_p=0.0, seed=0, deterministic=False)
+             torch.ones_like(kept), 0.0, seed_t, False)
+    views = attention_bwd.attention_core_backward(*bargs[:15], dropout_p=0.0, seed=seed_t, deterministic=False)
     assert len({t.untyped_storage().data_ptr() for t in views}) == 1, "the split path no longer packs (test moot)"
     grads = torch.ops.knarpe.attention_core_backward(*bargs)
     storages = [t.untyped_storage().data_ptr() for t in grads]
-    inputs = {t.untyped_storage().data_ptr() for t in bargs if isinstance(t, torch.Tensor)}
-    assert len(set(storages)) == 3 and not inputs & set(storages), f"seed {seed}"
+    given = {t.untyped_storage().data_ptr() for t in bargs if isinstance(t, torch.Tensor)}
+    assert len(set(storages)) == 3 and not given & set(storages), f"seed {seed}"
     for got, want in zip(grads, views):
-        assert torch.equal(got, want), f"seed {seed}"
+        same = torch.equal(got, want) if device == "cpu" else rel_err(got, want) <= (1e-5 if dtype == torch.float32
+                                                                                       else 1e-2)
+        assert got.dtype == want.dtype and same, f"seed {seed}"
     torch.library.opcheck(torch.ops.knarpe.attention_core_backward.default, bargs)
 
 

@@ -83,6 +83,20 @@ def assert_close_rel(actual: Tensor, expected: Tensor, tol: float, msg: str = ""
     assert e <= tol, f"rel err {e:.3e} > {tol:.1e}. {msg}"
 
 
+def assert_layer_output(out: Tensor, expect: Tensor, dtype: torch.dtype, shape, tol: float, masked: Tensor,
+                        q_invalid: Optional[Tensor], msg: str) -> None:
+    """A layer's output against the reference's: its dtype and shape, rel err <= ``tol``, and
+    exactly 0 for every query with no neighbour (all of ``masked`` [B, M, k]) or padding
+    (``q_invalid``)."""
+    assert out.dtype == dtype and out.shape == shape, msg
+    err = rel_err(out, expect)
+    assert err <= tol, f"{msg} rel err {err:.2e} > {tol:.0e}"
+    empty = masked.all(-1)
+    if q_invalid is not None:
+        empty = empty | q_invalid
+    assert torch.all(out[empty] == 0), f"{msg} queries with no neighbour must give exactly 0"
+
+
 def poison(x: Tensor, where: Optional[Tensor] = None, value: float = math.nan) -> Tensor:
     """A copy of ``x`` with the entries selected by ``where`` set to ``value`` (NaN by default).
 
@@ -123,8 +137,9 @@ def random_mask(gen: torch.Generator, shape: Sequence[int], frac: float) -> Tens
 
 def make_scene(seed: int, B: int = 2, M: int = 4, N: int = 6, D: int = 16, G: Optional[int] = None,
                dtype=torch.float64, pose_dtype=None, kv_invalid_frac: float = 0.0,
-               q_invalid_frac: float = 0.0, spread: float = 10.0) -> Dict[str, Optional[Tensor]]:
-    """q [B, M, D] (G None) or [B, M, G, D], kv [B, N, D], poses, masks (None when frac == 0)."""
+               q_invalid_frac: float = 0.0, spread: float = 10.0, device="cpu") -> Dict[str, Optional[Tensor]]:
+    """q [B, M, D] (G None) or [B, M, G, D], kv [B, N, D], poses, masks (None when frac == 0),
+    drawn on the CPU (the same values for every ``device``) and moved to ``device``."""
     gen = generator(seed)
     pose_dtype = pose_dtype or (torch.float64 if dtype == torch.float64 else torch.float32)
     q_shape = (B, M, D) if G is None else (B, M, G, D)
@@ -136,7 +151,7 @@ def make_scene(seed: int, B: int = 2, M: int = 4, N: int = 6, D: int = 16, G: Op
         "kv_invalid": random_mask(gen, (B, N), kv_invalid_frac) if kv_invalid_frac > 0 else None,
         "q_invalid": random_mask(gen, (B, M), q_invalid_frac) if q_invalid_frac > 0 else None,
     }
-    return scene
+    return {n: (t.to(device) if t is not None else t) for n, t in scene.items()}
 
 
 def make_params(seed: int, D: int, d_rpe: Optional[int] = None, bias: bool = True,

@@ -20,7 +20,7 @@ pytest.importorskip("triton")
 import knarpe_kernels as kk  # noqa: E402
 from knarpe_kernels.triton import absorbed, attention_fwd  # noqa: E402
 
-from helpers import fresh_seed, make_scene, reference_and_fast, rel_err  # noqa: E402
+from helpers import assert_layer_output, fresh_seed, make_scene, reference_and_fast, rel_err  # noqa: E402
 
 TOL = {torch.float64: 1e-12, torch.float32: 1e-5, torch.float16: 1e-2, torch.bfloat16: 1e-2}
 ON_CPU_INTERPRETER = os.environ.get("TRITON_INTERPRET") == "1"
@@ -55,7 +55,7 @@ def _modules(D, H, d_rpe, bias, dtype, seed):
 
 
 def _scene(seed, **kwargs):
-    return {n: (t.to(DEVICE) if isinstance(t, torch.Tensor) else t) for n, t in make_scene(seed, **kwargs).items()}
+    return make_scene(seed, device=DEVICE, **kwargs)
 
 
 CASES = [
@@ -109,13 +109,7 @@ def _run(spy, case_id, *, B=2, M=3, N=23, D=32, H=2, G=None, k=7, d_rpe=16, dtyp
                 assert torch.equal(idx[n_ok], knn_ref[0][n_ok]), msg
     assert spy["n"] == 1, f"{msg} the call did not take the absorbed path"
     want = autocast or dtype
-    assert out.dtype == want and out.shape == q.shape, msg
-    err = rel_err(out, expect)
-    assert err <= TOL[want], f"{msg} rel err {err:.2e} > {TOL[want]:.0e}"
-    empty = knn_ref[1].all(-1)
-    if scene["q_invalid"] is not None:
-        empty = empty | scene["q_invalid"]
-    assert torch.all(out[empty] == 0), f"{msg} queries with no neighbour must give exactly 0"
+    assert_layer_output(out, expect, want, q.shape, TOL[want], knn_ref[1], scene["q_invalid"], msg)
     assert torch.equal(torch.nan_to_num(kv, 7.0), torch.nan_to_num(kv_before, 7.0)), f"{msg} the keys were written"
     return kv
 

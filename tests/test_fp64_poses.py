@@ -21,7 +21,7 @@ pytest.importorskip("triton")
 import knarpe_kernels as kk  # noqa: E402
 from knarpe_kernels.triton import attention_fwd  # noqa: E402
 
-from helpers import fresh_seed, make_scene, reference_and_fast, rel_err  # noqa: E402
+from helpers import assert_layer_output, fresh_seed, make_scene, reference_and_fast, rel_err  # noqa: E402
 
 ON_CPU_INTERPRETER = os.environ.get("TRITON_INTERPRET") == "1"
 if not ON_CPU_INTERPRETER and not torch.cuda.is_available():
@@ -37,8 +37,7 @@ def poison_outputs(monkeypatch):
 
 
 def _scene(seed, **kwargs):
-    scene = make_scene(seed, dtype=torch.float64, pose_dtype=torch.float64, **kwargs)
-    return {n: (t.to(DEVICE) if isinstance(t, torch.Tensor) else t) for n, t in scene.items()}
+    return make_scene(seed, dtype=torch.float64, pose_dtype=torch.float64, device=DEVICE, **kwargs)
 
 
 PATHS = {
@@ -76,11 +75,7 @@ def test_forward_with_fp64_poses(path, dtype, monkeypatch):
                                       q_invalid=scene["q_invalid"], return_knn=True)
             n_ok = ~masked
             assert torch.equal(idx[n_ok], knn_ref[0][n_ok]), f"{msg} selection differs from the reference"
-    assert out.dtype == dtype and out.shape == q.shape, msg
-    err = rel_err(out, expect)
-    assert err <= TOL[dtype], f"{msg} rel err {err:.2e} > {TOL[dtype]:.0e}"
-    empty = knn_ref[1].all(-1) | scene["q_invalid"]
-    assert torch.all(out[empty] == 0), f"{msg} queries with no neighbour must give exactly 0"
+    assert_layer_output(out, expect, dtype, q.shape, TOL[dtype], knn_ref[1], scene["q_invalid"], msg)
 
 
 @pytest.mark.parametrize("G", [None, 6], ids=["G1", "G6"])

@@ -20,7 +20,8 @@ pytest.importorskip("triton")
 import knarpe_kernels as kk  # noqa: E402
 from knarpe_kernels.triton import attention_fwd  # noqa: E402
 
-from helpers import fresh_seed, load_params, make_params, make_scene, reference_and_fast, rel_err  # noqa: E402
+from helpers import (assert_layer_output, fresh_seed, load_params, make_params, make_scene, reference_and_fast,  # noqa: E402
+                     rel_err)
 
 TOL = {torch.float64: 1e-12, torch.float32: 1e-5, torch.float16: 1e-2, torch.bfloat16: 1e-2}
 DTYPE_ID = {torch.float64: "fp64", torch.float32: "fp32", torch.float16: "fp16", torch.bfloat16: "bf16"}
@@ -63,13 +64,7 @@ def _compare(case_id, *, B=2, M=5, N=23, D=32, H=2, G=None, k=7, d_rpe=None, dty
             assert int(idx.min()) >= 0 and int(idx.max()) < max(N, 1), msg
         else:
             out = fast(q, kv, scene["q_pose"], scene["kv_pose"], knn=knn_ref, q_invalid=scene["q_invalid"])
-    assert out.dtype == dtype and out.shape == q.shape, msg
-    err = rel_err(out, expect)
-    assert err <= TOL[dtype], f"{msg} rel err {err:.2e} > {TOL[dtype]:.0e}"
-    empty = knn_ref[1].all(-1)
-    if scene["q_invalid"] is not None:
-        empty = empty | scene["q_invalid"]
-    assert torch.all(out[empty] == 0), f"{msg} queries with no neighbour must give exactly 0"
+    assert_layer_output(out, expect, dtype, q.shape, TOL[dtype], knn_ref[1], scene["q_invalid"], msg)
 
 
 SWEEP = [

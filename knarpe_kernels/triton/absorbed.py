@@ -203,10 +203,7 @@ def _training_layer(q_c, kv, q_pose, kv_pose, idx, masked, q_invalid, in_proj_we
         y = torch.addcmul(y, b_v.to(cdtype).view(H, 1, DH), kept.view(rows, H).transpose(0, 1)[..., None].to(cdtype))
     out = F.linear(y.transpose(0, 1).reshape(B, M, G, D), out_proj_weight.to(cdtype),
                    None if out_proj_bias is None else out_proj_bias.to(cdtype))
-    empty = torch.isinf(lse[:, :, 0, 0])  # no unmasked neighbour
-    if q_invalid is not None:
-        empty = empty | q_invalid
-    return out.masked_fill(empty[:, :, None, None], 0.0)
+    return out.masked_fill(fwd.no_neighbour_queries(lse, q_invalid)[:, :, None, None], 0.0)
 
 
 def absorbed_attention(q4, kv, q_pose, kv_pose, k, in_proj_weight, in_proj_bias, out_proj_weight, out_proj_bias,
@@ -276,8 +273,5 @@ def absorbed_attention(q4, kv, q_pose, kv_pose, k, in_proj_weight, in_proj_bias,
         if not exact_kept:
             if out_proj_bias is not None:
                 out += out_proj_bias.to(cdtype)
-            empty = torch.isinf(lse[:, :, 0, 0])  # no unmasked neighbour
-            if q_invalid is not None:
-                empty = empty | q_invalid
-            out = out.masked_fill(empty[:, :, None, None], 0.0)
+            out = out.masked_fill(fwd.no_neighbour_queries(lse, q_invalid)[:, :, None, None], 0.0)
     return out, (idx, masked)

@@ -1571,10 +1571,14 @@ def finish_output(z, sigma, kept, lse, w_rpe_v, rpe_bias, out_proj_weight, out_p
         if out_proj_bias is not None:
             b_out = derived(out_proj_bias, ("cast", cdtype), lambda: out_proj_bias.to(cdtype))
         out = F.linear(_contiguous_as(z_all, cdtype).view(B, M, G, D), w_out, b_out)
-    empty = torch.isinf(lse[:, :, 0, 0])  # no unmasked neighbour (lse = -inf)
-    if q_invalid is not None:
-        empty = empty | q_invalid
-    return out.masked_fill(empty[:, :, None, None], 0.0)
+    return out.masked_fill(no_neighbour_queries(lse, q_invalid)[:, :, None, None], 0.0)
+
+
+def no_neighbour_queries(lse, q_invalid):
+    """bool [B, M]: the queries whose output is exactly 0, those with no unmasked neighbour
+    (lse = -inf) and the padding ones (``q_invalid``)."""
+    empty = torch.isinf(lse[:, :, 0, 0])
+    return empty if q_invalid is None else empty | q_invalid
 
 
 def project_out(z_all, kept, rpe_bias, out_proj_weight, out_proj_bias, n_head):

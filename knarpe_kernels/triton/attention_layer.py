@@ -34,6 +34,7 @@ from torch.autograd.function import once_differentiable
 
 from .. import ops, reference
 from . import attention_bwd  # (a module attribute: tests patch what it calls)
+from .attention_fwd import no_neighbour_queries
 
 # the published -> internal channel order of the encoding as an index (and its inverse), per
 # (d_rpe, device): one gather per weight and call instead of reference.to_internal_rpe_order's
@@ -106,9 +107,7 @@ class KnarpeLayer(torch.autograd.Function):
                 out = torch.addmm(out_proj_bias.to(cdtype), t_c, w_out.t())
             else:
                 out = torch.mm(t_c, w_out.t())
-            empty = torch.isinf(lse[:, :, 0, 0])  # no unmasked neighbour (lse = -inf)
-            if q_invalid is not None:
-                empty = empty | q_invalid
+            empty = no_neighbour_queries(lse, q_invalid)
             out = out.view(B, M, G, D).masked_fill_(empty[:, :, None, None], 0.0)
         ctx.set_materialize_grads(False)
         # all through save_for_backward: in-place changes of the inputs are caught, a retained graph

@@ -9,12 +9,15 @@ for the whole call (selection included, eager and as a CUDA-graph replay):
   (``COMPACT_HEADS = True``: per-head k/v dots, [rows, d_head] v accumulators) heads;
 * fp32 only: the tensor-core kernel with 3xTF32 dots (``FP32_TENSOR_CORE_DOTS``) beside the
   default "ieee" dots (3xTF32 at BLOCK_K = 16 was wrong on the H200, session 24);
+* opt-in, named with ``--ab-kernels``: v34's 3xTF32 logits over column chunks
+  (``CHUNKED_TENSOR_CORE_DOTS``), and the "ieee" logits' chunk width (``FMA_DOT_CHUNK`` 16 / 64);
 * few queries over many keys (enhance-TL, enhance-agent): v33's absorbed key / value
   projections (``absorbed.ABSORBED_KEYS``: no [B, N, 2D] key projection) beside the heads kernel,
   with each variant's peak memory of the no-grad call (``peak_mib``, CUDA).
 
 Every variant is checked against the float64 reference on the same selection (rel err), so a
-fast wrong variant shows. Rows go to ``<slug>-ab.json``.
+fast wrong variant shows. Rows go to ``<slug>-ab.json``. ``--cases`` may name any headline case
+(the B = 3 ones, many agents), ``--variants`` keep fp32 or bf16-autocast only.
 """
 
 from __future__ import annotations
@@ -40,8 +43,19 @@ VARIANT_KNOBS = {
     "whole+3xtf32": dict(HEADS_KERNEL=True, SPLITS=1, COMPACT_HEADS=False, FP32_TENSOR_CORE_DOTS=True),
     # v33 (absorbed.py): calls of few queries over many keys skip the key projection
     "absorbed": dict(HEADS_KERNEL=True, SPLITS=1, COMPACT_HEADS=False, ABSORBED_KEYS=True),
+    # opt-in (--ab-kernels): v34's chunked 3xTF32 logits, and the "ieee" logits' chunk width
+    "whole+chunked-3xtf32": dict(HEADS_KERNEL=True, SPLITS=1, COMPACT_HEADS=False, FP32_TENSOR_CORE_DOTS=True,
+                                 CHUNKED_TENSOR_CORE_DOTS=True),
+    "whole+chunked16-3xtf32": dict(HEADS_KERNEL=True, SPLITS=1, COMPACT_HEADS=False, FP32_TENSOR_CORE_DOTS=True,
+                                   CHUNKED_TENSOR_CORE_DOTS=True, FMA_DOT_CHUNK=16),
+    "whole+chunk16": dict(HEADS_KERNEL=True, SPLITS=1, COMPACT_HEADS=False, FMA_DOT_CHUNK=16),
+    "whole+chunk64": dict(HEADS_KERNEL=True, SPLITS=1, COMPACT_HEADS=False, FMA_DOT_CHUNK=64),
 }
-FP32_ONLY = tuple(name for name, knobs in VARIANT_KNOBS.items() if knobs.get("FP32_TENSOR_CORE_DOTS"))
+OPT_IN = ("whole+chunked-3xtf32", "whole+chunked16-3xtf32", "whole+chunk16", "whole+chunk64")
+# fp32 dots only: the 3xTF32 knobs, and the chunk width of "ieee" dots (16-bit dots never chunk)
+FP32_ONLY = tuple(name for name, knobs in VARIANT_KNOBS.items()
+                  if knobs.get("FP32_TENSOR_CORE_DOTS") or "FMA_DOT_CHUNK" in knobs)
+TENSOR_CORE_FP32 = tuple(name for name, knobs in VARIANT_KNOBS.items() if knobs.get("FP32_TENSOR_CORE_DOTS"))
 
 
 @contextlib.contextmanager
@@ -70,9 +84,16 @@ def run_ab(ctx: Ctx) -> None:
         ctx.log("ab: the kernels need CUDA, or TRITON_INTERPRET=1 on the CPU; nothing to do")
         return
     picked = [c for c in C.CASES if c.name in ("intra-map B=1", "enhance-TL", "enhance-agent", "anchor-to-all B=1")]
-    if ctx.args.cases:
+    if ctx.args.cases:  # any headline case by name (the B = 3 and large ones too)
         keep = {n.strip() for n in ctx.args.cases.split(",")}
-        picked = [c for c in picked if c.name in keep]
+        picked = [c for c in C.CASES if c.name in keep]
+    asked = [n.strip() for n in (getattr(ctx.args, "ab_kernels", None) or "").split(",") if n.strip()]
+    unknown = [n for n in asked if n not in VARIANT_KNOBS]
+    if unknown:
+        raise ValueError(f"--ab-kernels: {unknown} not among {sorted(VARIANT_KNOBS)}")
+    dtypes = [(None, "fp32"), (torch.bfloat16, "bf16-autocast")]
+    if ctx.args.variants:
+        dtypes = [(dt, name) for dt, name in dtypes if name in ctx.args.variants.split(",")]
     if not ctx.is_cuda:  # the interpreter: the same variants on CPU-sized cases (CI runs this)
         picked = [C.tiny(c) for c in picked]
     for case in picked:
@@ -86,12 +107,15 @@ def run_ab(ctx: Ctx) -> None:
                             else ["whole", "whole+3xtf32", "split", "compact", "compact+split"])
         if case.q_kind != "self" and case.G == 1:
             names.append("absorbed")
+        if asked:
+            names = asked
         expect_grad = train_step(ref64, {**scene, "q": scene["q"].double(), "kv": scene["kv"].double()}, knn) \
             if case.G > 1 else None
-        for dtype in (None, torch.bfloat16):
-            dname = "bf16-autocast" if dtype else "fp32"
+        for dtype, dname in dtypes:
             for name in names:
-                if name in FP32_ONLY and (dtype is not None or not ctx.is_cuda):
+                if name in FP32_ONLY and dtype is not None:
+                    continue  # 16-bit dots: the knob changes nothing
+                if name in TENSOR_CORE_FP32 and not ctx.is_cuda:
                     continue  # the interpreter's dots are "ieee" whatever the knob says
                 base = {"case": case.name, "variant": dname, "kernel": name}
 

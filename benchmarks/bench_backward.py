@@ -205,6 +205,13 @@ def run_backward(ctx: Ctx) -> None:
                      ("intra-map B=3", "bf16-autocast"), ("anchor-to-all B=3", "fp32")][:n_compile]
     if not ctx.is_cuda and n_compile:
         compile_pairs = [(cases[0].name, "fp32")][:n_compile] if cases else []
+    spec = getattr(ctx.args, "compile_bwd_cases", None)
+    if spec and not ctx.args.no_compile:  # "case:variant,..." (B = 3 names, e.g. "many agents B=3:fp32")
+        compile_pairs = [tuple(p.strip().rsplit(":", 1)) for p in spec.split(",") if ":" in p]
+        unknown = [name for name, _ in compile_pairs if name not in {c.name for c in cases}]
+        if unknown:
+            raise ValueError(f"--compile-bwd-cases: {unknown} not among this run's backward cases "
+                             f"{[c.name for c in cases]}")
     ctx.log(f"backward: {len(cases)} cases, compile {compile_pairs or 'none'}")
     for case in cases:
         for vname in ("fp32", "bf16-autocast"):

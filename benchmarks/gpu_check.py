@@ -73,6 +73,8 @@ def parse_args(argv=None):
     p.add_argument("--weights", default=None, help='budget shares per phase, e.g. "ab=0.2,forward=0.15" '
                    "(the others keep theirs; shares of the phases run are renormalised)")
     p.add_argument("--cases", default=None, help="comma list of case names to keep (default: all)")
+    p.add_argument("--ab-kernels", default=None, help="ab phase: comma list of kernel variants to time instead "
+                   "of the phase's own (names in bench_ab.VARIANT_KNOBS, the opt-in ones included)")
     p.add_argument("--variants", default=None, help="comma list among fp32,bf16-autocast,bf16-cast,fp32-tf32")
     p.add_argument("--budget-s", type=float, default=None, help="wall-clock budget of the whole run "
                    "(default 540 on CUDA, 1500 on CPU)")
@@ -85,6 +87,9 @@ def parse_args(argv=None):
                    'bf16-autocast, intra-map B=1:fp32, intra-map B=1:bf16-autocast, anchor-to-all B=1:fp32)')
     p.add_argument("--max-compiled", type=int, default=None, help="cap of compiled forward cases "
                    "(default 1 quick, 2 full, 1 on CPU)")
+    p.add_argument("--compile-bwd-cases", default=None,
+                   help='backward phase: "case:variant,..." to compile instead of its default pairs (B = 3 '
+                   'names, e.g. "many agents B=3:fp32")')
     p.add_argument("--max-compiled-bwd", type=int, default=None, help="cap of compiled backward cases "
                    "(default 0 quick, 1 full, 0 on CPU)")
     p.add_argument("--compile-timeout", type=float, default=150.0, help="seconds per compiled item")
@@ -182,7 +187,7 @@ def _common_argv(args) -> List[str]:
     for flag in ("quick", "no_compile", "no_series", "no_graph", "no_big_index"):
         if getattr(args, flag):
             out.append("--" + flag.replace("_", "-"))
-    for opt in ("cases", "variants", "compile_cases", "max_compiled_bwd"):
+    for opt in ("cases", "variants", "ab_kernels", "compile_cases", "compile_bwd_cases", "max_compiled_bwd"):
         val = getattr(args, opt)
         if val is not None:
             out += ["--" + opt.replace("_", "-"), str(val)]

@@ -21,6 +21,8 @@ import pytest
 
 pytest.importorskip("triton")
 
+from knarpe_kernels.triton import attention_fwd  # noqa: E402
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -58,10 +60,12 @@ def test_hptr_calls_compile_and_fit_sm90(group, only, tmp_path):
         # each launch's last compiled variant is the one that ran: it must fit
         assert mine[-1]["fits"], f"{label}: {mine[-1]['shared_bytes']} B of shared memory"
         assert all(r["registers"] and r["registers"] <= 255 for r in mine), label
-    # v14: the fp32 logits dots run over 32 columns at a time (attention_fwd.chunked_row_dots);
-    # over all 256 at once ptxas kept 32 registers and a 5-18 KB stack in every such variant
+    # v14: the fp32 logits dots run over a few columns at a time (attention_fwd.chunked_row_dots;
+    # 16 since v35); over all 256 at once ptxas kept 32 registers and a 5-18 KB stack in every
+    # such variant
     fp32 = [r for r in records if r["variant"].endswith("fp32") and r["constexprs"].get("DOT_PRECISION") == "ieee"]
-    assert fp32 and all(r["constexprs"]["DOT_CHUNK"] == 32 for r in fp32), label
+    chunk = attention_fwd.FMA_DOT_CHUNK
+    assert fp32 and all(r["constexprs"]["DOT_CHUNK"] == chunk for r in fp32), label
     for r in fp32:
         assert r["stack_bytes"] <= (64 if group == "G6_forward" else 512), (r["variant"], r["stack_bytes"])
     if group == "G6_backward":

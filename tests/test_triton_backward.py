@@ -840,10 +840,27 @@ def test_fma_dot_chunks_change_no_result(case_id, D, H, chunk, layout, monkeypat
 
 def test_fma_dot_chunk_choice():
     chunk = attention_fwd.fma_dot_chunk
-    assert chunk(torch.float32, "ieee", 64) == 32 and chunk(torch.float64, "ieee", 128) == 32
+    assert attention_fwd.FMA_DOT_CHUNK == 16  # v35's default (session 49)
+    assert chunk(torch.float32, "ieee", 64) == 16 and chunk(torch.float64, "ieee", 128) == 16
     assert chunk(torch.float32, "ieee", 16) == 16 and chunk(torch.float32, "ieee", 48) == 16
     assert chunk(torch.float32, "ieee", 24) == 0  # no 16-deep chunk divides it: whole-width dots
     assert chunk(torch.float32, "tf32x3", 64) == 0 and chunk(torch.bfloat16, "tf32", 64) == 0
+
+
+def test_chunked_tensor_core_dots_knob(monkeypatch):
+    """v34's option: 3xTF32 / tf32 logits dots chunked like the "ieee" ones, never 16-bit ones; the
+    launch keys carry the knob, so a variant refused under one setting is tried under the other."""
+    monkeypatch.setattr(attention_fwd, "CHUNKED_TENSOR_CORE_DOTS", True)
+    chunk = attention_fwd.fma_dot_chunk
+    # tensor-core chunks are never below 32 columns (16 were wrong on the H200), "ieee" ones may be
+    assert chunk(torch.float32, "tf32x3", 64) == 32 and chunk(torch.float32, "tf32", 64) == 32
+    assert chunk(torch.float32, "tf32x3", 48) == 0 and chunk(torch.float32, "tf32x3", 16) == 0
+    assert chunk(torch.bfloat16, "tf32", 64) == 0 and chunk(torch.float32, "ieee", 64) == 16
+    monkeypatch.setattr(attention_fwd, "FMA_DOT_CHUNK", 32)
+    assert chunk(torch.float32, "tf32x3", 128) == 32 and chunk(torch.float32, "ieee", 64) == 32
+    on = attention_fwd.dot_chunk_knobs()
+    monkeypatch.setattr(attention_fwd, "CHUNKED_TENSOR_CORE_DOTS", False)
+    assert attention_fwd.dot_chunk_knobs() != on
 
 
 @pytest.mark.skipif(not torch.cuda.is_available() or ON_CPU_INTERPRETER,

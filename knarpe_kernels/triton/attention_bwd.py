@@ -194,7 +194,7 @@ def _bwd_query_kernel(
                                      f_xy_ptr, r, r_g, r_h, live, D, H * D_RPE, KV_ROW, V_COL, G, H, DH, D_RPE, U_PAD,
                                      GH_PAD,
                                      BLOCK_K,
-                                     DOT_CHUNK, ACC, True)
+                                     DOT_CHUNK, ACC, True, DOT_PRECISION)
         elif COMPACT:
             s = mma(qhat, tl.trans(rho_c), DOT_PRECISION, DOT_UPCAST)  # [GH_PAD, BLOCK_K]
             da = mma(dsig_c, tl.trans(rho_c), DOT_PRECISION, DOT_UPCAST)
@@ -575,7 +575,7 @@ def attention_core_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, maske
 
             launch_key = (G, H, D // H, d_rpe, _next_pow2(K), cdtype, has_invalid, dropout_p > 0.0,
                           bool(deterministic), sigma_delta, autotune_on(), device) + \
-                ((kv_proj.dtype,) if shared_kv else ())
+                ((kv_proj.dtype,) if shared_kv else ()) + attention_fwd.dot_chunk_knobs()
             why_torch = None  # why this call's core backward runs through the torch reference
             if cdtype == torch.float16 and not interpreter_on() and not FP16_TENSOR_CORE_BACKWARD:
                 why_torch = RuntimeError("the fp16 tensor-core backward kernel gave wrong gradients on the H200 "

@@ -299,7 +299,7 @@ def mma(a, b, PRECISION: tl.constexpr, UPCAST: tl.constexpr):
 def chunked_row_dots(a_ptr, ahat_ptr, b_ptr, bhat_ptr, row, kv_base, nbr, valid, rx, ry, ryaw, f_xy_ptr,
                      r, r_g, r_h, rows_ok, a_row, ahat_row, kv_row, v_col, G: tl.constexpr, H: tl.constexpr,
                      DH: tl.constexpr, D_RPE: tl.constexpr, U_PAD: tl.constexpr, GH_PAD: tl.constexpr, BLOCK_K: tl.constexpr,
-                     CHUNK: tl.constexpr, ACC: tl.constexpr, SECOND: tl.constexpr):
+                     CHUNK: tl.constexpr, ACC: tl.constexpr, SECOND: tl.constexpr, PRECISION: tl.constexpr):
     """Per (group, head) row and neighbour: a . k_j + ahat . rho_j [GH_PAD, BLOCK_K] (the logits:
     a = q, ahat = q-hat), and with SECOND also b . v_j + bhat . rho_j (the backward's da: b = dz,
     bhat = dsigma; else zeros). a, b are [G, D] per query (row (g, h) takes head h's columns),
@@ -315,6 +315,7 @@ def chunked_row_dots(a_ptr, ahat_ptr, b_ptr, bhat_ptr, row, kv_base, nbr, valid,
     registers and a 5-14 KB stack in every fp32 G = 6 forward variant). Here each dot has K =
     CHUNK: the per-query rows are re-read a chunk at a time (L1 hits), k / v in CHUNK-column
     pieces of the neighbours' rows, the encoding a piece at a time (rpe_cols). Same products.
+    PRECISION is the kernel's DOT_PRECISION: "ieee", or v34's 3xTF32 / tf32 (``fma_dot_chunk``).
     """
     D: tl.constexpr = H * DH
     UC: tl.constexpr = CHUNK // 2  # angles per encoding chunk (cos and sin of each)
@@ -328,11 +329,11 @@ def chunked_row_dots(a_ptr, ahat_ptr, b_ptr, bhat_ptr, row, kv_base, nbr, valid,
             kv_off = nbr[:, None] * kv_row + col[None, :]
             k_c = tl.load(kv_base + kv_off, mask=valid[:, None], other=0.0)
             a_c = tl.load(a_ptr + (row * G + r_g[:, None]) * a_row + col[None, :], mask=head_ok, other=0.0)
-            x += tl.dot(a_c.to(k_c.dtype), tl.trans(k_c), input_precision="ieee")
+            x += tl.dot(a_c.to(k_c.dtype), tl.trans(k_c), input_precision=PRECISION)
             if SECOND:
                 v_c = tl.load(kv_base + kv_off + v_col, mask=valid[:, None], other=0.0)
                 b_c = tl.load(b_ptr + row * (G * D) + r_g[:, None] * D + col[None, :], mask=head_ok, other=0.0)
-                y += tl.dot(b_c.to(v_c.dtype), tl.trans(v_c), input_precision="ieee")
+                y += tl.dot(b_c.to(v_c.dtype), tl.trans(v_c), input_precision=PRECISION)
     for u0 in tl.static_range(0, U_PAD, UC):
         ch = 2 * u0 + cc
         hat_off = row * (G * H * D_RPE) + r[:, None] * D_RPE + ch[None, :]
@@ -340,10 +341,10 @@ def chunked_row_dots(a_ptr, ahat_ptr, b_ptr, bhat_ptr, row, kv_base, nbr, valid,
         ahat_off = (row * G + r_g[:, None]) * ahat_row + r_h[:, None] * D_RPE + ch[None, :]
         ahat_c = tl.load(ahat_ptr + ahat_off, mask=hat_ok, other=0.0)
         rho_c = rpe_cols(rx, ry, ryaw, f_xy_ptr, u0, D_RPE, UC, BLOCK_K, rx.dtype).to(ahat_c.dtype)
-        x += tl.dot(ahat_c, tl.trans(rho_c), input_precision="ieee")
+        x += tl.dot(ahat_c, tl.trans(rho_c), input_precision=PRECISION)
         if SECOND:
             bhat_c = tl.load(bhat_ptr + hat_off, mask=hat_ok, other=0.0)
-            y += tl.dot(bhat_c.to(rho_c.dtype), tl.trans(rho_c), input_precision="ieee")
+            y += tl.dot(bhat_c.to(rho_c.dtype), tl.trans(rho_c), input_precision=PRECISION)
     return x, y
 
 
@@ -490,7 +491,7 @@ def _knarpe_fwd_kernel(
             logits, _ = chunked_row_dots(q_ptr, qhat_ptr, q_ptr, qhat_ptr, row, kv_base, nbr, valid, rx, ry, ryaw,
                                          f_xy_ptr, r, r_g, r_h, r_ok, q_row, qhat_row, KV_ROW, V_COL, G, H, DH, D_RPE,
                                          U_PAD,
-                                         GH_PAD, BLOCK_K, DOT_CHUNK, ACC, False)
+                                         GH_PAD, BLOCK_K, DOT_CHUNK, ACC, False, DOT_PRECISION)
             rho_c = round_to(rpe_tile(rx, ry, ryaw, f_xy_ptr, D_RPE, U_PAD, BLOCK_K, qx.dtype), q_ptr.dtype.element_ty)
             if not COMPACT:
                 v_tile = tl.load(kv_base + nbr[:, None] * KV_ROW + V_COL + d[None, :],
@@ -924,19 +925,37 @@ def _dot_precision(dtype: torch.dtype) -> str:
 
 
 # Columns per "ieee" logits dot of the tensor-core kernels (chunked_row_dots); 0: whole-width dots
-# (the fp32 G = 6 kernels before v14, which spill; kept for A/B runs).
-FMA_DOT_CHUNK = 32
+# (the fp32 G = 6 kernels before v14, which spill; kept for A/B runs). 16 since v35 (session 49,
+# H200, fp32 G = 6 forward as a CUDA graph: anchor-to-all B = 3 1.120 -> 0.818 ms, many agents
+# 2.512 -> 1.782 ms against 32 columns; many agents forward + backward 6.92 -> 5.60 ms).
+FMA_DOT_CHUNK = 16
+# v34 (option, off): the logits dots chunked the same way when fp32 dots run on the tensor cores
+# (FP32_TENSOR_CORE_DOTS: 3xTF32). Whole-width 3xTF32 tiles do not fit the G = 6 kernels' shared
+# memory (session 43: 264 / 458 KiB forward / backward); chunked they need 211 / 168 KiB on sm_90.
+# Never fewer than 32 columns there: 16-deep tf32 chunks gave rel err 5e-2 on the H200 (session 49).
+CHUNKED_TENSOR_CORE_DOTS = False
+TENSOR_CORE_MIN_CHUNK = 32
 
 
 def fma_dot_chunk(dtype: torch.dtype, precision: str, d_head: int) -> int:
-    """DOT_CHUNK of a tensor-core forward launch: FMA_DOT_CHUNK (at most d_head, a power of two
-    dividing it) where the dots run on the FMA units (fp32 / fp64 "ieee"), else 0."""
-    if FMA_DOT_CHUNK <= 0 or dtype not in (torch.float32, torch.float64) or precision != "ieee":
+    """DOT_CHUNK of a tensor-core kernel launch: FMA_DOT_CHUNK (at most d_head, a power of two
+    dividing it) where the dots run on the FMA units (fp32 / fp64 "ieee"), or on the tensor cores
+    from fp32 inputs with CHUNKED_TENSOR_CORE_DOTS (at least TENSOR_CORE_MIN_CHUNK); else 0."""
+    on_tensor_cores = precision in ("tf32", "tf32x3")
+    if (FMA_DOT_CHUNK <= 0 or dtype not in (torch.float32, torch.float64)
+            or not (precision == "ieee" or (CHUNKED_TENSOR_CORE_DOTS and on_tensor_cores))):
         return 0
-    chunk = 1 << (min(FMA_DOT_CHUNK, d_head).bit_length() - 1)  # a power of two (tl.arange)
-    while chunk > 16 and d_head % chunk:
+    least = TENSOR_CORE_MIN_CHUNK if on_tensor_cores else 16  # a dot's K is at least 16
+    chunk = 1 << (min(max(FMA_DOT_CHUNK, least), d_head).bit_length() - 1)  # a power of two (tl.arange)
+    while chunk > least and d_head % chunk:
         chunk //= 2
-    return chunk if chunk >= 16 and d_head % chunk == 0 else 0  # a dot's K is at least 16
+    return chunk if chunk >= least and d_head % chunk == 0 else 0
+
+
+def dot_chunk_knobs() -> Tuple[int, bool]:
+    """The knobs ``fma_dot_chunk`` reads, for the launch keys: a variant that did not fit or
+    compile with one setting is tried again with another."""
+    return FMA_DOT_CHUNK, CHUNKED_TENSOR_CORE_DOTS
 
 
 # Tests set this: every kernel output buffer starts as NaN / -1 instead of uninitialised memory,
@@ -1302,7 +1321,7 @@ def attention_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, k, *, knn=N
                 )
 
             launch_key = (G, H, D // H, d_rpe, KP, cdtype, knn is None, has_invalid, limit_mode, dropout_p > 0.0,
-                          autotune_on(), device) + ((kv_proj.dtype,) if shared_kv else ())
+                          autotune_on(), device) + ((kv_proj.dtype,) if shared_kv else ()) + dot_chunk_knobs()
             try:
                 launch_tensor_core("forward", launch_key, tensor_core_variants(D, H, cdtype), launch_variant)
             except NoTensorCoreVariantFits as exc:

@@ -212,9 +212,12 @@ def run_backward(ctx: Ctx) -> None:
         if unknown:
             raise ValueError(f"--compile-bwd-cases: {unknown} not among this run's backward cases "
                              f"{[c.name for c in cases]}")
-    ctx.log(f"backward: {len(cases)} cases, compile {compile_pairs or 'none'}")
+    vnames = ["fp32", "bf16-autocast"]
+    if ctx.args.variants:  # --variants keeps some of these two (the others have no backward rows)
+        vnames = [v for v in vnames if v in ctx.args.variants.split(",")]
+    ctx.log(f"backward: {len(cases)} cases, {vnames}, compile {compile_pairs or 'none'}")
     for case in cases:
-        for vname in ("fp32", "bf16-autocast"):
+        for vname in vnames:
             if ctx.remaining() < 2:
                 break
             v = VARIANTS[vname]

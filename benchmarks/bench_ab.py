@@ -10,7 +10,8 @@ for the whole call (selection included, eager and as a CUDA-graph replay):
 * fp32 only: the tensor-core kernel with 3xTF32 dots (``FP32_TENSOR_CORE_DOTS``) beside the
   default "ieee" dots (3xTF32 at BLOCK_K = 16 was wrong on the H200, session 24);
 * opt-in, named with ``--ab-kernels``: v34's 3xTF32 logits over column chunks
-  (``CHUNKED_TENSOR_CORE_DOTS``), and the "ieee" logits' chunk width (``FMA_DOT_CHUNK`` 16 / 64);
+  (``CHUNKED_TENSOR_CORE_DOTS``), and the "ieee" logits' chunk width (``FMA_DOT_CHUNK`` 16 / 32 /
+  64; 16 is the default since v35);
 * few queries over many keys (enhance-TL, enhance-agent): v33's absorbed key / value
   projections (``absorbed.ABSORBED_KEYS``: no [B, N, 2D] key projection) beside the heads kernel,
   with each variant's peak memory of the no-grad call (``peak_mib``, CUDA).
@@ -43,15 +44,15 @@ VARIANT_KNOBS = {
     "whole+3xtf32": dict(HEADS_KERNEL=True, SPLITS=1, COMPACT_HEADS=False, FP32_TENSOR_CORE_DOTS=True),
     # v33 (absorbed.py): calls of few queries over many keys skip the key projection
     "absorbed": dict(HEADS_KERNEL=True, SPLITS=1, COMPACT_HEADS=False, ABSORBED_KEYS=True),
-    # opt-in (--ab-kernels): v34's chunked 3xTF32 logits, and the "ieee" logits' chunk width
+    # opt-in (only when --ab-kernels names them): v34's chunked 3xTF32 logits (the guard in
+    # attention_fwd.fma_dot_chunk keeps them at >= 32 columns: 16 were wrong on the H200, session
+    # 49), and the "ieee" logits' chunk width (16 is the default since v35; 32 was before it)
     "whole+chunked-3xtf32": dict(HEADS_KERNEL=True, SPLITS=1, COMPACT_HEADS=False, FP32_TENSOR_CORE_DOTS=True,
-                                 CHUNKED_TENSOR_CORE_DOTS=True),
-    "whole+chunked16-3xtf32": dict(HEADS_KERNEL=True, SPLITS=1, COMPACT_HEADS=False, FP32_TENSOR_CORE_DOTS=True,
-                                   CHUNKED_TENSOR_CORE_DOTS=True, FMA_DOT_CHUNK=16),
+                                 CHUNKED_TENSOR_CORE_DOTS=True, FMA_DOT_CHUNK=32),
     "whole+chunk16": dict(HEADS_KERNEL=True, SPLITS=1, COMPACT_HEADS=False, FMA_DOT_CHUNK=16),
+    "whole+chunk32": dict(HEADS_KERNEL=True, SPLITS=1, COMPACT_HEADS=False, FMA_DOT_CHUNK=32),
     "whole+chunk64": dict(HEADS_KERNEL=True, SPLITS=1, COMPACT_HEADS=False, FMA_DOT_CHUNK=64),
 }
-OPT_IN = ("whole+chunked-3xtf32", "whole+chunked16-3xtf32", "whole+chunk16", "whole+chunk64")
 # fp32 dots only: the 3xTF32 knobs, and the chunk width of "ieee" dots (16-bit dots never chunk)
 FP32_ONLY = tuple(name for name, knobs in VARIANT_KNOBS.items()
                   if knobs.get("FP32_TENSOR_CORE_DOTS") or "FMA_DOT_CHUNK" in knobs)

@@ -11,6 +11,8 @@ device time a tree; this times the same kernels in one process, each variant bes
 * the forward core (``attention_core_forward`` with a given selection): whole lists and graph
   mode's split plan, each in the block-diagonal and in the compact layout
   (``attention_fwd.COMPACT_HEADS``), without dropout (inference) and with ``--dropout`` (training);
+* with ``--heads 4,2``, the same at half the heads (d_head and d_rpe kept): the work of one of two
+  programs if a query row's heads were split over two (perf-notes, v36);
 * the backward core with atomics (as the model runs it), whole lists and, where the tree has it,
   lists split by v23's rule (``attention_bwd.GROUP_BACKWARD_SPLITS``), each layout; and the
   deterministic backward (whole lists, the default layout).
@@ -74,13 +76,14 @@ def probe(agents, dtype, device, t, D, H, d_rpe, dropout_p, records, deadline, k
     seed = torch.zeros(1, dtype=torch.int64, device=device)  # a tensor: capturable
     core = dict(q_scaled=inp["q_scaled"], qhat=inp["qhat"], kv_proj=inp["kv_proj"], q_pose=inp["q_pose"],
                 kv_pose=inp["kv_pose"], seed=seed)
-    base = dict(agents=agents, N=inp["kv_proj"].shape[1], k=k, G=G, dtype=str(dtype).replace("torch.", ""))
+    base = dict(agents=agents, N=inp["kv_proj"].shape[1], k=k, G=G, D=D, H=H,
+                dtype=str(dtype).replace("torch.", ""))
     layouts = ("block", "compact") if F.compact_possible(D, H) else ("block",)
     has_group_splits = hasattr(B, "GROUP_BACKWARD_SPLITS")
 
     def rec(kind, us, **extra):
         records.append(dict(base, kind=kind, us=us, **extra))
-        print(f"  A{agents:<4d} {base['dtype']:8s} {kind:44s} {us:9.1f} us  {extra if extra else ''}", flush=True)
+        print(f"  A{agents:<4d} {base['dtype']:8s} H{H} {kind:44s} {us:9.1f} us  {extra if extra else ''}", flush=True)
 
     for p in sorted({0.0, dropout_p}):
         for layout in layouts:
@@ -124,12 +127,20 @@ def main(argv=None):
     p.add_argument("--dropout", type=float, default=0.1, help="attention dropout of the training rows")
     p.add_argument("--budget-s", type=float, default=150.0)
     p.add_argument("--rep-ms", type=float, default=30.0)
+    p.add_argument("--heads", default=None,
+                   help="comma list of head counts, d_head and d_rpe kept (default: HPTR's 4; tiny 2). "
+                   "'4,2' times a query row's heads whole and half of them, the work of one program if "
+                   "the heads were split over two (perf-notes, v36): the split pays if 2 x t(2) < t(4)")
     p.add_argument("--tiny", action="store_true", help="CPU interpreter shapes (D 32, H 2, d_rpe 32, k 21)")
     p.add_argument("--out", default=os.environ.get("OUT", "."))
     a = p.parse_args(argv)
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     tiny = a.tiny or device.type != "cuda"
     D, H, d_rpe = (32, 2, 32) if tiny else (256, 4, 256)
+    head_counts = [int(v) for v in a.heads.split(",") if v] if a.heads else [H]
+    bad = [h for h in head_counts if h < 1 or h > H or H % h]
+    if bad:
+        p.error(f"--heads: {bad} must divide {H} (the shape's heads)")
     sizes = dict(k=21, n_map=30, n_tl=3) if tiny else {}
     agents = [5] if tiny else [int(v) for v in a.agents.split(",") if v]
     t = timer(device, a.rep_ms)
@@ -139,16 +150,18 @@ def main(argv=None):
     print(f"group_probe: {name} | torch {torch.__version__} | triton {triton.__version__}", flush=True)
     for dname in a.dtypes.split(","):
         for count in agents:
-            if time.time() > deadline:
-                break
-            probe(count, DTYPES[dname], device, t, D, H, d_rpe, a.dropout, records, deadline, **sizes)
+            for heads in head_counts:
+                if time.time() > deadline:
+                    break
+                probe(count, DTYPES[dname], device, t, D // H * heads, heads, d_rpe, a.dropout, records, deadline,
+                      **sizes)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     meta = dict(device=name, torch=torch.__version__, triton=triton.__version__, D=D, H=H, d_rpe=d_rpe, G=G)
     (out / "group_probe.json").write_text(json.dumps(dict(meta=meta, records=records), indent=1))
     print(f"\nG = {G} cores, us (median of a CUDA graph's replays); dropout {a.dropout} for the training rows")
     for r in records:
-        print(f"A{r['agents']:<4d} {r['dtype']:5s} {r['kind']:44s} {r['us']:9.1f}")
+        print(f"A{r['agents']:<4d} {r['dtype']:5s} H{r['H']} {r['kind']:44s} {r['us']:9.1f}")
 
 
 if __name__ == "__main__":

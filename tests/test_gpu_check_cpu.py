@@ -156,7 +156,22 @@ def test_group_probe_script_records_every_variant(tmp_path):
                for plan in ("whole", "graph-split")}
     backward = {f"bwd core p=0.1 {layout} ({split})" for layout in ("block", "compact") for split in ("whole", "v23 split")}
     assert forward | backward | {"bwd core p=0.1 deterministic"} == kinds, kinds
-    assert all(r["us"] > 0 and r["G"] == 6 for r in records)
+    assert all(r["us"] > 0 and r["G"] == 6 and (r["D"], r["H"]) == (32, 2) for r in records)
+
+
+def test_group_probe_times_half_the_heads(tmp_path):
+    """--heads 2,1: the tiny shape's cores also at one head of two (d_head kept), v36's probe; a
+    head count that does not divide the shape's is refused by name."""
+    cmd = [sys.executable, str(ROOT / "benchmarks" / "group_probe.py"), "--tiny", "--out", str(tmp_path)]
+    proc = subprocess.run(cmd + ["--heads", "2,1", "--dropout", "0"], cwd=ROOT, env=_interpreter_env(),
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    records = json.loads((tmp_path / "group_probe.json").read_text())["records"]
+    assert {(r["D"], r["H"]) for r in records} == {(32, 2), (16, 1)}
+    assert all(r["us"] > 0 for r in records)
+    bad = subprocess.run(cmd + ["--heads", "3"], cwd=ROOT, env=_interpreter_env(), capture_output=True, text=True,
+                         timeout=120)
+    assert bad.returncode == 2 and "--heads" in bad.stderr
 
 
 def test_gputests_phase_reads_pytest_verbose_lines(monkeypatch):

@@ -88,7 +88,7 @@ def run_ab(ctx: Ctx) -> None:
     if ctx.args.cases:  # any headline case by name (the B = 3 and large ones too)
         keep = {n.strip() for n in ctx.args.cases.split(",")}
         picked = [c for c in C.CASES if c.name in keep]
-    asked = [n.strip() for n in (getattr(ctx.args, "ab_kernels", None) or "").split(",") if n.strip()]
+    asked = [n.strip() for n in (ctx.args.ab_kernels or "").split(",") if n.strip()]
     unknown = [n for n in asked if n not in VARIANT_KNOBS]
     if unknown:
         raise ValueError(f"--ab-kernels: {unknown} not among {sorted(VARIANT_KNOBS)}")

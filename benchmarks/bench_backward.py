@@ -47,8 +47,8 @@ import torch  # noqa: E402
 from benchmarks import cases as C  # noqa: E402
 from knarpe_kernels.triton import attention_bwd  # noqa: E402
 from benchmarks.bench_forward import (VARIANTS, Call, Ctx, back_to_back, bench, case_fields,  # noqa: E402
-                                      case_seed, cleanup, module_graphs_timings, peak_extra_mib, rel_err, sync,
-                                      tf32_state, triton_usable)
+                                      case_seed, case_variant_pairs, cleanup, module_graphs_timings, peak_extra_mib,
+                                      rel_err, sync, tf32_state, triton_usable)
 
 GRAD_BOUNDS = {"fp32": 1e-4, "fp32-tf32": 1e-3, "bf16-autocast": 3e-2, "bf16-cast": 3e-2}
 
@@ -205,9 +205,8 @@ def run_backward(ctx: Ctx) -> None:
                      ("intra-map B=3", "bf16-autocast"), ("anchor-to-all B=3", "fp32")][:n_compile]
     if not ctx.is_cuda and n_compile:
         compile_pairs = [(cases[0].name, "fp32")][:n_compile] if cases else []
-    spec = getattr(ctx.args, "compile_bwd_cases", None)
-    if spec and not ctx.args.no_compile:  # "case:variant,..." (B = 3 names, e.g. "many agents B=3:fp32")
-        compile_pairs = [tuple(p.strip().rsplit(":", 1)) for p in spec.split(",") if ":" in p]
+    if ctx.args.compile_bwd_cases and not ctx.args.no_compile:  # B = 3 names, e.g. "many agents B=3:fp32"
+        compile_pairs = case_variant_pairs(ctx.args.compile_bwd_cases)
         unknown = [name for name, _ in compile_pairs if name not in {c.name for c in cases}]
         if unknown:
             raise ValueError(f"--compile-bwd-cases: {unknown} not among this run's backward cases "

@@ -40,7 +40,7 @@ import time
 import traceback
 import zlib
 from pathlib import Path
-from typing import Callable, Dict, List, Optional
+from typing import Callable, Dict, List, Optional, Tuple
 
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -655,6 +655,12 @@ def triton_usable(ctx: Ctx, case: C.Case) -> Optional[str]:
     return None
 
 
+def case_variant_pairs(spec: str) -> List[Tuple[str, str]]:
+    """``"case:variant,..."`` (--compile-cases, --compile-bwd-cases) as (case name, variant name)
+    pairs; items without a colon are skipped, spaces around an item ignored."""
+    return [tuple(p.strip().rsplit(":", 1)) for p in spec.split(",") if ":" in p]
+
+
 def compile_plan(ctx: Ctx, cases: List[C.Case]) -> set:
     """(case name, variant name) pairs whose reference is timed under torch.compile."""
     if ctx.args.no_compile:
@@ -664,7 +670,7 @@ def compile_plan(ctx: Ctx, cases: List[C.Case]) -> set:
         if spec == "all":
             pairs = [(c.name, v.name) for c in cases if c.headline for v in ctx.variants()]
         else:
-            pairs = [tuple(p.rsplit(":", 1)) for p in spec.split(",") if ":" in p]
+            pairs = case_variant_pairs(spec)
     elif not ctx.is_cuda:
         pairs = [(cases[0].name, "fp32")] if cases else []
     else:

@@ -11,7 +11,8 @@ for the whole call (selection included, eager and as a CUDA-graph replay):
   default "ieee" dots (3xTF32 at BLOCK_K = 16 was wrong on the H200, session 24);
 * opt-in, named with ``--ab-kernels``: v34's 3xTF32 logits over column chunks
   (``CHUNKED_TENSOR_CORE_DOTS``), and the "ieee" logits' chunk width (``FMA_DOT_CHUNK`` 16 / 32 /
-  64; 16 is the default since v35);
+  64; 16 is the default since v35), and the G > 1 forward's launch configs before v37
+  (``attention_fwd.GROUP_LAUNCH_CONFIGS = False``: "whole+pre-v37");
 * few queries over many keys (enhance-TL, enhance-agent): v33's absorbed key / value
   projections (``absorbed.ABSORBED_KEYS``: no [B, N, 2D] key projection) beside the heads kernel,
   with each variant's peak memory of the no-grad call (``peak_mib``, CUDA).
@@ -52,6 +53,8 @@ VARIANT_KNOBS = {
     "whole+chunk16": dict(HEADS_KERNEL=True, SPLITS=1, COMPACT_HEADS=False, FMA_DOT_CHUNK=16),
     "whole+chunk32": dict(HEADS_KERNEL=True, SPLITS=1, COMPACT_HEADS=False, FMA_DOT_CHUNK=32),
     "whole+chunk64": dict(HEADS_KERNEL=True, SPLITS=1, COMPACT_HEADS=False, FMA_DOT_CHUNK=64),
+    # opt-in: the G > 1 forward's launch configs before v37 (32 / 16 slots, Triton's 3 stages)
+    "whole+pre-v37": dict(HEADS_KERNEL=True, SPLITS=1, COMPACT_HEADS=False, GROUP_LAUNCH_CONFIGS=False),
 }
 # fp32 dots only: the 3xTF32 knobs, and the chunk width of "ieee" dots (16-bit dots never chunk)
 FP32_ONLY = tuple(name for name, knobs in VARIANT_KNOBS.items()

@@ -2,6 +2,7 @@
 
     python benchmarks/group_probe.py [--agents 64,512] [--dtypes bf16,fp32] [--out DIR]     # GPU
     TRITON_INTERPRET=1 python benchmarks/group_probe.py --tiny                               # CPU, runs once
+    ncu -k regex:_knarpe_fwd_kernel\|_bwd_query_kernel python benchmarks/group_probe.py --once ...  # profile
 
 HPTR's anchor decoder attends from 6 anchors per agent to all tokens (k = 360, G = 6): at 512
 agents its two layers took 1035 us of the 2.67 ms graphed offline forward and 1213 + 1508 us of the
@@ -13,6 +14,9 @@ device time a tree; this times the same kernels in one process, each variant bes
   (``attention_fwd.COMPACT_HEADS``), without dropout (inference) and with ``--dropout`` (training);
 * with ``--heads 4,2``, the same at half the heads (d_head and d_rpe kept): the work of one of two
   programs if a query row's heads were split over two (perf-notes, v36);
+* with ``--configs 32x8x3,64x8x1``, only the forward (whole lists, no dropout) and the atomic
+  backward at each launch config (BLOCK_K x warps x pipeline stages) of the two G = 6 kernels,
+  with each config's outputs and gradients compared to the first's;
 * the backward core with atomics (as the model runs it), whole lists and, where the tree has it,
   lists split by v23's rule (``attention_bwd.GROUP_BACKWARD_SPLITS``), each layout; and the
   deterministic backward (whole lists, the default layout).
@@ -120,6 +124,106 @@ def probe(agents, dtype, device, t, D, H, d_rpe, dropout_p, records, deadline, k
         rec(f"bwd core p={dropout_p:g} deterministic", t(lambda: bwd_call(True)), dropout_p=dropout_p)
 
 
+def parse_configs(text):
+    """'32x8x3,64x8x1' -> [dict(BLOCK_K=32, num_warps=8, num_stages=3), ...]"""
+    configs = []
+    for item in (v.strip() for v in text.split(",")):
+        if not item:
+            continue
+        try:
+            bk, w, st = (int(v) for v in item.split("x"))
+        except ValueError:
+            raise ValueError(f"--configs: {item!r} is not BLOCK_KxWARPSxSTAGES (e.g. 32x8x3)") from None
+        if bk < 16 or bk & (bk - 1) or w not in (1, 2, 4, 8, 16) or st < 1:
+            raise ValueError(f"--configs: {item!r} needs BLOCK_K a power of two >= 16, warps 1-16, stages >= 1")
+        configs.append(dict(BLOCK_K=bk, num_warps=w, num_stages=st))
+    return configs
+
+
+@contextlib.contextmanager
+def launch_config(config):
+    """The G = 6 forward and backward kernels launch with ``config``, autotuning or not."""
+    fwd_pick, bwd_pick = F.pick_kernel, B.pick_kernel
+
+    def pick(original, jit_of_g6):
+        def chosen(tuned, jit, interpreter_config, fixed_config):
+            if jit is jit_of_g6:
+                return jit, dict(config)
+            return original(tuned, jit, interpreter_config, fixed_config)
+        return chosen
+    F.pick_kernel, B.pick_kernel = pick(fwd_pick, F._knarpe_fwd_jit), pick(bwd_pick, B._bwd_query_jit)
+    try:
+        yield
+    finally:
+        F.pick_kernel, B.pick_kernel = fwd_pick, bwd_pick
+
+
+def rel_diff(a, b):
+    scale = b.double().abs().max().clamp_min(1e-30)
+    return float((a.double() - b.double()).abs().max() / scale)
+
+
+def config_probe(agents, dtype, device, t, D, H, d_rpe, configs, records, deadline, k=K, n_map=MAP, n_tl=LIGHTS):
+    """The forward (whole lists, p = 0) and atomic backward of the G = 6 kernels at each launch config;
+    outputs and gradients against the first config's (a config Triton compiles wrongly shows here)."""
+    inp = make_inputs(agents, dtype, device, D, H, d_rpe, n_map=n_map, n_tl=n_tl, k=k)
+    knn = (inp["idx"], inp["masked"])
+    seed = torch.zeros(1, dtype=torch.int64, device=device)
+    args = (inp["q_scaled"], inp["qhat"], inp["kv_proj"], inp["q_pose"], inp["kv_pose"])
+    gen = torch.Generator(device="cpu").manual_seed(1)
+    first = None
+    for config in configs:
+        if time.time() > deadline:
+            return
+        name = "{BLOCK_K}x{num_warps}x{num_stages}".format(**config)
+        with launch_config(config):
+            def fwd_call():
+                return F.attention_core_forward(*args, k=k, knn=knn, dropout_p=0.0, seed=seed)
+            out = fwd_call()
+            if first is None:
+                dz = torch.randn(out[0].shape, generator=gen).to(device)
+                dsigma = torch.randn(out[1].shape, generator=gen).to(device) * 0.1
+
+            def bwd_call(out=out):
+                z, sigma, lse, kept, idx, masked = out
+                return B.attention_core_backward(*args, idx, masked, lse, z, sigma, kept, dz, dsigma, None, None,
+                                                 dropout_p=0.0, seed=seed, deterministic=False)
+            grads = bwd_call()
+            if first is None:
+                first = (out, grads)
+            err = max(rel_diff(a, b) for a, b in zip(out[:2], first[0][:2]))
+            grad_err = max(rel_diff(a, b) for a, b in zip(grads, first[1]) if a is not None)
+            base = dict(agents=agents, N=inp["kv_proj"].shape[1], k=k, G=G, D=D, H=H,
+                        dtype=str(dtype).replace("torch.", ""), config=name)
+            for kind, fn in (("fwd core p=0 config", fwd_call), ("bwd core p=0 config", bwd_call)):
+                us = t(fn)
+                records.append(dict(base, kind=f"{kind} {name}", us=us, rel_diff=err, grad_rel_diff=grad_err))
+                print(f"  A{agents:<4d} {base['dtype']:8s} {kind} {name:10s} {us:9.1f} us  "
+                      f"vs first config: out {err:.1e}, grads {grad_err:.1e}", flush=True)
+
+
+def run_once(agents, dtype, device, D, H, d_rpe, dropout_p, k=K, n_map=MAP, n_tl=LIGHTS):
+    """One forward core (whole lists) and one atomic backward core, eagerly: for a profiler (ncu),
+    which then sees each G = 6 kernel exactly once per dtype and agent count."""
+    inp = make_inputs(agents, dtype, device, D, H, d_rpe, n_map=n_map, n_tl=n_tl, k=k)
+    seed = torch.zeros(1, dtype=torch.int64, device=device)
+    z, sigma, lse, kept, idx, masked = F.attention_core_forward(
+        inp["q_scaled"], inp["qhat"], inp["kv_proj"], inp["q_pose"], inp["kv_pose"], k=k,
+        knn=(inp["idx"], inp["masked"]), dropout_p=dropout_p, seed=seed)
+    gen = torch.Generator(device="cpu").manual_seed(1)
+    dz = torch.randn(z.shape, generator=gen).to(device)
+    dsigma = torch.randn(sigma.shape, generator=gen).to(device) * 0.1
+    grads = B.attention_core_backward(inp["q_scaled"], inp["qhat"], inp["kv_proj"], inp["q_pose"], inp["kv_pose"],
+                                      idx, masked, lse, z, sigma, kept, dz, dsigma, None, None,
+                                      dropout_p=dropout_p, seed=seed, deterministic=False)
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+    finite = all(bool(torch.isfinite(g).all()) for g in grads if g is not None)
+    print(f"group_probe --once: A{agents} {str(dtype).replace('torch.', '')} H{H} forward and backward ran"
+          f" (gradients finite: {finite})", flush=True)
+    return finite
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--agents", default="64,512", help="comma list of agent counts (N = 1064 + agents)")
@@ -132,6 +236,12 @@ def main(argv=None):
                    "'4,2' times a query row's heads whole and half of them, the work of one program if "
                    "the heads were split over two (perf-notes, v36): the split pays if 2 x t(2) < t(4)")
     p.add_argument("--tiny", action="store_true", help="CPU interpreter shapes (D 32, H 2, d_rpe 32, k 21)")
+    p.add_argument("--configs", default=None,
+                   help="comma list of BLOCK_KxWARPSxSTAGES launch configs of the G = 6 kernels: times only "
+                   "their forward (whole lists, p = 0) and atomic backward at each, checked against the first")
+    p.add_argument("--once", action="store_true",
+                   help="run each dtype and agent count's forward and backward core once, untimed, and stop "
+                   "(for ncu; --dropout applies, 0 for the inference kernels)")
     p.add_argument("--out", default=os.environ.get("OUT", "."))
     a = p.parse_args(argv)
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
@@ -143,6 +253,16 @@ def main(argv=None):
         p.error(f"--heads: {bad} must divide {H} (the shape's heads)")
     sizes = dict(k=21, n_map=30, n_tl=3) if tiny else {}
     agents = [5] if tiny else [int(v) for v in a.agents.split(",") if v]
+    if a.once:
+        for dname in a.dtypes.split(","):
+            for count in agents:
+                for heads in head_counts:
+                    run_once(count, DTYPES[dname], device, D // H * heads, heads, d_rpe, a.dropout, **sizes)
+        return
+    try:
+        configs = parse_configs(a.configs) if a.configs else None
+    except ValueError as exc:
+        p.error(str(exc))
     t = timer(device, a.rep_ms)
     deadline = time.time() + a.budget_s
     records = []
@@ -153,8 +273,12 @@ def main(argv=None):
             for heads in head_counts:
                 if time.time() > deadline:
                     break
-                probe(count, DTYPES[dname], device, t, D // H * heads, heads, d_rpe, a.dropout, records, deadline,
-                      **sizes)
+                if configs:
+                    config_probe(count, DTYPES[dname], device, t, D // H * heads, heads, d_rpe, configs, records,
+                                 deadline, **sizes)
+                else:
+                    probe(count, DTYPES[dname], device, t, D // H * heads, heads, d_rpe, a.dropout, records,
+                          deadline, **sizes)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     meta = dict(device=name, torch=torch.__version__, triton=triton.__version__, D=D, H=H, d_rpe=d_rpe, G=G)

@@ -62,12 +62,13 @@ def test_hptr_calls_compile_and_fit_sm90(group, only, tmp_path):
         assert all(r["registers"] and r["registers"] <= 255 for r in mine), label
     # v14: the fp32 logits dots run over a few columns at a time (attention_fwd.chunked_row_dots;
     # 16 since v35); over all 256 at once ptxas kept 32 registers and a 5-18 KB stack in every
-    # such variant
+    # such variant. The G = 6 forward's bound is 128 B since v37 (one pipeline stage: 16 -> 128 B of
+    # stack on sm_90, and 5.5 % faster on the H100, session 50)
     fp32 = [r for r in records if r["variant"].endswith("fp32") and r["constexprs"].get("DOT_PRECISION") == "ieee"]
     chunk = attention_fwd.FMA_DOT_CHUNK
     assert fp32 and all(r["constexprs"]["DOT_CHUNK"] == chunk for r in fp32), label
     for r in fp32:
-        assert r["stack_bytes"] <= (64 if group == "G6_forward" else 512), (r["variant"], r["stack_bytes"])
+        assert r["stack_bytes"] <= (128 if group == "G6_forward" else 512), (r["variant"], r["stack_bytes"])
     if group == "G6_backward":
         # with "ieee" fp32 dots (v10) the block-diagonal fp32 G = 6 backward fits at once; with
         # 3xTF32 (v5-v9) it needed 400 KiB and the compact variant ran instead (the fallback

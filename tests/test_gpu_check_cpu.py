@@ -174,6 +174,34 @@ def test_group_probe_times_half_the_heads(tmp_path):
     assert bad.returncode == 2 and "--heads" in bad.stderr
 
 
+def test_group_probe_once_runs_each_core_once_for_a_profiler(tmp_path):
+    """--once (for ncu): each dtype's forward and backward core once, untimed, no records written."""
+    cmd = [sys.executable, str(ROOT / "benchmarks" / "group_probe.py"), "--tiny", "--once", "--dropout", "0",
+           "--dtypes", "fp32,bf16", "--out", str(tmp_path)]
+    proc = subprocess.run(cmd, cwd=ROOT, env=_interpreter_env(), capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    lines = [line for line in proc.stdout.splitlines() if line.startswith("group_probe --once")]
+    assert len(lines) == 2 and all("gradients finite: True" in line for line in lines), proc.stdout
+    assert not (tmp_path / "group_probe.json").exists()
+
+
+def test_group_probe_times_launch_configs_against_the_first(tmp_path):
+    """--configs: the G = 6 forward and backward at each launch config, each checked against the
+    first config's outputs and gradients (fp32: equal to rounding); a malformed config is refused."""
+    cmd = [sys.executable, str(ROOT / "benchmarks" / "group_probe.py"), "--tiny", "--dtypes", "fp32",
+           "--out", str(tmp_path)]
+    proc = subprocess.run(cmd + ["--configs", "16x4x1,32x4x2"], cwd=ROOT, env=_interpreter_env(),
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    records = json.loads((tmp_path / "group_probe.json").read_text())["records"]
+    assert {r["kind"] for r in records} == {f"{kind} core p=0 config {c}" for kind in ("fwd", "bwd")
+                                            for c in ("16x4x1", "32x4x2")}
+    assert all(r["us"] > 0 and r["rel_diff"] < 1e-5 and r["grad_rel_diff"] < 1e-5 for r in records), records
+    bad = subprocess.run(cmd + ["--configs", "24x4x1"], cwd=ROOT, env=_interpreter_env(), capture_output=True,
+                         text=True, timeout=120)
+    assert bad.returncode == 2 and "--configs" in bad.stderr
+
+
 def test_gputests_phase_reads_pytest_verbose_lines(monkeypatch):
     """The gputests phase counts what finished from pytest -v lines, so a run stopped by its time
     share still reports which tests passed and which failed."""

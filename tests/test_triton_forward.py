@@ -16,6 +16,12 @@ import pytest
 import torch
 
 pytest.importorskip("triton")
+if os.environ["TRITON_INTERPRET"] != "1":
+    # session 50 ran this file on an H100 with TRITON_INTERPRET=0: its 27 G = 6 cases failed on
+    # CPU tensors ("cannot be accessed from Triton"), which says nothing about the kernels
+    pytest.skip("interpreter-only file (CPU tensors): run it with TRITON_INTERPRET=1; on a GPU the "
+                "forward is checked by benchmarks/gpu_check.py and the GPU_TEST_FILES it lists",
+                allow_module_level=True)
 
 import knarpe_kernels as kk  # noqa: E402
 from knarpe_kernels.triton import attention_fwd  # noqa: E402
@@ -159,6 +165,73 @@ def test_forward_split_neighbour_lists(case_id, kwargs, splits, monkeypatch):
     n, split_len = attention_fwd.split_count(2, 5, kwargs["k"], torch.device("cpu"))
     assert n == min(splits, -(-kwargs["k"] // 16)) and split_len % 16 == 0 and n * split_len >= kwargs["k"]
     _compare(case_id, fused=True, **kwargs)
+
+
+WIDE_CHUNK_CASES = [
+    # id, kwargs, forced splits: lists not a multiple of 64 slots; split lists 64 slots each
+    ("G6_k70_whole", dict(G=6, N=90, k=70), 1),
+    ("G6_k130_3x64", dict(G=6, N=150, k=130), 3),
+    ("G6_masks_3x64", dict(G=6, N=150, k=129, kv_invalid_frac=0.3, q_invalid_frac=0.2, dist_limit="tensor"), 3),
+    ("G6_bf16_3x64", dict(G=6, N=150, k=130, dtype=torch.bfloat16), 3),
+]
+
+
+@pytest.mark.parametrize("case_id,kwargs,splits", WIDE_CHUNK_CASES, ids=[c[0] for c in WIDE_CHUNK_CASES])
+def test_group_forward_at_v37_wide_chunks(case_id, kwargs, splits, monkeypatch):
+    """v37's 64-slot chunks of the G > 1 forward (its CUDA config for 16-bit inputs, run here
+    through the interpreter at that BLOCK_K): lists shorter than or not a multiple of a chunk, and
+    lists split into 64-slot parts, against the reference."""
+    monkeypatch.setattr(attention_fwd, "INTERPRETER_CONFIG", dict(BLOCK_K=attention_fwd.WIDE_BLOCK_K, num_warps=4))
+    monkeypatch.setattr(attention_fwd, "SPLITS", splits)
+    monkeypatch.setattr(attention_fwd, "SPLIT_ALIGN", attention_fwd.WIDE_BLOCK_K)
+    n, split_len = attention_fwd.split_count(2, 5, kwargs["k"], torch.device("cpu"))
+    assert n == splits and (n == 1 or split_len == attention_fwd.WIDE_BLOCK_K)
+    _compare(case_id, fused=False, **kwargs)
+
+
+def test_v37_wide_chunks_only_where_chunks_fit_the_splits():
+    """Which tensor-core forward launches take v37's configs: G > 1 with fp32 poses, whole lists or
+    splits a multiple of 64 slots long; the autotuner keeps BLOCK_K = 64 to such launches on the
+    tensor cores (a 64-slot chunk would walk the next split's slots of a 32-slot split)."""
+    f32, f64 = torch.float32, torch.float64
+    assert attention_fwd.wide_chunks(6, False, f32, 1, 360)
+    assert attention_fwd.wide_chunks(6, False, f32, 6, 64) and attention_fwd.wide_chunks(6, False, f32, 2, 192)
+    assert not attention_fwd.wide_chunks(6, False, f32, 4, 96)
+    assert not attention_fwd.wide_chunks(1, False, f32, 1, 36)
+    assert not attention_fwd.wide_chunks(6, True, f32, 1, 360)  # v33's shared keys: not timed
+    assert not attention_fwd.wide_chunks(6, False, f64, 1, 360)  # fp64 poses spill at 64 slots
+    assert attention_fwd.fixed_fwd_config(torch.bfloat16, True) == dict(BLOCK_K=64, num_warps=8, num_stages=1)
+    assert attention_fwd.fixed_fwd_config(torch.float32, True) == dict(BLOCK_K=16, num_warps=8, num_stages=1)
+    assert attention_fwd.fixed_fwd_config(torch.bfloat16) == dict(BLOCK_K=32, num_warps=8)
+
+    import triton
+
+    configs = attention_fwd._knarpe_fwd_tuned.configs
+    assert any(c.kwargs["BLOCK_K"] == 64 for c in configs)
+
+    def kept(dtype, wide, precision="tf32"):
+        args = {"q_ptr": torch.empty(1, dtype=dtype), "q_pose_ptr": torch.empty(1)}
+        return {(c.kwargs["BLOCK_K"], c.num_warps, c.num_stages)
+                for c in attention_fwd.prune_wide_configs(configs, args, DOT_PRECISION=precision, WIDE_CHUNKS=wide)}
+    assert (64, 8, 1) in kept(torch.bfloat16, True)
+    assert all(bk < 64 for bk, _, _ in kept(torch.bfloat16, False))
+    assert all(bk < 64 for bk, _, _ in kept(torch.float32, True, "ieee"))
+    assert all(bk >= 32 for bk, _, _ in kept(torch.bfloat16, True))  # prune_tile_configs still applies
+    assert isinstance(configs[0], triton.Config)
+
+
+def test_v37_switch_and_its_ab_variant(monkeypatch):
+    """GROUP_LAUNCH_CONFIGS = False gives every launch the configs before v37; bench_ab's opt-in
+    "whole+pre-v37" variant sets exactly that inside its block and restores it after."""
+    from pathlib import Path
+
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1]))
+    from benchmarks.bench_ab import VARIANT_KNOBS, kernel_knobs
+
+    assert attention_fwd.wide_chunks(6, False, torch.float32, 1, 360)
+    with kernel_knobs(VARIANT_KNOBS["whole+pre-v37"]):
+        assert not attention_fwd.wide_chunks(6, False, torch.float32, 1, 360)
+    assert attention_fwd.GROUP_LAUNCH_CONFIGS and attention_fwd.wide_chunks(6, False, torch.float32, 1, 360)
 
 
 MERGE_SHAPES = [

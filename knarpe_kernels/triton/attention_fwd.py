@@ -412,7 +412,7 @@ def _knarpe_fwd_kernel(
     BLOCK_K: tl.constexpr, KP: tl.constexpr, BLOCK_N: tl.constexpr,
     FUSED_KNN: tl.constexpr, HAS_INVALID: tl.constexpr, LIMIT_MODE: tl.constexpr,
     DROPOUT: tl.constexpr, DOT_PRECISION: tl.constexpr, DOT_UPCAST: tl.constexpr, ACC: tl.constexpr,
-    EXACT_D2: tl.constexpr, COMPACT: tl.constexpr, DOT_CHUNK: tl.constexpr,
+    EXACT_D2: tl.constexpr, COMPACT: tl.constexpr, DOT_CHUNK: tl.constexpr, WIDE_CHUNKS: tl.constexpr,
 ):
     """The core for any G: rows are the (group, head) pairs r = g H + h, the products tensor-core
     dots. COMPACT (d_head a power of two): row (g, h) holds only its own head's d_head columns of q
@@ -425,6 +425,8 @@ def _knarpe_fwd_kernel(
     neighbour's address in the loop). V_COL: the column of kv's rows where v starts, D, or 0
     where k and v are the same key tokens (v33, ``absorbed.py``: raw tokens, possibly fp32
     under autocast, rounded to the queries' dtype as they are loaded, as a host cast would).
+    WIDE_CHUNKS (``wide_chunks``): the launch may take BLOCK_K = WIDE_BLOCK_K (a launch-config
+    class, in the autotune key; the body does not read it).
     """
     D: tl.constexpr = H * DH
     R_PAD: tl.constexpr = 2 * U_PAD  # padded encoding width
@@ -846,21 +848,56 @@ def tensor_core_config(config: dict, dtype: torch.dtype, precision: str, geo: Op
     return config
 
 
+# v37 (session 50, H100, G = 6 forward cores alone, benchmarks/group_probe.py --configs): with one
+# pipeline stage instead of Triton's default 3, and 64-slot chunks for 16-bit inputs, the G > 1
+# forward loop has fewer instructions a neighbour (sm_90 SASS, bf16: 2866 a 32-slot chunk -> 4147 a
+# 64-slot one, no spill) and ran bf16 417 -> 339 us at 512 agents and 106 -> 86 us at 64 (whole
+# lists), fp32 1560 -> 1466-1475 us (16 slots). 64 slots only where a split's length is a multiple
+# of them (``wide_chunks``): a chunk must not walk the next split's slots.
+WIDE_BLOCK_K = 64
+# v37's switch (False: the configs before it, for A/B runs: bench_ab's "whole+pre-v37")
+GROUP_LAUNCH_CONFIGS = True
+
+
+def wide_chunks(G: int, shared_kv: bool, geo: torch.dtype, splits: int, split_len: int) -> bool:
+    """WIDE_CHUNKS of a tensor-core forward launch: a G > 1 call (the anchor decoder) with fp32 poses
+    ``geo``, with whole lists or split lists whose length is a multiple of WIDE_BLOCK_K. Not v33's
+    shared key tokens (not timed) nor fp64 poses (sm_90: the bf16 G = 6 kernel at 64 slots spills
+    12 KB a thread there). Only such launches use v37's configs (``fixed_fwd_config``; the autotuner's
+    BLOCK_K = 64 configs are pruned elsewhere, and the flag is in its key)."""
+    return (GROUP_LAUNCH_CONFIGS and G > 1 and not shared_kv and geo == torch.float32
+            and (splits == 1 or split_len % WIDE_BLOCK_K == 0))
+
+
+def prune_wide_configs(configs, named_args, **kwargs):
+    """prune_tile_configs, then: BLOCK_K = WIDE_BLOCK_K only for WIDE_CHUNKS launches on the
+    tensor cores (on the FMA units 32 slots already lost: fp32 G = 6 2128 against 1466 us)."""
+    configs = prune_tile_configs("q_ptr", "q_pose_ptr")(configs, named_args, **kwargs)
+    wide_ok = kwargs.get("WIDE_CHUNKS", False) and on_tensor_cores(named_args["q_ptr"].dtype,
+                                                                   kwargs.get("DOT_PRECISION", "ieee"))
+    return [c for c in configs if wide_ok or c.kwargs["BLOCK_K"] < WIDE_BLOCK_K] or configs[:1]
+
+
 _knarpe_fwd_jit = triton.jit(_knarpe_fwd_kernel)
 # Tuned per (G, H, d_head, d_rpe, k); never per M or N, so a new scene size does not re-tune.
 _knarpe_fwd_tuned = triton.autotune(
-    configs=[triton.Config({"BLOCK_K": bk}, num_warps=w) for bk in (16, 32) for w in (4, 8)],
-    key=["G", "H", "DH", "D_RPE", "KP", "FUSED_KNN", "COMPACT", "DOT_PRECISION", "V_COL"],
-    prune_configs_by={"early_config_prune": prune_tile_configs("q_ptr", "q_pose_ptr")},
+    configs=[triton.Config({"BLOCK_K": bk}, num_warps=w) for bk in (16, 32) for w in (4, 8)]
+    + [triton.Config({"BLOCK_K": bk}, num_warps=8, num_stages=1) for bk in (16, 32, WIDE_BLOCK_K)],
+    key=["G", "H", "DH", "D_RPE", "KP", "FUSED_KNN", "COMPACT", "DOT_PRECISION", "V_COL", "WIDE_CHUNKS"],
+    prune_configs_by={"early_config_prune": prune_wide_configs},
 )(_knarpe_fwd_jit)
 INTERPRETER_CONFIG = dict(BLOCK_K=16, num_warps=4)
 
 
-def fixed_fwd_config(dtype: torch.dtype) -> dict:
-    """The KNARPE_AUTOTUNE=0 config of the tensor-core forward: the fastest correct one of the
-    v2 per-config run (H100): BLOCK_K 16 / 8 warps for fp32 ("ieee" dots; tensor_core_config
-    raises it to 32 for tf32 dots), 32 / 8 for bf16/fp16."""
-    return dict(BLOCK_K=32 if dtype in (torch.bfloat16, torch.float16) else 16, num_warps=8)
+def fixed_fwd_config(dtype: torch.dtype, wide: bool = False) -> dict:
+    """The KNARPE_AUTOTUNE=0 config of the tensor-core forward. Without ``wide`` (``wide_chunks``)
+    the fastest correct one of the v2 per-config run (H100): BLOCK_K 16 / 8 warps for fp32 ("ieee"
+    dots; tensor_core_config raises it to 32 for tf32 dots), 32 / 8 for bf16/fp16, Triton's 3
+    stages. With it, v37's: one stage, and WIDE_BLOCK_K slots for bf16/fp16."""
+    sixteen = dtype in (torch.bfloat16, torch.float16)
+    if not wide:
+        return dict(BLOCK_K=32 if sixteen else 16, num_warps=8)
+    return dict(BLOCK_K=WIDE_BLOCK_K if sixteen else 16, num_warps=8, num_stages=1)
 
 from .knn import knn_decode, knn_select_triton, knn_topk_packed, sm_count  # noqa: E402  (the fused path inlines the jit ones)
 
@@ -1302,8 +1339,9 @@ def attention_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, k, *, knn=N
 
             ran_heads = launch_heads_kernel("forward", (H, D // H, d_rpe, cdtype), launch)
         if not ran_heads:
+            wide = wide_chunks(G, shared_kv, geo, splits, split_len)
             kernel, config = pick_kernel(_knarpe_fwd_tuned, _knarpe_fwd_jit, INTERPRETER_CONFIG,
-                                         fixed_fwd_config(cdtype))
+                                         fixed_fwd_config(cdtype, wide))
 
             def launch_variant(compact, precision):
                 kernel[(M, B, splits)](
@@ -1316,12 +1354,12 @@ def attention_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, k, *, knn=N
                     DROPOUT=dropout_p > 0.0, DOT_PRECISION=precision,
                     DOT_UPCAST=dot_upcast(cdtype), ACC=acc_tl,
                     EXACT_D2=not interpreter_on(), COMPACT=compact,
-                    DOT_CHUNK=fma_dot_chunk(cdtype, precision, D // H),
+                    DOT_CHUNK=fma_dot_chunk(cdtype, precision, D // H), WIDE_CHUNKS=wide,
                     **tensor_core_config(config, cdtype, precision, geo),
                 )
 
             launch_key = (G, H, D // H, d_rpe, KP, cdtype, knn is None, has_invalid, limit_mode, dropout_p > 0.0,
-                          autotune_on(), device) + ((kv_proj.dtype,) if shared_kv else ()) + dot_chunk_knobs()
+                          autotune_on(), device, wide) + ((kv_proj.dtype,) if shared_kv else ()) + dot_chunk_knobs()
             try:
                 launch_tensor_core("forward", launch_key, tensor_core_variants(D, H, cdtype), launch_variant)
             except NoTensorCoreVariantFits as exc:

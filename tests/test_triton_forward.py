@@ -215,7 +215,7 @@ def test_v37_wide_chunks_only_where_chunks_fit_the_splits():
                 for c in attention_fwd.prune_wide_configs(configs, args, DOT_PRECISION=precision, WIDE_CHUNKS=wide)}
     assert (64, 8, 1) in kept(torch.bfloat16, True)
     assert all(bk < 64 for bk, _, _ in kept(torch.bfloat16, False))
-    assert all(bk < 64 for bk, _, _ in kept(torch.float32, True, "ieee"))
+    assert kept(torch.float32, True, "ieee") == {(16, 8, 3), (32, 8, 3), (16, 8, 1)}  # FMA units: 8 warps
     assert all(bk >= 32 for bk, _, _ in kept(torch.bfloat16, True))  # prune_tile_configs still applies
     assert isinstance(configs[0], triton.Config)
 

@@ -871,11 +871,14 @@ def wide_chunks(G: int, shared_kv: bool, geo: torch.dtype, splits: int, split_le
 
 def prune_wide_configs(configs, named_args, **kwargs):
     """prune_tile_configs, then: BLOCK_K = WIDE_BLOCK_K only for WIDE_CHUNKS launches on the
-    tensor cores (on the FMA units 32 slots already lost: fp32 G = 6 2128 against 1466 us)."""
+    tensor cores, and on the FMA units no one-stage config over more than 16 slots (fp32 G = 6 at
+    32 slots, one stage: 2128 against 1466 us at 16; each fp32 compile costs first-call time)."""
     configs = prune_tile_configs("q_ptr", "q_pose_ptr")(configs, named_args, **kwargs)
-    wide_ok = kwargs.get("WIDE_CHUNKS", False) and on_tensor_cores(named_args["q_ptr"].dtype,
-                                                                   kwargs.get("DOT_PRECISION", "ieee"))
-    return [c for c in configs if wide_ok or c.kwargs["BLOCK_K"] < WIDE_BLOCK_K] or configs[:1]
+    tensor_cores = on_tensor_cores(named_args["q_ptr"].dtype, kwargs.get("DOT_PRECISION", "ieee"))
+    wide_ok = kwargs.get("WIDE_CHUNKS", False) and tensor_cores
+    kept = [c for c in configs if (wide_ok or c.kwargs["BLOCK_K"] < WIDE_BLOCK_K)
+            and (tensor_cores or c.num_stages != 1 or c.kwargs["BLOCK_K"] <= 16)]
+    return kept or configs[:1]
 
 
 _knarpe_fwd_jit = triton.jit(_knarpe_fwd_kernel)

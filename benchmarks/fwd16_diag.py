@@ -79,7 +79,7 @@ def configure(c):
     rows_min = c["rows_min"]
     F.rows_pad = lambda G, H, dtype: max(rows_min, F._next_pow2(G * H))
     config = dict(BLOCK_K=c["block_k"], num_warps=c["warps"])
-    F.fixed_fwd_config = lambda dtype: dict(config)
+    F.fixed_fwd_config = lambda dtype, wide=False: dict(config)  # (v37's wide flag: the job's config either way)
     B.pick_kernel = with_query_config(dict(config, num_stages=1))
 
 

@@ -74,6 +74,22 @@ def flags(module, **values):
             setattr(module, name, value)
 
 
+def output_grads(z, sigma, device):
+    """Fixed random gradients of the forward core's z and sigma (the same draws in every mode)."""
+    gen = torch.Generator(device="cpu").manual_seed(1)
+    dz = torch.randn(z.shape, generator=gen).to(device)
+    dsigma = torch.randn(sigma.shape, generator=gen).to(device) * 0.1
+    return dz, dsigma
+
+
+def core_backward(inp, fwd, dz, dsigma, dropout_p, seed, deterministic=False):
+    """attention_core_backward on ``inp`` and a forward core's outputs ``fwd``."""
+    z, sigma, lse, kept, idx, masked = fwd
+    return B.attention_core_backward(inp["q_scaled"], inp["qhat"], inp["kv_proj"], inp["q_pose"], inp["kv_pose"],
+                                     idx, masked, lse, z, sigma, kept, dz, dsigma, None, None,
+                                     dropout_p=dropout_p, seed=seed, deterministic=deterministic)
+
+
 def probe(agents, dtype, device, t, D, H, d_rpe, dropout_p, records, deadline, k=K, n_map=MAP, n_tl=LIGHTS):
     inp = make_inputs(agents, dtype, device, D, H, d_rpe, n_map=n_map, n_tl=n_tl, k=k)
     knn = (inp["idx"], inp["masked"])
@@ -102,15 +118,11 @@ def probe(agents, dtype, device, t, D, H, d_rpe, dropout_p, records, deadline, k
                     with (dispatch.graph_mode() if plan == "graph-split" else contextlib.nullcontext()):
                         splits = F.split_count(1, agents, k, device)[0]
                     rec(f"fwd core p={p:g} {layout} ({plan})", t(fwd_call), splits=splits, dropout_p=p, layout=layout)
-    z, sigma, lse, kept, idx, masked = F.attention_core_forward(**core, k=k, knn=knn, dropout_p=dropout_p)
-    gen = torch.Generator(device="cpu").manual_seed(1)
-    dz = torch.randn(z.shape, generator=gen).to(device)
-    dsigma = torch.randn(sigma.shape, generator=gen).to(device) * 0.1
+    fwd = F.attention_core_forward(**core, k=k, knn=knn, dropout_p=dropout_p)
+    dz, dsigma = output_grads(fwd[0], fwd[1], device)
 
     def bwd_call(det=False):
-        return B.attention_core_backward(inp["q_scaled"], inp["qhat"], inp["kv_proj"], inp["q_pose"],
-                                         inp["kv_pose"], idx, masked, lse, z, sigma, kept, dz, dsigma, None, None,
-                                         dropout_p=dropout_p, seed=seed, deterministic=det)
+        return core_backward(inp, fwd, dz, dsigma, dropout_p, seed, det)
     for layout in layouts:
         for split in ((False, True) if has_group_splits else (False,)):
             if time.time() > deadline:
@@ -170,7 +182,6 @@ def config_probe(agents, dtype, device, t, D, H, d_rpe, configs, records, deadli
     knn = (inp["idx"], inp["masked"])
     seed = torch.zeros(1, dtype=torch.int64, device=device)
     args = (inp["q_scaled"], inp["qhat"], inp["kv_proj"], inp["q_pose"], inp["kv_pose"])
-    gen = torch.Generator(device="cpu").manual_seed(1)
     first = None
     for config in configs:
         if time.time() > deadline:
@@ -181,13 +192,10 @@ def config_probe(agents, dtype, device, t, D, H, d_rpe, configs, records, deadli
                 return F.attention_core_forward(*args, k=k, knn=knn, dropout_p=0.0, seed=seed)
             out = fwd_call()
             if first is None:
-                dz = torch.randn(out[0].shape, generator=gen).to(device)
-                dsigma = torch.randn(out[1].shape, generator=gen).to(device) * 0.1
+                dz, dsigma = output_grads(out[0], out[1], device)
 
             def bwd_call(out=out):
-                z, sigma, lse, kept, idx, masked = out
-                return B.attention_core_backward(*args, idx, masked, lse, z, sigma, kept, dz, dsigma, None, None,
-                                                 dropout_p=0.0, seed=seed, deterministic=False)
+                return core_backward(inp, out, dz, dsigma, 0.0, seed)
             grads = bwd_call()
             if first is None:
                 first = (out, grads)
@@ -207,15 +215,9 @@ def run_once(agents, dtype, device, D, H, d_rpe, dropout_p, k=K, n_map=MAP, n_tl
     which then sees each G = 6 kernel exactly once per dtype and agent count."""
     inp = make_inputs(agents, dtype, device, D, H, d_rpe, n_map=n_map, n_tl=n_tl, k=k)
     seed = torch.zeros(1, dtype=torch.int64, device=device)
-    z, sigma, lse, kept, idx, masked = F.attention_core_forward(
-        inp["q_scaled"], inp["qhat"], inp["kv_proj"], inp["q_pose"], inp["kv_pose"], k=k,
-        knn=(inp["idx"], inp["masked"]), dropout_p=dropout_p, seed=seed)
-    gen = torch.Generator(device="cpu").manual_seed(1)
-    dz = torch.randn(z.shape, generator=gen).to(device)
-    dsigma = torch.randn(sigma.shape, generator=gen).to(device) * 0.1
-    grads = B.attention_core_backward(inp["q_scaled"], inp["qhat"], inp["kv_proj"], inp["q_pose"], inp["kv_pose"],
-                                      idx, masked, lse, z, sigma, kept, dz, dsigma, None, None,
-                                      dropout_p=dropout_p, seed=seed, deterministic=False)
+    fwd = F.attention_core_forward(inp["q_scaled"], inp["qhat"], inp["kv_proj"], inp["q_pose"], inp["kv_pose"], k=k,
+                                   knn=(inp["idx"], inp["masked"]), dropout_p=dropout_p, seed=seed)
+    grads = core_backward(inp, fwd, *output_grads(fwd[0], fwd[1], device), dropout_p, seed)
     if device.type == "cuda":
         torch.cuda.synchronize()
     finite = all(bool(torch.isfinite(g).all()) for g in grads if g is not None)

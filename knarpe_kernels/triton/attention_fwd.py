@@ -1035,7 +1035,8 @@ SPLITS: Optional[int] = 1
 SPLIT_IN_GRAPHS = True
 # the heuristic aims at this many programs per SM (a guess: not yet timed on a GPU)
 SPLIT_PROGRAMS_PER_SM = 4
-SPLIT_ALIGN = 32  # split length multiple of every BLOCK_K of the autotune configs
+# split length: a multiple of every BLOCK_K a split launch may take (v37's 64 only where it divides, wide_chunks)
+SPLIT_ALIGN = 32
 
 
 def split_block_multiple(device: torch.device) -> int:
@@ -1043,7 +1044,8 @@ def split_block_multiple(device: torch.device) -> int:
     multiple of: each program walks BLOCK_K-slot chunks from its split's start, masked only at the
     list's end, so a chunk longer than the split would also walk the next split's slots. 32 on
     CUDA (the tensor-core kernels' configs, and tensor_core_config's raise to 32 for 16-bit and
-    tf32 dots), 16 on the interpreter (its fixed configs)."""
+    tf32 dots; v37's 64-slot configs only where the split length is a multiple of 64,
+    ``wide_chunks``), 16 on the interpreter (its fixed configs)."""
     return 32 if device.type == "cuda" else 16
 
 

@@ -12,7 +12,8 @@ for the whole call (selection included, eager and as a CUDA-graph replay):
 * opt-in, named with ``--ab-kernels``: v34's 3xTF32 logits over column chunks
   (``CHUNKED_TENSOR_CORE_DOTS``), and the "ieee" logits' chunk width (``FMA_DOT_CHUNK`` 16 / 32 /
   64; 16 is the default since v35), and the G > 1 forward's launch configs before v37
-  (``attention_fwd.GROUP_LAUNCH_CONFIGS = False``: "whole+pre-v37");
+  (``attention_fwd.GROUP_LAUNCH_CONFIGS = False``: "whole+pre-v37"), and the fp32 G > 1 backward's
+  block-diagonal layout before v38 (``COMPACT_FP32_BACKWARD = False``: "whole+pre-v38");
 * few queries over many keys (enhance-TL, enhance-agent): v33's absorbed key / value
   projections (``absorbed.ABSORBED_KEYS``: no [B, N, 2D] key projection) beside the heads kernel,
   with each variant's peak memory of the no-grad call (``peak_mib``, CUDA).
@@ -30,7 +31,7 @@ from typing import Dict, Iterator, List
 import torch
 
 from benchmarks import cases as C
-from benchmarks.bench_forward import Ctx, bench, capture_graph, rel_err
+from benchmarks.bench_forward import Ctx, bench, capture_graph, kernel_line, kernel_profile, rel_err
 from benchmarks.layer_memory import peak_mib
 
 VARIANT_KNOBS = {
@@ -55,10 +56,12 @@ VARIANT_KNOBS = {
     "whole+chunk64": dict(HEADS_KERNEL=True, SPLITS=1, COMPACT_HEADS=False, FMA_DOT_CHUNK=64),
     # opt-in: the G > 1 forward's launch configs before v37 (32 / 16 slots, Triton's 3 stages)
     "whole+pre-v37": dict(HEADS_KERNEL=True, SPLITS=1, COMPACT_HEADS=False, GROUP_LAUNCH_CONFIGS=False),
+    # opt-in, fp32 only: the G > 1 backward in the block-diagonal layout, as before v38 (compact first)
+    "whole+pre-v38": dict(HEADS_KERNEL=True, SPLITS=1, COMPACT_HEADS=False, COMPACT_FP32_BACKWARD=False),
 }
 # fp32 dots only: the 3xTF32 knobs, and the chunk width of "ieee" dots (16-bit dots never chunk)
 FP32_ONLY = tuple(name for name, knobs in VARIANT_KNOBS.items()
-                  if knobs.get("FP32_TENSOR_CORE_DOTS") or "FMA_DOT_CHUNK" in knobs)
+                  if knobs.get("FP32_TENSOR_CORE_DOTS") or "FMA_DOT_CHUNK" in knobs or "COMPACT_FP32_BACKWARD" in knobs)
 TENSOR_CORE_FP32 = tuple(name for name, knobs in VARIANT_KNOBS.items() if knobs.get("FP32_TENSOR_CORE_DOTS"))
 
 
@@ -132,7 +135,11 @@ def run_ab(ctx: Ctx) -> None:
                             row["attention_ms"] = bench(ctx, lambda: module(*args, knn=knn))["ms"]
                             full = lambda: module(*args, case.k, kv_invalid=scene["kv_invalid"])  # noqa: E731
                             row["call_ms"] = bench(ctx, full)["ms"]
-                            row["graph_ms"] = bench(ctx, capture_graph(full).refresh_and_replay)["ms"] if ctx.is_cuda else None
+                            row["graph_ms"] = None
+                            if ctx.is_cuda:
+                                replay = capture_graph(full).refresh_and_replay
+                                row["graph_ms"] = bench(ctx, replay)["ms"]
+                                row.update(kernel_profile(ctx, replay))
                             row["peak_mib"] = peak_mib(full) if ctx.is_cuda else None
                         if case.G > 1:  # forward + backward (the backward kernel has the same variants)
                             with torch.autocast(ctx.device.type, dtype=torch.bfloat16, enabled=dtype is not None):
@@ -147,6 +154,8 @@ def run_ab(ctx: Ctx) -> None:
                             f"{row['attention_ms']:.3f} ms, call {row['call_ms']:.3f}, graph {_ms(row['graph_ms'])}, "
                             f"fwd+bwd {_ms(row.get('fwd_bwd_ms'))} (grad err {_err(row.get('grad_rel_err')).strip()}), "
                             f"peak {_mib(row.get('peak_mib')).strip()} MiB")
+                    if kernel_line(row):
+                        ctx.log(kernel_line(row))
 
 
 def train_step(module, scene, knn):

@@ -47,8 +47,9 @@ import torch  # noqa: E402
 from benchmarks import cases as C  # noqa: E402
 from knarpe_kernels.triton import attention_bwd  # noqa: E402
 from benchmarks.bench_forward import (VARIANTS, Call, Ctx, back_to_back, bench, case_fields,  # noqa: E402
-                                      case_seed, case_variant_pairs, cleanup, module_graphs_timings, peak_extra_mib,
-                                      rel_err, sync, tf32_state, triton_usable)
+                                      case_seed, case_variant_pairs, cleanup, kernel_line, kernel_profile,
+                                      module_graphs_timings, peak_extra_mib, rel_err, sync, tf32_state,
+                                      triton_usable)
 
 GRAD_BOUNDS = {"fp32": 1e-4, "fp32-tf32": 1e-3, "bf16-autocast": 3e-2, "bf16-cast": 3e-2}
 
@@ -148,6 +149,7 @@ def _graphed_step(ctx: Ctx, step: Step, backend: str) -> Dict:
     row: Dict = {"status": "ok", "backend": backend}
     row.update(bench(ctx, graph.refresh_and_replay))
     row.update(back_to_back(ctx, graph.refresh_and_replay))
+    row.update(kernel_profile(ctx, graph.refresh_and_replay))
     graph.refresh_and_replay()
     sync(ctx)
     errs = [rel_err(a, b) for a, b in zip(got, want) if a is not None and b is not None]
@@ -299,6 +301,8 @@ def run_backward(ctx: Ctx) -> None:
                     if isinstance(r, dict) and r.get("ms") is not None:
                         ctx.log(f"    {r['ms']:.3f} ms" + (f", {r['peak_mib']:.0f} MiB" if r.get("peak_mib") else "")
                                 + (f", compile {r['compile_s']:.1f} s" if r.get("compile_s") else ""))
+                        if kernel_line(r):
+                            ctx.log(kernel_line(r))
                     elif isinstance(r, dict) and r.get("status") in ("unavailable", "skipped"):
                         ctx.log(f"    {r['status']}: {r.get('error', '')[:160]}")
             setup.clear()

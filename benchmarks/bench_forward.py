@@ -769,6 +769,8 @@ def _forward_group(ctx: Ctx, res: Results, case: C.Case, v: Variant, compiled: s
             if isinstance(r, dict) and r.get("ms") is not None:
                 ctx.log(f"    {r['ms']:.3f} ms" + (f", {r['peak_mib']:.0f} MiB" if r.get("peak_mib") is not None else "")
                         + (f", compile {r['compile_s']:.1f} s" if r.get("compile_s") else ""))
+                if kernel_line(r):
+                    ctx.log(kernel_line(r))
     setup.clear()
     cleanup(ctx)
 
@@ -889,7 +891,51 @@ def _forward_graph(ctx: Ctx, call: Call, impl: str = "triton-fused") -> Dict:
            "derived_pins": len(graph.derived_pins)}
     row.update(bench(ctx, graph.refresh_and_replay))
     row.update(back_to_back(ctx, graph.refresh_and_replay))
+    row.update(kernel_profile(ctx, graph.refresh_and_replay))
     return row
+
+
+def device_us(event) -> float:
+    return float(getattr(event, "device_time_total", 0.0) or 0.0)
+
+
+def top_kernels(kernels, n: int = 25) -> List[Dict]:
+    """The kernels that take the most device time, by name: where a call's time goes."""
+    by_name: Dict[str, List[float]] = {}
+    for e in kernels:
+        by_name.setdefault(e.name, []).append(device_us(e))
+    ranked = sorted(by_name.items(), key=lambda kv: -sum(kv[1]))[:n]
+    return [{"name": name[:120], "calls": len(us), "us": round(sum(us), 1)} for name, us in ranked]
+
+
+def kernel_profile(ctx: Ctx, fn: Callable[[], object], n: int = 12) -> Dict:
+    """The CUDA kernels of one call of ``fn`` (torch.profiler; a graph replay's kernels show too):
+    ``kernels`` (count), ``kernel_us`` (their summed device time: the graph's time less its gaps)
+    and ``top_kernels``, where a row's time goes. CUDA only; a profiler failure costs these fields
+    only (``kernels_error``)."""
+    if not ctx.is_cuda:
+        return {}
+    from torch.profiler import ProfilerActivity, profile
+
+    try:
+        sync(ctx)
+        with profile(activities=[ProfilerActivity.CUDA]) as prof:
+            fn()
+            sync(ctx)
+        kernels = [e for e in prof.events() if e.device_type == torch.autograd.DeviceType.CUDA
+                   and not e.name.startswith(("Memcpy", "Memset", "[memory]"))]
+    except Exception as exc:  # noqa: BLE001 - a profiler failure costs these fields only
+        return {"kernels_error": err_str(exc)}
+    return {"kernels": len(kernels), "kernel_us": round(sum(device_us(e) for e in kernels), 1),
+            "top_kernels": top_kernels(kernels, n)}
+
+
+def kernel_line(row: Dict, n: int = 6) -> Optional[str]:
+    """One log line of a row's kernel profile (``kernel_profile``), or None without one."""
+    if not isinstance(row, dict) or not row.get("top_kernels"):
+        return None
+    top = "; ".join(f"{k['name'][:48]} x{k['calls']} {k['us']:.1f}" for k in row["top_kernels"][:n])
+    return f"    kernels {row['kernels']}, {row['kernel_us']:.1f} us: {top}"
 
 
 # --------------------------------------------------------------------------------------------

@@ -86,7 +86,7 @@ from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks.bench_forward import _json_default, slugify  # noqa: E402  (one naming of results files)
+from benchmarks.bench_forward import _json_default, device_us, slugify, top_kernels  # noqa: E402  (one naming of results files)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -841,7 +841,7 @@ class Worker:
                        and not e.name.startswith(("Memcpy", "Memset", "[memory]"))]
         except Exception as exc:  # noqa: BLE001 - a profiler failure costs this record only
             return {f"{name}_kernels_error": err_str(exc)}
-        return {f"{name}_kernels": len(kernels), f"{name}_kernel_us": round(sum(_device_us(e) for e in kernels), 1),
+        return {f"{name}_kernels": len(kernels), f"{name}_kernel_us": round(sum(device_us(e) for e in kernels), 1),
                 f"{name}_top_kernels": top_kernels(kernels)}
 
     def _profile_host(self, name: str, call) -> Dict:
@@ -880,19 +880,6 @@ class Worker:
                 f"{name}_launches": sum(v for k, v in runtime.items() if "Launch" in k),
                 f"{name}_blocking_calls": blocking,
                 f"{name}_top_host_ops": [{"name": k, "calls": len(v), "self_us": round(sum(v), 1)} for k, v in top]}
-
-
-def _device_us(event) -> float:
-    return float(getattr(event, "device_time_total", 0.0) or 0.0)
-
-
-def top_kernels(kernels, n: int = 25) -> List[Dict]:
-    """The kernels that take the most device time, by name: where a step's time goes."""
-    by_name: Dict[str, List[float]] = {}
-    for e in kernels:
-        by_name.setdefault(e.name, []).append(_device_us(e))
-    ranked = sorted(by_name.items(), key=lambda kv: -sum(kv[1]))[:n]
-    return [{"name": name[:120], "calls": len(us), "us": round(sum(us), 1)} for name, us in ranked]
 
 
 def rel_err(a, b) -> float:

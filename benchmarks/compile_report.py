@@ -364,7 +364,9 @@ def _forward(*, fused: bool, heads: bool = True, compact: bool = False, dropout:
 
 
 def _backward(*, deterministic: bool, heads: bool = True, compact: bool = False, dropout: float = 0.0,
-              poses=torch.float32, absorbed: bool = False):
+              poses=torch.float32, absorbed: bool = False, block: bool = False):
+    """``block``: the block-diagonal layout also where v38 runs compact first (the fp32 G > 1
+    backward; block-diagonal is its fallback there)."""
     def run(call: Call, dtype):
         from knarpe_kernels.triton import attention_bwd
 
@@ -374,7 +376,10 @@ def _backward(*, deterministic: bool, heads: bool = True, compact: bool = False,
         heads_ = qhat.shape[3]
         z, sigma = torch.zeros(B, M, G, D), torch.zeros(B, M, G, heads_, D_RPE)
         lse, kept = torch.zeros(B, M, G, heads_), torch.ones(B, M, G, heads_)
-        with kernel_knobs(dict(HEADS_KERNEL=heads, COMPACT_HEADS=compact)):
+        knobs = dict(HEADS_KERNEL=heads, COMPACT_HEADS=compact)
+        if block:
+            knobs["COMPACT_FP32_BACKWARD"] = False
+        with kernel_knobs(knobs):
             attention_bwd.attention_core_backward(
                 q, qhat, kv, q_pose, kv_pose, idx, masked, lse, z, sigma, kept, z, sigma, None, None,
                 dropout_p=dropout, deterministic=deterministic, shared_kv=absorbed)
@@ -463,6 +468,7 @@ CALLS = [
     Call("bwd tensor-core G=1 k=36", "backward", 1, 36, _backward(deterministic=False, heads=False)),
     Call("bwd tensor-core G=6 k=360", "backward", 6, 360, _backward(deterministic=False)),
     Call("bwd compact G=6 k=360", "backward", 6, 360, _backward(deterministic=False, compact=True)),
+    Call("bwd block G=6 k=360", "backward", 6, 360, _backward(deterministic=False, block=True)),
     # fp64 poses (the kernels' fp64 geometry; poses from numpy float64 arrays). Named so that no
     # other group's --only substrings (tests/test_compile_sm90.py) select them
     Call("fp64 poses knn k=36", "knn", 1, 36, _knn_fp64),

@@ -74,6 +74,16 @@ def flags(module, **values):
             setattr(module, name, value)
 
 
+def layout_flags(layout):
+    """attention_fwd's switches that make every G = 6 launch take ``layout`` ("block" / "compact"):
+    COMPACT_HEADS, and v38's COMPACT_FP32_BACKWARD (the fp32 backward otherwise runs compact first)
+    where the tree has it."""
+    values = {"COMPACT_HEADS": layout == "compact"}
+    if hasattr(F, "COMPACT_FP32_BACKWARD"):
+        values["COMPACT_FP32_BACKWARD"] = layout == "compact"
+    return values
+
+
 def output_grads(z, sigma, device):
     """Fixed random gradients of the forward core's z and sigma (the same draws in every mode)."""
     gen = torch.Generator(device="cpu").manual_seed(1)
@@ -107,7 +117,7 @@ def probe(agents, dtype, device, t, D, H, d_rpe, dropout_p, records, deadline, k
 
     for p in sorted({0.0, dropout_p}):
         for layout in layouts:
-            with flags(F, COMPACT_HEADS=layout == "compact"):
+            with flags(F, **layout_flags(layout)):
                 for plan in ("whole", "graph-split"):
                     if time.time() > deadline:
                         return
@@ -117,7 +127,10 @@ def probe(agents, dtype, device, t, D, H, d_rpe, dropout_p, records, deadline, k
                             return F.attention_core_forward(**core, k=k, knn=knn, dropout_p=p)
                     with (dispatch.graph_mode() if plan == "graph-split" else contextlib.nullcontext()):
                         splits = F.split_count(1, agents, k, device)[0]
-                    rec(f"fwd core p={p:g} {layout} ({plan})", t(fwd_call), splits=splits, dropout_p=p, layout=layout)
+                    with recorded_layouts({}) as ran:
+                        us = t(fwd_call)
+                    rec(f"fwd core p={p:g} {layout} ({plan})", us, splits=splits, dropout_p=p, layout=layout,
+                        ran=ran.get("forward", "?"))
     fwd = F.attention_core_forward(**core, k=k, knn=knn, dropout_p=dropout_p)
     dz, dsigma = output_grads(fwd[0], fwd[1], device)
 
@@ -127,13 +140,17 @@ def probe(agents, dtype, device, t, D, H, d_rpe, dropout_p, records, deadline, k
         for split in ((False, True) if has_group_splits else (False,)):
             if time.time() > deadline:
                 return
-            with flags(F, COMPACT_HEADS=layout == "compact"), (flags(B, GROUP_BACKWARD_SPLITS=split)
+            with flags(F, **layout_flags(layout)), (flags(B, GROUP_BACKWARD_SPLITS=split)
                                                                  if has_group_splits else contextlib.nullcontext()):
                 splits = B.heads_backward_splits(1, agents, k, device)[0] if split else 1
-                rec(f"bwd core p={dropout_p:g} {layout} ({'v23 split' if split else 'whole'})", t(bwd_call),
-                    splits=splits, dropout_p=dropout_p, layout=layout)
+                with recorded_layouts({}) as ran:
+                    us = t(bwd_call)
+                rec(f"bwd core p={dropout_p:g} {layout} ({'v23 split' if split else 'whole'})", us,
+                    splits=splits, dropout_p=dropout_p, layout=layout, ran=ran.get("backward", "?"))
     if time.time() < deadline:
-        rec(f"bwd core p={dropout_p:g} deterministic", t(lambda: bwd_call(True)), dropout_p=dropout_p)
+        with recorded_layouts({}) as ran:
+            us = t(lambda: bwd_call(True))
+        rec(f"bwd core p={dropout_p:g} deterministic", us, dropout_p=dropout_p, ran=ran.get("backward", "?"))
 
 
 def parse_configs(text):
@@ -170,6 +187,28 @@ def launch_config(config):
         F.pick_kernel, B.pick_kernel = fwd_pick, bwd_pick
 
 
+@contextlib.contextmanager
+def recorded_layouts(ran):
+    """``ran[kind]`` = the layout ("block" / "compact") each tensor-core launch ran. A launcher
+    falls back to the compact layout where the block-diagonal kernel needs more shared memory than
+    the GPU has (``attention_fwd.launch_tensor_core``); session 51 found that a forced config had
+    timed the compact backward that way (16 x 8 x 2: 262 KiB block-diagonal on sm_90)."""
+    original = getattr(F, "launch_tensor_core", None)
+    if original is None:  # an older tree's launchers: the layout goes unrecorded ("?")
+        yield ran
+        return
+
+    def recording(kind, key, variants, launch):
+        variant = original(kind, key, variants, launch)
+        ran[kind] = "compact" if variant[0] else "block"
+        return variant
+    F.launch_tensor_core = recording
+    try:
+        yield ran
+    finally:
+        F.launch_tensor_core = original
+
+
 def rel_diff(a, b):
     scale = b.double().abs().max().clamp_min(1e-30)
     return float((a.double() - b.double()).abs().max() / scale)
@@ -187,7 +226,9 @@ def config_probe(agents, dtype, device, t, D, H, d_rpe, configs, records, deadli
         if time.time() > deadline:
             return
         name = "{BLOCK_K}x{num_warps}x{num_stages}".format(**config)
-        with launch_config(config):
+        getattr(F, "TENSOR_CORE_TOO_BIG", {}).clear()  # keyed by shape, not config: each config tries the default layout first
+        ran = {}
+        with launch_config(config), recorded_layouts(ran):
             def fwd_call():
                 return F.attention_core_forward(*args, k=k, knn=knn, dropout_p=0.0, seed=seed)
             out = fwd_call()
@@ -203,10 +244,13 @@ def config_probe(agents, dtype, device, t, D, H, d_rpe, configs, records, deadli
             grad_err = max(rel_diff(a, b) for a, b in zip(grads, first[1]) if a is not None)
             base = dict(agents=agents, N=inp["kv_proj"].shape[1], k=k, G=G, D=D, H=H,
                         dtype=str(dtype).replace("torch.", ""), config=name)
-            for kind, fn in (("fwd core p=0 config", fwd_call), ("bwd core p=0 config", bwd_call)):
+            for kind, launch, fn in (("fwd core p=0 config", "forward", fwd_call),
+                                     ("bwd core p=0 config", "backward", bwd_call)):
                 us = t(fn)
-                records.append(dict(base, kind=f"{kind} {name}", us=us, rel_diff=err, grad_rel_diff=grad_err))
-                print(f"  A{agents:<4d} {base['dtype']:8s} {kind} {name:10s} {us:9.1f} us  "
+                layout = ran.get(launch, "?")
+                records.append(dict(base, kind=f"{kind} {name} {layout}", us=us, layout=layout, rel_diff=err,
+                                    grad_rel_diff=grad_err))
+                print(f"  A{agents:<4d} {base['dtype']:8s} {kind} {name:10s} {layout:7s} {us:9.1f} us  "
                       f"vs first config: out {err:.1e}, grads {grad_err:.1e}", flush=True)
 
 

@@ -44,7 +44,7 @@ def run_compile_report(tmp_path, *args):
 # every path, dtype and autotune config) takes ~3 min, too long for CI on two cores.
 GROUPS = [
     ("G6_forward", "fwd tensor-core G=6,fwd compact G=6"),
-    ("G6_backward", "bwd tensor-core G=6,bwd compact G=6"),
+    ("G6_backward", "bwd tensor-core G=6,bwd compact G=6,bwd block G=6"),
 ]
 
 
@@ -70,12 +70,15 @@ def test_hptr_calls_compile_and_fit_sm90(group, only, tmp_path):
     for r in fp32:
         assert r["stack_bytes"] <= (128 if group == "G6_forward" else 512), (r["variant"], r["stack_bytes"])
     if group == "G6_backward":
-        # with "ieee" fp32 dots (v10) the block-diagonal fp32 G = 6 backward fits at once; with
-        # 3xTF32 (v5-v9) it needed 400 KiB and the compact variant ran instead (the fallback
-        # order itself: test_triton_forward.py's variant tests)
-        g6 = [r for r in records if r["variant"] == "bwd tensor-core G=6 k=360 fp32"]
-        assert [(r["constexprs"]["COMPACT"], r["constexprs"]["DOT_PRECISION"], r["fits"]) for r in g6] == [
-            (False, "ieee", True)]
+        # v38: the fp32 G = 6 backward runs the compact layout first, and it fits at once (46 KiB,
+        # no spill); its fallback, the block-diagonal layout, fits too with "ieee" fp32 dots (v10;
+        # with 3xTF32, v5-v9, it needed 400 KiB). The order itself: test_triton_backward.py's
+        # test_backward_variant_order
+        def ran(name):
+            return [(r["constexprs"]["COMPACT"], r["constexprs"]["DOT_PRECISION"], r["fits"])
+                    for r in records if r["variant"] == name]
+        assert ran("bwd tensor-core G=6 k=360 fp32") == [(True, "ieee", True)]
+        assert ran("bwd block G=6 k=360 fp32") == [(False, "ieee", True)]
 
 
 def test_no_dot_of_the_miscompiled_shape_sm90(tmp_path):

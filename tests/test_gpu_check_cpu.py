@@ -157,6 +157,8 @@ def test_group_probe_script_records_every_variant(tmp_path):
     backward = {f"bwd core p=0.1 {layout} ({split})" for layout in ("block", "compact") for split in ("whole", "v23 split")}
     assert forward | backward | {"bwd core p=0.1 deterministic"} == kinds, kinds
     assert all(r["us"] > 0 and r["G"] == 6 and (r["D"], r["H"]) == (32, 2) for r in records)
+    # the layout each launch ran is the one asked (v38's compact-first fp32 backward switched off for "block")
+    assert all(r["ran"] == r["layout"] for r in records if "layout" in r), records
 
 
 def test_group_probe_times_half_the_heads(tmp_path):
@@ -187,15 +189,17 @@ def test_group_probe_once_runs_each_core_once_for_a_profiler(tmp_path):
 
 def test_group_probe_times_launch_configs_against_the_first(tmp_path):
     """--configs: the G = 6 forward and backward at each launch config, each checked against the
-    first config's outputs and gradients (fp32: equal to rounding); a malformed config is refused."""
+    first config's outputs and gradients (fp32: equal to rounding), with the layout each ran; a
+    malformed config is refused."""
     cmd = [sys.executable, str(ROOT / "benchmarks" / "group_probe.py"), "--tiny", "--dtypes", "fp32",
            "--out", str(tmp_path)]
     proc = subprocess.run(cmd + ["--configs", "16x4x1,32x4x2"], cwd=ROOT, env=_interpreter_env(),
                           capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     records = json.loads((tmp_path / "group_probe.json").read_text())["records"]
-    assert {r["kind"] for r in records} == {f"{kind} core p=0 config {c}" for kind in ("fwd", "bwd")
-                                            for c in ("16x4x1", "32x4x2")}
+    # with the layout each ran: fp32, so the backward's is v38's compact one
+    assert {r["kind"] for r in records} == {f"{kind} core p=0 config {c} {layout}" for kind, layout in
+                                            (("fwd", "block"), ("bwd", "compact")) for c in ("16x4x1", "32x4x2")}
     assert all(r["us"] > 0 and r["rel_diff"] < 1e-5 and r["grad_rel_diff"] < 1e-5 for r in records), records
     bad = subprocess.run(cmd + ["--configs", "24x4x1"], cwd=ROOT, env=_interpreter_env(), capture_output=True,
                          text=True, timeout=120)
@@ -365,6 +369,30 @@ def test_back_to_back_timing_runs_the_calls_and_the_summary_shows_it(tmp_path, m
     (tmp_path / "cpu-backward.json").write_text(json.dumps({"meta": {}, "rows": rows}))
     v23 = next(ln for ln in render_summary(tmp_path, "cpu", {}, 1.0).splitlines() if "v23" in ln)
     assert "whole lists 0.730 -> split 0.664 ms (1.10x)" in v23
+
+
+def test_kernel_profile_ranks_kernels_by_device_time_and_logs_one_line(tmp_path, monkeypatch):
+    """A graph row's kernel breakdown: kernels summed by name and ranked by device time, memory
+    copies and sets left out of the count; nothing on the CPU (no CUDA kernels to profile)."""
+    import argparse
+    from types import SimpleNamespace
+
+    monkeypatch.syspath_prepend(str(ROOT))
+    from benchmarks.bench_forward import Ctx, kernel_line, kernel_profile, top_kernels
+
+    events = [SimpleNamespace(name="_knarpe_fwd_kernel", device_time_total=60.0),
+              SimpleNamespace(name="knn_select_kernel", device_time_total=20.0),
+              SimpleNamespace(name="_knarpe_fwd_kernel", device_time_total=30.0),
+              SimpleNamespace(name="gemm", device_time_total=None)]
+    ranked = top_kernels(events)
+    assert [(k["name"], k["calls"], k["us"]) for k in ranked] == [
+        ("_knarpe_fwd_kernel", 2, 90.0), ("knn_select_kernel", 1, 20.0), ("gemm", 1, 0.0)]
+    line = kernel_line({"kernels": 4, "kernel_us": 110.0, "top_kernels": ranked})
+    assert line.startswith("    kernels 4, 110.0 us:") and "_knarpe_fwd_kernel x2 90.0" in line
+    assert kernel_line({"ms": 1.0}) is None and kernel_line(None) is None
+    args = argparse.Namespace(device="cpu", quick=True, out=str(tmp_path), slug="cpu", deadline=None,
+                              warmup_ms=1, rep_ms=1)
+    assert kernel_profile(Ctx(args, "forward"), lambda: None) == {}
 
 
 def test_gpu_ab_script_runs_every_part_in_order(tmp_path):

@@ -486,6 +486,79 @@ def test_dropout_core_matches_masked_reference(deterministic, splits, G, layout,
         assert rel_err(a, b) <= 1e-12, f"grad {name}: {rel_err(a, b):.2e} seed={seed}"
 
 
+@pytest.mark.parametrize("p", [0.0, 0.35], ids=["no_dropout", "dropout"])
+@pytest.mark.parametrize("deterministic", [False, True], ids=["atomic", "deterministic"])
+def test_fp32_group_backward_runs_compact_first_and_both_layouts_match_torch(deterministic, p, monkeypatch):
+    """v38: an fp32 G > 1 backward launches the compact layout first (COMPACT_FP32_BACKWARD), the
+    block-diagonal one only as its fallback or with the switch off; both give the torch core's
+    gradients (fp64, the kernels' dropout mask), with masked slots and queries with no neighbour."""
+    seed = fresh_seed()
+    G, H, k = 3, 2, 18
+    scene, leaves = _core_inputs(seed, dtype=torch.float32, B=2, M=4, N=20, D=32, H=H, G=G, k=k)
+    idx, masked = kk.knn_select(scene["q_pose"], scene["kv_pose"], k, kv_invalid=scene["kv_invalid"],
+                                backend="reference")
+    masked = masked | scene["q_invalid"][:, :, None]
+    masked[0, 1] = True  # a query with no neighbour
+    kseed = seed % 2**31
+    launched = []
+    original = attention_fwd.launch_tensor_core
+
+    def recording(kind, key, variants, launch):
+        variant = original(kind, key, variants, launch)
+        launched.append((kind, variant))
+        return variant
+    monkeypatch.setattr(attention_fwd, "launch_tensor_core", recording)
+    grads = {}
+    for compact_first in (True, False):
+        monkeypatch.setattr(attention_fwd, "COMPACT_FP32_BACKWARD", compact_first)
+        launched.clear()
+        outs = attention_bwd.knarpe_core(*leaves, scene["q_pose"], scene["kv_pose"], k, knn=(idx, masked),
+                                         dropout_p=p, seed=kseed, deterministic=deterministic)[:4]
+        grads[compact_first] = torch.autograd.grad(_weighted_loss(outs, seed), leaves)
+        assert ("backward", (compact_first, "ieee")) in launched, launched
+        assert ("forward", (False, "ieee")) in launched, launched  # the forward keeps its order
+    keep = keep_mask(2, 4, G, H, k, p, kseed, DEVICE, dtype=torch.float32) if p > 0 else None
+    ref_leaves = [t.detach().double().requires_grad_() for t in leaves]
+    expect_outs = core_reference(*ref_leaves, scene["q_pose"].double(), scene["kv_pose"].double(), idx, masked,
+                                 p=p, keep=keep)
+    expect = torch.autograd.grad(_weighted_loss(expect_outs, seed), ref_leaves)
+    for name, a, b, e in zip(("q_scaled", "qhat", "kv_proj"), grads[True], grads[False], expect):
+        assert torch.isfinite(a).all() and torch.isfinite(b).all(), f"grad {name} seed={seed}"
+        assert rel_err(a, e) <= TOL[torch.float32], f"compact grad {name}: {rel_err(a, e):.2e} seed={seed}"
+        assert rel_err(b, e) <= TOL[torch.float32], f"block grad {name}: {rel_err(b, e):.2e} seed={seed}"
+        assert rel_err(a, b) <= 1e-5, f"layouts differ in grad {name}: {rel_err(a, b):.2e} seed={seed}"
+
+
+def test_backward_variant_order(monkeypatch):
+    """v38's order: compact first only for fp32 "ieee" dots at G > 1; G = 1, 16-bit, tf32 and
+    3xTF32 dots keep the forward's order; the switch (bench_ab's "whole+pre-v38") restores it."""
+    from pathlib import Path
+
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1]))
+    from benchmarks.bench_ab import FP32_ONLY, VARIANT_KNOBS, kernel_knobs
+
+    monkeypatch.setattr(attention_fwd, "interpreter_on", lambda: False)
+    monkeypatch.setattr(attention_fwd, "COMPACT_HEADS", False)
+    monkeypatch.setattr(attention_fwd, "FP32_TENSOR_CORE_DOTS", False)
+    tf32 = torch.backends.cuda.matmul.allow_tf32  # a property of torch's cuBLAS module: set and restore
+    try:
+        torch.backends.cuda.matmul.allow_tf32 = False
+        assert attention_fwd.backward_variants(6, 256, 4, torch.float32) == ((True, "ieee"), (False, "ieee"))
+        assert attention_fwd.backward_variants(1, 256, 4, torch.float32) == ((False, "ieee"), (True, "ieee"))
+        assert attention_fwd.backward_variants(6, 256, 4, torch.bfloat16) == (
+            attention_fwd.tensor_core_variants(256, 4, torch.bfloat16))
+        assert attention_fwd.backward_variants(6, 48, 4, torch.float32) == ((False, "ieee"),)  # no compact
+        monkeypatch.setattr(attention_fwd, "FP32_TENSOR_CORE_DOTS", True)
+        assert attention_fwd.backward_variants(6, 256, 4, torch.float32) == (
+            (False, "tf32x3"), (True, "tf32x3"), (True, "ieee"))
+        monkeypatch.setattr(attention_fwd, "FP32_TENSOR_CORE_DOTS", False)
+        with kernel_knobs(VARIANT_KNOBS["whole+pre-v38"]):  # bench_ab's A/B variant: the switch off
+            assert attention_fwd.backward_variants(6, 256, 4, torch.float32) == ((False, "ieee"), (True, "ieee"))
+        assert attention_fwd.COMPACT_FP32_BACKWARD and "whole+pre-v38" in FP32_ONLY
+    finally:
+        torch.backends.cuda.matmul.allow_tf32 = tf32
+
+
 def _check_split_lists_match_whole_lists(splits, p, dtype, G, M, monkeypatch):
     """The backward with each query's k slots walked by ``splits`` programs (BACKWARD_SPLITS;
     splits of SPLIT_ALIGN slots, the largest BLOCK_K the device's launches may use: 16 on the

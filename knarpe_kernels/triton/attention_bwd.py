@@ -583,7 +583,7 @@ def attention_core_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, maske
             else:
                 try:
                     attention_fwd.launch_tensor_core("backward", launch_key,
-                                                     attention_fwd.tensor_core_variants(D, H, cdtype), launch_variant)
+                                                     attention_fwd.backward_variants(G, D, H, cdtype), launch_variant)
                 except attention_fwd.NoTensorCoreVariantFits as exc:
                     why_torch = exc
             if why_torch is not None:

@@ -695,6 +695,12 @@ def compact_possible(D: int, H: int) -> bool:
 # (kernel kind, launch key, variant) -> why that variant cannot launch on that device (the
 # shared memory it needs and the device's limit); later calls with the key skip it.
 TENSOR_CORE_TOO_BIG = {}
+# v38 (session 51, H200, benchmarks/group_probe.py --configs at 512 agents, cores alone): the fp32
+# G = 6 backward ran 3442 us in the block-diagonal layout and 2895 us in the compact one, both at
+# 16 x 8 x 1 (a forced 2-stage config had fallen back to compact: 262 KiB block-diagonal on sm_90,
+# 2808 us). So a G > 1 backward with fp32 "ieee" dots tries compact first (``backward_variants``);
+# False: the forward's order (block-diagonal first), for A/B runs (bench_ab's "whole+pre-v38").
+COMPACT_FP32_BACKWARD = True
 
 
 def tensor_core_variants(D: int, H: int, dtype: torch.dtype) -> Tuple[Tuple[bool, str], ...]:
@@ -714,6 +720,17 @@ def tensor_core_variants(D: int, H: int, dtype: torch.dtype) -> Tuple[Tuple[bool
     if precision == "tf32x3":
         variants.append((compact_possible(D, H), "ieee"))
     return tuple(dict.fromkeys(variants))
+
+
+def backward_variants(G: int, D: int, H: int, dtype: torch.dtype) -> Tuple[Tuple[bool, str], ...]:
+    """The backward tensor-core kernel's variant order: ``tensor_core_variants``'s, with the compact
+    "ieee" layout moved first for G > 1 and fp32 (v38, COMPACT_FP32_BACKWARD); the block-diagonal
+    one stays as its fallback. 16-bit and tf32 dots keep the forward's order (not timed)."""
+    variants = tensor_core_variants(D, H, dtype)
+    if COMPACT_FP32_BACKWARD and G > 1 and dtype == torch.float32 and variants and variants[0][1] == "ieee":
+        first = [v for v in variants if v == (True, "ieee")]
+        variants = tuple(first + [v for v in variants if v not in first])
+    return variants
 
 
 class NoTensorCoreVariantFits(RuntimeError):

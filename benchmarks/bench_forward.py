@@ -908,26 +908,27 @@ def top_kernels(kernels, n: int = 25) -> List[Dict]:
     return [{"name": name[:120], "calls": len(us), "us": round(sum(us), 1)} for name, us in ranked]
 
 
-def kernel_profile(ctx: Ctx, fn: Callable[[], object], n: int = 12) -> Dict:
+def kernel_profile(ctx, fn: Callable[[], object], n: int = 12, prefix: str = "") -> Dict:
     """The CUDA kernels of one call of ``fn`` (torch.profiler; a graph replay's kernels show too):
     ``kernels`` (count), ``kernel_us`` (their summed device time: the graph's time less its gaps)
-    and ``top_kernels``, where a row's time goes. CUDA only; a profiler failure costs these fields
-    only (``kernels_error``)."""
+    and ``top_kernels``, where a row's time goes, each key after ``prefix``. ``ctx``: a Ctx, or
+    anything with ``is_cuda``. CUDA only; a profiler failure costs these fields only
+    (``kernels_error``)."""
     if not ctx.is_cuda:
         return {}
     from torch.profiler import ProfilerActivity, profile
 
     try:
-        sync(ctx)
+        torch.cuda.synchronize()
         with profile(activities=[ProfilerActivity.CUDA]) as prof:
             fn()
-            sync(ctx)
+            torch.cuda.synchronize()
         kernels = [e for e in prof.events() if e.device_type == torch.autograd.DeviceType.CUDA
                    and not e.name.startswith(("Memcpy", "Memset", "[memory]"))]
     except Exception as exc:  # noqa: BLE001 - a profiler failure costs these fields only
-        return {"kernels_error": err_str(exc)}
-    return {"kernels": len(kernels), "kernel_us": round(sum(device_us(e) for e in kernels), 1),
-            "top_kernels": top_kernels(kernels, n)}
+        return {f"{prefix}kernels_error": err_str(exc)}
+    return {f"{prefix}kernels": len(kernels), f"{prefix}kernel_us": round(sum(device_us(e) for e in kernels), 1),
+            f"{prefix}top_kernels": top_kernels(kernels, n)}
 
 
 def kernel_line(row: Dict, n: int = 6) -> Optional[str]:

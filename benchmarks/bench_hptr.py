@@ -86,7 +86,7 @@ from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks.bench_forward import _json_default, device_us, slugify, top_kernels  # noqa: E402  (one naming of results files)
+from benchmarks.bench_forward import _json_default, kernel_profile, slugify  # noqa: E402  (one naming of results files)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -827,22 +827,7 @@ class Worker:
 
     def _profile_kernels(self, name: str, call) -> Dict:
         """The CUDA kernels of one call (profiler): count, summed device time, the top ones by time."""
-        torch = self.torch
-        if not self.is_cuda:
-            return {}
-        from torch.profiler import ProfilerActivity, profile
-
-        try:
-            torch.cuda.synchronize()
-            with profile(activities=[ProfilerActivity.CUDA]) as prof:
-                call()
-                torch.cuda.synchronize()
-            kernels = [e for e in prof.events() if e.device_type == torch.autograd.DeviceType.CUDA
-                       and not e.name.startswith(("Memcpy", "Memset", "[memory]"))]
-        except Exception as exc:  # noqa: BLE001 - a profiler failure costs this record only
-            return {f"{name}_kernels_error": err_str(exc)}
-        return {f"{name}_kernels": len(kernels), f"{name}_kernel_us": round(sum(device_us(e) for e in kernels), 1),
-                f"{name}_top_kernels": top_kernels(kernels)}
+        return kernel_profile(self, call, n=25, prefix=f"{name}_")
 
     def _profile_host(self, name: str, call) -> Dict:
         """The host side of one call on an idle GPU: the time until the call returns (``host_ms``;

@@ -821,6 +821,7 @@ def test_tensor_core_kernel_too_big_for_the_gpu_falls_back_to_smaller_variants(m
     monkeypatch.setattr(attention_bwd, "_bwd_query_jit", BlockDiagonalTooBig(attention_bwd._bwd_query_jit, "backward"))
     monkeypatch.setattr(attention_fwd, "TENSOR_CORE_TOO_BIG", {})
     monkeypatch.setattr(attention_fwd, "COMPACT_HEADS", False)
+    monkeypatch.setattr(attention_fwd, "COMPACT_FP32_BACKWARD", False)  # v38's order: the next test
     seed = fresh_seed()
     scene = make_scene(seed, B=1, M=4, N=15, D=32, G=6, dtype=torch.float32)
     fast = kk.KnarpeAttention(32, 2, backend="triton")
@@ -840,6 +841,46 @@ def test_tensor_core_kernel_too_big_for_the_gpu_falls_back_to_smaller_variants(m
     refused = {variant for _, _, variant in attention_fwd.TENSOR_CORE_TOO_BIG}
     assert refused == {(False, attention_fwd._dot_precision(torch.float32))}
     assert all("Required: 409600" in why for why in attention_fwd.TENSOR_CORE_TOO_BIG.values())
+
+
+def test_fp32_group_backward_falls_back_from_compact_to_block_diagonal(monkeypatch):
+    """v38: the fp32 G > 1 backward launches compact first; where compact does not fit
+    (OutOfResources), it moves on to the block-diagonal layout, remembers the refusal, and the
+    gradients stay right."""
+    from triton.runtime.errors import OutOfResources
+
+    from knarpe_kernels.triton import attention_bwd
+
+    launched = []
+    kernel = attention_bwd._bwd_query_jit
+
+    class CompactTooBig:
+        def __getitem__(self, grid):
+            def run(*args, **kwargs):
+                launched.append(kwargs["COMPACT"])
+                if kwargs["COMPACT"]:
+                    raise OutOfResources(300 * 1024, 227 * 1024, "shared memory")
+                return kernel[grid](*args, **kwargs)
+            return run
+
+    monkeypatch.setattr(attention_bwd, "_bwd_query_jit", CompactTooBig())
+    monkeypatch.setattr(attention_fwd, "TENSOR_CORE_TOO_BIG", {})
+    monkeypatch.setattr(attention_fwd, "COMPACT_HEADS", False)
+    seed = fresh_seed()
+    scene = make_scene(seed, B=1, M=4, N=15, D=32, G=6, dtype=torch.float32)
+    fast = kk.KnarpeAttention(32, 2, backend="triton")
+    ref = kk.KnarpeAttention(32, 2, backend="reference")
+    ref.load_state_dict(fast.state_dict())
+    grads = []
+    for module in (fast, ref, fast):  # the second triton call skips the refused compact launch
+        q = scene["q"].clone().requires_grad_()
+        out = module(q, scene["kv"], scene["q_pose"], scene["kv_pose"], 5)
+        out.square().sum().backward()
+        grads.append(q.grad)
+    for got in (grads[0], grads[2]):
+        assert rel_err(got, grads[1]) <= 1e-4, f"seed={seed}"
+    assert launched == [True, False, False]
+    assert [(kind, variant) for kind, _, variant in attention_fwd.TENSOR_CORE_TOO_BIG] == [("backward", (True, "ieee"))]
 
 
 @pytest.mark.parametrize("refusal", ["shared_memory", "compiler"])

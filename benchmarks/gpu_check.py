@@ -1328,6 +1328,13 @@ def render_summary(out: Path, slug: str, phase_time: Dict, total_s: float) -> st
             L.append(f"  {len(errs)} timing errors, e.g. " + " | ".join(
                 f"{c} {v} {i}: {str(r.get('root_error') or r.get('error', ''))[:90]}" for c, v, i, r in errs[:3]))
         L.append("  ('!' = a correctness check failed; series-only shapes are listed for bf16-autocast only)")
+        profiled = [(t, t["impl"].get("triton-graph") or {}) for t in summ if t.get("headline")]
+        profiled = [(t, r) for t, r in profiled if r.get("top_kernels")]
+        if profiled:
+            L.append("  graph kernels (one replay of the triton graph, torch.profiler): count, device us, the top three")
+            for t, r in profiled:
+                top = "; ".join(f"{k['name'][:40]} {k['us']:.1f}" for k in r["top_kernels"][:3])
+                L.append(f"  {t['case'][:20]:20s} {t['variant']:13s} {r['kernels']:3d} {r['kernel_us']:8.1f}  {top}")
     L.append("=" * 100)
     return "\n".join(L)
 

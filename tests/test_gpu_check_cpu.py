@@ -393,6 +393,16 @@ def test_kernel_profile_ranks_kernels_by_device_time_and_logs_one_line(tmp_path,
     args = argparse.Namespace(device="cpu", quick=True, out=str(tmp_path), slug="cpu", deadline=None,
                               warmup_ms=1, rep_ms=1)
     assert kernel_profile(Ctx(args, "forward"), lambda: None) == {}
+    # the summary lists each headline row's graph kernels under the forward table
+    from benchmarks.gpu_check import render_summary
+
+    base = {"kind": "forward", "case": "anchor-to-all B=1", "variant": "bf16-autocast", "status": "ok", "headline": True}
+    rows = [{**base, "impl": "ref-eager", "ms": 2.0}, {**base, "impl": "triton-fused", "ms": 0.9},
+            {**base, "impl": "triton-graph", "ms": 0.126, "kernels": 4, "kernel_us": 110.0, "top_kernels": ranked}]
+    (tmp_path / "cpu-forward.json").write_text(json.dumps({"meta": {}, "rows": rows}))
+    text = render_summary(tmp_path, "cpu", {}, 1.0)
+    line = next(ln for ln in text.splitlines() if ln.strip().startswith("anchor-to-all B=1") and "_knarpe" in ln)
+    assert "110.0" in line and "_knarpe_fwd_kernel 90.0; knn_select_kernel 20.0; gemm 0.0" in line
 
 
 def test_gpu_ab_script_runs_every_part_in_order(tmp_path):

@@ -91,9 +91,10 @@ def run_ab(ctx: Ctx) -> None:
         ctx.log("ab: the kernels need CUDA, or TRITON_INTERPRET=1 on the CPU; nothing to do")
         return
     picked = [c for c in C.CASES if c.name in ("intra-map B=1", "enhance-TL", "enhance-agent", "anchor-to-all B=1")]
-    if ctx.args.cases:  # any headline case by name (the B = 3 and large ones too)
-        keep = {n.strip() for n in ctx.args.cases.split(",")}
-        picked = [c for c in C.CASES if c.name in keep]
+    if ctx.args.cases:  # any headline case by name or family (the B = 3 and large ones too)
+        picked, unmatched = C.pick_cases(C.CASES, ctx.args.cases)
+        if unmatched:
+            ctx.log(f"ab: --cases names no case: {unmatched}")
     asked = [n.strip() for n in (ctx.args.ab_kernels or "").split(",") if n.strip()]
     unknown = [n for n in asked if n not in VARIANT_KNOBS]
     if unknown:

@@ -64,8 +64,9 @@ def backward_cases(ctx: Ctx) -> List[C.Case]:
             seen.add(c.name)
             out.append(c)
     if ctx.args.cases:
-        want = set(ctx.args.cases.split(","))
-        out = [c for c in out if c.name in want or c.name.replace(" B=3", "") in want]
+        out, unmatched = C.pick_cases(out, ctx.args.cases)
+        if unmatched:
+            ctx.log(f"backward: --cases names no case of this phase (its cases are the B = 3 ones): {unmatched}")
     return out
 
 

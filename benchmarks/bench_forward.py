@@ -713,8 +713,9 @@ def run_forward(ctx: Ctx) -> None:
     res = ctx.results("forward")
     cases = C.select_cases(ctx.quick, ctx.device.type, include_series=not ctx.args.no_series)
     if ctx.args.cases:
-        want = set(ctx.args.cases.split(","))
-        cases = [c for c in cases if c.name in want]
+        cases, unmatched = C.pick_cases(cases, ctx.args.cases)
+        if unmatched:
+            ctx.log(f"forward: --cases names no case of this phase: {unmatched}")
     compiled = compile_plan(ctx, cases)
     ctx.log(f"forward: {len(cases)} cases, compile {sorted(compiled) or 'none'}")
     for case in cases:

@@ -152,6 +152,22 @@ def select_cases(quick: bool, device: str, include_series: bool = True) -> List[
     return cases
 
 
+def case_family(case: Case) -> str:
+    """A case's name without its batch suffix: "anchor-to-all B=3" -> "anchor-to-all"."""
+    head, _, tail = case.name.rpartition(" B=")
+    return head if head and tail.isdigit() else case.name
+
+
+def pick_cases(cases: List[Case], spec: str):
+    """(the cases a --cases comma list names, in ``cases``' order; the names that matched none). A
+    name is a case's own ("anchor-to-all B=3") or its family's ("anchor-to-all": every batch size),
+    so one list serves the forward phase's B = 1 and B = 3 cases and the backward's B = 3 ones."""
+    names = [n.strip() for n in spec.split(",") if n.strip()]
+    picked = [c for c in cases if c.name in names or case_family(c) in names]
+    unmatched = [n for n in names if not any(n in (c.name, case_family(c)) for c in cases)]
+    return picked, unmatched
+
+
 def find_case(name: str) -> Case:
     for c in CASES + SERIES_CASES:
         if c.name == name:

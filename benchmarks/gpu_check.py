@@ -72,7 +72,8 @@ def parse_args(argv=None):
                    "knn,ab,backward,hptr (env always runs)")
     p.add_argument("--weights", default=None, help='budget shares per phase, e.g. "ab=0.2,forward=0.15" '
                    "(the others keep theirs; shares of the phases run are renormalised)")
-    p.add_argument("--cases", default=None, help="comma list of case names to keep (default: all)")
+    p.add_argument("--cases", default=None, help="comma list of case names to keep, or case families "
+                   '(no " B=" suffix: every batch size, e.g. "anchor-to-all"); default: all')
     p.add_argument("--ab-kernels", default=None, help="ab phase: comma list of kernel variants to time instead "
                    "of the phase's own (names in bench_ab.VARIANT_KNOBS, the opt-in ones included)")
     p.add_argument("--variants", default=None, help="comma list among fp32,bf16-autocast,bf16-cast,fp32-tf32")
@@ -587,8 +588,9 @@ def run_check(ctx) -> None:
     vs, v64 = _check_variants(ctx)
     cases = C.select_cases(ctx.quick, ctx.device.type, include_series=False)
     if ctx.args.cases:
-        want = set(ctx.args.cases.split(","))
-        cases = [c for c in cases if c.name in want]
+        cases, unmatched = C.pick_cases(cases, ctx.args.cases)
+        if unmatched:
+            ctx.log(f"check: --cases names no case of this phase: {unmatched}")
     # G > 1 (the tensor-core kernels) first: where the GPU has differed from the interpreter
     # (session 24: fp32 tensor-core dots), and the phase's share may end before the last case
     cases = sorted(cases, key=lambda c: c.G == 1)

@@ -405,6 +405,23 @@ def test_kernel_profile_ranks_kernels_by_device_time_and_logs_one_line(tmp_path,
     assert "110.0" in line and "_knarpe_fwd_kernel 90.0; knn_select_kernel 20.0; gemm 0.0" in line
 
 
+def test_cases_option_takes_case_and_family_names_and_reports_the_rest(monkeypatch):
+    """--cases: a case's own name or its family's (no " B=" suffix: every batch size), in the
+    phase's order; names that match no case come back, for the phase's log (session 51's forward
+    phase ran one case of three, "anchor-to-all" naming none of its B = 1 / B = 3 cases)."""
+    monkeypatch.syspath_prepend(str(ROOT))
+    from benchmarks import cases as C
+
+    picked, unmatched = C.pick_cases(C.CASES, "anchor-to-all, many agents,intra-map B=3,no such case")
+    assert [c.name for c in picked] == [c.name for c in C.CASES if c.name in (
+        "anchor-to-all B=1", "anchor-to-all B=3", "many agents", "intra-map B=3")]
+    assert len(picked) == 4 and unmatched == ["no such case"]
+    assert C.case_family(C.find_case("anchor-to-all B=3")) == "anchor-to-all"
+    assert C.case_family(C.find_case("many agents")) == "many agents"
+    b3 = [c.with_batch(3) for c in C.CASES]
+    assert {c.name for c in C.pick_cases(b3, "anchor-to-all")[0]} == {"anchor-to-all B=3"}
+
+
 def test_gpu_ab_script_runs_every_part_in_order(tmp_path):
     """benchmarks/gpu_ab.sh (one device call: tests, G = 6 probe on both trees, whole-model A/B,
     extra scenes, eager host profile) with every knob set, its commands stubbed: each part runs

@@ -79,6 +79,9 @@ def test_hptr_calls_compile_and_fit_sm90(group, only, tmp_path):
                     for r in records if r["variant"] == name]
         assert ran("bwd tensor-core G=6 k=360 fp32") == [(True, "ieee", True)]
         assert ran("bwd block G=6 k=360 fp32") == [(False, "ieee", True)]
+        # v38's reason: the compact kernel keeps everything in registers (block-diagonal: 432 B)
+        compact = [r for r in records if r["variant"] == "bwd tensor-core G=6 k=360 fp32"]
+        assert all(r["stack_bytes"] == 0 for r in compact), [(r["registers"], r["stack_bytes"]) for r in compact]
 
 
 def test_no_dot_of_the_miscompiled_shape_sm90(tmp_path):

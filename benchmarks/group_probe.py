@@ -127,10 +127,8 @@ def probe(agents, dtype, device, t, D, H, d_rpe, dropout_p, records, deadline, k
                             return F.attention_core_forward(**core, k=k, knn=knn, dropout_p=p)
                     with (dispatch.graph_mode() if plan == "graph-split" else contextlib.nullcontext()):
                         splits = F.split_count(1, agents, k, device)[0]
-                    with recorded_layouts({}) as ran:
-                        us = t(fwd_call)
-                    rec(f"fwd core p={p:g} {layout} ({plan})", us, splits=splits, dropout_p=p, layout=layout,
-                        ran=ran.get("forward", "?"))
+                    us, ran = timed_layout(t, fwd_call, "forward")
+                    rec(f"fwd core p={p:g} {layout} ({plan})", us, splits=splits, dropout_p=p, layout=layout, ran=ran)
     fwd = F.attention_core_forward(**core, k=k, knn=knn, dropout_p=dropout_p)
     dz, dsigma = output_grads(fwd[0], fwd[1], device)
 
@@ -143,14 +141,12 @@ def probe(agents, dtype, device, t, D, H, d_rpe, dropout_p, records, deadline, k
             with flags(F, **layout_flags(layout)), (flags(B, GROUP_BACKWARD_SPLITS=split)
                                                                  if has_group_splits else contextlib.nullcontext()):
                 splits = B.heads_backward_splits(1, agents, k, device)[0] if split else 1
-                with recorded_layouts({}) as ran:
-                    us = t(bwd_call)
+                us, ran = timed_layout(t, bwd_call, "backward")
                 rec(f"bwd core p={dropout_p:g} {layout} ({'v23 split' if split else 'whole'})", us,
-                    splits=splits, dropout_p=dropout_p, layout=layout, ran=ran.get("backward", "?"))
+                    splits=splits, dropout_p=dropout_p, layout=layout, ran=ran)
     if time.time() < deadline:
-        with recorded_layouts({}) as ran:
-            us = t(lambda: bwd_call(True))
-        rec(f"bwd core p={dropout_p:g} deterministic", us, dropout_p=dropout_p, ran=ran.get("backward", "?"))
+        us, ran = timed_layout(t, lambda: bwd_call(True), "backward")
+        rec(f"bwd core p={dropout_p:g} deterministic", us, dropout_p=dropout_p, ran=ran)
 
 
 def parse_configs(text):
@@ -187,26 +183,24 @@ def launch_config(config):
         F.pick_kernel, B.pick_kernel = fwd_pick, bwd_pick
 
 
-@contextlib.contextmanager
-def recorded_layouts(ran):
-    """``ran[kind]`` = the layout ("block" / "compact") each tensor-core launch ran. A launcher
-    falls back to the compact layout where the block-diagonal kernel needs more shared memory than
-    the GPU has (``attention_fwd.launch_tensor_core``); session 51 found that a forced config had
-    timed the compact backward that way (16 x 8 x 2: 262 KiB block-diagonal on sm_90)."""
+def timed_layout(t, fn, kind):
+    """(t(fn), the layout its ``kind`` ("forward" / "backward") tensor-core launch ran: "block",
+    "compact", or "?" where nothing recorded it). A launcher falls back to the compact layout where
+    the block-diagonal kernel needs more shared memory than the GPU has
+    (``attention_fwd.launch_tensor_core``); session 51 found that a forced config had timed the
+    compact backward that way (16 x 8 x 2: 262 KiB block-diagonal on sm_90)."""
     original = getattr(F, "launch_tensor_core", None)
-    if original is None:  # an older tree's launchers: the layout goes unrecorded ("?")
-        yield ran
-        return
+    if original is None:  # an older tree's launchers
+        return t(fn), "?"
+    ran = {}
 
-    def recording(kind, key, variants, launch):
-        variant = original(kind, key, variants, launch)
-        ran[kind] = "compact" if variant[0] else "block"
+    def recording(kind_, key, variants, launch):
+        variant = original(kind_, key, variants, launch)
+        ran[kind_] = "compact" if variant[0] else "block"
         return variant
-    F.launch_tensor_core = recording
-    try:
-        yield ran
-    finally:
-        F.launch_tensor_core = original
+    with flags(F, launch_tensor_core=recording):
+        us = t(fn)
+    return us, ran.get(kind, "?")
 
 
 def rel_diff(a, b):
@@ -227,8 +221,7 @@ def config_probe(agents, dtype, device, t, D, H, d_rpe, configs, records, deadli
             return
         name = "{BLOCK_K}x{num_warps}x{num_stages}".format(**config)
         getattr(F, "TENSOR_CORE_TOO_BIG", {}).clear()  # keyed by shape, not config: each config tries the default layout first
-        ran = {}
-        with launch_config(config), recorded_layouts(ran):
+        with launch_config(config):
             def fwd_call():
                 return F.attention_core_forward(*args, k=k, knn=knn, dropout_p=0.0, seed=seed)
             out = fwd_call()
@@ -246,8 +239,7 @@ def config_probe(agents, dtype, device, t, D, H, d_rpe, configs, records, deadli
                         dtype=str(dtype).replace("torch.", ""), config=name)
             for kind, launch, fn in (("fwd core p=0 config", "forward", fwd_call),
                                      ("bwd core p=0 config", "backward", bwd_call)):
-                us = t(fn)
-                layout = ran.get(launch, "?")
+                us, layout = timed_layout(t, fn, launch)
                 records.append(dict(base, kind=f"{kind} {name} {layout}", us=us, layout=layout, rel_diff=err,
                                     grad_rel_diff=grad_err))
                 print(f"  A{agents:<4d} {base['dtype']:8s} {kind} {name:10s} {layout:7s} {us:9.1f} us  "

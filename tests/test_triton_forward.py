@@ -795,33 +795,50 @@ def test_heads_kernel_compile_failure_falls_back_to_the_tensor_core_kernel(monke
     assert all("refused for the test" in r for r in attention_fwd.HEADS_KERNEL_FAILED.values())
 
 
-def test_tensor_core_kernel_too_big_for_the_gpu_falls_back_to_smaller_variants(monkeypatch):
+# (the layout refused, whether v38's compact-first fp32 backward is on, the calls' launches in
+# order as (kind, COMPACT), the refusals remembered as (kind, COMPACT))
+TOO_BIG_CASES = [
+    ("block_diagonal", False, [("forward", False), ("forward", True), ("backward", False), ("backward", True),
+                               ("forward", True), ("backward", True)], {("forward", False), ("backward", False)}),
+    ("compact_v38", True, [("forward", False), ("backward", True), ("backward", False),
+                           ("forward", False), ("backward", False)], {("backward", True)}),
+]
+
+
+@pytest.mark.parametrize("refused,compact_first,expect_launched,expect_refused", TOO_BIG_CASES,
+                         ids=[c[0] for c in TOO_BIG_CASES])
+def test_tensor_core_kernel_too_big_for_the_gpu_falls_back_to_smaller_variants(
+        refused, compact_first, expect_launched, expect_refused, monkeypatch):
     """A tensor-core variant that needs more shared memory than the GPU has (Triton raises
-    OutOfResources when it loads the kernel) costs speed, not the call: forward and backward move
-    on to the compact layout, remember the refusal per launch key, and stay right (G = 6)."""
+    OutOfResources when it loads the kernel) costs speed, not the call: the launch moves on to
+    the next layout, remembers the refusal per launch key, and stays right (G = 6). Block-diagonal
+    refused: forward and backward move on to compact. Compact refused: v38's fp32 backward, which
+    tries compact first, moves on to block-diagonal; the forward never tries compact."""
     from triton.runtime.errors import OutOfResources
 
     from knarpe_kernels.triton import attention_bwd
 
     launched = []
+    too_big = (False,) if refused == "block_diagonal" else (True,)
+    needed = 400 * 1024
 
-    class BlockDiagonalTooBig:
+    class TooBig:
         def __init__(self, kernel, kind):
             self.kernel, self.kind = kernel, kind
 
         def __getitem__(self, grid):
             def run(*args, **kwargs):
                 launched.append((self.kind, kwargs["COMPACT"]))
-                if not kwargs["COMPACT"]:
-                    raise OutOfResources(400 * 1024, 227 * 1024, "shared memory")
+                if kwargs["COMPACT"] in too_big:
+                    raise OutOfResources(needed, 227 * 1024, "shared memory")
                 return self.kernel[grid](*args, **kwargs)
             return run
 
-    monkeypatch.setattr(attention_fwd, "_knarpe_fwd_jit", BlockDiagonalTooBig(attention_fwd._knarpe_fwd_jit, "forward"))
-    monkeypatch.setattr(attention_bwd, "_bwd_query_jit", BlockDiagonalTooBig(attention_bwd._bwd_query_jit, "backward"))
+    monkeypatch.setattr(attention_fwd, "_knarpe_fwd_jit", TooBig(attention_fwd._knarpe_fwd_jit, "forward"))
+    monkeypatch.setattr(attention_bwd, "_bwd_query_jit", TooBig(attention_bwd._bwd_query_jit, "backward"))
     monkeypatch.setattr(attention_fwd, "TENSOR_CORE_TOO_BIG", {})
     monkeypatch.setattr(attention_fwd, "COMPACT_HEADS", False)
-    monkeypatch.setattr(attention_fwd, "COMPACT_FP32_BACKWARD", False)  # v38's order: the next test
+    monkeypatch.setattr(attention_fwd, "COMPACT_FP32_BACKWARD", compact_first)
     seed = fresh_seed()
     scene = make_scene(seed, B=1, M=4, N=15, D=32, G=6, dtype=torch.float32)
     fast = kk.KnarpeAttention(32, 2, backend="triton")
@@ -835,52 +852,11 @@ def test_tensor_core_kernel_too_big_for_the_gpu_falls_back_to_smaller_variants(m
         grads.append((out.detach(), q.grad))
     for got in (grads[0], grads[2]):
         assert rel_err(got[0], grads[1][0]) <= 1e-5 and rel_err(got[1], grads[1][1]) <= 1e-4, f"seed={seed}"
-    assert launched == [("forward", False), ("forward", True), ("backward", False), ("backward", True),
-                        ("forward", True), ("backward", True)]
-    assert {key[0] for key in attention_fwd.TENSOR_CORE_TOO_BIG} == {"forward", "backward"}
-    refused = {variant for _, _, variant in attention_fwd.TENSOR_CORE_TOO_BIG}
-    assert refused == {(False, attention_fwd._dot_precision(torch.float32))}
-    assert all("Required: 409600" in why for why in attention_fwd.TENSOR_CORE_TOO_BIG.values())
-
-
-def test_fp32_group_backward_falls_back_from_compact_to_block_diagonal(monkeypatch):
-    """v38: the fp32 G > 1 backward launches compact first; where compact does not fit
-    (OutOfResources), it moves on to the block-diagonal layout, remembers the refusal, and the
-    gradients stay right."""
-    from triton.runtime.errors import OutOfResources
-
-    from knarpe_kernels.triton import attention_bwd
-
-    launched = []
-    kernel = attention_bwd._bwd_query_jit
-
-    class CompactTooBig:
-        def __getitem__(self, grid):
-            def run(*args, **kwargs):
-                launched.append(kwargs["COMPACT"])
-                if kwargs["COMPACT"]:
-                    raise OutOfResources(300 * 1024, 227 * 1024, "shared memory")
-                return kernel[grid](*args, **kwargs)
-            return run
-
-    monkeypatch.setattr(attention_bwd, "_bwd_query_jit", CompactTooBig())
-    monkeypatch.setattr(attention_fwd, "TENSOR_CORE_TOO_BIG", {})
-    monkeypatch.setattr(attention_fwd, "COMPACT_HEADS", False)
-    seed = fresh_seed()
-    scene = make_scene(seed, B=1, M=4, N=15, D=32, G=6, dtype=torch.float32)
-    fast = kk.KnarpeAttention(32, 2, backend="triton")
-    ref = kk.KnarpeAttention(32, 2, backend="reference")
-    ref.load_state_dict(fast.state_dict())
-    grads = []
-    for module in (fast, ref, fast):  # the second triton call skips the refused compact launch
-        q = scene["q"].clone().requires_grad_()
-        out = module(q, scene["kv"], scene["q_pose"], scene["kv_pose"], 5)
-        out.square().sum().backward()
-        grads.append(q.grad)
-    for got in (grads[0], grads[2]):
-        assert rel_err(got, grads[1]) <= 1e-4, f"seed={seed}"
-    assert launched == [True, False, False]
-    assert [(kind, variant) for kind, _, variant in attention_fwd.TENSOR_CORE_TOO_BIG] == [("backward", (True, "ieee"))]
+    assert launched == expect_launched
+    precision = attention_fwd._dot_precision(torch.float32)
+    assert {(kind, variant) for kind, _, variant in attention_fwd.TENSOR_CORE_TOO_BIG} == {
+        (kind, (compact, precision)) for kind, compact in expect_refused}
+    assert all(f"Required: {needed}" in why for why in attention_fwd.TENSOR_CORE_TOO_BIG.values())
 
 
 @pytest.mark.parametrize("refusal", ["shared_memory", "compiler"])

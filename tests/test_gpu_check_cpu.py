@@ -372,8 +372,8 @@ def test_back_to_back_timing_runs_the_calls_and_the_summary_shows_it(tmp_path, m
 
 
 def test_kernel_profile_ranks_kernels_by_device_time_and_logs_one_line(tmp_path, monkeypatch):
-    """A graph row's kernel breakdown: kernels summed by name and ranked by device time, memory
-    copies and sets left out of the count; nothing on the CPU (no CUDA kernels to profile)."""
+    """A graph row's kernel breakdown: kernels summed by name and ranked by device time, one log
+    line, and the summary's top three; nothing on the CPU (no CUDA kernels to profile)."""
     import argparse
     from types import SimpleNamespace
 

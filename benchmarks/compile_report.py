@@ -354,7 +354,9 @@ def _forward(*, fused: bool, heads: bool = True, compact: bool = False, dropout:
             kv_pose, kv_invalid = q_pose, kv_invalid[:, :q.shape[1]]
             knn = (knn[0] % q.shape[1], knn[1])
         limit = torch.full(q_pose.shape[:2], 1500.0)
-        with kernel_knobs(dict(HEADS_KERNEL=heads, COMPACT_HEADS=compact)):
+        # COMPACT_16BIT_FORWARD follows ``compact``: a "block" row compiles the block-diagonal kernel
+        # also where v39 runs compact first (the 16-bit G > 1 forward)
+        with kernel_knobs(dict(HEADS_KERNEL=heads, COMPACT_HEADS=compact, COMPACT_16BIT_FORWARD=compact)):
             attention_fwd.attention_core_forward(
                 q, qhat, kv, q_pose, kv_pose, call.k, knn=None if fused else knn,
                 kv_invalid=kv_invalid if fused else None, dist_limit=limit if fused else None,

@@ -76,11 +76,12 @@ def flags(module, **values):
 
 def layout_flags(layout):
     """attention_fwd's switches that make every G = 6 launch take ``layout`` ("block" / "compact"):
-    COMPACT_HEADS, and v38's COMPACT_FP32_BACKWARD (the fp32 backward otherwise runs compact first)
-    where the tree has it."""
+    COMPACT_HEADS, v38's COMPACT_FP32_BACKWARD (the fp32 backward otherwise runs compact first) and
+    v39's COMPACT_16BIT_FORWARD (the 16-bit forward likewise), where the tree has them."""
     values = {"COMPACT_HEADS": layout == "compact"}
-    if hasattr(F, "COMPACT_FP32_BACKWARD"):
-        values["COMPACT_FP32_BACKWARD"] = layout == "compact"
+    for name in ("COMPACT_FP32_BACKWARD", "COMPACT_16BIT_FORWARD"):
+        if hasattr(F, name):
+            values[name] = layout == "compact"
     return values
 
 

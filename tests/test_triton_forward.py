@@ -144,6 +144,22 @@ def test_forward_compact_heads_variant(case_id, kwargs, selection, monkeypatch):
     _compare(case_id, fused=selection != "given_knn", **kwargs)
 
 
+BLOCK_16BIT_SWEEP = [("G6_bf16", dict(G=6, k=11, dtype=torch.bfloat16)),
+                     ("G3_bf16_H4", dict(G=3, D=64, H=4, k=9, dtype=torch.bfloat16)),
+                     ("G6_fp16_masks", dict(G=6, k=11, kv_invalid_frac=0.3, q_invalid_frac=0.2, dtype=torch.float16))]
+
+
+@pytest.mark.parametrize("selection", ["one_launch", "given_knn"])
+@pytest.mark.parametrize("case_id,kwargs", BLOCK_16BIT_SWEEP, ids=[c[0] for c in BLOCK_16BIT_SWEEP])
+def test_forward_16bit_groups_block_diagonal_layout(case_id, kwargs, selection, monkeypatch):
+    """v39 runs the 16-bit G > 1 forward compact first; the block-diagonal layout is its fallback
+    (where compact does not fit) and must stay right."""
+    monkeypatch.setattr(attention_fwd, "COMPACT_HEADS", False)
+    monkeypatch.setattr(attention_fwd, "COMPACT_16BIT_FORWARD", False)
+    monkeypatch.setattr(attention_fwd, "FUSE_SELECTION", selection == "one_launch")
+    _compare(case_id, fused=selection != "given_knn", **kwargs)
+
+
 SPLIT_SWEEP = [
     ("k40", dict(N=61, k=40)),
     ("k33_G6", dict(G=6, N=50, k=33)),
@@ -895,6 +911,43 @@ def test_module_trains_when_no_tensor_core_variant_fits(refusal, monkeypatch):
     for name, a, b in zip(("out", "q.grad", "in_proj_weight.grad"), *results):
         assert torch.isfinite(a).all() and rel_err(a, b) <= 1e-5, f"{name}: {rel_err(a, b):.2e} seed={seed}"
     assert {kind for kind, _ in attention_fwd.TORCH_CORE_FALLBACK} == {"forward", "backward"}
+
+
+def test_forward_variant_order(monkeypatch):
+    """v39's order: compact first only for 16-bit inputs at G > 1; G = 1, fp32 and fp64 keep the
+    configured order; the switch (bench_ab's "whole+pre-v39") restores it."""
+    from pathlib import Path
+
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1]))
+    from benchmarks.bench_ab import FP32_ONLY, VARIANT_KNOBS, kernel_knobs
+
+    monkeypatch.setattr(attention_fwd, "interpreter_on", lambda: False)
+    monkeypatch.setattr(attention_fwd, "COMPACT_HEADS", False)
+    monkeypatch.setattr(attention_fwd, "FP32_TENSOR_CORE_DOTS", False)
+    for dtype in (torch.bfloat16, torch.float16):
+        assert attention_fwd.forward_variants(6, 256, 4, dtype) == ((True, "tf32"), (False, "tf32"))
+        assert attention_fwd.forward_variants(1, 256, 4, dtype) == ((False, "tf32"), (True, "tf32"))
+        assert attention_fwd.forward_variants(6, 48, 4, dtype) == ((False, "tf32"),)  # no compact
+    for dtype in (torch.float32, torch.float64):
+        assert attention_fwd.forward_variants(6, 256, 4, dtype) == ((False, "ieee"), (True, "ieee"))
+    with kernel_knobs(VARIANT_KNOBS["whole+pre-v39"]):  # bench_ab's A/B variant: v39 off
+        assert attention_fwd.forward_variants(6, 256, 4, torch.bfloat16) == ((False, "tf32"), (True, "tf32"))
+        assert attention_fwd.SPLIT_PROGRAMS_PER_SM == 4
+    assert attention_fwd.COMPACT_16BIT_FORWARD and "whole+pre-v39" not in FP32_ONLY
+
+
+def test_split_rule_keeps_whole_lists_once_rows_fill_the_gpu(monkeypatch):
+    """v39: graph mode splits lists only while B * M rows give fewer than 3 programs per SM (132
+    SMs: 64 agents 6 splits of 64 slots, anchor-to-all B = 3 3 splits, 512 agents whole lists)."""
+    monkeypatch.setattr(attention_fwd, "_sm_count", lambda device: 132)
+    cuda = torch.device("cuda")
+    plan = lambda B, M: attention_fwd.split_plan(B, M, 360, cuda, None)  # noqa: E731
+    assert plan(1, 64) == (6, 64)
+    assert plan(3, 64) == (3, 128)
+    assert plan(1, 256) == (2, 192)
+    assert plan(1, 512) == (1, 384)
+    assert plan(3, 512) == (1, 384)
+    assert attention_fwd.split_plan(1, 40, 72, cuda, None) == (3, 32)  # enhance-TL keeps its splits
 
 
 def test_tensor_core_variant_order_and_the_error_when_none_fits(monkeypatch):

@@ -722,14 +722,39 @@ def tensor_core_variants(D: int, H: int, dtype: torch.dtype) -> Tuple[Tuple[bool
     return tuple(dict.fromkeys(variants))
 
 
+def _compact_first(variants: Tuple[Tuple[bool, str], ...]) -> Tuple[Tuple[bool, str], ...]:
+    """``variants`` with the compact layout at the first variant's precision moved to the front
+    (where it is one of them); the rest keep their order, so block-diagonal stays the fallback."""
+    first = [v for v in variants if variants and v == (True, variants[0][1])]
+    return tuple(first + [v for v in variants if v not in first])
+
+
 def backward_variants(G: int, D: int, H: int, dtype: torch.dtype) -> Tuple[Tuple[bool, str], ...]:
     """The backward tensor-core kernel's variant order: ``tensor_core_variants``'s, with the compact
     "ieee" layout moved first for G > 1 and fp32 (v38, COMPACT_FP32_BACKWARD); the block-diagonal
-    one stays as its fallback. 16-bit and tf32 dots keep the forward's order (not timed)."""
+    one stays as its fallback. 16-bit and tf32 dots keep the forward's default order: the bf16
+    G = 6 backward was 2-10 % slower compact (session 52, H100)."""
     variants = tensor_core_variants(D, H, dtype)
     if COMPACT_FP32_BACKWARD and G > 1 and dtype == torch.float32 and variants and variants[0][1] == "ieee":
-        first = [v for v in variants if v == (True, "ieee")]
-        variants = tuple(first + [v for v in variants if v not in first])
+        variants = _compact_first(variants)
+    return variants
+
+
+# v39 (session 52, H100, benchmarks/group_probe.py, cores alone, no dropout): the bf16 G = 6
+# forward ran compact in 55.0 us at 64 agents (graph mode's split lists; block-diagonal 59.7) and
+# 333.1 us at 512 (whole lists; 339.8); the fp32 one was 0-2 % slower compact, the bf16 backward
+# 2-10 %. So a G > 1 forward with 16-bit inputs tries compact first (``forward_variants``; fp16 by
+# the same kernel code, not timed); False: block-diagonal first (bench_ab's "whole+pre-v39").
+COMPACT_16BIT_FORWARD = True
+
+
+def forward_variants(G: int, D: int, H: int, dtype: torch.dtype) -> Tuple[Tuple[bool, str], ...]:
+    """The forward tensor-core kernel's variant order: ``tensor_core_variants``'s, with the compact
+    layout moved first for G > 1 and 16-bit inputs (v39, COMPACT_16BIT_FORWARD); block-diagonal
+    stays as its fallback. fp32, fp64 and G = 1 keep the configured order."""
+    variants = tensor_core_variants(D, H, dtype)
+    if COMPACT_16BIT_FORWARD and G > 1 and dtype in (torch.bfloat16, torch.float16):
+        variants = _compact_first(variants)
     return variants
 
 
@@ -1050,8 +1075,13 @@ SPLITS: Optional[int] = 1
 # graphed bf16 streaming step on the H200 spent 2.06 of its 2.89 ms of kernel time in 10 KNARPE
 # launches of 64-query layers (64 programs on 132 SMs, each walking up to 360 neighbours alone).
 SPLIT_IN_GRAPHS = True
-# the heuristic aims at this many programs per SM (a guess: not yet timed on a GPU)
-SPLIT_PROGRAMS_PER_SM = 4
+# The heuristic splits lists until B * M * splits reaches this many programs per SM. 4 until v39
+# (session 52, H100, group_probe.py, cores alone): at 512 agents (B * M = 512 rows on 132 SMs, ~3.9
+# waves of one 8-warp program per SM) its 2 splits were slower than whole lists in every G = 6
+# kernel (forward bf16 372.4 against 339.8 us, fp32 1517.4 / 1472.9; backward bf16 682.3 / 638.1,
+# fp32 compact 2943.0 / 2904.4), while at 64 agents its 6 splits gained 30-50 %. With 3, 512 rows
+# take whole lists; every headline case below ~400 rows keeps its split count (256 agents: 2, was 3).
+SPLIT_PROGRAMS_PER_SM = 3
 # split length: a multiple of every BLOCK_K a split launch may take (v37's 64 only where it divides, wide_chunks)
 SPLIT_ALIGN = 32
 
@@ -1383,7 +1413,7 @@ def attention_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, k, *, knn=N
             launch_key = (G, H, D // H, d_rpe, KP, cdtype, knn is None, has_invalid, limit_mode, dropout_p > 0.0,
                           autotune_on(), device, wide) + ((kv_proj.dtype,) if shared_kv else ()) + dot_chunk_knobs()
             try:
-                launch_tensor_core("forward", launch_key, tensor_core_variants(D, H, cdtype), launch_variant)
+                launch_tensor_core("forward", launch_key, forward_variants(G, D, H, cdtype), launch_variant)
             except NoTensorCoreVariantFits as exc:
                 warn_torch_core("forward", launch_key, exc)
                 if knn is None:

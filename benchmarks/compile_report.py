@@ -418,6 +418,22 @@ def _knn(call: Call, dtype, splits: int = 1, poses=torch.float32):
         knn.KNN_SPLITS = saved
 
 
+def _knn_whole_rows(threshold: bool):
+    """The whole-row plan (one program a row, forced as on a GPU with few rows), network or
+    threshold first (``KNN_THRESHOLD_ROWS``)."""
+    def run(call: Call, dtype):
+        from knarpe_kernels.triton import knn
+
+        saved = knn.KNN_WHOLE_ROW_SM_SHARE, knn.KNN_THRESHOLD_ROWS
+        knn.KNN_WHOLE_ROW_SM_SHARE, knn.KNN_THRESHOLD_ROWS = 0, threshold
+        try:
+            _knn(call, dtype)
+        finally:
+            knn.KNN_WHOLE_ROW_SM_SHARE, knn.KNN_THRESHOLD_ROWS = saved
+
+    return run
+
+
 def _knn_split(call: Call, dtype):
     _knn(call, dtype, splits=4)
 
@@ -452,6 +468,8 @@ CALLS = [
     Call("knn k=144 split", "knn", 1, 144, _knn_split),
     Call("knn k=360 split", "knn", 1, 360, _knn_split),
     Call("knn k=36 q_invalid", "knn", 1, 36, _knn_q_invalid),
+    Call("knn k=360 whole rows", "knn", 1, 360, _knn_whole_rows(threshold=False)),
+    Call("knn k=360 whole rows threshold", "knn", 1, 360, _knn_whole_rows(threshold=True)),
     Call("add + layer norm", "forward", 1, 36, _add_norm),
     Call("add + layer norm G=6", "forward", 6, 360, _add_norm),
     Call("fwd heads G=1 k=36", "forward", 1, 36, _forward(fused=False)),

@@ -8,6 +8,8 @@ For each shape (B x M queries x N keys x k) and each plan of ``knn_select_triton
   rows a program, the keys walked tile by tile);
 * ``whole-row``: one program per query row, all of its keys as one tile (``knn_whole_row_config``),
   forced for every shape (``KNN_WHOLE_ROW_SM_SHARE = 0``);
+* ``whole-row-threshold``: the same rows selected threshold first (``KNN_THRESHOLD_ROWS``: the
+  K-th key's distance bits by binary search, then only the K kept keys through the network);
 
 (``default_plan`` says which of the two the launcher's rule, ``whole_rows_pay``, picks there),
 
@@ -60,8 +62,10 @@ TINY_SHAPES: Dict[str, Shape] = {
     "tiny few rows": (1, 5, 70, 9),
     "tiny k > 16": (2, 6, 100, 20),
 }
-# (KNN_WHOLE_ROW_MAX_KEYS, KNN_WHOLE_ROW_SM_SHARE) of each plan: never whole rows / whole rows always
-PLANS = {"streaming": (0, 0), "whole-row": (2048, 0)}
+# (KNN_WHOLE_ROW_MAX_KEYS, KNN_WHOLE_ROW_SM_SHARE, KNN_THRESHOLD_ROWS) of each plan: never whole
+# rows / whole rows always, through the network / threshold first
+PLANS = {"streaming": (0, 0, False), "whole-row": (2048, 0, False), "whole-row-threshold": (2048, 0, True)}
+KNOBS = ("KNN_WHOLE_ROW_MAX_KEYS", "KNN_WHOLE_ROW_SM_SHARE", "KNN_THRESHOLD_ROWS")
 
 
 def parse_shapes(text: str) -> Dict[str, Shape]:
@@ -113,49 +117,56 @@ def run(shapes: Dict[str, Shape], device: torch.device, rep_ms: float, seed: int
         row: Dict = {"name": name, "B": B, "M": M, "N": N, "k": k, "status": "ok"}
         results = {}
         row["default_plan"] = "whole-row" if knn_mod.knn_launch_plan(k, B, M, N, device)[-1] else "streaming"
-        saved = knn_mod.KNN_WHOLE_ROW_MAX_KEYS, knn_mod.KNN_WHOLE_ROW_SM_SHARE
+        saved = [getattr(knn_mod, name) for name in KNOBS]
         try:
-            for plan, (max_keys, share) in PLANS.items():
-                knn_mod.KNN_WHOLE_ROW_MAX_KEYS, knn_mod.KNN_WHOLE_ROW_SM_SHARE = max_keys, share
+            for plan, values in PLANS.items():
+                for name, value in zip(KNOBS, values):
+                    setattr(knn_mod, name, value)
                 call = lambda: knn_mod.knn_select_triton(q, kv, k, kv_invalid=inv)  # noqa: E731
                 results[plan] = call()
                 row[f"{plan}_ms"] = bench(call)
                 if device.type == "cuda":
                     row[f"{plan}_graph_ms"] = bench(graph_of(call))
         finally:
-            knn_mod.KNN_WHOLE_ROW_MAX_KEYS, knn_mod.KNN_WHOLE_ROW_SM_SHARE = saved
+            for name, value in zip(KNOBS, saved):
+                setattr(knn_mod, name, value)
         dense = lambda: reference.knn_select(q, kv, k, kv_invalid=inv)  # noqa: E731
         ref_idx, ref_masked = dense()
         row["dense_topk_ms"] = bench(dense)
         if device.type == "cuda":
             row["dense_topk_graph_ms"] = bench(graph_of(dense))
         (a_idx, a_msk), (b_idx, b_msk) = results["streaming"], results["whole-row"]
-        if not (torch.equal(a_idx, b_idx) and torch.equal(a_msk, b_msk)):
-            row["status"] = "plans differ"
+        differ = [plan for plan, (idx, msk) in results.items() if not (torch.equal(a_idx, idx) and torch.equal(a_msk, msk))]
+        if differ:
+            row["status"] = f"plans differ: {', '.join(differ)} vs streaming"
         elif not torch.equal(ref_masked, b_msk) or not torch.equal(
                 ref_idx.sort(-1).values.masked_fill(ref_masked, -1).sort(-1).values,
                 b_idx.masked_fill(b_msk, -1).sort(-1).values):
             row["status"] = "reference differs"
         key = "graph_ms" if device.type == "cuda" else "ms"
         row["whole_row_speedup"] = row[f"streaming_{key}"] / row[f"whole-row_{key}"]
+        row["threshold_speedup"] = row[f"whole-row_{key}"] / row[f"whole-row-threshold_{key}"]
         rows.append(row)
         log(f"{name}: {row['status']}, streaming {row[f'streaming_{key}']:.4f} ms, "
-            f"whole-row {row[f'whole-row_{key}']:.4f} ms ({row['whole_row_speedup']:.2f}x)")
+            f"whole-row {row[f'whole-row_{key}']:.4f} ms ({row['whole_row_speedup']:.2f}x), "
+            f"threshold first {row[f'whole-row-threshold_{key}']:.4f} ms ({row['threshold_speedup']:.2f}x whole-row)")
     return rows
 
 
 def table(rows: List[Dict], device: torch.device) -> str:
     graph = device.type == "cuda"
-    head = "shape                           B    M     N    k  streaming  whole-row  dense+topk"
-    head += "   (graph: str / whole / dense)  speedup  status" if graph else "  speedup  status"
+    head = "shape                           B    M     N    k  streaming  whole-row  threshold  dense+topk"
+    head += ("   (graph: str / whole / thr / dense)  whole/str  thr/whole  status" if graph
+             else "  whole/str  thr/whole  status")
     lines = [head]
     for r in rows:
         line = (f"{r['name'][:30]:30s} {r['B']:2d} {r['M']:4d} {r['N']:5d} {r['k']:4d} {r['streaming_ms']:10.4f} "
-                f"{r['whole-row_ms']:10.4f} {r['dense_topk_ms']:11.4f}")
+                f"{r['whole-row_ms']:10.4f} {r['whole-row-threshold_ms']:10.4f} {r['dense_topk_ms']:11.4f}")
         if graph:
             line += (f"   {r['streaming_graph_ms']:8.4f} / {r['whole-row_graph_ms']:8.4f} / "
-                     f"{r['dense_topk_graph_ms']:8.4f}")
-        lines.append(line + f"  {r['whole_row_speedup']:6.2f}x  {r['status']} (default: {r['default_plan']})")
+                     f"{r['whole-row-threshold_graph_ms']:8.4f} / {r['dense_topk_graph_ms']:8.4f}")
+        lines.append(line + f"  {r['whole_row_speedup']:8.2f}x  {r['threshold_speedup']:8.2f}x  {r['status']} "
+                     f"(default: {r['default_plan']})")
     return "\n".join(lines)
 
 

@@ -99,21 +99,34 @@ def test_eager_host_script_writes_a_row_per_case_pass_and_backend(tmp_path):
     assert (tmp_path / "eager-host-profiles.txt").read_text().count("==== enhance-TL") == 3
 
 
-def test_knn_ab_script_times_both_plans_and_checks_them(tmp_path):
-    """benchmarks/knn_ab.py (the selection's streaming and whole-row plans side by side) runs on
-    the CPU through the interpreter: a row per shape with both plans and the dense reference
-    timed, the plans equal, and a bad --shapes item named."""
+def test_knn_ab_script_times_every_plan_and_checks_them(tmp_path):
+    """benchmarks/knn_ab.py (the selection's streaming, whole-row and threshold-first whole-row
+    plans side by side) runs on the CPU through the interpreter: a row per shape with every plan
+    and the dense reference timed, the plans equal, and a bad --shapes item named."""
     script = str(ROOT / "benchmarks" / "knn_ab.py")
     proc = subprocess.run([sys.executable, script, "--shapes", "1x3x40x5,2x2x70x20", "--out", str(tmp_path)], cwd=ROOT,
                           env=_interpreter_env(), capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     rows = json.loads((tmp_path / "knn-ab.json").read_text())["rows"]
     assert [(r["B"], r["M"], r["N"], r["k"]) for r in rows] == [(1, 3, 40, 5), (2, 2, 70, 20)]
-    assert all(r["status"] == "ok" and r["streaming_ms"] > 0 and r["whole-row_ms"] > 0 and r["dense_topk_ms"] > 0
-               for r in rows)
+    assert all(r["status"] == "ok" and r["streaming_ms"] > 0 and r["whole-row_ms"] > 0
+               and r["whole-row-threshold_ms"] > 0 and r["dense_topk_ms"] > 0 for r in rows)
     bad = subprocess.run([sys.executable, script, "--shapes", "1x3x40"], cwd=ROOT, env=_interpreter_env(),
                          capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "BxMxNxk" in bad.stderr and "'1x3x40'" in bad.stderr
+
+
+def test_knn_threshold_environment_knob():
+    """KNARPE_KNN_THRESHOLD_ROWS=1 turns the threshold-first whole rows on for a process (and its
+    children: the A/B runs' switch); a value that is not a count fails at import, naming it."""
+    code = "from knarpe_kernels.triton import knn; print(knn.KNN_THRESHOLD_ROWS)"
+    for value, expect in (("1", "True"), ("0", "False")):
+        ok = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120,
+                            env=dict(_interpreter_env(), KNARPE_KNN_THRESHOLD_ROWS=value))
+        assert ok.returncode == 0 and ok.stdout.split()[-1] == expect, ok.stderr[-2000:]
+    bad = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120,
+                         env=dict(_interpreter_env(), KNARPE_KNN_THRESHOLD_ROWS="yes"))
+    assert bad.returncode != 0 and "KNARPE_KNN_THRESHOLD_ROWS" in bad.stderr
 
 
 def test_knn_whole_row_environment_knob_is_checked():

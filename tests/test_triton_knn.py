@@ -156,10 +156,12 @@ def _case_id(c):
 def _force_path(name, monkeypatch):
     """Put the launcher on one selection path: "whole-row" (one program per query row, all its
     keys as one tile; every case here has few enough keys), or the buffered or registers-only
-    streaming helper (whole rows off)."""
-    if name == "whole-row":
+    streaming helper (whole rows off). "whole-row-threshold": whole rows selected threshold first
+    (KNN_THRESHOLD_ROWS)."""
+    if name in ("whole-row", "whole-row-threshold"):
         monkeypatch.setattr(knn_mod, "KNN_WHOLE_ROW_MAX_KEYS", 2048)
         monkeypatch.setattr(knn_mod, "KNN_WHOLE_ROW_SM_SHARE", 0)  # whatever the row count and device
+        monkeypatch.setattr(knn_mod, "KNN_THRESHOLD_ROWS", name == "whole-row-threshold")
         return name
     monkeypatch.setattr(knn_mod, "KNN_WHOLE_ROW_MAX_KEYS", 0)
     real = knn_mod.knn_launch_config
@@ -173,7 +175,7 @@ def _force_path(name, monkeypatch):
     return name
 
 
-@pytest.fixture(params=["buffered", "registers", "whole-row"])
+@pytest.fixture(params=["buffered", "registers", "whole-row", "whole-row-threshold"])
 def path(request, monkeypatch):
     return _force_path(request.param, monkeypatch)
 
@@ -228,8 +230,9 @@ def test_split_key_ranges_match_oracle(case, splits, streaming_path, gen, monkey
 
 
 @pytest.mark.parametrize("path_name,splits", [("buffered", 1), ("buffered", 2), ("registers", 1), ("registers", 2),
-                                              ("whole-row", 1)],
-                         ids=["buffered", "buffered-split", "registers", "registers-split", "whole-row"])
+                                              ("whole-row", 1), ("whole-row-threshold", 1)],
+                         ids=["buffered", "buffered-split", "registers", "registers-split", "whole-row",
+                              "whole-row-threshold"])
 def test_q_invalid_masks_whole_rows(path_name, splits, gen, monkeypatch):
     """q_invalid (here strided): every slot of a flagged query masked, its indices and every other
     query's selection those of the call without it; the reference agrees (whole lists and the
@@ -314,13 +317,32 @@ def test_exact_ties_lower_index_wins(k, path, gen):
     check(q, kv, k, seed=gen.initial_seed())
 
 
-def test_all_keys_same_position():
+def test_all_keys_same_position(path):
     B, M, N, k = 1, 3, 90, 37
     q = torch.zeros(B, M, 3)
     kv = torch.ones(B, N, 3)
     idx, masked = check(q, kv, k)
     assert not masked.any()
     assert torch.equal(idx, torch.arange(k).expand(B, M, k))
+
+
+@pytest.mark.parametrize("k", [2, 9, 10, 11, 17, 20], ids=lambda k: f"k{k}")
+def test_ties_straddling_the_kth_distance(k, path):
+    """Keys on integer points of rings of 3, 7, 10 and 4 exactly equal squared distances (1, 25,
+    50, 100), in shuffled index order: the k-th nearest falls inside a ring (k = 2, 9, 17), at its
+    end (10, 20) or at its start (11), so the selection must cut a tie exactly, by index (the
+    threshold plan's prefix count)."""
+    rings = [[(1, 0), (0, 1), (-1, 0)],
+             [(5, 0), (0, 5), (-5, 0), (0, -5), (3, 4), (4, 3), (-3, 4)],
+             [(5, 5), (1, 7), (7, 1), (-5, 5), (-1, 7), (-7, 1), (5, -5), (1, -7), (7, -1), (-5, -5)],
+             [(10, 0), (0, 10), (6, 8), (8, 6)]]
+    points = torch.tensor([p for ring in rings for p in ring], dtype=torch.float32)
+    order = torch.randperm(len(points), generator=torch.Generator().manual_seed(5))
+    kv = torch.cat([points[order], torch.zeros(len(points), 1)], -1)[None].expand(2, -1, -1).contiguous()
+    q = torch.zeros(2, 2, 3)
+    idx, masked = check(q, kv, k)
+    d2 = (points[order] ** 2).sum(-1)
+    assert not masked.any() and torch.equal(d2[idx[0, 0]], d2.sort().values[:k])
 
 
 def test_fewer_valid_than_k(path, gen):
@@ -464,8 +486,11 @@ def test_non_contiguous_inputs(gen):
     check(q, kv, k, inv, seed=gen.initial_seed())
 
 
-def test_outputs_fully_written(monkeypatch, gen):
-    """Poison torch.empty: every output slot must be overwritten."""
+@pytest.mark.parametrize("plan", ["default", "whole-row-threshold"])
+def test_outputs_fully_written(plan, monkeypatch, gen):
+    """Poison torch.empty (outputs and scratch): every output slot must be overwritten."""
+    if plan != "default":
+        _force_path(plan, monkeypatch)
     real_empty = torch.empty
 
     def poisoned(*args, **kwargs):
@@ -612,11 +637,12 @@ def test_whole_rows_taken_where_the_streaming_plan_leaves_sms_idle(monkeypatch):
 
 
 @cuda_only
+@pytest.mark.parametrize("plan", ["whole-row", "whole-row-threshold"])
 @pytest.mark.parametrize("N", [1, 40, 1128, 2048])
 @pytest.mark.parametrize("k", [1, 7, 36, 72, 144, 360, 1024], ids=lambda k: f"k{k}")
-def test_gpu_whole_rows(k, N, monkeypatch, gen):
-    """The whole-row selection compiled, HPTR's k at its key counts and the limits."""
-    _force_path("whole-row", monkeypatch)
+def test_gpu_whole_rows(k, N, plan, monkeypatch, gen):
+    """The whole-row selection compiled (either plan), HPTR's k at its key counts and the limits."""
+    _force_path(plan, monkeypatch)
     B, M = 3, 67
     q = rand_pose(gen, B, M)
     kv = rand_pose(gen, B, N)

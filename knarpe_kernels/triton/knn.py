@@ -54,7 +54,11 @@ so the registers-only helper runs its tile loop once and the whole selection
 is one bitonic reduction spread over the program's warps.  The streaming
 configs above give each program ``BLOCK_M`` rows and walk the keys tile by
 tile, which leaves most SMs idle when a call has few query rows (HPTR's
-streaming step selects for 40-64 rows at a time).
+streaming step selects for 40-64 rows at a time).  With ``KNN_THRESHOLD_ROWS``
+(off by default until timed on a GPU) whole rows are selected threshold first
+(``knn_topk_threshold``): a binary search on the distance bits finds the
+k-th key, the k kept keys go to per-row scratch at prefix-sum positions, and
+only those ``KP`` slots pass through the sorting network.
 
 The networks work on a "hypercube" view of the rows: ``[BLOCK_M, 2, ..., 2]``
 where axis ``1 + (LOG - 1 - b)`` is bit ``b`` of the position in the row.  A
@@ -99,6 +103,7 @@ __all__ = [
     "knn_select_triton",
     "knn_topk_packed",
     "knn_topk_packed_buffered",
+    "knn_topk_threshold",
     "knn_buffer_cap",
     "knn_tile_keys",
     "knn_merge_tile",
@@ -421,6 +426,61 @@ def knn_topk_packed_buffered(qx, qy, kv_pose_ptr, kv_invalid_ptr, N, K, stride_k
 
 
 @triton.jit
+def knn_topk_threshold(qx, qy, kv_pose_ptr, kv_invalid_ptr, N, K, stride_kn, stride_kc, stride_in, buf_ptr,
+                       HAS_INVALID: tl.constexpr, KP: tl.constexpr, BLOCK_N: tl.constexpr, EXACT_D2: tl.constexpr):
+    """Exact top-k of rows whose keys fit one tile (N <= BLOCK_N), threshold first.
+
+    Same arguments and result as ``knn_topk_packed`` (int64 [BLOCK_M, KP], ascending; slots
+    0 .. K-1 exact) plus ``buf_ptr``: int64 scratch of this program, BLOCK_M * KP elements (row r
+    at buf_ptr + r * KP), contents on entry irrelevant. Instead of reducing the whole tile
+    through the bitonic network (~72 stages over BLOCK_N keys at KP = 512, BLOCK_N = 2048):
+
+    1. a threshold T on the d2 bits with fewer than K keys below it and at least K at or below:
+       a binary search over the 31 bits (each step one count of the keys at or below the
+       midpoint), stopped early where exactly K keys are at or below the midpoint;
+    2. the K keys kept: those with bits below T, then those at T in index order (a prefix count)
+       until K (ties to the lower index, as everywhere); written to the row's scratch at their
+       prefix-sum positions;
+    3. the KP scratch slots (those past K padding) sorted by the network (45 stages at KP = 512).
+
+    Packed keys order as (d2, j), so the result equals the network's. Uses ``tl.debug_barrier``
+    (CTA barrier) between the scratch stores and loads: call it from uniform control flow.
+    """
+    BM: tl.constexpr = qx.shape[0]
+    LOG_KP: tl.constexpr = _ilog2(KP)
+    tl.static_assert(BLOCK_N >= KP, "BLOCK_N must be >= KP")
+    keys = knn_tile_keys(qx, qy, kv_pose_ptr, kv_invalid_ptr, 0, N, stride_kn, stride_kc, stride_in,
+                         HAS_INVALID, BLOCK_N, EXACT_D2)
+    bits = (keys >> 32).to(tl.int32)  # d2 bits; +inf bits for invalid keys, 0x7FFFFFFF for padding
+    # a threshold T with count(bits < T) < K <= count(bits <= T): the smallest t with
+    # count(bits <= t) >= K (every row has BLOCK_N >= K keys, padding included), or sooner any t
+    # with exactly K keys at or below it (random scenes: ~16 of the 31 steps at 1128 keys, k = 360)
+    lo = tl.zeros([BM], dtype=tl.int32)
+    hi = tl.full([BM], 0x7FFFFFFF, tl.int32)
+    active = lo < hi
+    while tl.max(active.to(tl.int32), axis=0) > 0:  # a reduction: uniform over the program
+        mid = lo + (hi - lo) // 2
+        count = tl.sum((bits <= mid[:, None]).to(tl.int32), axis=1)
+        exact = active & (count == K)
+        hi = tl.where(active & (count >= K), mid, hi)
+        lo = tl.where(exact, mid, tl.where(active & (count < K), mid + 1, lo))
+        active = active & (lo < hi)
+    below = bits < hi[:, None]
+    at = bits == hi[:, None]
+    room = K - tl.sum(below.to(tl.int32), axis=1)  # >= 1 keys at the threshold to keep
+    keep = below | (at & (tl.cumsum(at.to(tl.int32), axis=1) <= room[:, None]))
+    pos = tl.cumsum(keep.to(tl.int32), axis=1) - 1
+    row_buf = buf_ptr + tl.arange(0, BM)[:, None] * KP
+    tl.store(row_buf + pos, keys, mask=keep)
+    tl.debug_barrier()  # make every thread's stores visible before the reload
+    cols = tl.arange(0, KP)
+    kept = tl.load(row_buf + cols[None, :], mask=(cols < K)[None, :], other=_PAD_KEY)
+    tl.debug_barrier()  # all reads done before a later call of this program writes the scratch
+    cube = _sort_runs(tl.reshape(kept, _cube_shape(BM, LOG_KP)), LOG_KP, LOG_KP, 0)
+    return tl.reshape(cube, [BM, KP])
+
+
+@triton.jit
 def knn_decode(best, N, lim2, HAS_LIMIT: tl.constexpr):
     """Decode packed keys.
 
@@ -452,11 +512,12 @@ def _knn_select_kernel(
     stride_lb, stride_lm, split_len, part_ptr, q_inv_ptr, stride_qib, stride_qim,
     HAS_INVALID: tl.constexpr, LIMIT_MODE: tl.constexpr, HAS_Q_INVALID: tl.constexpr, EXACT_D2: tl.constexpr,
     BUFFERED: tl.constexpr, KP: tl.constexpr, BLOCK_M: tl.constexpr, BLOCK_N: tl.constexpr,
-    CAP: tl.constexpr, SPLIT: tl.constexpr,
+    CAP: tl.constexpr, SPLIT: tl.constexpr, THRESHOLD: tl.constexpr,
 ):
     """SPLIT: program (p, s) selects among keys s * split_len .. (s + 1) * split_len only and
     writes its packed sorted list (global key indices) to part_ptr [S, B * M, KP] for
-    _knn_merge_splits_kernel; else it decodes and stores the selection."""
+    _knn_merge_splits_kernel; else it decodes and stores the selection. THRESHOLD: rows whose
+    keys fit one tile, selected threshold first (``knn_topk_threshold``, CAP = KP)."""
     # persistent: program p handles (batch, row-block) tiles p, p + P, ...
     pid = tl.program_id(0)
     pid_s = tl.program_id(1)
@@ -478,7 +539,10 @@ def _knn_select_kernel(
 
         kv_b = kv_ptr + pid_b * stride_kb + n_start * stride_kn
         inv_b = inv_ptr + pid_b * stride_ib + n_start * stride_in
-        if BUFFERED:
+        if THRESHOLD:
+            best = knn_topk_threshold(qx, qy, kv_b, inv_b, n_here, K, stride_kn, stride_kc, stride_in, buf,
+                                      HAS_INVALID, KP, BLOCK_N, EXACT_D2)
+        elif BUFFERED:
             best = knn_topk_packed_buffered(qx, qy, kv_b, inv_b, n_here, K, stride_kn, stride_kc, stride_in, buf,
                                             HAS_INVALID, KP, BLOCK_N, CAP, EXACT_D2)
         else:
@@ -608,6 +672,12 @@ def _env_count(name: str, default: int) -> int:
 
 
 KNN_WHOLE_ROW_MAX_KEYS = _env_count("KNARPE_KNN_WHOLE_ROW_MAX_KEYS", 2048)
+# Whole rows selected threshold first (``knn_topk_threshold``: the K-th key's distance bits by
+# binary search, then only the K kept keys through the sorting network) instead of the whole
+# padded row through it. Off until timed (benchmarks/knn_ab.py's "whole-row-threshold" plan):
+# session 52's H100 spent 34.5 of the 112 us of anchor-to-all B = 1's bf16 graph in the
+# whole-row selection (64 rows, 1128 keys padded to 2048, k = 360: ~72 network stages a row).
+KNN_THRESHOLD_ROWS = _env_count("KNARPE_KNN_THRESHOLD_ROWS", 0) != 0
 KNN_WHOLE_ROW_SM_SHARE = _env_count("KNARPE_KNN_WHOLE_ROW_SM_SHARE", 16)
 
 
@@ -811,8 +881,10 @@ def knn_select_triton(q_pose, kv_pose, k, kv_invalid=None, dist_limit=None, q_in
     nprog = _num_programs(device, num_tiles, num_warps)
     # a whole row is one tile already: nothing to split
     splits, split_len = (1, N) if whole_row else knn_split_count(num_tiles, N, device)
-    cap = knn_buffer_cap(kp, block_n) if buffered else 1
-    scratch = torch.empty(splits * nprog * block_m * cap if buffered else 1, dtype=torch.int64, device=device)
+    threshold = whole_row and KNN_THRESHOLD_ROWS
+    cap = knn_buffer_cap(kp, block_n) if buffered else (kp if threshold else 1)
+    scratch = torch.empty(splits * nprog * block_m * cap if buffered or threshold else 1, dtype=torch.int64,
+                          device=device)
     # per-split lists [S, B * M, KP] (packed keys), merged by _knn_merge_splits_kernel
     parts = torch.empty((splits, B * M, kp) if splits > 1 else (1,), dtype=torch.int64, device=device)
 
@@ -845,7 +917,7 @@ def knn_select_triton(q_pose, kv_pose, k, kv_invalid=None, dist_limit=None, q_in
         sib, sin, slb, slm, split_len, parts, q_inv, sqib, sqim,
         HAS_INVALID=has_inv, LIMIT_MODE=limit_mode, HAS_Q_INVALID=has_q_inv, EXACT_D2=exact_d2,
         BUFFERED=buffered, KP=kp, BLOCK_M=block_m, BLOCK_N=block_n, CAP=cap, SPLIT=splits > 1,
-        num_warps=num_warps,
+        THRESHOLD=threshold, num_warps=num_warps,
     )
     if splits > 1:
         _knn_merge_splits_kernel[(num_tiles,)](

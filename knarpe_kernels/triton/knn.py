@@ -675,8 +675,9 @@ KNN_WHOLE_ROW_MAX_KEYS = _env_count("KNARPE_KNN_WHOLE_ROW_MAX_KEYS", 2048)
 # Whole rows selected threshold first (``knn_topk_threshold``: the K-th key's distance bits by
 # binary search, then only the K kept keys through the sorting network) instead of the whole
 # padded row through it. Off until timed (benchmarks/knn_ab.py's "whole-row-threshold" plan):
-# session 52's H100 spent 34.5 of the 112 us of anchor-to-all B = 1's bf16 graph in the
-# whole-row selection (64 rows, 1128 keys padded to 2048, k = 360: ~72 network stages a row).
+# session 52's H100 spent 34.5 of the 112 us of anchor-to-all B = 1's bf16 graph in the selection
+# (64 rows, 1128 keys, k = 360; the streaming plan there, whole rows within 9 % of it in session
+# 42; a whole row pads to 2048 keys and takes ~72 network stages).
 KNN_THRESHOLD_ROWS = _env_count("KNARPE_KNN_THRESHOLD_ROWS", 0) != 0
 KNN_WHOLE_ROW_SM_SHARE = _env_count("KNARPE_KNN_WHOLE_ROW_SM_SHARE", 16)
 

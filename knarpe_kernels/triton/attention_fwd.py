@@ -725,7 +725,9 @@ def tensor_core_variants(D: int, H: int, dtype: torch.dtype) -> Tuple[Tuple[bool
 def _compact_first(variants: Tuple[Tuple[bool, str], ...]) -> Tuple[Tuple[bool, str], ...]:
     """``variants`` with the compact layout at the first variant's precision moved to the front
     (where it is one of them); the rest keep their order, so block-diagonal stays the fallback."""
-    first = [v for v in variants if variants and v == (True, variants[0][1])]
+    if not variants:
+        return variants
+    first = [v for v in variants if v == (True, variants[0][1])]
     return tuple(first + [v for v in variants if v not in first])
 
 

@@ -15,7 +15,7 @@ for the whole call (selection included, eager and as a CUDA-graph replay):
   (``attention_fwd.GROUP_LAUNCH_CONFIGS = False``: "whole+pre-v37"), and the fp32 G > 1 backward's
   block-diagonal layout before v38 (``COMPACT_FP32_BACKWARD = False``: "whole+pre-v38"), and
   before v39 the 16-bit G > 1 forward's block-diagonal layout and graph mode's split rule of 4
-  programs per SM (``COMPACT_16BIT_FORWARD = False``, ``SPLIT_PROGRAMS_PER_SM = 4``: "whole+pre-v39");
+  programs per SM (``COMPACT_16BIT_FORWARD = False``, ``GROUP_SPLIT_PROGRAMS_PER_SM = 4``: "whole+pre-v39");
 * few queries over many keys (enhance-TL, enhance-agent): v33's absorbed key / value
   projections (``absorbed.ABSORBED_KEYS``: no [B, N, 2D] key projection) beside the heads kernel,
   with each variant's peak memory of the no-grad call (``peak_mib``, CUDA).
@@ -63,7 +63,7 @@ VARIANT_KNOBS = {
     # opt-in: before v39, the 16-bit G > 1 forward block-diagonal first and graph mode splitting lists
     # up to 4 programs per SM (512 agents then took 2 splits; the fp32 rows show the split rule alone)
     "whole+pre-v39": dict(HEADS_KERNEL=True, SPLITS=1, COMPACT_HEADS=False, COMPACT_16BIT_FORWARD=False,
-                          SPLIT_PROGRAMS_PER_SM=4),
+                          GROUP_SPLIT_PROGRAMS_PER_SM=4),
 }
 # fp32 dots only: the 3xTF32 knobs, and the chunk width of "ieee" dots (16-bit dots never chunk)
 FP32_ONLY = tuple(name for name, knobs in VARIANT_KNOBS.items()

@@ -85,6 +85,15 @@ def layout_flags(layout):
     return values
 
 
+def group_splits(rule, agents, k, device):
+    """The split count ``rule`` (split_count / heads_backward_splits) gives G = 6 rows of
+    ``agents`` queries; an older tree's rule, which takes no G, for its one rule."""
+    try:
+        return rule(1, agents, k, device, G=G)[0]
+    except TypeError:
+        return rule(1, agents, k, device)[0]
+
+
 def output_grads(z, sigma, device):
     """Fixed random gradients of the forward core's z and sigma (the same draws in every mode)."""
     gen = torch.Generator(device="cpu").manual_seed(1)
@@ -127,7 +136,7 @@ def probe(agents, dtype, device, t, D, H, d_rpe, dropout_p, records, deadline, k
                         with (dispatch.graph_mode() if plan == "graph-split" else contextlib.nullcontext()):
                             return F.attention_core_forward(**core, k=k, knn=knn, dropout_p=p)
                     with (dispatch.graph_mode() if plan == "graph-split" else contextlib.nullcontext()):
-                        splits = F.split_count(1, agents, k, device)[0]
+                        splits = group_splits(F.split_count, agents, k, device)
                     us, ran = timed_layout(t, fwd_call, "forward")
                     rec(f"fwd core p={p:g} {layout} ({plan})", us, splits=splits, dropout_p=p, layout=layout, ran=ran)
     fwd = F.attention_core_forward(**core, k=k, knn=knn, dropout_p=dropout_p)
@@ -141,7 +150,7 @@ def probe(agents, dtype, device, t, D, H, d_rpe, dropout_p, records, deadline, k
                 return
             with flags(F, **layout_flags(layout)), (flags(B, GROUP_BACKWARD_SPLITS=split)
                                                                  if has_group_splits else contextlib.nullcontext()):
-                splits = B.heads_backward_splits(1, agents, k, device)[0] if split else 1
+                splits = group_splits(B.heads_backward_splits, agents, k, device) if split else 1
                 us, ran = timed_layout(t, bwd_call, "backward")
                 rec(f"bwd core p={dropout_p:g} {layout} ({'v23 split' if split else 'whole'})", us,
                     splits=splits, dropout_p=dropout_p, layout=layout, ran=ran)

@@ -932,22 +932,33 @@ def test_forward_variant_order(monkeypatch):
         assert attention_fwd.forward_variants(6, 256, 4, dtype) == ((False, "ieee"), (True, "ieee"))
     with kernel_knobs(VARIANT_KNOBS["whole+pre-v39"]):  # bench_ab's A/B variant: v39 off
         assert attention_fwd.forward_variants(6, 256, 4, torch.bfloat16) == ((False, "tf32"), (True, "tf32"))
-        assert attention_fwd.SPLIT_PROGRAMS_PER_SM == 4
+        assert attention_fwd.GROUP_SPLIT_PROGRAMS_PER_SM == 4
     assert attention_fwd.COMPACT_16BIT_FORWARD and "whole+pre-v39" not in FP32_ONLY
 
 
 def test_split_rule_keeps_whole_lists_once_rows_fill_the_gpu(monkeypatch):
-    """v39: graph mode splits lists only while B * M rows give fewer than 3 programs per SM (132
-    SMs: 64 agents 6 splits of 64 slots, anchor-to-all B = 3 3 splits, 512 agents whole lists)."""
+    """v39: graph mode splits G > 1 lists only while B * M rows give fewer than 3 programs per SM
+    (132 SMs: 64 agents 6 splits of 64 slots, anchor-to-all B = 3 3 splits, 512 agents whole
+    lists), forward and backward alike; G = 1 keeps 4 per SM (512 rows: 2 splits)."""
+    from knarpe_kernels.triton import attention_bwd
+
     monkeypatch.setattr(attention_fwd, "_sm_count", lambda device: 132)
+    monkeypatch.setattr(attention_bwd, "BACKWARD_SPLITS", None)
     cuda = torch.device("cuda")
-    plan = lambda B, M: attention_fwd.split_plan(B, M, 360, cuda, None)  # noqa: E731
+    plan = lambda B, M, G=6: attention_fwd.split_plan(B, M, 360, cuda, None, G)  # noqa: E731
     assert plan(1, 64) == (6, 64)
     assert plan(3, 64) == (3, 128)
     assert plan(1, 256) == (2, 192)
     assert plan(1, 512) == (1, 384)
     assert plan(3, 512) == (1, 384)
+    assert plan(1, 512, G=1) == (2, 192)
     assert attention_fwd.split_plan(1, 40, 72, cuda, None) == (3, 32)  # enhance-TL keeps its splits
+    assert attention_fwd.split_plan(1, 512, 144, cuda, None) == (2, 96)  # the 512-agent G = 1 layers too
+    for B, M in ((1, 64), (1, 512)):
+        assert attention_bwd.heads_backward_splits(B, M, 360, cuda, 6)[0] == plan(B, M)[0]
+    monkeypatch.setattr(attention_fwd, "graph_mode_on", lambda: True)  # inside graph_mode()
+    assert attention_fwd.split_count(1, 512, 360, cuda, 6) == (1, 384)
+    assert attention_fwd.split_count(1, 512, 360, cuda) == (2, 192)
 
 
 def test_tensor_core_variant_order_and_the_error_when_none_fits(monkeypatch):

@@ -503,7 +503,7 @@ def attention_core_backward(q_scaled, qhat, kv_proj, q_pose, kv_pose, idx, maske
     dkv_w, dv_col = (D, 0) if shared_kv and not deterministic else (2 * D, D)
     use_heads = G == 1 and _is_pow2(H) and _is_pow2(D // H) and not shared_kv
     may_split = not deterministic and B * M > 0 and (use_heads or GROUP_BACKWARD_SPLITS)
-    splits, split_len = heads_backward_splits(B, M, K, device) if may_split else (1, max(K, 1))
+    splits, split_len = heads_backward_splits(B, M, K, device, G) if may_split else (1, max(K, 1))
     flat = None
     if splits > 1:
         # dq, dq-hat and dkv are all fp32 accumulators here: one zeroed buffer, one cast after
@@ -634,14 +634,14 @@ BACKWARD_SPLITS: Optional[int] = None
 GROUP_BACKWARD_SPLITS = os.environ.get("KNARPE_GROUP_BACKWARD_SPLITS", "1") != "0"
 
 
-def heads_backward_splits(B: int, M: int, K: int, device: torch.device):
+def heads_backward_splits(B: int, M: int, K: int, device: torch.device, G: int = 1):
     """(splits, slots per split) of the backward's query kernels (the heads kernel; the G > 1
-    kernel when GROUP_BACKWARD_SPLITS): the forward's rule
+    kernel when GROUP_BACKWARD_SPLITS): the forward's rule for G-row queries
     (attention_fwd.split_plan), in eager calls and captures alike; forced counts
     (BACKWARD_SPLITS) hold on every device, the heuristic only on CUDA (the interpreter splits
     only when forced). Whole lists are (1, K)."""
     forced = BACKWARD_SPLITS if BACKWARD_SPLITS is not None or device.type == "cuda" else 1
-    splits, split_len = attention_fwd.split_plan(B, M, K, device, forced)
+    splits, split_len = attention_fwd.split_plan(B, M, K, device, forced, G)
     return (1, max(K, 1)) if splits <= 1 else (splits, split_len)
 
 

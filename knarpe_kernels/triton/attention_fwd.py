@@ -1077,13 +1077,16 @@ SPLITS: Optional[int] = 1
 # graphed bf16 streaming step on the H200 spent 2.06 of its 2.89 ms of kernel time in 10 KNARPE
 # launches of 64-query layers (64 programs on 132 SMs, each walking up to 360 neighbours alone).
 SPLIT_IN_GRAPHS = True
-# The heuristic splits lists until B * M * splits reaches this many programs per SM. 4 until v39
-# (session 52, H100, group_probe.py, cores alone): at 512 agents (B * M = 512 rows on 132 SMs, ~3.9
-# waves of one 8-warp program per SM) its 2 splits were slower than whole lists in every G = 6
-# kernel (forward bf16 372.4 against 339.8 us, fp32 1517.4 / 1472.9; backward bf16 682.3 / 638.1,
-# fp32 compact 2943.0 / 2904.4), while at 64 agents its 6 splits gained 30-50 %. With 3, 512 rows
-# take whole lists; every headline case below ~400 rows keeps its split count (256 agents: 2, was 3).
-SPLIT_PROGRAMS_PER_SM = 3
+# The heuristic splits lists until B * M * splits reaches this many programs per SM (G = 1: a
+# guess, not yet timed on a GPU).
+SPLIT_PROGRAMS_PER_SM = 4
+# The same for G > 1, 3 since v39 (session 52, H100, group_probe.py, cores alone): at 512 agents
+# (B * M = 512 rows on 132 SMs, ~3.9 waves of one 8-warp program per SM) the 2 splits of 4 per SM
+# were slower than whole lists in every G = 6 kernel (forward bf16 372.4 against 339.8 us, fp32
+# 1517.4 / 1472.9; backward bf16 682.3 / 638.1, fp32 compact 2943.0 / 2904.4), while at 64 agents
+# its 6 splits gained 30-50 %. With 3, 512 rows take whole lists; anchor-to-all at 64 agents
+# (B = 1 and 3) keeps its split count, 256 agents take 2 (were 3).
+GROUP_SPLIT_PROGRAMS_PER_SM = 3
 # split length: a multiple of every BLOCK_K a split launch may take (v37's 64 only where it divides, wide_chunks)
 SPLIT_ALIGN = 32
 
@@ -1102,25 +1105,29 @@ def _sm_count(device: torch.device) -> int:
     return sm_count(device) if device.type == "cuda" else 1  # the interpreter: splits only when forced
 
 
-def split_count(B: int, M: int, k: int, device: torch.device) -> Tuple[int, int]:
-    """(splits, slots per split) of the neighbour lists. Splits never exceed one aligned chunk
-    each, and depend on B * M only through the number of programs (no autotune key changes).
-    SPLITS = 1 (the default) splits by the heuristic inside ``graph_mode()`` (SPLIT_IN_GRAPHS)."""
+def split_count(B: int, M: int, k: int, device: torch.device, G: int = 1) -> Tuple[int, int]:
+    """(splits, slots per split) of the neighbour lists of G-row queries. Splits never exceed one
+    aligned chunk each, and depend on B * M only through the number of programs (no autotune key
+    changes). SPLITS = 1 (the default) splits by the heuristic inside ``graph_mode()``
+    (SPLIT_IN_GRAPHS)."""
     forced = SPLITS
     if forced == 1 and SPLIT_IN_GRAPHS and device.type == "cuda" and graph_mode_on():
         forced = None
-    return split_plan(B, M, k, device, forced)
+    return split_plan(B, M, k, device, forced, G)
 
 
-def split_plan(B: int, M: int, k: int, device: torch.device, forced: Optional[int]) -> Tuple[int, int]:
+def split_plan(B: int, M: int, k: int, device: torch.device, forced: Optional[int],
+               G: int = 1) -> Tuple[int, int]:
     """(splits, slots per split) for ``forced`` splits, or None: about SPLIT_PROGRAMS_PER_SM
-    programs per SM over B * M queries; at most one split per aligned chunk. Shared by the
-    forward's split_count and the backward's heads_backward_splits."""
+    (G > 1: GROUP_SPLIT_PROGRAMS_PER_SM) programs per SM over B * M queries; at most one split
+    per aligned chunk. Shared by the forward's split_count and the backward's
+    heads_backward_splits."""
     chunks = max(1, -(-k // SPLIT_ALIGN))
     if forced is not None:
         want = forced
     else:
-        want = -(-(SPLIT_PROGRAMS_PER_SM * _sm_count(device)) // max(1, B * M))
+        per_sm = GROUP_SPLIT_PROGRAMS_PER_SM if G > 1 else SPLIT_PROGRAMS_PER_SM
+        want = -(-(per_sm * _sm_count(device)) // max(1, B * M))
     want = max(1, min(int(want), chunks))
     split_len = -(-chunks // want) * SPLIT_ALIGN
     splits = -(-k // split_len)
@@ -1350,7 +1357,7 @@ def attention_core_forward(q_scaled, qhat, kv_proj, q_pose, kv_pose, k, *, knn=N
         masked = _out((B, M, k), torch.int8, device)  # written by the kernel as 0/1
     acc = torch.float64 if q_scaled.dtype == torch.float64 else torch.float32
     # the one-launch selection needs the whole list in one program
-    splits, split_len = split_count(B, M, k, device) if knn is not None else (1, max(k, 1))
+    splits, split_len = split_count(B, M, k, device, G) if knn is not None else (1, max(k, 1))
     lead = (splits,) if splits > 1 else ()
     z = _out(lead + (B, M, G, D), acc, device)
     # with the value epilogue and whole lists, sigma only feeds the epilogue's 16-bit dot, which

@@ -33,7 +33,7 @@ from typing import Dict, Iterator, List
 import torch
 
 from benchmarks import cases as C
-from benchmarks.bench_forward import Ctx, bench, capture_graph, kernel_line, kernel_profile, rel_err
+from benchmarks.bench_forward import Ctx, bench, capture_graph, kernel_profile, log_kernel_line, rel_err
 from benchmarks.layer_memory import peak_mib
 
 VARIANT_KNOBS = {
@@ -161,8 +161,7 @@ def run_ab(ctx: Ctx) -> None:
                             f"{row['attention_ms']:.3f} ms, call {row['call_ms']:.3f}, graph {_ms(row['graph_ms'])}, "
                             f"fwd+bwd {_ms(row.get('fwd_bwd_ms'))} (grad err {_err(row.get('grad_rel_err')).strip()}), "
                             f"peak {_mib(row.get('peak_mib')).strip()} MiB")
-                    if kernel_line(row):
-                        ctx.log(kernel_line(row))
+                    log_kernel_line(ctx, row)
 
 
 def train_step(module, scene, knn):

@@ -47,7 +47,7 @@ import torch  # noqa: E402
 from benchmarks import cases as C  # noqa: E402
 from knarpe_kernels.triton import attention_bwd  # noqa: E402
 from benchmarks.bench_forward import (VARIANTS, Call, Ctx, back_to_back, bench, case_fields,  # noqa: E402
-                                      case_seed, case_variant_pairs, cleanup, kernel_line, kernel_profile,
+                                      case_seed, case_variant_pairs, cleanup, kernel_profile, log_kernel_line,
                                       module_graphs_timings, peak_extra_mib, rel_err, sync, tf32_state,
                                       triton_usable)
 
@@ -302,8 +302,7 @@ def run_backward(ctx: Ctx) -> None:
                     if isinstance(r, dict) and r.get("ms") is not None:
                         ctx.log(f"    {r['ms']:.3f} ms" + (f", {r['peak_mib']:.0f} MiB" if r.get("peak_mib") else "")
                                 + (f", compile {r['compile_s']:.1f} s" if r.get("compile_s") else ""))
-                        if kernel_line(r):
-                            ctx.log(kernel_line(r))
+                        log_kernel_line(ctx, r)
                     elif isinstance(r, dict) and r.get("status") in ("unavailable", "skipped"):
                         ctx.log(f"    {r['status']}: {r.get('error', '')[:160]}")
             setup.clear()

@@ -770,8 +770,7 @@ def _forward_group(ctx: Ctx, res: Results, case: C.Case, v: Variant, compiled: s
             if isinstance(r, dict) and r.get("ms") is not None:
                 ctx.log(f"    {r['ms']:.3f} ms" + (f", {r['peak_mib']:.0f} MiB" if r.get("peak_mib") is not None else "")
                         + (f", compile {r['compile_s']:.1f} s" if r.get("compile_s") else ""))
-                if kernel_line(r):
-                    ctx.log(kernel_line(r))
+                log_kernel_line(ctx, r)
     setup.clear()
     cleanup(ctx)
 
@@ -938,6 +937,13 @@ def kernel_line(row: Dict, n: int = 6) -> Optional[str]:
         return None
     top = "; ".join(f"{k['name'][:48]} x{k['calls']} {k['us']:.1f}" for k in row["top_kernels"][:n])
     return f"    kernels {row['kernels']}, {row['kernel_us']:.1f} us: {top}"
+
+
+def log_kernel_line(ctx, row: Dict) -> None:
+    """Log ``kernel_line(row)`` where the row has a kernel profile."""
+    line = kernel_line(row)
+    if line:
+        ctx.log(line)
 
 
 # --------------------------------------------------------------------------------------------
